@@ -1,0 +1,249 @@
+"""Every parameter set a user may change, as pydantic models loaded from YAML.
+
+Defaults are the paper's (Table I, Table II) or the Kinova Gen2 public figures (see DESIGN.md). Each field's
+description carries its unit. `load_yaml` refuses a bad file with one line naming the file, the field and the problem.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal, TypeVar
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from kinova_bcil.errors import ConfigError
+from kinova_bcil.types import N_JOINTS, Vec6
+
+DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+
+DEG = math.pi / 180.0
+
+
+def _six(v: Any) -> list[float]:
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, int | float):
+        v = [float(v)] * N_JOINTS
+    if not isinstance(v, list | tuple) or len(v) != N_JOINTS:
+        raise ValueError(f"needs exactly {N_JOINTS} values, one per joint")
+    out = [float(x) for x in v]
+    if any(math.isnan(x) for x in out):
+        raise ValueError("contains NaN")
+    return out
+
+
+Six = Annotated[list[float], BeforeValidator(_six)]
+
+
+def _positive(name: str, v: list[float]) -> list[float]:
+    if any(x <= 0 or math.isinf(x) for x in v):
+        raise ValueError(f"{name} must be positive and finite on every joint")
+    return v
+
+
+class Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+    def arr(self, name: str) -> Vec6:
+        """A field of six values as a float64 (6,) array."""
+        return np.asarray(getattr(self, name), dtype=np.float64)
+
+
+class ArmConfig(Model):
+    """Limits and geometry-independent facts of one Kinova Gen2 6-DOF arm (j2n6s300)."""
+
+    name: str = Field("j2n6s300", description="arm model name")
+    joint_lower: Six = Field(
+        [-1e9, 47 * DEG, 19 * DEG, -1e9, -1e9, -1e9],
+        description="lower joint limit per joint (rad); -1e9 marks a joint that turns continuously",
+    )
+    joint_upper: Six = Field(
+        [1e9, 313 * DEG, 341 * DEG, 1e9, 1e9, 1e9],
+        description="upper joint limit per joint (rad); 1e9 marks a joint that turns continuously",
+    )
+    joint_margin: float = Field(2 * DEG, description="distance kept from a joint limit (rad)", ge=0)
+    velocity_limit: Six = Field(
+        [36 * DEG] * 3 + [48 * DEG] * 3, description="joint speed limit (rad/s)"
+    )
+    torque_limit: Six = Field([40.0, 80.0, 40.0, 20.0, 20.0, 20.0], description="joint torque limit (Nm)")
+    home: Six = Field(
+        [180 * DEG, 200 * DEG, 60 * DEG, 240 * DEG, 80 * DEG, 75 * DEG],
+        description="starting pose (rad), Kinova joint convention",
+    )
+
+    @field_validator("velocity_limit", "torque_limit")
+    @classmethod
+    def _pos(cls, v: list[float], info: Any) -> list[float]:
+        return _positive(info.field_name, v)
+
+    @model_validator(mode="after")
+    def _order(self) -> ArmConfig:
+        for i, (lo, hi, h) in enumerate(zip(self.joint_lower, self.joint_upper, self.home, strict=True)):
+            if lo >= hi:
+                raise ValueError(f"joint {i}: joint_lower must be below joint_upper")
+            if not lo <= h <= hi:
+                raise ValueError(f"joint {i}: home {h:.3f} rad lies outside [{lo:.3f}, {hi:.3f}]")
+        return self
+
+
+class CalibrationConfig(Model):
+    """Per-joint dynamic parameters: the paper's Table I, or a user's own from `bcil identify`."""
+
+    arm: str = Field("j2n6s300", description="arm the parameters belong to")
+    source: str = Field("paper Table I", description="where the numbers come from")
+    date: str | None = Field(None, description="ISO date of the identification run")
+    inertia: Six = Field(
+        [0.939, 1.32, 1.32, 0.363, 0.196, 0.246],
+        description="J_i, inertia about each joint axis (kg m^2); Table I prints 'm Nm', read as N m s^2/rad",
+    )
+    viscous: Six = Field([0.0] * 6, description="viscous friction D_i (Nm s/rad)")
+    coulomb: Six = Field([0.0] * 6, description="Coulomb friction Fc_i (Nm)")
+    inertia_stderr: Six | None = Field(None, description="standard error of J_i (kg m^2)")
+    viscous_stderr: Six | None = Field(None, description="standard error of D_i (Nm s/rad)")
+    coulomb_stderr: Six | None = Field(None, description="standard error of Fc_i (Nm)")
+    r2: Six | None = Field(None, description="coefficient of determination of each joint's fit (1)")
+    residual_rms: Six | None = Field(None, description="RMS of each joint's fit residual (Nm)")
+    excitation: dict[str, Any] | None = Field(None, description="the excitation used (amplitudes, frequencies, s)")
+
+    @field_validator("inertia")
+    @classmethod
+    def _pos(cls, v: list[float]) -> list[float]:
+        return _positive("inertia", v)
+
+
+class GainsConfig(Model):
+    """Controller gains of Table II."""
+
+    kp: Six = Field([9, 16, 16, 4, 9, 16], description="position feedback gain K_p (1/s^2)")
+    kd: Six = Field([6, 8, 8, 4, 6, 8], description="velocity feedback gain K_d (1/s)")
+    kf: Six = Field([0.13, 0.05, 0.05, 0.10, 0.2, 0.2], description="force feedback gain K_f (1)")
+    M: Six = Field([0.2, 0.5, 0.5, 0.3, 0.1, 0.1], description="virtual mass M of the admittance filter (kg m^2)")
+    omega: float = Field(30.0, gt=0, description="cut-off of the admittance filter, D = omega M (rad/s)")
+    g: float = Field(20.0, gt=0, description="cut-off of the pseudo-derivative (rad/s)")
+    g_dob: float = Field(10.0, gt=0, description="cut-off of the disturbance observer (rad/s)")
+    mode: Literal["velocity", "torque", "position"] = Field(
+        "velocity", description="what the arms take: velocity (this paper), torque (the original method), position"
+    )
+
+    @field_validator("kf")
+    @classmethod
+    def _kf(cls, v: list[float]) -> list[float]:
+        if any(x < 0 or math.isinf(x) for x in v):
+            raise ValueError("kf must be non-negative and finite")
+        return v
+
+    @field_validator("kp", "kd", "M")
+    @classmethod
+    def _pos(cls, v: list[float], info: Any) -> list[float]:
+        return _positive(info.field_name, v)
+
+
+class LoopConfig(Model):
+    """Timing of the control loop and the network, and the host-side safety bounds."""
+
+    control_period: float = Field(0.001, gt=0, le=0.1, description="control period (s)")
+    network_period: float = Field(0.02, gt=0, le=1.0, description="network update period (s)")
+    reply_timeout: float = Field(0.005, gt=0, description="longest wait for a joint's reply (s)")
+    max_missed_cycles: int = Field(
+        3, ge=0, description="consecutive cycles without a fresh state ridden through before both arms stop (1)"
+    )
+
+    @model_validator(mode="after")
+    def _multiple(self) -> LoopConfig:
+        ratio = self.network_period / self.control_period
+        if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(
+                f"network_period ({self.network_period} s) must be a whole multiple of "
+                f"control_period ({self.control_period} s)"
+            )
+        return self
+
+    @property
+    def decimation(self) -> int:
+        """Control periods per network period (20 in the paper)."""
+        return round(self.network_period / self.control_period)
+
+
+class TransportConfig(Model):
+    """Which python-can bus to open: any installed interface, or the simulator `kinova-sim`."""
+
+    interface: str = Field("kinova-sim", description="python-can interface name (socketcan, pcan, kinova-sim, ...)")
+    channel: str = Field("slave", description="interface channel (can0, PCAN_USBBUS1, or the simulated arm's name)")
+    bitrate: int = Field(1_000_000, gt=0, description="nominal bitrate (bit/s)")
+    fd: bool = Field(True, description="CAN FD frames (16-byte messages in one frame); off splits them in two")
+    data_bitrate: int = Field(5_000_000, gt=0, description="CAN FD data-phase bitrate (bit/s)")
+    kwargs: dict[str, Any] = Field(default_factory=dict, description="extra keyword arguments for the interface")
+
+
+M_ = TypeVar("M_", bound=BaseModel)
+
+
+def _format_error(path: Path | str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(x) for x in first["loc"]) or "(top level)"
+    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{path}: field '{loc}': {first['msg']}{more}"
+
+
+def validate(model: type[M_], data: Any, source: str = "<config>") -> M_:
+    """Validate a mapping into `model`, raising ConfigError with one readable line."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of fields, got {type(data).__name__}")
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_error(source, e)) from None
+
+
+def load_yaml(path: Path | str, model: type[M_]) -> M_:
+    """Load and validate a YAML file; every failure is a ConfigError naming the file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read: {e}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{p}: not valid YAML{where}") from None
+    return validate(model, data, str(p))
+
+
+def dump_yaml(model: BaseModel) -> str:
+    return yaml.safe_dump(model.model_dump(mode="json"), sort_keys=False)
+
+
+def save_yaml(model: BaseModel, path: Path | str) -> None:
+    """Write atomically: a temporary file beside the target, then a rename."""
+    from kinova_bcil.fileio import atomic_write_text
+
+    atomic_write_text(Path(path), dump_yaml(model))
+
+
+def default_path(name: str) -> Path:
+    return DATA_DIR / name
+
+
+def paper_gains() -> GainsConfig:
+    return load_yaml(default_path("gains_paper.yaml"), GainsConfig)
+
+
+def paper_calibration() -> CalibrationConfig:
+    return load_yaml(default_path("calibration_paper.yaml"), CalibrationConfig)
+
+
+def default_arm() -> ArmConfig:
+    return load_yaml(default_path("arm_gen2.yaml"), ArmConfig)
+
+
+def default_loop() -> LoopConfig:
+    return load_yaml(default_path("loop.yaml"), LoopConfig)

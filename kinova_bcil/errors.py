@@ -1,0 +1,33 @@
+"""The project's typed errors. Every failure a user can cause or meet ends as one of these, never a traceback."""
+
+
+class BcilError(Exception):
+    """Base of every error the CLI turns into one clear line and a non-zero exit."""
+
+
+class ConfigError(BcilError):
+    """A configuration file or value is invalid."""
+
+
+class ProtocolError(BcilError):
+    """A frame does not decode to a valid Gen2 actuator message."""
+
+
+class TransportError(BcilError):
+    """The CAN bus could not be opened, written or read."""
+
+
+class ReplyTimeout(TransportError):
+    """A joint did not answer in time."""
+
+
+class SafetyError(BcilError):
+    """A limit, a watchdog or a sanity check stopped the arm."""
+
+
+class RecordingError(BcilError):
+    """An HDF5 episode file cannot be written or read."""
+
+
+class LearningError(BcilError):
+    """A data set or a checkpoint cannot be used."""

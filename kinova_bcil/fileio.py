@@ -1,0 +1,43 @@
+"""Writing files so that a crash never leaves a half-written one: a temporary file, then a rename."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_path(target: Path) -> Iterator[Path]:
+    """Yield a temporary path beside `target`; on success it is renamed onto `target`, on failure removed."""
+    target = Path(target)
+    directory = target.parent if str(target.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp_path.unlink()
+        raise
+
+
+def atomic_write_text(target: Path, text: str) -> None:
+    with atomic_path(target) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def check_writable(target: Path) -> None:
+    """Raise OSError with a clear message when `target` cannot be created or replaced."""
+    target = Path(target)
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        raise OSError(f"{target}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise OSError(f"{target}: folder {parent} is not writable")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise OSError(f"{target}: file is not writable")
