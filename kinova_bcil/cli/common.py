@@ -1,0 +1,111 @@
+"""Shared pieces of the thin CLI: error handling, config loading from options, table printing."""
+
+from __future__ import annotations
+
+import functools
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import click
+
+from kinova_bcil.config import (
+    ArmConfig,
+    CalibrationConfig,
+    GainsConfig,
+    LoopConfig,
+    TransportConfig,
+    default_arm,
+    default_loop,
+    load_yaml,
+    paper_calibration,
+    paper_gains,
+)
+from kinova_bcil.errors import BcilError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+class BcilGroup(click.Group):
+    """Turns every project error into one line and a non-zero exit, and Ctrl-C into exit code 130."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except BcilError as e:
+            raise click.ClickException(str(e)) from None
+        except KeyboardInterrupt:
+            click.echo("interrupted: arms stopped", err=True)
+            sys.exit(130)
+
+
+def transport_options(prefix: str = "", default_channel: str = "slave") -> Callable[[F], F]:
+    """--interface/--channel (optionally prefixed, e.g. --master-interface) and a --transport YAML."""
+    p = f"{prefix}-" if prefix else ""
+    k = f"{prefix}_" if prefix else ""
+
+    def deco(f: F) -> F:
+        f = click.option(f"--{p}fd/--{p}no-fd", f"{k}fd", default=True, show_default=True,
+                         help="CAN FD frames (off: classic CAN, messages split in two frames)")(f)
+        f = click.option(f"--{p}bitrate", f"{k}bitrate", type=int, default=1_000_000, show_default=True,
+                         help="nominal bitrate (bit/s)")(f)
+        f = click.option(f"--{p}channel", f"{k}channel", default=default_channel, show_default=True,
+                         help="interface channel (can0, PCAN_USBBUS1, or the simulated arm's name)")(f)
+        f = click.option(f"--{p}interface", f"{k}interface", default="kinova-sim", show_default=True,
+                         help="python-can interface (socketcan, pcan, kvaser, slcan, virtual, kinova-sim)")(f)
+        return f
+
+    return deco
+
+
+def make_transport(interface: str, channel: str, bitrate: int, fd: bool) -> TransportConfig:
+    return TransportConfig(interface=interface, channel=channel, bitrate=bitrate, fd=fd)
+
+
+def load_or_default(path: str | Path | None, model: type[Any], default: Callable[[], Any]) -> Any:
+    return load_yaml(path, model) if path else default()
+
+
+def load_arm(path: str | None) -> ArmConfig:
+    return load_or_default(path, ArmConfig, default_arm)  # type: ignore[no-any-return]
+
+
+def load_gains(path: str | None) -> GainsConfig:
+    return load_or_default(path, GainsConfig, paper_gains)  # type: ignore[no-any-return]
+
+
+def load_calibration(path: str | None) -> CalibrationConfig:
+    return load_or_default(path, CalibrationConfig, paper_calibration)  # type: ignore[no-any-return]
+
+
+def load_loop(path: str | None) -> LoopConfig:
+    return load_or_default(path, LoopConfig, default_loop)  # type: ignore[no-any-return]
+
+
+def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else f"{v:.4g}"
+        return str(v)
+
+    cells = [[fmt(v) for v in r] for r in rows]
+    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)]
+    line = "  ".join(h.rjust(w) for h, w in zip(headers, widths, strict=True))
+    out = [line, "-" * len(line)]
+    out += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in cells]
+    return "\n".join(out)
+
+
+def bcil_errors(f: F) -> F:
+    """For commands run outside the group (tests calling a command object directly)."""
+
+    @functools.wraps(f)
+    def wrapper(*a: Any, **kw: Any) -> Any:
+        try:
+            return f(*a, **kw)
+        except BcilError as e:
+            raise click.ClickException(str(e)) from None
+
+    return wrapper  # type: ignore[return-value]

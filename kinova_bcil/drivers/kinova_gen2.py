@@ -1,0 +1,253 @@
+"""KinovaGen2: one Gen2 6-DOF arm in joint velocity mode, over any transport.
+
+The life cycle follows ros2_control's hardware interface: connect (find the six joints), enable (enter velocity
+mode with the arm-side watchdog armed), then read / command once a cycle, and stop / close. Leaving the context
+manager, an exception or Ctrl-C stops the arm: zero velocity, then idle (the joints brake and hold).
+
+Safety at this layer: a NaN or inf command is refused (SafetyError), commands are clamped to the speed limits, a
+joint near its limit may not be driven further into it, a reply that does not come in time raises ReplyTimeout,
+a reading outside the physical range is refused, and every SET_MODE arms the arm's own watchdog, which brakes the
+joints when velocity commands stop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from types import TracebackType
+
+import numpy as np
+
+from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
+from kinova_bcil.drivers import protocol as P
+from kinova_bcil.drivers.transport import Transport
+from kinova_bcil.errors import ProtocolError, ReplyTimeout, SafetyError, TransportError
+from kinova_bcil.types import N_JOINTS, ArmState, Vec6
+
+_RAD = math.pi / 180.0
+_DEG = 180.0 / math.pi
+# Readings beyond these are not physical for a Gen2 and mark a corrupted or faulty sensor.
+_MAX_ABS_ANGLE = 100.0  # rad (joints turn continuously, so only absurd values are refused)
+_SPEED_FACTOR = 4.0  # x the velocity limit
+_TORQUE_FACTOR = 2.0  # x the torque limit
+
+
+@dataclass(slots=True)
+class DriverStats:
+    cycles: int = 0
+    commands: int = 0
+    clamped: int = 0
+    limit_blocks: int = 0
+    timeouts: int = 0
+    protocol_errors: int = 0
+    stale_frames: int = 0
+    refused_readings: int = 0
+    joint_errors: list[tuple[int, int]] = field(default_factory=list)  # (joint index, error code)
+
+
+class KinovaGen2:
+    def __init__(
+        self,
+        transport: TransportConfig | None = None,
+        arm: ArmConfig | None = None,
+        loop: LoopConfig | None = None,
+        watchdog_timeout: float = 0.05,
+    ) -> None:
+        self.transport_cfg = transport or TransportConfig()
+        self.arm = arm or ArmConfig()
+        self.loop = loop or LoopConfig()
+        self.watchdog_ms = max(1, round(watchdog_timeout * 1000))
+        self.stats = DriverStats()
+        self._t: Transport | None = None
+        self._reasm = P.Reassembler()
+        self._seq = 0
+        self._enabled = False
+        self._vel_limit = self.arm.arr("velocity_limit")
+        self._tau_limit = self.arm.arr("torque_limit")
+        self._lower = self.arm.arr("joint_lower") + self.arm.joint_margin
+        self._upper = self.arm.arr("joint_upper") - self.arm.joint_margin
+        self._last_theta: Vec6 | None = None
+        self._buf = np.zeros((4, N_JOINTS))
+
+    # ----------------------------------------------------------------- life cycle
+    @property
+    def name(self) -> str:
+        return f"{self.transport_cfg.interface}/{self.transport_cfg.channel}"
+
+    @property
+    def transport(self) -> Transport:
+        if self._t is None:
+            raise TransportError(f"{self.name}: not connected")
+        return self._t
+
+    def connect(self) -> None:
+        """Open the bus and check that all six joints answer a status request."""
+        if self._t is None:
+            self._t = Transport(self.transport_cfg)
+        self._t.drain()
+        for j in range(N_JOINTS):
+            self._send(P.Command.STATUS_REQUEST, P.joint_address(j), (self._next_seq(),))
+        got = self._collect(P.Command.STATUS, self.loop.reply_timeout * 20)
+        missing = [j for j in range(N_JOINTS) if got[j] is None]
+        if missing:
+            self.stats.timeouts += 1
+            raise ReplyTimeout(f"{self.name}: no answer from joint(s) {', '.join(map(str, missing))}")
+
+    def status(self) -> list[P.Gen2Message]:
+        for j in range(N_JOINTS):
+            self._send(P.Command.STATUS_REQUEST, P.joint_address(j), (self._next_seq(),))
+        got = self._collect(P.Command.STATUS, self.loop.reply_timeout * 20)
+        if any(g is None for g in got):
+            raise ReplyTimeout(f"{self.name}: status request unanswered")
+        return [g for g in got if g is not None]
+
+    def enable(self) -> None:
+        """Enter velocity mode on every joint, with the arm's command watchdog armed."""
+        self._set_mode(P.Mode.VELOCITY)
+        self._enabled = True
+
+    def stop(self) -> None:
+        """Zero velocity, then idle. Best effort: never raises, so it is safe in every exit path."""
+        if self._t is None:
+            return
+        try:
+            if self._enabled:
+                self._send_velocities(np.zeros(N_JOINTS))
+            self._set_mode(P.Mode.IDLE, wait=False)
+        except Exception:  # the arm's own watchdog brakes it if these frames never arrive
+            pass
+        self._enabled = False
+
+    def close(self) -> None:
+        self.stop()
+        if self._t is not None:
+            self._t.close()
+            self._t = None
+
+    def __enter__(self) -> KinovaGen2:
+        self.connect()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- cyclic I/O
+    def read(self) -> ArmState:
+        """One cyclic state request and the six replies, in SI units."""
+        t = self.transport
+        self.stats.stale_frames += t.drain()
+        self._send(P.Command.STATE_REQUEST, P.BROADCAST, (self._next_seq(),))
+        got = self._collect(P.Command.JOINT_STATE, self.loop.reply_timeout)
+        missing = [j for j in range(N_JOINTS) if got[j] is None]
+        if missing:
+            self.stats.timeouts += 1
+            raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
+        b = self._buf
+        for j, m in enumerate(got):
+            assert m is not None
+            b[:, j] = m.values
+        theta = b[0] * _RAD
+        dtheta = b[1] * _RAD
+        tau_raw = b[2].copy()
+        tau = b[3].copy()
+        self._check_reading(theta, dtheta, tau_raw)
+        self._last_theta = theta
+        self.stats.cycles += 1
+        return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
+
+    def command(self, dtheta_cmd: Vec6) -> Vec6:
+        """Send joint velocities (rad/s, shape (6,)); returns what was really sent, after clamping."""
+        cmd = np.asarray(dtheta_cmd, dtype=np.float64)
+        if cmd.shape != (N_JOINTS,):
+            raise SafetyError(f"{self.name}: velocity command must have shape (6,), got {cmd.shape}")
+        if not np.all(np.isfinite(cmd)):
+            self.stop()
+            raise SafetyError(f"{self.name}: refused a non-finite velocity command {cmd.tolist()}")
+        if not self._enabled:
+            raise SafetyError(f"{self.name}: velocity command before enable()")
+        out = np.clip(cmd, -self._vel_limit, self._vel_limit)
+        if not np.array_equal(out, cmd):
+            self.stats.clamped += 1
+        if self._last_theta is not None:
+            # a joint at its margin may move away from the limit, never further into it
+            into = ((self._last_theta <= self._lower) & (out < 0)) | ((self._last_theta >= self._upper) & (out > 0))
+            if into.any():
+                out = np.where(into, 0.0, out)
+                self.stats.limit_blocks += 1
+        self._send_velocities(out)
+        self.stats.commands += 1
+        return out
+
+    # ----------------------------------------------------------------- internals
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        return self._seq
+
+    def _send(self, command: P.Command, dst: int, values: tuple[float | int, ...]) -> None:
+        self.transport.send_all(P.encode(command, P.HOST, dst, values, fd=self.transport.fd))
+
+    def _send_velocities(self, dtheta: Vec6) -> None:
+        seq = self._next_seq()
+        fd = self.transport.fd
+        t = self.transport
+        for j in range(N_JOINTS):
+            t.send_all(P.encode(P.Command.VELOCITY_CMD, P.HOST, P.JOINT_BASE + j, (float(dtheta[j]) * _DEG, seq), fd))
+
+    def _set_mode(self, mode: P.Mode, wait: bool = True) -> None:
+        self._send(P.Command.SET_MODE, P.BROADCAST, (int(mode), self.watchdog_ms))
+        if not wait:
+            return
+        got = self._collect(P.Command.MODE_REPLY, self.loop.reply_timeout * 20)
+        bad = [j for j in range(N_JOINTS) if got[j] is None or got[j].values[0] != int(mode)]  # type: ignore[union-attr]
+        if bad:
+            raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, bad))} did not confirm mode {mode.name}")
+
+    def _collect(self, command: P.Command, timeout: float) -> list[P.Gen2Message | None]:
+        """Wait for one `command` message from each joint; other traffic is decoded for errors, else dropped."""
+        got: list[P.Gen2Message | None] = [None] * N_JOINTS
+        remaining = N_JOINTS
+        t = self.transport
+        deadline = time.perf_counter() + timeout
+        while remaining:
+            left = deadline - time.perf_counter()
+            frame = t.recv(left if left > 0 else 0.0)
+            if frame is None:
+                if time.perf_counter() >= deadline:
+                    break
+                continue
+            try:
+                m = self._reasm.feed(frame)
+            except ProtocolError:
+                self.stats.protocol_errors += 1  # counted and dropped, never used
+                continue
+            if m is None or m.dst not in (P.HOST, P.BROADCAST):
+                continue
+            j = m.src - P.JOINT_BASE
+            if not 0 <= j < N_JOINTS:
+                continue
+            if m.command is P.Command.ERROR:
+                self.stats.joint_errors.append((j, int(m.values[0])))
+                continue
+            if m.command is not command:
+                self.stats.stale_frames += 1
+                continue
+            if got[j] is None:
+                remaining -= 1
+            got[j] = m
+        return got
+
+    def _check_reading(self, theta: Vec6, dtheta: Vec6, tau_raw: Vec6) -> None:
+        if (
+            np.any(np.abs(theta) > _MAX_ABS_ANGLE)
+            or np.any(np.abs(dtheta) > _SPEED_FACTOR * self._vel_limit)
+            or np.any(np.abs(tau_raw) > _TORQUE_FACTOR * self._tau_limit)
+        ):
+            self.stats.refused_readings += 1
+            raise SafetyError(
+                f"{self.name}: refused a reading outside the physical range "
+                f"(theta {np.round(theta, 3).tolist()}, dtheta {np.round(dtheta, 3).tolist()}, "
+                f"tau {np.round(tau_raw, 2).tolist()})"
+            )

@@ -1,0 +1,270 @@
+"""The Gen2 actuator message set, carried as CAN frames.
+
+A Gen2 actuator message is {int16 command, uint8 source, uint8 destination, 16 data bytes}. On CAN the three
+header fields go in a 29-bit extended identifier and the data in the payload:
+
+    bit 28      part: 0 for the first (or only) frame, 1 for the second half of a split message
+    bits 16-27  command (12 bits)
+    bits 8-15   source address
+    bits 0-7    destination address
+
+With CAN FD a message is one frame of 16 data bytes. On classic CAN (8 bytes a frame) a message whose layout needs
+more than 8 bytes is split into two frames, part 0 and part 1, that `Reassembler` joins again.
+
+Wire units are the Gen2's own (degrees, degrees per second, Nm); the driver converts to SI at its interface.
+Addresses: host 0x00, joints 0x10-0x15, broadcast 0xFF. The command numbers are this project's mapping of the Gen2
+actuator commands; `data/kinova_gen2.dbc` publishes the same layout for standard CAN tools.
+
+Decoding checks the identifier, the length and (for float fields) that every value is finite, and raises
+`ProtocolError` naming what was wrong: a frame that fails is never used.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+
+import can
+
+from kinova_bcil.errors import ProtocolError
+
+HOST = 0x00
+JOINT_BASE = 0x10
+N_JOINTS = 6
+JOINTS = tuple(range(JOINT_BASE, JOINT_BASE + N_JOINTS))
+BROADCAST = 0xFF
+MESSAGE_BYTES = 16
+CLASSIC_BYTES = 8
+
+_PART_BIT = 1 << 28
+_CMD_SHIFT = 16
+_CMD_MASK = 0xFFF
+
+
+class Command(IntEnum):
+    HEARTBEAT = 0x001  # either way: liveness; a joint answers a host heartbeat with its own
+    SET_MODE = 0x010  # host -> joint: enter velocity mode or leave it (idle: brake and hold)
+    MODE_REPLY = 0x011  # joint -> host: mode now in force
+    VELOCITY_CMD = 0x020  # host -> joint: joint velocity command
+    STATE_REQUEST = 0x030  # host -> joints (broadcast): cyclic state request; the simulator steps one period
+    JOINT_STATE = 0x031  # joint -> host: position, velocity, torque, gravity-free torque
+    STATUS_REQUEST = 0x040  # host -> joint
+    STATUS = 0x041  # joint -> host: status flags, error code, temperature, current
+    ERROR = 0x042  # joint -> host, unsolicited: an error the joint raised
+
+
+class Mode(IntEnum):
+    IDLE = 0
+    VELOCITY = 1
+
+
+class StatusFlag(IntEnum):
+    VELOCITY_MODE = 1 << 0
+    WATCHDOG_TRIPPED = 1 << 1
+    TORQUE_SATURATED = 1 << 2
+    AT_LIMIT = 1 << 3
+    ERROR = 1 << 4
+
+
+@dataclass(frozen=True, slots=True)
+class Field:
+    name: str
+    unit: str
+    fmt: str  # struct code: f (float32) or I (uint32)
+
+
+@dataclass(frozen=True, slots=True)
+class Layout:
+    command: Command
+    fields: tuple[Field, ...]
+    comment: str
+
+    @property
+    def struct(self) -> struct.Struct:
+        return _STRUCTS[self.command]
+
+
+def _f(name: str, unit: str) -> Field:
+    return Field(name, unit, "f")
+
+
+def _u(name: str, unit: str = "") -> Field:
+    return Field(name, unit, "I")
+
+
+LAYOUTS: dict[Command, Layout] = {
+    Command.HEARTBEAT: Layout(
+        Command.HEARTBEAT, (_u("counter"), _u("status_flags"), _f("uptime", "s")), "liveness"
+    ),
+    Command.SET_MODE: Layout(
+        Command.SET_MODE, (_u("mode"), _u("watchdog_ms", "ms")), "enter (1) or leave (0) velocity mode"
+    ),
+    Command.MODE_REPLY: Layout(Command.MODE_REPLY, (_u("mode"), _u("status_flags")), "mode now in force"),
+    Command.VELOCITY_CMD: Layout(
+        Command.VELOCITY_CMD, (_f("velocity", "deg/s"), _u("seq")), "joint velocity command"
+    ),
+    Command.STATE_REQUEST: Layout(Command.STATE_REQUEST, (_u("seq"),), "cyclic state request"),
+    Command.JOINT_STATE: Layout(
+        Command.JOINT_STATE,
+        (_f("position", "deg"), _f("velocity", "deg/s"), _f("torque", "Nm"), _f("torque_gf", "Nm")),
+        "joint state reply: torque includes gravity, torque_gf is gravity-free",
+    ),
+    Command.STATUS_REQUEST: Layout(Command.STATUS_REQUEST, (_u("seq"),), "status request"),
+    Command.STATUS: Layout(
+        Command.STATUS,
+        (_u("status_flags"), _u("error_code"), _f("temperature", "degC"), _f("current", "A")),
+        "status reply",
+    ),
+    Command.ERROR: Layout(Command.ERROR, (_u("error_code"), _u("detail")), "error raised by a joint"),
+}
+
+_STRUCTS: dict[Command, struct.Struct] = {
+    c: struct.Struct("<" + "".join(f.fmt for f in lay.fields)) for c, lay in LAYOUTS.items()
+}
+_FLOAT_IDX: dict[Command, tuple[int, ...]] = {
+    c: tuple(i for i, f in enumerate(lay.fields) if f.fmt == "f") for c, lay in LAYOUTS.items()
+}
+# The 16 data bytes of the Gen2 message: shorter layouts are zero-padded on FD.
+_FD_PAD: dict[Command, bytes] = {c: bytes(MESSAGE_BYTES - s.size) for c, s in _STRUCTS.items()}
+_VALID_ADDRESSES = frozenset((HOST, BROADCAST, *JOINTS))
+
+
+@dataclass(frozen=True, slots=True)
+class Gen2Message:
+    command: Command
+    src: int
+    dst: int
+    values: tuple[float | int, ...]
+
+    def get(self, name: str) -> float | int:
+        for f, v in zip(LAYOUTS[self.command].fields, self.values, strict=True):
+            if f.name == name:
+                return v
+        raise KeyError(name)
+
+
+def make_id(command: int, src: int, dst: int, part: int = 0) -> int:
+    return (_PART_BIT if part else 0) | ((command & _CMD_MASK) << _CMD_SHIFT) | ((src & 0xFF) << 8) | (dst & 0xFF)
+
+
+def split_id(arbitration_id: int) -> tuple[int, int, int, int]:
+    """(command, src, dst, part) from a 29-bit identifier."""
+    return (
+        (arbitration_id >> _CMD_SHIFT) & _CMD_MASK,
+        (arbitration_id >> 8) & 0xFF,
+        arbitration_id & 0xFF,
+        1 if arbitration_id & _PART_BIT else 0,
+    )
+
+
+def joint_address(index: int) -> int:
+    if not 0 <= index < N_JOINTS:
+        raise ValueError(f"joint index {index} outside 0..{N_JOINTS - 1}")
+    return JOINT_BASE + index
+
+
+def encode(command: Command, src: int, dst: int, values: tuple[float | int, ...], fd: bool = True) -> list[can.Message]:
+    """Frames carrying one message: one on CAN FD, one or two on classic CAN."""
+    s = _STRUCTS[command]
+    try:
+        payload = s.pack(*values)
+    except struct.error as e:
+        raise ProtocolError(f"{command.name}: cannot encode {values!r}: {e}") from None
+    for i in _FLOAT_IDX[command]:
+        if not math.isfinite(values[i]):
+            raise ProtocolError(f"{command.name}: field {LAYOUTS[command].fields[i].name} is not finite")
+    if fd:
+        return [
+            can.Message(
+                arbitration_id=make_id(command, src, dst),
+                is_extended_id=True,
+                is_fd=True,
+                bitrate_switch=True,
+                data=payload + _FD_PAD[command],
+            )
+        ]
+    if len(payload) <= CLASSIC_BYTES:
+        return [can.Message(arbitration_id=make_id(command, src, dst), is_extended_id=True, data=payload)]
+    return [
+        can.Message(arbitration_id=make_id(command, src, dst, 0), is_extended_id=True, data=payload[:CLASSIC_BYTES]),
+        can.Message(arbitration_id=make_id(command, src, dst, 1), is_extended_id=True, data=payload[CLASSIC_BYTES:]),
+    ]
+
+
+def _check_header(arbitration_id: int, is_extended: bool) -> tuple[Command, int, int, int]:
+    if not is_extended:
+        raise ProtocolError(f"frame 0x{arbitration_id:X}: standard identifier, Gen2 frames use 29-bit identifiers")
+    if arbitration_id >> 29:
+        raise ProtocolError(f"frame 0x{arbitration_id:X}: identifier wider than 29 bits")
+    cmd, src, dst, part = split_id(arbitration_id)
+    try:
+        command = Command(cmd)
+    except ValueError:
+        raise ProtocolError(f"frame 0x{arbitration_id:08X}: unknown command 0x{cmd:03X}") from None
+    if src not in _VALID_ADDRESSES or dst not in _VALID_ADDRESSES:
+        raise ProtocolError(f"frame 0x{arbitration_id:08X}: unknown address (src 0x{src:02X}, dst 0x{dst:02X})")
+    return command, src, dst, part
+
+
+def decode_payload(command: Command, src: int, dst: int, payload: bytes) -> Gen2Message:
+    s = _STRUCTS[command]
+    if len(payload) < s.size:
+        raise ProtocolError(f"{command.name} from 0x{src:02X}: {len(payload)} data bytes, needs {s.size}")
+    values = s.unpack_from(payload)
+    for i in _FLOAT_IDX[command]:
+        if not math.isfinite(values[i]):
+            raise ProtocolError(
+                f"{command.name} from 0x{src:02X}: field {LAYOUTS[command].fields[i].name} is not finite"
+            )
+    return Gen2Message(command, src, dst, values)
+
+
+def decode(msg: can.Message) -> Gen2Message:
+    """Decode one self-contained frame (CAN FD, or a classic message that fits 8 bytes)."""
+    if msg.is_error_frame or msg.is_remote_frame:
+        raise ProtocolError("error or remote frame")
+    command, src, dst, part = _check_header(msg.arbitration_id, msg.is_extended_id)
+    if part:
+        raise ProtocolError(f"{command.name} from 0x{src:02X}: second half of a split message without its first")
+    data = bytes(msg.data)
+    s = _STRUCTS[command]
+    if msg.is_fd and len(data) != MESSAGE_BYTES:
+        raise ProtocolError(f"{command.name} from 0x{src:02X}: FD frame of {len(data)} bytes, expected 16")
+    if not msg.is_fd and s.size > CLASSIC_BYTES:
+        raise ProtocolError(f"{command.name} from 0x{src:02X}: needs two classic frames, got one")
+    return decode_payload(command, src, dst, data)
+
+
+class Reassembler:
+    """Joins the two halves of split classic-CAN messages; passes FD and short messages straight through."""
+
+    def __init__(self) -> None:
+        self._first: dict[tuple[int, int, int], bytes] = {}
+        self.orphans = 0  # halves dropped because their twin never came
+
+    def feed(self, msg: can.Message) -> Gen2Message | None:
+        """A complete message, or None while waiting for the second half. Raises ProtocolError."""
+        if msg.is_fd or msg.is_error_frame or msg.is_remote_frame:
+            return decode(msg)
+        command, src, dst, part = _check_header(msg.arbitration_id, msg.is_extended_id)
+        s = _STRUCTS[command]
+        if s.size <= CLASSIC_BYTES:
+            if part:
+                raise ProtocolError(f"{command.name} from 0x{src:02X}: has no second part")
+            return decode_payload(command, src, dst, bytes(msg.data))
+        key = (command, src, dst)
+        data = bytes(msg.data)
+        if part == 0:
+            if len(data) != CLASSIC_BYTES:
+                raise ProtocolError(f"{command.name} from 0x{src:02X}: first half of {len(data)} bytes, expected 8")
+            if key in self._first:
+                self.orphans += 1
+            self._first[key] = data
+            return None
+        first = self._first.pop(key, None)
+        if first is None:
+            self.orphans += 1
+            raise ProtocolError(f"{command.name} from 0x{src:02X}: second half without its first")
+        return decode_payload(command, src, dst, first + data)

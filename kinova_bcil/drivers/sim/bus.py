@@ -1,0 +1,144 @@
+"""The simulated loopback backend as a python-can interface: `can.Bus(interface="kinova-sim", channel=NAME)`.
+
+Behind the bus sits a `SimArm` (MuJoCo physics, the arm's velocity servo, torque sensors, the arm-side watchdog),
+found by channel name in the process-wide registry, or created from the keyword arguments that name SimConfig
+fields. The bus answers the Gen2 actuator messages as the six joints would. Timing is lock-step: each cyclic
+STATE_REQUEST advances the arm exactly one control period, then the six JOINT_STATE replies are queued, so a run is
+deterministic and as fast as the host can go.
+
+Pass `capture=[]` to collect every frame that crosses the bus (both directions) for offline decoding.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from typing import Any
+
+import can
+
+from kinova_bcil.drivers import protocol as P
+from kinova_bcil.drivers.sim import registry
+from kinova_bcil.drivers.sim.arm import SimArm
+from kinova_bcil.drivers.sim.config import SimConfig
+from kinova_bcil.errors import ProtocolError
+
+_DEG = 180.0 / 3.141592653589793
+_RAD = 3.141592653589793 / 180.0
+_BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface"}
+
+
+class KinovaSimBus(can.BusABC):
+    def __init__(self, channel: Any = "slave", can_filters: Any = None, **kwargs: Any) -> None:
+        self.channel_name = str(channel)
+        self.channel_info = f"kinova-sim arm '{self.channel_name}'"
+        self.fd = bool(kwargs.get("fd", False))
+        self.capture: list[can.Message] | None = kwargs.get("capture")
+        sim_kwargs = {k: v for k, v in kwargs.items() if k not in _BUS_KWARGS}
+        arm = registry.get(self.channel_name)
+        if arm is None:
+            arm = registry.create(self.channel_name, SimConfig(**sim_kwargs))
+        elif sim_kwargs:
+            raise ValueError(
+                f"simulated arm '{self.channel_name}' already exists; configure it before opening, not with "
+                f"{sorted(sim_kwargs)}"
+            )
+        self.arm: SimArm = arm
+        self._rx: collections.deque[can.Message] = collections.deque()
+        self._ready = threading.Event()
+        self._reasm = P.Reassembler()
+        self.protocol_errors = 0
+        self._heartbeat = 0
+        super().__init__(channel=channel, can_filters=can_filters)
+
+    # ------------------------------------------------------------------ python-can face
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.capture is not None:
+            self.capture.append(self._stamped(msg, is_rx=False))
+        try:
+            m = self._reasm.feed(msg)
+        except ProtocolError:
+            self.protocol_errors += 1  # a real actuator ignores a frame it cannot parse
+            return
+        if m is None or m.src != P.HOST:
+            return
+        self._handle(m)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if not self._rx:
+            if timeout == 0:
+                return None, False
+            self._ready.clear()
+            if not self._rx and not self._ready.wait(timeout):
+                return None, False
+        try:
+            return self._rx.popleft(), False
+        except IndexError:
+            return None, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+
+    # ------------------------------------------------------------------ the six joints
+    def _handle(self, m: P.Gen2Message) -> None:
+        targets = range(P.N_JOINTS) if m.dst == P.BROADCAST else [m.dst - P.JOINT_BASE]
+        arm = self.arm
+        c = m.command
+        if c is P.Command.VELOCITY_CMD:
+            for j in targets:
+                if 0 <= j < P.N_JOINTS:
+                    arm.set_velocity_command(j, float(m.values[0]) * _RAD)
+        elif c is P.Command.STATE_REQUEST:
+            arm.step()
+            theta, dtheta, tau_raw, tau = arm.state()
+            for j in range(P.N_JOINTS):
+                self._reply(
+                    P.Command.JOINT_STATE,
+                    j,
+                    (float(theta[j]) * _DEG, float(dtheta[j]) * _DEG, float(tau_raw[j]), float(tau[j])),
+                )
+        elif c is P.Command.SET_MODE:
+            mode = P.Mode(int(m.values[0])) if int(m.values[0]) in (0, 1) else P.Mode.IDLE
+            if int(m.values[1]) > 0:
+                arm.watchdog_timeout = int(m.values[1]) / 1000.0
+            arm.set_mode("velocity" if mode is P.Mode.VELOCITY else "idle")
+            for j in targets:
+                self._reply(P.Command.MODE_REPLY, j, (int(mode), self._flags()))
+        elif c is P.Command.STATUS_REQUEST:
+            for j in targets:
+                self._reply(P.Command.STATUS, j, (self._flags(), 0, 35.0, 0.0))
+        elif c is P.Command.HEARTBEAT:
+            self._heartbeat += 1
+            for j in targets:
+                self._reply(P.Command.HEARTBEAT, j, (self._heartbeat, self._flags(), float(arm.time)))
+
+    def _flags(self) -> int:
+        f = 0
+        if self.arm.mode == "velocity":
+            f |= P.StatusFlag.VELOCITY_MODE
+        if self.arm.watchdog_trips:
+            f |= P.StatusFlag.WATCHDOG_TRIPPED
+        return int(f)
+
+    def _reply(self, command: P.Command, joint: int, values: tuple[float | int, ...]) -> None:
+        if not 0 <= joint < P.N_JOINTS:
+            return
+        for frame in P.encode(command, P.JOINT_BASE + joint, P.HOST, values, fd=self.fd):
+            frame.timestamp = self.arm.time
+            frame.channel = self.channel_name
+            if self.capture is not None:
+                self.capture.append(frame)
+            self._rx.append(frame)
+        self._ready.set()
+
+    def _stamped(self, msg: can.Message, is_rx: bool) -> can.Message:
+        return can.Message(
+            timestamp=self.arm.time,
+            arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id,
+            is_fd=msg.is_fd,
+            bitrate_switch=msg.bitrate_switch,
+            data=bytes(msg.data),
+            channel=self.channel_name,
+            is_rx=is_rx,
+        )
