@@ -15,6 +15,8 @@ _NODE = {P.HOST: "HOST", P.BROADCAST: "ALL", **{a: f"J{a - P.JOINT_BASE}" for a 
 _FROM_HOST = {
     P.Command.SET_MODE: [P.BROADCAST, *P.JOINTS],
     P.Command.VELOCITY_CMD: list(P.JOINTS),
+    P.Command.POSITION_CMD: list(P.JOINTS),
+    P.Command.TORQUE_CMD: list(P.JOINTS),
     P.Command.STATE_REQUEST: [P.BROADCAST],
     P.Command.STATUS_REQUEST: list(P.JOINTS),
     P.Command.HEARTBEAT: [P.BROADCAST],

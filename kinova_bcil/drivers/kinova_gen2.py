@@ -1,4 +1,4 @@
-"""KinovaGen2: one Gen2 6-DOF arm in joint velocity mode, over any transport.
+"""KinovaGen2: one Gen2 6-DOF arm in joint velocity mode (or position / torque mode), over any transport.
 
 The life cycle follows ros2_control's hardware interface: connect (find the six joints), enable (enter velocity
 mode with the arm-side watchdog armed), then read / command once a cycle, and stop / close. Leaving the context
@@ -63,6 +63,7 @@ class KinovaGen2:
         self._reasm = P.Reassembler()
         self._seq = 0
         self._enabled = False
+        self._mode = P.Mode.VELOCITY
         self._vel_limit = self.arm.arr("velocity_limit")
         self._tau_limit = self.arm.arr("torque_limit")
         self._lower = self.arm.arr("joint_lower") + self.arm.joint_margin
@@ -102,9 +103,14 @@ class KinovaGen2:
             raise ReplyTimeout(f"{self.name}: status request unanswered")
         return [g for g in got if g is not None]
 
-    def enable(self) -> None:
-        """Enter velocity mode on every joint, with the arm's command watchdog armed."""
-        self._set_mode(P.Mode.VELOCITY)
+    def enable(self, mode: str = "velocity") -> None:
+        """Enter a command mode on every joint (velocity: the Gen2's; position, torque: other arms), with the
+        arm's command watchdog armed."""
+        try:
+            self._mode = {"velocity": P.Mode.VELOCITY, "position": P.Mode.POSITION, "torque": P.Mode.TORQUE}[mode]
+        except KeyError:
+            raise SafetyError(f"{self.name}: unknown command mode '{mode}'") from None
+        self._set_mode(self._mode)
         self._enabled = True
 
     def stop(self) -> None:
@@ -113,7 +119,12 @@ class KinovaGen2:
             return
         try:
             if self._enabled:
-                self._send_velocities(np.zeros(N_JOINTS))
+                if self._mode is P.Mode.POSITION and self._last_theta is not None:
+                    self._send_cmd(P.Command.POSITION_CMD, self._last_theta * _DEG)
+                elif self._mode is P.Mode.TORQUE:
+                    self._send_cmd(P.Command.TORQUE_CMD, np.zeros(N_JOINTS))
+                else:
+                    self._send_cmd(P.Command.VELOCITY_CMD, np.zeros(N_JOINTS))
             self._set_mode(P.Mode.IDLE, wait=False)
         except Exception:  # the arm's own watchdog brakes it if these frames never arrive
             pass
@@ -158,26 +169,41 @@ class KinovaGen2:
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
 
-    def command(self, dtheta_cmd: Vec6) -> Vec6:
-        """Send joint velocities (rad/s, shape (6,)); returns what was really sent, after clamping."""
-        cmd = np.asarray(dtheta_cmd, dtype=np.float64)
+    def command(self, cmd: Vec6) -> Vec6:
+        """Send one command per joint, shape (6,): rad/s in velocity mode, rad in position mode, Nm in torque mode.
+
+        Returns what was really sent, after clamping to the limits."""
+        cmd = np.asarray(cmd, dtype=np.float64)
         if cmd.shape != (N_JOINTS,):
-            raise SafetyError(f"{self.name}: velocity command must have shape (6,), got {cmd.shape}")
+            raise SafetyError(f"{self.name}: command must have shape (6,), got {cmd.shape}")
         if not np.all(np.isfinite(cmd)):
             self.stop()
-            raise SafetyError(f"{self.name}: refused a non-finite velocity command {cmd.tolist()}")
+            raise SafetyError(f"{self.name}: refused a non-finite command {cmd.tolist()}")
         if not self._enabled:
-            raise SafetyError(f"{self.name}: velocity command before enable()")
-        out = np.clip(cmd, -self._vel_limit, self._vel_limit)
+            raise SafetyError(f"{self.name}: command before enable()")
+        if self._mode is P.Mode.VELOCITY:
+            out = np.clip(cmd, -self._vel_limit, self._vel_limit)
+            if self._last_theta is not None:
+                # a joint at its margin may move away from the limit, never further into it
+                th = self._last_theta
+                into = ((th <= self._lower) & (out < 0)) | ((th >= self._upper) & (out > 0))
+                if into.any():
+                    out = np.where(into, 0.0, out)
+                    self.stats.limit_blocks += 1
+            wire, command = out * _DEG, P.Command.VELOCITY_CMD
+        elif self._mode is P.Mode.POSITION:
+            out = np.clip(cmd, self._lower, self._upper)
+            if self._last_theta is not None:
+                # never ask for a jump the arm could not make at full speed within a few cycles
+                step = self._vel_limit * self.loop.control_period * 5
+                out = np.clip(out, self._last_theta - step, self._last_theta + step)
+            wire, command = out * _DEG, P.Command.POSITION_CMD
+        else:
+            out = np.clip(cmd, -self._tau_limit, self._tau_limit)
+            wire, command = out, P.Command.TORQUE_CMD
         if not np.array_equal(out, cmd):
             self.stats.clamped += 1
-        if self._last_theta is not None:
-            # a joint at its margin may move away from the limit, never further into it
-            into = ((self._last_theta <= self._lower) & (out < 0)) | ((self._last_theta >= self._upper) & (out > 0))
-            if into.any():
-                out = np.where(into, 0.0, out)
-                self.stats.limit_blocks += 1
-        self._send_velocities(out)
+        self._send_cmd(command, wire)
         self.stats.commands += 1
         return out
 
@@ -189,12 +215,12 @@ class KinovaGen2:
     def _send(self, command: P.Command, dst: int, values: tuple[float | int, ...]) -> None:
         self.transport.send_all(P.encode(command, P.HOST, dst, values, fd=self.transport.fd))
 
-    def _send_velocities(self, dtheta: Vec6) -> None:
+    def _send_cmd(self, command: P.Command, wire_values: Vec6) -> None:
         seq = self._next_seq()
         fd = self.transport.fd
         t = self.transport
         for j in range(N_JOINTS):
-            t.send_all(P.encode(P.Command.VELOCITY_CMD, P.HOST, P.JOINT_BASE + j, (float(dtheta[j]) * _DEG, seq), fd))
+            t.send_all(P.encode(command, P.HOST, P.JOINT_BASE + j, (float(wire_values[j]), seq), fd))
 
     def _set_mode(self, mode: P.Mode, wait: bool = True) -> None:
         self._send(P.Command.SET_MODE, P.BROADCAST, (int(mode), self.watchdog_ms))

@@ -48,6 +48,8 @@ class Command(IntEnum):
     SET_MODE = 0x010  # host -> joint: enter velocity mode or leave it (idle: brake and hold)
     MODE_REPLY = 0x011  # joint -> host: mode now in force
     VELOCITY_CMD = 0x020  # host -> joint: joint velocity command
+    POSITION_CMD = 0x021  # host -> joint: joint position command (position-controlled arms)
+    TORQUE_CMD = 0x022  # host -> joint: joint torque command (torque-controlled arms, the original method)
     STATE_REQUEST = 0x030  # host -> joints (broadcast): cyclic state request; the simulator steps one period
     JOINT_STATE = 0x031  # joint -> host: position, velocity, torque, gravity-free torque
     STATUS_REQUEST = 0x040  # host -> joint
@@ -58,6 +60,8 @@ class Command(IntEnum):
 class Mode(IntEnum):
     IDLE = 0
     VELOCITY = 1
+    POSITION = 2
+    TORQUE = 3
 
 
 class StatusFlag(IntEnum):
@@ -99,12 +103,16 @@ LAYOUTS: dict[Command, Layout] = {
         Command.HEARTBEAT, (_u("counter"), _u("status_flags"), _f("uptime", "s")), "liveness"
     ),
     Command.SET_MODE: Layout(
-        Command.SET_MODE, (_u("mode"), _u("watchdog_ms", "ms")), "enter (1) or leave (0) velocity mode"
+        Command.SET_MODE, (_u("mode"), _u("watchdog_ms", "ms")), "idle (0), velocity (1), position (2), torque (3)"
     ),
     Command.MODE_REPLY: Layout(Command.MODE_REPLY, (_u("mode"), _u("status_flags")), "mode now in force"),
     Command.VELOCITY_CMD: Layout(
         Command.VELOCITY_CMD, (_f("velocity", "deg/s"), _u("seq")), "joint velocity command"
     ),
+    Command.POSITION_CMD: Layout(
+        Command.POSITION_CMD, (_f("position", "deg"), _u("seq")), "joint position command"
+    ),
+    Command.TORQUE_CMD: Layout(Command.TORQUE_CMD, (_f("torque", "Nm"), _u("seq")), "joint torque command"),
     Command.STATE_REQUEST: Layout(Command.STATE_REQUEST, (_u("seq"),), "cyclic state request"),
     Command.JOINT_STATE: Layout(
         Command.JOINT_STATE,

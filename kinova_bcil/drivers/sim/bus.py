@@ -25,6 +25,7 @@ from kinova_bcil.errors import ProtocolError
 
 _DEG = 180.0 / 3.141592653589793
 _RAD = 3.141592653589793 / 180.0
+_MODES = frozenset(int(m) for m in P.Mode)
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface"}
 
 
@@ -88,6 +89,14 @@ class KinovaSimBus(can.BusABC):
             for j in targets:
                 if 0 <= j < P.N_JOINTS:
                     arm.set_velocity_command(j, float(m.values[0]) * _RAD)
+        elif c is P.Command.POSITION_CMD:
+            for j in targets:
+                if 0 <= j < P.N_JOINTS:
+                    arm.set_position_command(j, float(m.values[0]) * _RAD)
+        elif c is P.Command.TORQUE_CMD:
+            for j in targets:
+                if 0 <= j < P.N_JOINTS:
+                    arm.set_torque_command(j, float(m.values[0]))
         elif c is P.Command.STATE_REQUEST:
             arm.step()
             theta, dtheta, tau_raw, tau = arm.state()
@@ -98,10 +107,10 @@ class KinovaSimBus(can.BusABC):
                     (float(theta[j]) * _DEG, float(dtheta[j]) * _DEG, float(tau_raw[j]), float(tau[j])),
                 )
         elif c is P.Command.SET_MODE:
-            mode = P.Mode(int(m.values[0])) if int(m.values[0]) in (0, 1) else P.Mode.IDLE
+            mode = P.Mode(int(m.values[0])) if int(m.values[0]) in _MODES else P.Mode.IDLE
             if int(m.values[1]) > 0:
                 arm.watchdog_timeout = int(m.values[1]) / 1000.0
-            arm.set_mode("velocity" if mode is P.Mode.VELOCITY else "idle")
+            arm.set_mode(mode.name.lower())
             for j in targets:
                 self._reply(P.Command.MODE_REPLY, j, (int(mode), self._flags()))
         elif c is P.Command.STATUS_REQUEST:
@@ -114,7 +123,7 @@ class KinovaSimBus(can.BusABC):
 
     def _flags(self) -> int:
         f = 0
-        if self.arm.mode == "velocity":
+        if self.arm.mode != "idle":
             f |= P.StatusFlag.VELOCITY_MODE
         if self.arm.watchdog_trips:
             f |= P.StatusFlag.WATCHDOG_TRIPPED

@@ -1,0 +1,175 @@
+"""The control cycles the runner drives: teleoperation (master + slave) and autonomous play (network + slave).
+
+Each turns arm states into commands through the same BilateralController, so the slave's controller in play is
+exactly the one of the demonstrations (the paper's point, eq. (8)). What a cycle records as a response is what the
+law used: theta, the (pseudo-differentiated) dtheta and the gravity-free tau.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from kinova_bcil.control.bilateral import BilateralController, BilateralOutput, Responses
+from kinova_bcil.runtime.clock import Tick
+from kinova_bcil.types import ArmSample, ArmState, CycleSample, Vec6
+
+ExtrasFn = Callable[[], dict[str, float]]
+
+
+def _arm_sample(res: Responses, state: ArmState, cmd: Vec6, tau_ref: Vec6) -> ArmSample:
+    return ArmSample(ArmState(res.theta, res.dtheta, res.tau, state.tau_raw, state.stamp), cmd, tau_ref)
+
+
+class TeleopCycle:
+    """Four-channel bilateral teleoperation; arms are (master, slave)."""
+
+    def __init__(self, controller: BilateralController, extras: ExtrasFn | None = None) -> None:
+        self.controller = controller
+        self.extras = extras
+        self.last: BilateralOutput | None = None
+
+    def reset(self, states: Sequence[ArmState]) -> None:
+        m, s = states
+        self.controller.reset(m.theta, m.dtheta, s.theta, s.dtheta)
+
+    def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
+        m, s = states
+        out = self.controller.step(m.theta, m.dtheta, m.tau, s.theta, s.dtheta, s.tau)
+        self.last = out
+        return [out.cmd_m, out.cmd_s]
+
+    def sample(self, tick: Tick, states: Sequence[ArmState], sent: Sequence[Vec6]) -> CycleSample:
+        m, s = states
+        out = self.last
+        if out is None:  # a held cycle before the first compute: report the raw states
+            z = np.zeros(6)
+            res_m, res_s = Responses(m.theta, m.dtheta, m.tau), Responses(s.theta, s.dtheta, s.tau)
+            tr_m = tr_s = z
+        else:
+            res_m, res_s, tr_m, tr_s = out.res_m, out.res_s, out.tau_ref_m, out.tau_ref_s
+        return CycleSample(
+            tick.k,
+            tick.t,
+            _arm_sample(res_m, m, sent[0], tr_m),
+            _arm_sample(res_s, s, sent[1], tr_s),
+            self.extras() if self.extras else {},
+        )
+
+
+class Predictor:
+    """What play needs of a policy: reset(), and step(theta_s, dtheta_s, tau_s) -> master response 20 ms ahead."""
+
+    def reset(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def step(self, theta_s: Vec6, dtheta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]:  # pragma: no cover
+        raise NotImplementedError
+
+
+class PlayCycle:
+    """Eq. (8): the slave's unchanged law, with the master's response taken from a predictor every network period.
+
+    The 1 ms controller interpolates linearly between the prediction for the current network step (made one period
+    ago) and the prediction for the next one (made now). The two are predictions of the master's response at
+    those two instants, so the interpolation is the predicted trajectory on the 1 ms grid with no added delay;
+    holding would add a 10 ms mean lag and a 20 ms staircase in theta_m_hat that the Kd term would turn into
+    torque spikes.
+
+    The prediction is checked before use: outside the arm's joint range, twice its speed limit or twice its torque
+    limit, it is refused (SafetyError, the runner stops the arm); within those it is clamped to the limits.
+    `replay` (theta, dtheta, tau arrays at the control period) replaces the predictor by a recorded master
+    response, played open loop: the motion-copying baseline.
+    """
+
+    def __init__(
+        self,
+        controller: BilateralController,
+        decimation: int,
+        predictor: Predictor | None = None,
+        replay: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        limits: tuple[Vec6, Vec6, Vec6, Vec6] | None = None,
+        extras: ExtrasFn | None = None,
+    ) -> None:
+        if (predictor is None) == (replay is None):
+            raise ValueError("give exactly one of predictor or replay")
+        self.controller = controller
+        self.decimation = decimation
+        self.predictor = predictor
+        self.replay = replay
+        self.limits = limits  # (lower, upper, velocity limit, torque limit)
+        self.extras = extras
+        self.refused = 0
+        self._prev: tuple[Vec6, Vec6, Vec6] | None = None
+        self._cur: tuple[Vec6, Vec6, Vec6] | None = None
+        self._hat: tuple[Vec6, Vec6, Vec6] = (np.zeros(6), np.zeros(6), np.zeros(6))
+        self._last_res_dtheta = np.zeros(6)
+        self._out: tuple[Vec6, Vec6] = (np.zeros(6), np.zeros(6))
+
+    def reset(self, states: Sequence[ArmState]) -> None:
+        (s,) = states
+        self.controller.reset(s.theta, s.dtheta, s.theta, s.dtheta)
+        self._last_res_dtheta = s.dtheta.copy()
+        self._prev = self._cur = None
+        if self.predictor is not None:
+            self.predictor.reset()
+
+    def _check(self, hat: tuple[Vec6, Vec6, Vec6], t: float) -> tuple[Vec6, Vec6, Vec6]:
+        from kinova_bcil.errors import SafetyError
+
+        th, dth, tau = (np.asarray(x, dtype=np.float64) for x in hat)
+        if not (np.all(np.isfinite(th)) and np.all(np.isfinite(dth)) and np.all(np.isfinite(tau))):
+            self.refused += 1
+            raise SafetyError(f"the predicted master response is not finite at t={t:.3f} s")
+        if self.limits is None:
+            return th, dth, tau
+        lo, hi, vmax, tmax = self.limits
+        span = np.minimum(hi - lo, 1e3)
+        if (
+            np.any(th < lo - 0.25 * span)
+            or np.any(th > hi + 0.25 * span)
+            or np.any(np.abs(dth) > 2 * vmax)
+            or np.any(np.abs(tau) > 2 * tmax)
+        ):
+            self.refused += 1
+            raise SafetyError(
+                f"the predicted master response is far outside the arm's range at t={t:.3f} s: "
+                f"theta {np.round(th, 3).tolist()}, dtheta {np.round(dth, 3).tolist()}, tau {np.round(tau, 2).tolist()}"
+            )
+        return np.clip(th, lo, hi), np.clip(dth, -vmax, vmax), np.clip(tau, -tmax, tmax)
+
+    def _predict(self, tick: Tick, s: ArmState) -> tuple[Vec6, Vec6, Vec6]:
+        if self.replay is not None:
+            th, dth, tau = self.replay
+            # the recorded master response one network period ahead, as a prediction would be
+            i = min(tick.k + self.decimation, len(th) - 1)
+            return th[i].copy(), dth[i].copy(), tau[i].copy()
+        assert self.predictor is not None
+        return self.predictor.step(s.theta, self._last_res_dtheta, s.tau)
+
+    def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
+        (s,) = states
+        phase = tick.k % self.decimation
+        if phase == 0 or self._cur is None:
+            new = self._check(self._predict(tick, s), tick.t)
+            self._prev = self._cur if self._cur is not None else new
+            self._cur = new
+        assert self._prev is not None
+        a = phase / self.decimation
+        p, c = self._prev, self._cur
+        self._hat = (p[0] + a * (c[0] - p[0]), p[1] + a * (c[1] - p[1]), p[2] + a * (c[2] - p[2]))
+        out = self.controller.step_slave(self._hat[0], self._hat[1], self._hat[2], s.theta, s.dtheta, s.tau)
+        self._last_res_dtheta = out.res_s.dtheta
+        self._out = (out.tau_ref_s, out.res_s.dtheta)
+        self._res = out.res_s
+        return [out.cmd_s]
+
+    def sample(self, tick: Tick, states: Sequence[ArmState], sent: Sequence[Vec6]) -> CycleSample:
+        (s,) = states
+        th, dth, tau = self._hat
+        z = np.zeros(6)
+        master = ArmSample(ArmState(th.copy(), dth.copy(), tau.copy(), z, s.stamp), z, z)
+        res = getattr(self, "_res", Responses(s.theta, s.dtheta, s.tau))
+        slave = _arm_sample(res, s, sent[0], self._out[0])
+        return CycleSample(tick.k, tick.t, master, slave, self.extras() if self.extras else {})
