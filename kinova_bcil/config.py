@@ -70,7 +70,7 @@ class ArmConfig(Model):
     )
     torque_limit: Six = Field([40.0, 80.0, 40.0, 20.0, 20.0, 20.0], description="joint torque limit (Nm)")
     home: Six = Field(
-        [180 * DEG, 200 * DEG, 60 * DEG, 240 * DEG, 80 * DEG, 75 * DEG],
+        [180 * DEG, 195 * DEG, 115 * DEG, 315 * DEG, 125 * DEG, 220 * DEG],
         description="starting pose (rad), Kinova joint convention",
     )
 

@@ -1,0 +1,409 @@
+"""One simulated Kinova Gen2 arm: MuJoCo physics, the actuators' own velocity servo, torque sensors, watchdog.
+
+The actuator model mirrors what the host sees on the real arm: it sends joint velocity commands, and each joint's
+1 kHz loop turns them into motor torque (PI on the velocity error plus the model's gravity torque, saturated at the
+torque limit). The torque sensor sits on the motor side: it reads the drive torque, so at rest it shows the
+gravity torque plus the load; `tau` removes the model's gravity torque (the tool is a configured payload).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, Literal
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+
+from kinova_bcil.drivers.sim.config import SimConfig
+from kinova_bcil.drivers.sim.model import (
+    JOINT_NAMES,
+    build_model,
+    handle_inertial,
+    handle_span,
+    pad_centre,
+)
+from kinova_bcil.types import N_JOINTS, Vec6
+
+Vec3 = npt.NDArray[np.float64]
+Mode = Literal["idle", "velocity"]
+Hook = Callable[["SimArm"], Any]
+
+MOP_LENGTH_MIN, MOP_LENGTH_MAX = 0.3, 0.7
+# Speed below which a braking joint counts as stopped and its servo latches the angle (rad/s).
+BRAKE_RELEASE = 1e-4
+
+
+class SimArm:
+    """A simulated 6-DOF arm advanced one control period at a time by `step()`."""
+
+    def __init__(self, cfg: SimConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else SimConfig()
+        c = self.cfg
+        self.model, arma = build_model(c)
+        self._armature = np.asarray(arma, dtype=np.float64)
+        self.data = mujoco.MjData(self.model)
+        # Scratch data for the gravity model: always at zero velocity, so RNE there gives gravity alone.
+        self._gdata = mujoco.MjData(self.model)
+        m = self.model
+        self.period = c.control_period
+        self._nsub = c.substeps
+        self._kv = c.servo_bandwidth * np.asarray(c.joint_inertia, dtype=np.float64)
+        self._ki = c.servo_integral * self._kv
+        self._tlim = c.arm.arr("torque_limit")
+        self._vlim = c.arm.arr("velocity_limit")
+        self._fc = c.arr("coulomb")
+        self._inv_vc = 1.0 / c.coulomb_velocity
+        self._noise_std = c.arr("sensor_noise")
+        self._noisy = bool(np.any(self._noise_std > 0))
+        self._offset = c.arr("sensor_offset")
+        self._rng = np.random.default_rng(c.seed)
+        self._ff = 1.0 if c.gravity_feedforward else 0.0
+        self._timeout = c.watchdog_timeout
+
+        self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+        self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
+        # The arm's joints come first in the tree, so their addresses are 0..5 and plain slices work.
+        assert list(self._qadr) == list(range(N_JOINTS)) and list(self._dadr) == list(range(N_JOINTS))
+        self._qpos = self.data.qpos[:N_JOINTS]
+        self._qvel = self.data.qvel[:N_JOINTS]
+        self._ee_site = m.site("ee").id
+        self._hand_body = m.body("link_5").id
+        self._has_mop = c.tool == "mop"
+        self._pad_body = m.body("pad").id if self._has_mop else -1
+        self._pad_geom = m.geom("pad").id if self._has_mop else -1
+        self._desk_geom = m.geom("desk").id if self._has_mop else -1
+        self._handle_body = m.body("mop").id if self._has_mop else -1
+        self._handle_geom = m.geom("handle").id if self._has_mop else -1
+        self._tip_site = m.site("pad_tip").id if self._has_mop else -1
+        self._mop_length = c.mop_length if self._has_mop else 0.0
+
+        self._hooks: list[Hook] = []
+        self._mode: Mode = "idle"
+        self._k = 0
+        self._cmd = np.zeros(N_JOINTS)
+        self._cmd_eff = np.zeros(N_JOINTS)
+        self._last_cmd = np.zeros(N_JOINTS)
+        self._fresh = np.zeros(N_JOINTS, dtype=bool)
+        self._braking = np.zeros(N_JOINTS, dtype=bool)
+        self._integral = np.zeros(N_JOINTS)
+        self._drive = np.zeros(N_JOINTS)
+        self._tau_raw = np.zeros(N_JOINTS)
+        self._bias = np.zeros(m.nv)
+        self._g = self._bias[:N_JOINTS]
+        self._fext = np.zeros(3)
+        self._has_fext = False
+        self.watchdog_trips_per_joint = np.zeros(N_JOINTS, dtype=np.int64)
+        self.saturations = np.zeros(N_JOINTS, dtype=np.int64)
+        self.reset(c.initial_pose)
+
+    # --- state and time -------------------------------------------------------------------------------
+    def reset(self, theta: npt.ArrayLike | None = None) -> None:
+        """Put the arm at rest at `theta` (rad; default the configured initial pose), servo state cleared."""
+        q = np.asarray(self.cfg.initial_pose if theta is None else theta, dtype=np.float64)
+        if q.shape != (N_JOINTS,):
+            raise ValueError(f"theta needs shape (6,), got {q.shape}")
+        d = self.data
+        mujoco.mj_resetData(self.model, d)
+        self._qpos[:] = q
+        d.time = self._k * self.period
+        self._integral[:] = 0.0
+        self._cmd[:] = 0.0
+        self._fresh[:] = False
+        self._braking[:] = False
+        mujoco.mj_forward(self.model, d)
+        self._update_gravity()
+        self._drive[:] = self._ff * self._g
+        self._read_sensor()
+
+    @property
+    def time(self) -> float:
+        """Simulated time (s): whole control periods since the start."""
+        return self._k * self.period
+
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    def set_mode(self, mode: str) -> None:
+        """idle: the brake, the servo holds zero velocity; velocity: the servo follows the commands."""
+        if mode not in ("idle", "velocity"):
+            raise ValueError(f"mode must be 'idle' or 'velocity', got {mode!r}")
+        if mode != self._mode:
+            self._cmd[:] = 0.0
+            self._fresh[:] = False
+            if mode == "idle":
+                self._brake(np.ones(N_JOINTS, dtype=bool))
+        self._mode = mode  # type: ignore[assignment]
+
+    def _brake(self, joints: npt.NDArray[np.bool_]) -> None:
+        # Braking re-anchors the servo where the joint stops, as a position-based actuator latches its angle on
+        # a stop: the integral (the position error it had built, i.e. the friction or contact load it was
+        # holding while moving) is dropped, so the joint stops at the proportional rate instead of unwinding
+        # the integral slowly. Gravity stays held by the feedforward.
+        # Until the joint has come to rest the integral stays frozen, or it would pull the joint back to where the
+        # brake engaged.
+        if self._ff:
+            self._integral[joints] = 0.0
+        self._braking |= joints
+
+    def set_velocity_command(self, joint: int, dtheta_cmd: float) -> None:
+        """Velocity command for one joint (rad/s), clamped to its speed limit; feeds the watchdog."""
+        if not 0 <= joint < N_JOINTS:
+            raise IndexError(f"joint {joint} out of range 0..5")
+        v = float(dtheta_cmd)
+        if math.isnan(v):
+            v = 0.0
+        lim = self._vlim[joint]
+        self._cmd[joint] = min(max(v, -lim), lim)
+        self._last_cmd[joint] = self.time
+        self._fresh[joint] = True
+        if self._mode == "velocity":
+            self._braking[joint] = False
+
+    def set_velocity_commands(self, dtheta_cmd: npt.ArrayLike) -> None:
+        """All six velocity commands at once (rad/s)."""
+        v = np.asarray(dtheta_cmd, dtype=np.float64)
+        for i in range(N_JOINTS):
+            self.set_velocity_command(i, float(v[i]))
+
+    def step(self) -> None:
+        """Advance exactly one control period: hooks, then the servo, then the physics substeps."""
+        if self._hooks:
+            for fn in tuple(self._hooks):
+                fn(self)
+        d = self.data
+        t = self.time
+        dq = self._qvel
+        cmd = self._cmd_eff
+        if self._mode == "velocity":
+            stale = self._fresh & ((t - self._last_cmd) > self._timeout)
+            if stale.any():
+                self.watchdog_trips_per_joint += stale
+                self._fresh &= ~stale
+                self._brake(stale)
+            np.multiply(self._cmd, self._fresh, out=cmd)
+        else:
+            cmd[:] = 0.0
+        err = cmd - dq
+        u = self._kv * err
+        u += self._integral
+        u += self._ff * self._g
+        sat = np.abs(u) > self._tlim
+        if sat.any():
+            self.saturations += sat
+            # Conditional integration: a saturated joint stops winding up in the direction it saturates.
+            wind = sat & (np.sign(err) == np.sign(u))
+            err[wind] = 0.0
+            np.clip(u, -self._tlim, self._tlim, out=u)
+        if self._braking.any():
+            self._braking &= np.abs(dq) > BRAKE_RELEASE
+            err[self._braking] = 0.0
+        self._integral += self._ki * self.period * err
+        np.clip(self._integral, -self._tlim, self._tlim, out=self._integral)
+        self._drive[:] = u
+        d.ctrl[:] = u
+        # Smooth Coulomb friction against motion, held over the period like the servo torque.
+        fr = d.qfrc_applied[:N_JOINTS]
+        np.multiply(dq, self._inv_vc, out=fr)
+        np.tanh(fr, out=fr)
+        fr *= -self._fc
+        if self._has_fext:
+            self._apply_external()
+        mujoco.mj_step(self.model, d, self._nsub)
+        self._k += 1
+        self._update_gravity()
+        self._read_sensor()
+
+    def run(self, n: int) -> None:
+        """`n` control periods."""
+        for _ in range(n):
+            self.step()
+
+    def state(self) -> tuple[Vec6, Vec6, Vec6, Vec6]:
+        """(theta rad, dtheta rad/s, tau_raw Nm, tau Nm): fresh float64 (6,) arrays.
+
+        tau_raw is the sensor (drive torque + noise + offset); tau = tau_raw - gravity torque of the model at the
+        current pose, the torque the joint exerts on the outside world.
+        """
+        theta = self._qpos.copy()
+        return theta, self._qvel.copy(), self._tau_raw.copy(), self._tau_raw - self._g
+
+    def _update_gravity(self) -> None:
+        g = self._gdata
+        g.qpos[:] = self.data.qpos
+        mujoco.mj_kinematics(self.model, g)
+        mujoco.mj_comPos(self.model, g)
+        mujoco.mj_rne(self.model, g, 0, self._bias)
+
+    def _read_sensor(self) -> None:
+        np.add(self._drive, self._offset, out=self._tau_raw)
+        if self._noisy:
+            self._tau_raw += self._rng.normal(0.0, 1.0, N_JOINTS) * self._noise_std
+
+    # --- world ---------------------------------------------------------------------------------------
+    @property
+    def mop_length(self) -> float:
+        """Grasp point to pad tip (m); 0 without a mop."""
+        return self._mop_length
+
+    def set_mop_length(self, length: float) -> None:
+        """Change the handle length live: the pad moves along the approach axis, the handle's mass spreads."""
+        if not self._has_mop:
+            raise RuntimeError("this arm has no mop (tool='none')")
+        L = float(length)
+        if not MOP_LENGTH_MIN <= L <= MOP_LENGTH_MAX or 2 * self.cfg.pad_size[2] >= L:
+            raise ValueError(f"mop length {L} m outside [{MOP_LENGTH_MIN}, {MOP_LENGTH_MAX}] m")
+        m, c = self.model, self.cfg
+        com, inertia = handle_inertial(c, L)
+        h = handle_span(c, L)
+        m.body_ipos[self._handle_body] = com
+        m.body_inertia[self._handle_body] = inertia
+        m.geom_size[self._handle_geom, 1] = h / 2
+        m.geom_pos[self._handle_geom] = (0.0, 0.0, h / 2)
+        m.geom_rbound[self._handle_geom] = h / 2 + c.handle_radius
+        m.body_pos[self._pad_body] = (0.0, 0.0, pad_centre(c, L))
+        # Derived constants (subtree masses, reference inverse weights) follow the new mass layout; a scratch
+        # MjData keeps the running state untouched.
+        mujoco.mj_setConst(m, mujoco.MjData(m))
+        self._mop_length = L
+        mujoco.mj_forward(m, self.data)
+        self._update_gravity()
+
+    def set_external_force(self, f_world: npt.ArrayLike) -> None:
+        """A force (N, world frame) at the grasp point, held until changed; zeros removes it."""
+        f = np.asarray(f_world, dtype=np.float64).reshape(3)
+        self._fext[:] = f
+        self._has_fext = bool(np.any(f != 0.0))
+        if not self._has_fext:
+            self.data.xfrc_applied[self._hand_body] = 0.0
+
+    def _apply_external(self) -> None:
+        # xfrc_applied acts at the body's centre of mass: add the moment that moves it to the grasp point.
+        d = self.data
+        p = d.site_xpos[self._ee_site]
+        c = d.xipos[self._hand_body]
+        rx, ry, rz = float(p[0] - c[0]), float(p[1] - c[1]), float(p[2] - c[2])
+        fx, fy, fz = float(self._fext[0]), float(self._fext[1]), float(self._fext[2])
+        d.xfrc_applied[self._hand_body] = (fx, fy, fz, ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx)
+
+    @property
+    def external_force(self) -> Vec3:
+        return self._fext.copy()
+
+    def ee_position(self) -> Vec3:
+        """Grasp point (m, world)."""
+        return self.data.site_xpos[self._ee_site].copy()
+
+    def ee_rotation(self) -> npt.NDArray[np.float64]:
+        """Orientation of the end-effector frame (3,3); column 2 is the approach axis."""
+        return self.data.site_xmat[self._ee_site].reshape(3, 3).copy()
+
+    def ee_velocity(self) -> Vec3:
+        """Linear velocity of the grasp point (m/s, world)."""
+        res = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
+        return res[3:].copy()
+
+    def pad_position(self) -> Vec3:
+        """Centre of the pad's working face, the tip (m, world)."""
+        if not self._has_mop:
+            raise RuntimeError("this arm has no mop (tool='none')")
+        return self.data.site_xpos[self._tip_site].copy()
+
+    def _pad_contacts(self) -> list[int]:
+        if not self._has_mop:
+            return []
+        d = self.data
+        out = []
+        for i in range(d.ncon):
+            g1, g2 = int(d.contact.geom1[i]), int(d.contact.geom2[i])
+            if {g1, g2} == {self._pad_geom, self._desk_geom} and d.contact.dist[i] <= 0.0:
+                out.append(i)
+        return out
+
+    def _contact_sum(self) -> tuple[Vec3, Vec3 | None]:
+        d = self.data
+        total = np.zeros(3)
+        point = np.zeros(3)
+        wsum = 0.0
+        f6 = np.zeros(6)
+        for i in self._pad_contacts():
+            mujoco.mj_contactForce(self.model, d, i, f6)
+            frame = d.contact.frame[i].reshape(3, 3)
+            # The contact frame's normal points from geom1 to geom2 and the force is the one on geom2.
+            fw = frame.T @ f6[:3]
+            if int(d.contact.geom1[i]) == self._pad_geom:
+                fw = -fw
+            total += fw
+            w = abs(float(f6[0]))
+            point += w * d.contact.pos[i]
+            wsum += w
+        return total, (point / wsum if wsum > 0 else None)
+
+    def contact_force(self) -> Vec3:
+        """Force of the desk on the pad (N, world), summed over the contact points."""
+        return self._contact_sum()[0]
+
+    def in_contact(self) -> bool:
+        return bool(self._pad_contacts())
+
+    def pad_jacobian(self) -> npt.NDArray[np.float64]:
+        """Translational Jacobian (3,6) of the pad's contact point (force-weighted, else the tip) wrt theta."""
+        if not self._has_mop:
+            raise RuntimeError("this arm has no mop (tool='none')")
+        _, point = self._contact_sum()
+        p = self.data.site_xpos[self._tip_site].copy() if point is None else point
+        jacp = np.zeros((3, self.model.nv))
+        mujoco.mj_jac(self.model, self.data, jacp, None, p, self._pad_body)
+        return jacp[:, :N_JOINTS].copy()
+
+    # --- ground truth --------------------------------------------------------------------------------
+    @property
+    def qpos(self) -> Vec6:
+        return self._qpos.copy()
+
+    @property
+    def qvel(self) -> Vec6:
+        return self._qvel.copy()
+
+    @property
+    def armature(self) -> Vec6:
+        """Reflected rotor inertia per joint (kg m^2)."""
+        return self._armature.copy()
+
+    def mass_matrix(self) -> npt.NDArray[np.float64]:
+        """Joint-space mass matrix of the arm's joints at the current pose (6,6), armature included."""
+        g = self._gdata
+        g.qpos[:] = self.data.qpos
+        mujoco.mj_forward(self.model, g)
+        M = np.zeros((self.model.nv, self.model.nv))
+        mujoco.mj_fullM(self.model, g, M)
+        return M[:N_JOINTS, :N_JOINTS].copy()
+
+    def gravity_torque(self) -> Vec6:
+        """Gravity torque of the model (tool included) at the current pose (Nm)."""
+        return self._g.copy()
+
+    @property
+    def drive_torque(self) -> Vec6:
+        """Torque the actuators delivered over the last period (Nm), before sensor noise and offset."""
+        return self._drive.copy()
+
+    @property
+    def integral(self) -> Vec6:
+        return self._integral.copy()
+
+    @property
+    def watchdog_trips(self) -> int:
+        """Times a joint's command went stale and the watchdog braked it."""
+        return int(self.watchdog_trips_per_joint.sum())
+
+    def add_hook(self, fn: Hook) -> None:
+        """Call `fn(arm)` at the start of every step (world scripts, the simulated operator)."""
+        self._hooks.append(fn)
+
+    def remove_hook(self, fn: Hook) -> None:
+        if fn in self._hooks:
+            self._hooks.remove(fn)
