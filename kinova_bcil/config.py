@@ -247,3 +247,63 @@ def default_arm() -> ArmConfig:
 
 def default_loop() -> LoopConfig:
     return load_yaml(default_path("loop.yaml"), LoopConfig)
+
+
+# --- learning ---
+class ModelConfig(Model):
+    """Size of the network of the training phase (Sec. III-B): LSTM layers, then one fully connected layer."""
+
+    input_size: int = Field(default=18, gt=0, description="inputs: slave theta, dtheta, tau of 6 joints (1)")
+    hidden_size: int = Field(default=200, gt=0, description="units per LSTM layer (1)")
+    num_layers: int = Field(default=4, gt=0, description="stacked LSTM layers (1)")
+    output_size: int = Field(default=18, gt=0, description="outputs: predicted master theta, dtheta, tau (1)")
+
+
+class DataConfig(Model):
+    """How episodes become training series: the 20 ms grid, phase-shift augmentation, windows, the split."""
+
+    network_period: float = Field(default=0.02, gt=0, le=1.0, description="network update period, series step (s)")
+    control_period: float = Field(default=0.001, gt=0, le=0.1, description="sample period of the episodes (s)")
+    window: int = Field(default=200, gt=0, description="window cut from a series for a mini-batch (network steps)")
+    stride: int = Field(default=50, gt=0, description="distance between window starts (network steps)")
+    val_fraction: float = Field(
+        default=0.2, ge=0, lt=1, description="fraction of episodes held out for validation, >= 1 when > 0 (1)"
+    )
+    val_episodes: int | None = Field(
+        default=None, ge=0, description="episodes held out for validation; overrides val_fraction (1)"
+    )
+    norm_range: Literal["-1..1", "0..1"] = Field(default="-1..1", description="range of the min-max normaliser (1)")
+    seed: int = Field(default=0, description="seed of the train/validation episode split (1)")
+
+    @model_validator(mode="after")
+    def _multiple(self) -> DataConfig:
+        ratio = self.network_period / self.control_period
+        if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(
+                f"network_period ({self.network_period} s) must be a whole multiple of "
+                f"control_period ({self.control_period} s)"
+            )
+        return self
+
+    @property
+    def factor(self) -> int:
+        """Augmentation factor: phase offsets per network period (20 in the paper)."""
+        return round(self.network_period / self.control_period)
+
+
+class TrainConfig(Model):
+    """Optimiser and stopping rule. The paper gives the batch of 100 series; the rest are common choices."""
+
+    batch_size: int = Field(default=100, gt=0, description="series (windows) per mini-batch (1)")
+    lr: float = Field(default=1e-3, gt=0, description="Adam learning rate, not given in the paper (1)")
+    max_epochs: int = Field(default=100, gt=0, description="upper bound on passes over the training windows (1)")
+    patience: int = Field(default=10, ge=1, description="epochs without a better validation MSE before stopping (1)")
+    min_delta: float = Field(default=0.0, ge=0, description="smallest decrease of the validation MSE that counts (1)")
+    seed: int = Field(default=0, description="seed of weight initialisation and batch order (1)")
+    device: Literal["auto", "cpu", "cuda"] = Field(default="auto", description="auto: cuda when available, else cpu")
+    threads: int | None = Field(default=None, gt=0, description="CPU threads; None keeps torch's default (1)")
+    precision: Literal["float32", "bf16"] = Field(
+        default="float32",
+        description="arithmetic of forward/backward: float32, or bf16 autocast (about 2x faster on CPUs with AMX; "
+        "weights and the optimiser stay float32)",
+    )

@@ -1,0 +1,333 @@
+"""The training phase (Sec. III-B): Adam on the MSE of the normalised master response, mini-batches of 100 series.
+
+Validation every epoch on held-out episodes, early stopping on the validation MSE, checkpoints `best.pt` and
+`last.pt` in the output folder, `metrics.csv` rewritten atomically each epoch, resume from `last.pt`.
+
+Repeatable: the weights are initialised from torch.manual_seed(seed) and epoch e shuffles with
+numpy.random.default_rng((seed, e)), so a resumed run draws the same batches as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
+from kinova_bcil.errors import LearningError
+from kinova_bcil.fileio import atomic_path, atomic_write_text
+from kinova_bcil.learning.dataset import EpisodeLike, Prepared, WindowSet, prepare
+from kinova_bcil.learning.model import BcilLSTM
+from kinova_bcil.learning.normalize import MinMaxNormalizer
+
+SCHEMA = "kinova-bcil-lstm"
+SCHEMA_VERSION = 1
+METRICS_FIELDS = ["epoch", "train_mse", "val_mse", "best_val_mse", "lr", "seconds", "series_per_s"]
+
+
+@dataclass
+class Checkpoint:
+    """Everything needed to run the policy or to resume training."""
+
+    model: BcilLSTM
+    x_norm: MinMaxNormalizer
+    y_norm: MinMaxNormalizer
+    model_cfg: ModelConfig
+    data_cfg: DataConfig
+    train_cfg: TrainConfig
+    epoch: int
+    best_val: float
+    bad_epochs: int
+    history: list[dict[str, float]]
+    fingerprint: str
+    files: list[str]
+    optimizer_state: dict[str, Any] | None = None
+
+
+def save_checkpoint(path: Path, ck: Checkpoint, optimizer: torch.optim.Optimizer | None = None) -> None:
+    """Plain containers only (tensors, numbers, strings, lists), so loading needs no pickle of our classes."""
+    blob = {
+        "schema": SCHEMA,
+        "version": SCHEMA_VERSION,
+        "model_state": {k: v.detach().cpu() for k, v in ck.model.state_dict().items()},
+        "x_norm": ck.x_norm.to_dict(),
+        "y_norm": ck.y_norm.to_dict(),
+        "model_config": ck.model_cfg.model_dump(mode="json"),
+        "data_config": ck.data_cfg.model_dump(mode="json"),
+        "train_config": ck.train_cfg.model_dump(mode="json"),
+        "epoch": ck.epoch,
+        "best_val": ck.best_val,
+        "bad_epochs": ck.bad_epochs,
+        "history": ck.history,
+        "fingerprint": ck.fingerprint,
+        "files": ck.files,
+        "optimizer_state": optimizer.state_dict() if optimizer is not None else ck.optimizer_state,
+    }
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.getvalue())
+
+
+def load_checkpoint(path: Path | str) -> Checkpoint:
+    """Load a checkpoint; a missing file, another schema or version, or a malformed one is one LearningError line."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "best.pt"
+    if not p.is_file():
+        raise LearningError(f"{p}: no such checkpoint")
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:
+        first = (str(e).splitlines() or [type(e).__name__])[0]
+        raise LearningError(f"{p}: not a readable checkpoint ({first})") from None
+    if not isinstance(blob, dict) or blob.get("schema") != SCHEMA:
+        got = blob.get("schema") if isinstance(blob, dict) else type(blob).__name__
+        raise LearningError(f"{p}: checkpoint schema is {got!r}, expected {SCHEMA!r}")
+    if blob.get("version") != SCHEMA_VERSION:
+        raise LearningError(
+            f"{p}: checkpoint schema version {blob.get('version')!r}, this program reads version {SCHEMA_VERSION}"
+        )
+    try:
+        mcfg = ModelConfig.model_validate(blob["model_config"])
+        model = BcilLSTM(mcfg)
+        model.load_state_dict(blob["model_state"])
+        return Checkpoint(
+            model=model.eval(),
+            x_norm=MinMaxNormalizer.from_dict(blob["x_norm"]),
+            y_norm=MinMaxNormalizer.from_dict(blob["y_norm"]),
+            model_cfg=mcfg,
+            data_cfg=DataConfig.model_validate(blob["data_config"]),
+            train_cfg=TrainConfig.model_validate(blob["train_config"]),
+            epoch=int(blob["epoch"]),
+            best_val=float(blob["best_val"]),
+            bad_epochs=int(blob["bad_epochs"]),
+            history=list(blob["history"]),
+            fingerprint=str(blob["fingerprint"]),
+            files=list(blob["files"]),
+            optimizer_state=blob.get("optimizer_state"),
+        )
+    except LearningError as e:
+        raise LearningError(f"{p}: {e}") from None
+    except Exception as e:
+        first = (str(e).splitlines() or [type(e).__name__])[0]
+        raise LearningError(f"{p}: malformed checkpoint: {first}") from None
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise LearningError("device cuda requested but torch sees no CUDA GPU")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@contextlib.contextmanager
+def mkldnn(enabled: bool) -> Iterator[None]:
+    """Set oneDNN on or off for a block. torch.backends.mkldnn.flags() also touches TF32 and warns on CPU builds."""
+    before = torch.backends.mkldnn.enabled
+    # setattr: the attribute is a ContextProp descriptor that typing does not see as a bool.
+    setattr(torch.backends.mkldnn, "enabled", enabled)  # noqa: B010
+    try:
+        yield
+    finally:
+        setattr(torch.backends.mkldnn, "enabled", before)  # noqa: B010
+
+
+def evaluate(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.device) -> float:
+    """Mean squared error over all windows of `ws` (normalised units); each window starts from a zero state."""
+    model.eval()
+    total, count = 0.0, 0
+    with torch.inference_mode():
+        for i in range(0, len(ws), batch_size):
+            x, y = ws.batch(np.arange(i, min(i + batch_size, len(ws))))
+            xt = torch.from_numpy(x).to(device=device, dtype=torch.float32)
+            yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
+            pred, _ = model(xt)
+            total += float(torch.sum((pred - yt) ** 2))
+            count += yt.numel()
+    return total / max(count, 1)
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    epochs_run: int
+    best_val: float
+    best_epoch: int
+    stopped_early: bool
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+Progress = Callable[[str], None]
+
+
+def _write_metrics(path: Path, history: Sequence[dict[str, float]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRICS_FIELDS, lineterminator="\n")
+    w.writeheader()
+    for row in history:
+        w.writerow({k: row.get(k, "") for k in METRICS_FIELDS})
+    atomic_write_text(path, buf.getvalue())
+
+
+def _tensorboard(out_dir: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # tensorboard is optional; the CSV always exists
+        return None
+    return SummaryWriter(log_dir=str(out_dir / "tb"))
+
+
+def train(
+    episodes: Sequence[EpisodeLike],
+    out_dir: Path | str,
+    model_cfg: ModelConfig | None = None,
+    data_cfg: DataConfig | None = None,
+    train_cfg: TrainConfig | None = None,
+    *,
+    files: Sequence[str] = (),
+    data_fingerprint: str = "",
+    resume: bool = False,
+    progress: Progress | None = None,
+) -> TrainResult:
+    """Train, validate each epoch, stop early, write best.pt / last.pt / metrics.csv into out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = progress or (lambda _s: None)
+    last_path, best_path = out / "last.pt", out / "best.pt"
+
+    prev: Checkpoint | None = None
+    if resume:
+        prev = load_checkpoint(last_path)
+        if data_fingerprint and prev.fingerprint and prev.fingerprint != data_fingerprint:
+            raise LearningError(f"{last_path}: was trained on other data files (fingerprint differs); cannot resume")
+        # The run's identity comes from the checkpoint; only the epoch budget may grow on resume.
+        model_cfg, data_cfg = prev.model_cfg, prev.data_cfg
+        max_epochs = (train_cfg or prev.train_cfg).max_epochs
+        train_cfg = prev.train_cfg.model_copy(update={"max_epochs": max_epochs})
+    mcfg = model_cfg or ModelConfig()
+    dcfg = data_cfg or DataConfig()
+    tcfg = train_cfg or TrainConfig()
+
+    if tcfg.threads is not None:
+        torch.set_num_threads(tcfg.threads)
+    device = pick_device(tcfg.device)
+    data: Prepared = prepare(episodes, dcfg)
+    if data.train.x.shape[1] != mcfg.input_size or data.train.y.shape[1] != mcfg.output_size:
+        raise LearningError(
+            f"data have {data.train.x.shape[1]} inputs / {data.train.y.shape[1]} outputs, "
+            f"model expects {mcfg.input_size} / {mcfg.output_size}"
+        )
+    say(
+        f"{len(data.train_names)} training / {len(data.val_names)} validation episodes; "
+        f"{len(data.train)} training windows of {dcfg.window} steps from {data.train.n_series} series; "
+        f"device {device}"
+    )
+
+    torch.manual_seed(tcfg.seed)
+    model = BcilLSTM(mcfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    start_epoch, best_val, bad, history = 0, math.inf, 0, []
+    best_epoch = 0
+    if prev is not None:
+        model.load_state_dict(prev.model.state_dict())
+        if prev.optimizer_state:
+            opt.load_state_dict(prev.optimizer_state)
+        start_epoch, best_val, bad, history = prev.epoch, prev.best_val, prev.bad_epochs, list(prev.history)
+        best_epoch = int(min(history, key=lambda r: r["val_mse"])["epoch"]) if history else 0
+        say(f"resuming after epoch {start_epoch} (best validation MSE {best_val:.3g})")
+
+    def snapshot(epoch: int) -> Checkpoint:
+        return Checkpoint(
+            model=model,
+            x_norm=data.x_norm,
+            y_norm=data.y_norm,
+            model_cfg=mcfg,
+            data_cfg=dcfg,
+            train_cfg=tcfg,
+            epoch=epoch,
+            best_val=best_val,
+            bad_epochs=bad,
+            history=history,
+            fingerprint=data_fingerprint,
+            files=list(files),
+        )
+
+    tb = _tensorboard(out)
+    loss_fn = torch.nn.MSELoss()
+    stopped = bad >= tcfg.patience
+    epoch = start_epoch
+    with mkldnn(True):  # oneDNN's LSTM kernels are the fast ones for batched training on CPU
+        while epoch < tcfg.max_epochs and not stopped:
+            epoch += 1
+            model.train()
+            order = np.random.default_rng((tcfg.seed, epoch)).permutation(len(data.train))
+            t0 = time.perf_counter()
+            total, n_batches = 0.0, 0
+            for i in range(0, len(order), tcfg.batch_size):
+                x, y = data.train.batch(order[i : i + tcfg.batch_size])
+                xt = torch.from_numpy(x).to(device=device, dtype=torch.float32)
+                yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
+                opt.zero_grad(set_to_none=True)
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tcfg.precision == "bf16"):
+                    pred, _ = model(xt)
+                loss = loss_fn(pred.float(), yt)  # the loss and its gradient's start stay float32
+                if not torch.isfinite(loss):
+                    raise LearningError(f"epoch {epoch}: training loss became {float(loss)}; lower --lr")
+                loss.backward()
+                opt.step()
+                total += float(loss.detach())
+                n_batches += 1
+            seconds = time.perf_counter() - t0
+            train_mse = total / max(n_batches, 1)
+            # Without validation episodes the stopping rule falls back to the training loss.
+            val_mse = evaluate(model, data.val, tcfg.batch_size, device) if data.val is not None else train_mse
+            improved = val_mse < best_val - tcfg.min_delta
+            if improved:
+                best_val, bad, best_epoch = val_mse, 0, epoch
+            else:
+                bad += 1
+            row = {
+                "epoch": epoch,
+                "train_mse": train_mse,
+                "val_mse": val_mse,
+                "best_val_mse": best_val,
+                "lr": tcfg.lr,
+                "seconds": seconds,
+                "series_per_s": len(order) / seconds if seconds > 0 else 0.0,
+            }
+            history.append(row)
+            if improved:
+                save_checkpoint(best_path, snapshot(epoch), opt)
+            save_checkpoint(last_path, snapshot(epoch), opt)
+            _write_metrics(out / "metrics.csv", history)
+            if tb is not None:
+                tb.add_scalar("mse/train", train_mse, epoch)
+                tb.add_scalar("mse/val", val_mse, epoch)
+            say(
+                f"epoch {epoch}/{tcfg.max_epochs}  train {train_mse:.4g}  val {val_mse:.4g}"
+                f"{'  *' if improved else ''}  {row['series_per_s']:.0f} series/s"
+            )
+            stopped = bad >= tcfg.patience
+    if tb is not None:
+        tb.close()
+    if stopped and epoch < tcfg.max_epochs:
+        say(f"stopped early: {tcfg.patience} epochs without a better validation MSE")
+    return TrainResult(
+        out_dir=out,
+        epochs_run=epoch - start_epoch,
+        best_val=best_val,
+        best_epoch=best_epoch,
+        stopped_early=stopped and epoch < tcfg.max_epochs,
+        history=history,
+    )

@@ -1,0 +1,415 @@
+"""Training phase and policy: augmentation, normaliser, learning a known causal map, checkpoints, backends, CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
+from kinova_bcil.errors import LearningError
+from kinova_bcil.learning.dataset import (
+    load_episodes,
+    make_windows,
+    phase_series,
+    prepare,
+    split_episodes,
+)
+from kinova_bcil.learning.model import BcilLSTM
+from kinova_bcil.learning.normalize import MinMaxNormalizer
+from kinova_bcil.learning.policy import Policy
+from kinova_bcil.learning.trainer import Checkpoint, load_checkpoint, train
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# --- synthetic episodes ------------------------------------------------------------------------------------------
+@dataclass
+class Arm:
+    theta: np.ndarray
+    dtheta: np.ndarray
+    tau: np.ndarray
+
+
+@dataclass
+class Ep:
+    name: str
+    time: np.ndarray
+    master: Arm
+    slave: Arm
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+
+DT = 0.001
+DELAY = 40  # samples = 40 ms: longer than the 20 ms horizon, so master(t + 20 ms) is a causal function of the slave
+TAU_F = 0.05  # s, first-order filter time constant
+
+
+def split18(a: np.ndarray) -> Arm:
+    return Arm(a[:, :6].copy(), a[:, 6:12].copy(), a[:, 12:].copy())
+
+
+def synthetic_episodes(n: int, seconds: float, seed: int = 0) -> list[Ep]:
+    """Slave: sums of six sinusoids per channel (0.2-2 Hz). Master: the slave delayed 40 ms, then low-passed."""
+    rng = np.random.default_rng(seed)
+    N = round(seconds / DT)
+    t = np.arange(N) * DT
+    alpha = DT / (TAU_F + DT)
+    out = []
+    for e in range(n):
+        f = rng.uniform(0.2, 2.0, (6, 18))
+        a = rng.uniform(0.2, 1.0, (6, 18))
+        ph = rng.uniform(0, 2 * np.pi, (6, 18))
+        s = (a[None] * np.sin(2 * np.pi * f[None] * t[:, None, None] + ph[None])).sum(1)
+        d = np.vstack([np.repeat(s[:1], DELAY, 0), s[:-DELAY]])
+        m = np.empty_like(d)
+        m[0] = d[0]
+        for i in range(1, N):
+            m[i] = m[i - 1] + alpha * (d[i] - m[i - 1])
+        out.append(Ep(f"ep_{e:04d}", t, split18(m), split18(s), {"control_period": DT}))
+    return out
+
+
+def write_h5(path: Path, eps: list[Ep], drop: str | None = None) -> Path:
+    """An episode file in the recording schema (format kinova-bcil-episodes v1); `drop` leaves one dataset out."""
+    from kinova_bcil.recording import schema
+
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = schema.FORMAT_NAME
+        f.attrs["format_version"] = schema.FORMAT_VERSION
+        root = f.create_group(schema.EPISODES_GROUP)
+        for i, ep in enumerate(eps):
+            g = root.create_group(schema.episode_name(i))
+            n = ep.time.shape[0]
+            g.attrs.update({"control_period": DT, "n_samples": n, "completed": True, "json_attrs": "[]"})
+            g["time"] = ep.time
+            for arm_name, arm in (("master", ep.master), ("slave", ep.slave)):
+                for fld in schema.ARM_FIELDS:
+                    if f"{arm_name}/{fld}" == drop:
+                        continue
+                    g[f"{arm_name}/{fld}"] = getattr(arm, fld) if hasattr(arm, fld) else np.zeros((n, 6))
+    return path
+
+
+SMALL = ModelConfig(hidden_size=32, num_layers=1)
+DCFG = DataConfig(window=50, stride=10, val_episodes=2)
+TCFG = TrainConfig(max_epochs=10, patience=5, lr=1e-2)
+
+
+@pytest.fixture(scope="module")
+def episodes() -> list[Ep]:
+    return synthetic_episodes(8, 8.0)
+
+
+@pytest.fixture(scope="module")
+def trained(episodes: list[Ep], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
+    out = tmp_path_factory.mktemp("model")
+    res = train(episodes, out, SMALL, DCFG, TCFG, data_fingerprint="test")
+    return out, res
+
+
+# --- dataset -------------------------------------------------------------------------------------------------------
+def test_phase_shift_augmentation_on_a_ramp() -> None:
+    N, factor = 1000, 20
+    ramp = np.arange(N, dtype=np.float64)[:, None] * np.ones((1, 18))
+    series = phase_series(ramp, ramp + 0.5, factor)
+    assert len(series) == factor
+    for p, (x, y) in enumerate(series):
+        # series p is the 20 ms grid starting at sample p; its target is exactly 20 samples (20 ms) later
+        expected_len = (N - 1 - factor - p) // factor + 1
+        assert x.shape == (expected_len, 18) and y.shape == x.shape
+        assert np.array_equal(x[:, 0], np.arange(p, p + factor * expected_len, factor))
+        assert np.all(np.diff(x[:, 0]) == factor)  # one network step = 20 control periods
+        assert np.all(y[:, 0] - 0.5 - x[:, 0] == factor)
+        assert y[-1, 0] - 0.5 <= N - 1  # the last target exists
+    # every sample but the last 20 is the input of exactly one series
+    inputs = np.sort(np.concatenate([x[:, 0] for x, _ in series]))
+    assert np.array_equal(inputs, np.arange(N - factor))
+
+
+def test_windows_never_span_two_series() -> None:
+    a = [(np.full((30, 18), i, dtype=float), np.full((30, 18), i, dtype=float)) for i in range(3)]
+    ws = make_windows(a, window=10, stride=5)
+    assert len(ws) == 3 * 5  # starts 0, 5, 10, 15, 20 in each series of 30
+    x, _ = ws.batch(np.arange(len(ws)))
+    assert x.shape == (15, 10, 18)
+    assert np.all(x.min(axis=(1, 2)) == x.max(axis=(1, 2)))
+
+
+def test_split_is_by_episode(episodes: list[Ep]) -> None:
+    tr, va = split_episodes(8, val_episodes=2, seed=3)
+    assert len(va) == 2 and len(tr) == 6 and not set(tr) & set(va)
+    assert split_episodes(5, val_fraction=0.1)[1].size == 1  # a positive fraction holds out at least one
+    with pytest.raises(LearningError, match="cannot be split"):
+        split_episodes(1, val_fraction=0.2)
+    p = prepare(episodes, DCFG)
+    assert not set(p.train_names) & set(p.val_names)
+    assert p.val is not None and len(p.val) > 0
+
+
+def test_normaliser_round_trip_and_zero_range() -> None:
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(500, 4)) * [1, 10, 0.1, 0]
+    x[:, 3] = 7.0  # a constant channel
+    for rng_name, (lo, hi) in (("-1..1", (-1, 1)), ("0..1", (0, 1))):
+        n = MinMaxNormalizer.fit(x, rng_name)  # type: ignore[arg-type]
+        xn = n.transform(x)
+        assert np.allclose(xn[:, :3].min(0), lo) and np.allclose(xn[:, :3].max(0), hi)
+        assert np.all(np.isfinite(xn)) and np.allclose(xn[:, 3], (lo + hi) / 2)
+        assert np.allclose(n.inverse(xn), x, atol=1e-12)
+        assert np.allclose(MinMaxNormalizer.from_dict(json.loads(json.dumps(n.to_dict()))).transform(x), xn)
+
+
+def test_normaliser_fitted_on_training_episodes_only(episodes: list[Ep]) -> None:
+    p = prepare(episodes, DCFG)
+    train_eps = [e for e in episodes if e.name in p.train_names]
+    s = np.concatenate([np.hstack([e.slave.theta, e.slave.dtheta, e.slave.tau]) for e in train_eps])
+    assert np.allclose(p.x_norm.lo, s.min(0)) and np.allclose(p.x_norm.hi, s.max(0))
+
+
+def test_bad_episode_fields_are_one_line() -> None:
+    ep = synthetic_episodes(1, 1.0)[0]
+    ep.slave.tau = ep.slave.tau[:, :5]
+    with pytest.raises(LearningError, match=r"slave\.tau has shape"):
+        prepare([ep, ep], DCFG)
+    ep2 = synthetic_episodes(2, 1.0)
+    ep2[0].master.theta[3, 2] = np.nan
+    with pytest.raises(LearningError, match="NaN"):
+        prepare(ep2, DCFG)
+    with pytest.raises(LearningError, match="too short"):
+        prepare(synthetic_episodes(2, 0.5), DataConfig(window=200, val_episodes=1))
+
+
+# --- learning ------------------------------------------------------------------------------------------------------
+def test_small_model_learns_the_causal_map(episodes: list[Ep], trained: tuple[Path, Any]) -> None:
+    """Master = slave delayed 40 ms and low-passed (50 ms): exactly predictable 20 ms ahead from the slave's past.
+
+    Bounds: the validation MSE must be under 1/4 of the MSE of the trivial predictor "master(t + 20 ms) = slave(t)"
+    (which lags by 60 ms plus the filter) and under 5 % of the target's variance (a model that learnt nothing scores
+    about the variance). Measured with this seed: about 0.004 vs baseline 0.032 and variance 0.127.
+    """
+    _, res = trained
+    p = prepare(episodes, DCFG)
+    assert p.val is not None
+    baseline = float(np.mean((p.y_norm.transform(p.x_norm.inverse(p.val.x)) - p.val.y) ** 2))
+    variance = float(np.mean(np.var(p.val.y, axis=0)))
+    assert res.best_val < 0.25 * baseline, (res.best_val, baseline)
+    assert res.best_val < 0.05 * variance, (res.best_val, variance)
+    rows = (trained[0] / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("epoch,train_mse,val_mse") and len(rows) == 1 + res.epochs_run
+
+
+def test_training_is_repeatable_and_resume_continues_the_same_run(episodes: list[Ep], tmp_path: Path) -> None:
+    tiny = ModelConfig(hidden_size=16, num_layers=1)
+    eps = episodes[:4]
+    dcfg = DataConfig(window=50, stride=25, val_episodes=1)
+    a = train(eps, tmp_path / "a", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2))
+    b = train(eps, tmp_path / "b", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2))
+    assert [r["train_mse"] for r in a.history] == [r["train_mse"] for r in b.history]
+    assert [r["val_mse"] for r in a.history] == [r["val_mse"] for r in b.history]
+    bf = [train(eps, tmp_path / f"bf{i}", tiny, dcfg, TrainConfig(max_epochs=1, precision="bf16")) for i in (0, 1)]
+    assert bf[0].history[0]["val_mse"] == bf[1].history[0]["val_mse"]
+    c = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=2, lr=1e-2))
+    assert c.epochs_run == 2
+    c2 = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2), resume=True)
+    assert c2.epochs_run == 1
+    assert [r["val_mse"] for r in c2.history] == [r["val_mse"] for r in a.history]
+
+
+# --- checkpoints ---------------------------------------------------------------------------------------------------
+def _drive(pol: Policy, xs: np.ndarray) -> np.ndarray:
+    pol.reset()
+    return np.array([np.concatenate(pol.step(x[:6], x[6:12], x[12:])) for x in xs])
+
+
+def test_checkpoint_predicts_the_same_in_a_new_process(trained: tuple[Path, Any], episodes: list[Ep]) -> None:
+    out, _ = trained
+    xs = np.hstack([episodes[0].slave.theta, episodes[0].slave.dtheta, episodes[0].slave.tau])[::20][:30]
+    here = _drive(Policy.load(out, backend="torch"), xs)
+    code = (
+        "import sys, json, numpy as np\n"
+        "from kinova_bcil.learning.policy import Policy\n"
+        "xs = np.array(json.loads(sys.stdin.read()))\n"
+        f"p = Policy.load({str(out)!r}, backend='torch')\n"
+        "print(json.dumps([np.concatenate(p.step(x[:6], x[6:12], x[12:])).tolist() for x in xs]))\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        input=json.dumps(xs.tolist()),
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+        check=True,
+    )
+    there = np.array(json.loads(r.stdout))
+    assert np.array_equal(here, there)
+
+
+def test_checkpoint_of_another_schema_is_one_line(trained: tuple[Path, Any], tmp_path: Path) -> None:
+    blob = torch.load(trained[0] / "best.pt", weights_only=True)
+    for key, value, msg in (("schema", "someone-else", "schema is 'someone-else'"), ("version", 99, "version 99")):
+        bad = dict(blob, **{key: value})
+        p = tmp_path / f"{key}.pt"
+        torch.save(bad, p)
+        with pytest.raises(LearningError, match=msg) as ei:
+            load_checkpoint(p)
+        assert "\n" not in str(ei.value)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(LearningError, match="not a readable checkpoint"):
+        load_checkpoint(junk)
+    with pytest.raises(LearningError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing")
+
+
+# --- policy backends -----------------------------------------------------------------------------------------------
+def _paper_size_checkpoint() -> Checkpoint:
+    """The paper-size network with seeded random weights: backend agreement is about arithmetic, not training."""
+    torch.manual_seed(0)
+    model = BcilLSTM(ModelConfig()).eval()
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(-3, 0, 18)
+    norm = MinMaxNormalizer(lo=lo, hi=lo + rng.uniform(0.5, 5, 18))
+    return Checkpoint(
+        model=model,
+        x_norm=norm,
+        y_norm=norm,
+        model_cfg=ModelConfig(),
+        data_cfg=DataConfig(),
+        train_cfg=TrainConfig(),
+        epoch=0,
+        best_val=0.0,
+        bad_epochs=0,
+        history=[],
+        fingerprint="",
+        files=[],
+    )
+
+
+def test_backends_agree_with_the_plain_model_within_1e_5() -> None:
+    ck = _paper_size_checkpoint()
+    rng = np.random.default_rng(2)
+    xn = rng.uniform(-1, 1, (40, 18))
+    xs = ck.x_norm.inverse(xn)
+    with torch.no_grad():
+        yn, _ = ck.model(torch.from_numpy(xn).float()[None])
+    ref = ck.y_norm.inverse(yn[0].double().numpy())
+    scale = ck.y_norm.hi - ck.y_norm.lo  # compare in normalised units: 1e-5 of the training range
+    for backend, kw in (("torch", {}), ("fast", {}), ("fast", {"deferred": True}), ("onnx", {})):
+        pol = Policy(ck, backend, **kw)  # type: ignore[arg-type]
+        got = _drive(pol, xs)
+        err = np.max(np.abs(got - ref) / scale)
+        assert err < 1e-5, (backend, kw, err)
+        if kw.get("deferred"):  # running the recurrent half early changes nothing
+            pol.reset()
+            early = []
+            for x in xs:
+                early.append(np.concatenate(pol.step(x[:6], x[6:12], x[12:])))
+                pol.prepare_next()
+            assert np.array_equal(np.array(early), got)
+
+
+def test_exported_onnx_file_runs_in_onnxruntime(trained: tuple[Path, Any], tmp_path: Path) -> None:
+    from kinova_bcil.learning.export import export_onnx
+
+    path = export_onnx(trained[0], tmp_path / "p.onnx")
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert meta["schema"] == "kinova-bcil-lstm" and "x_norm" in meta
+    xs = np.random.default_rng(3).uniform(-1, 1, (20, 18))
+    a = _drive(Policy.load(trained[0], "torch"), xs)
+    b = _drive(Policy.load(trained[0], "onnx", onnx_path=path), xs)
+    assert np.max(np.abs(a - b)) < 1e-5
+
+
+def test_policy_refuses_nan_and_counts_out_of_range(trained: tuple[Path, Any]) -> None:
+    pol = Policy.load(trained[0], "fast", margin=0.5)
+    z = np.zeros(6)
+    with pytest.raises(LearningError, match="NaN"):
+        pol.step(np.full(6, np.nan), z, z)
+    ck = pol.checkpoint
+    mid = 0.5 * (ck.x_norm.lo + ck.x_norm.hi)
+    pol.step(mid[:6], mid[6:12], mid[12:])
+    assert pol.out_of_range_count == 0
+    far = mid.copy()
+    far[0] = ck.x_norm.hi[0] + 10 * (ck.x_norm.hi[0] - ck.x_norm.lo[0])
+    with pytest.warns(RuntimeWarning, match="beyond the training range"):
+        out = pol.step(far[:6], far[6:12], far[12:])
+    assert pol.out_of_range_count == 1 and all(np.all(np.isfinite(o)) for o in out)
+    # a model whose weights produce NaN must not pass it on
+    with torch.no_grad():
+        ck.model.fc.bias[0] = float("nan")
+    bad = Policy(ck, "torch")
+    with pytest.raises(LearningError, match="output contains NaN"):
+        bad.step(mid[:6], mid[6:12], mid[12:])
+
+
+# --- files and CLI -------------------------------------------------------------------------------------------------
+def test_loader_reads_the_recording_schema(tmp_path: Path) -> None:
+    eps = synthetic_episodes(2, 1.0)
+    got = load_episodes([write_h5(tmp_path / "d.h5", eps)])
+    assert [e.name for e in got] == ["ep_0000", "ep_0001"]
+    assert np.array_equal(got[1].slave.tau, eps[1].slave.tau)
+    with pytest.raises(LearningError, match="has no dataset slave/dtheta"):
+        load_episodes([write_h5(tmp_path / "bad.h5", eps, drop="slave/dtheta")])
+    with pytest.raises(LearningError, match="no such file"):
+        load_episodes([tmp_path / "none.h5"])
+
+
+def test_cli_train_and_export(tmp_path: Path) -> None:
+    from kinova_bcil.cli.train_cmd import export
+    from kinova_bcil.cli.train_cmd import train as train_cmd
+
+    data = write_h5(tmp_path / "d.h5", synthetic_episodes(3, 2.0))
+    runner = CliRunner()
+    args = [
+        str(data),
+        "--out",
+        str(tmp_path / "m"),
+        "--epochs",
+        "2",
+        "--window",
+        "20",
+        "--hidden",
+        "8",
+        "--layers",
+        "1",
+        "--val-episodes",
+        "1",
+        "--quiet",
+    ]
+    r = runner.invoke(train_cmd, args)
+    assert r.exit_code == 0, r.output
+    assert "best validation MSE" in r.output and (tmp_path / "m" / "best.pt").is_file()
+    ck = load_checkpoint(tmp_path / "m")
+    assert ck.files == [str(data)] and len(ck.fingerprint) == 64
+    r = runner.invoke(train_cmd, [*args[:-1], "--epochs", "3", "--resume"])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "m" / "last.pt").epoch == 3
+    r = runner.invoke(export, [str(tmp_path / "m"), "--onnx", str(tmp_path / "m.onnx")])
+    assert r.exit_code == 0 and (tmp_path / "m.onnx").is_file()
+
+    # errors are one line each
+    empty = write_h5(tmp_path / "empty.h5", [])
+    missing = write_h5(tmp_path / "missing.h5", synthetic_episodes(2, 1.0), drop="master/tau")
+    other = tmp_path / "other.pt"
+    torch.save({"schema": "not-ours", "version": 1}, other)
+    for cmd, argv, msg in (
+        (train_cmd, [str(empty), "--out", str(tmp_path / "x")], "no episodes"),
+        (train_cmd, [str(missing), "--out", str(tmp_path / "x")], "master/tau"),
+        (export, [str(other), "--onnx", str(tmp_path / "o.onnx")], "schema is 'not-ours'"),
+    ):
+        r = runner.invoke(cmd, argv)
+        assert r.exit_code == 1 and msg in r.output, r.output
+        assert r.output.strip().count("\n") == 0, r.output
