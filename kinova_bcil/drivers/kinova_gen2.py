@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
 
+import can
 import numpy as np
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
@@ -70,6 +72,22 @@ class KinovaGen2:
         self._upper = self.arm.arr("joint_upper") - self.arm.joint_margin
         self._last_theta: Vec6 | None = None
         self._buf = np.zeros((4, N_JOINTS))
+        self._encoders: dict[P.Command, list[Callable[..., can.Message]]] = {}
+        self._rows: list[tuple[float | int, ...] | None] = [None] * N_JOINTS
+        self._state_ids = {P.make_id(P.Command.JOINT_STATE, a, P.HOST): a - P.JOINT_BASE for a in P.JOINTS}
+        self._state_unpack = P.LAYOUTS[P.Command.JOINT_STATE].struct.unpack_from
+        self._state_request: Callable[..., can.Message] = lambda seq: P.encode(
+            P.Command.STATE_REQUEST, P.HOST, P.BROADCAST, (seq,), self.transport.fd
+        )[0]
+        # the physical range of a reading, in wire units (deg, deg/s, Nm, Nm), checked in one comparison
+        self._wire_limit = np.vstack(
+            [
+                np.full(N_JOINTS, _MAX_ABS_ANGLE * _DEG),
+                _SPEED_FACTOR * self._vel_limit * _DEG,
+                _TORQUE_FACTOR * self._tau_limit,
+                2 * _TORQUE_FACTOR * self._tau_limit,
+            ]
+        )
 
     # ----------------------------------------------------------------- life cycle
     @property
@@ -150,24 +168,64 @@ class KinovaGen2:
         """One cyclic state request and the six replies, in SI units."""
         t = self.transport
         self.stats.stale_frames += t.drain()
-        self._send(P.Command.STATE_REQUEST, P.BROADCAST, (self._next_seq(),))
-        got = self._collect(P.Command.JOINT_STATE, self.loop.reply_timeout)
-        missing = [j for j in range(N_JOINTS) if got[j] is None]
-        if missing:
+        t.send(self._state_request(self._next_seq()))
+        rows = self._rows
+        for j in range(N_JOINTS):
+            rows[j] = None
+        remaining = N_JOINTS
+        deadline = time.perf_counter() + self.loop.reply_timeout
+        ids = self._state_ids
+        unpack = self._state_unpack
+        while remaining:
+            frame = t.recv(max(0.0, deadline - time.perf_counter()))
+            if frame is None:
+                if time.perf_counter() >= deadline:
+                    break
+                continue
+            j = ids.get(frame.arbitration_id) if frame.is_fd else None
+            if j is not None and len(frame.data) == P.MESSAGE_BYTES:
+                vals = unpack(frame.data)
+                if not math.isfinite(sum(vals)):
+                    self.stats.protocol_errors += 1  # counted and dropped, never used
+                    continue
+            else:
+                m = self._decode_other(frame)
+                if m is None or m.command is not P.Command.JOINT_STATE:
+                    continue
+                j, vals = m.src - P.JOINT_BASE, m.values
+            if rows[j] is None:
+                remaining -= 1
+            rows[j] = vals
+        if remaining:
+            missing = [j for j in range(N_JOINTS) if rows[j] is None]
             self.stats.timeouts += 1
             raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
-        b = self._buf
-        for j, m in enumerate(got):
-            assert m is not None
-            b[:, j] = m.values
+        b = np.array(rows, dtype=np.float64).T
+        if np.any(np.abs(b) > self._wire_limit):
+            self._refuse_reading(b)
         theta = b[0] * _RAD
         dtheta = b[1] * _RAD
         tau_raw = b[2].copy()
         tau = b[3].copy()
-        self._check_reading(theta, dtheta, tau_raw)
         self._last_theta = theta
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
+
+    def _decode_other(self, frame: can.Message) -> P.Gen2Message | None:
+        """The generic path: split classic frames, errors raised by joints, anything not for the host."""
+        try:
+            m = self._reasm.feed(frame)
+        except ProtocolError:
+            self.stats.protocol_errors += 1
+            return None
+        if m is None or m.dst not in (P.HOST, P.BROADCAST) or not 0 <= m.src - P.JOINT_BASE < N_JOINTS:
+            return None
+        if m.command is P.Command.ERROR:
+            self.stats.joint_errors.append((m.src - P.JOINT_BASE, int(m.values[0])))
+            return None
+        if m.command is not P.Command.JOINT_STATE:
+            self.stats.stale_frames += 1
+        return m
 
     def command(self, cmd: Vec6) -> Vec6:
         """Send one command per joint, shape (6,): rad/s in velocity mode, rad in position mode, Nm in torque mode.
@@ -217,10 +275,14 @@ class KinovaGen2:
 
     def _send_cmd(self, command: P.Command, wire_values: Vec6) -> None:
         seq = self._next_seq()
-        fd = self.transport.fd
         t = self.transport
-        for j in range(N_JOINTS):
-            t.send_all(P.encode(command, P.HOST, P.JOINT_BASE + j, (float(wire_values[j]), seq), fd))
+        encs = self._encoders.get(command)
+        if encs is None:
+            encs = [P.fast_encoder(command, P.HOST, P.JOINT_BASE + j, t.fd) for j in range(N_JOINTS)]
+            self._encoders[command] = encs
+        send = t.send
+        for enc, v in zip(encs, wire_values.tolist(), strict=True):
+            send(enc(v, seq))
 
     def _set_mode(self, mode: P.Mode, wait: bool = True) -> None:
         self._send(P.Command.SET_MODE, P.BROADCAST, (int(mode), self.watchdog_ms))
@@ -265,15 +327,10 @@ class KinovaGen2:
             got[j] = m
         return got
 
-    def _check_reading(self, theta: Vec6, dtheta: Vec6, tau_raw: Vec6) -> None:
-        if (
-            np.any(np.abs(theta) > _MAX_ABS_ANGLE)
-            or np.any(np.abs(dtheta) > _SPEED_FACTOR * self._vel_limit)
-            or np.any(np.abs(tau_raw) > _TORQUE_FACTOR * self._tau_limit)
-        ):
-            self.stats.refused_readings += 1
-            raise SafetyError(
-                f"{self.name}: refused a reading outside the physical range "
-                f"(theta {np.round(theta, 3).tolist()}, dtheta {np.round(dtheta, 3).tolist()}, "
-                f"tau {np.round(tau_raw, 2).tolist()})"
-            )
+    def _refuse_reading(self, wire: np.ndarray) -> None:
+        self.stats.refused_readings += 1
+        raise SafetyError(
+            f"{self.name}: refused a reading outside the physical range "
+            f"(theta deg {np.round(wire[0], 1).tolist()}, dtheta deg/s {np.round(wire[1], 1).tolist()}, "
+            f"tau Nm {np.round(wire[2], 1).tolist()}, tau_gf Nm {np.round(wire[3], 1).tolist()})"
+        )

@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import can
 
@@ -137,10 +139,11 @@ _FLOAT_IDX: dict[Command, tuple[int, ...]] = {
 # The 16 data bytes of the Gen2 message: shorter layouts are zero-padded on FD.
 _FD_PAD: dict[Command, bytes] = {c: bytes(MESSAGE_BYTES - s.size) for c, s in _STRUCTS.items()}
 _VALID_ADDRESSES = frozenset((HOST, BROADCAST, *JOINTS))
+_COMMAND_BY_VALUE = {int(c): c for c in Command}
 
 
-@dataclass(frozen=True, slots=True)
-class Gen2Message:
+class Gen2Message(NamedTuple):
+    # a NamedTuple, not a frozen dataclass: it is built for every frame, and is several times cheaper to create
     command: Command
     src: int
     dst: int
@@ -154,6 +157,7 @@ class Gen2Message:
 
 
 def make_id(command: int, src: int, dst: int, part: int = 0) -> int:
+    """The 29-bit identifier of a message (or of its second half, part=1)."""
     return (_PART_BIT if part else 0) | ((command & _CMD_MASK) << _CMD_SHIFT) | ((src & 0xFF) << 8) | (dst & 0xFF)
 
 
@@ -180,9 +184,9 @@ def encode(command: Command, src: int, dst: int, values: tuple[float | int, ...]
         payload = s.pack(*values)
     except struct.error as e:
         raise ProtocolError(f"{command.name}: cannot encode {values!r}: {e}") from None
-    for i in _FLOAT_IDX[command]:
-        if not math.isfinite(values[i]):
-            raise ProtocolError(f"{command.name}: field {LAYOUTS[command].fields[i].name} is not finite")
+    if not math.isfinite(sum(values)):
+        bad = next(i for i in _FLOAT_IDX[command] if not math.isfinite(values[i]))
+        raise ProtocolError(f"{command.name}: field {LAYOUTS[command].fields[bad].name} is not finite")
     if fd:
         return [
             can.Message(
@@ -201,19 +205,42 @@ def encode(command: Command, src: int, dst: int, values: tuple[float | int, ...]
     ]
 
 
-def _check_header(arbitration_id: int, is_extended: bool) -> tuple[Command, int, int, int]:
+def fast_encoder(command: Command, src: int, dst: int, fd: bool = True) -> Callable[..., can.Message]:
+    """A function values -> one frame for a fixed (command, src, dst): the hot path of the cyclic messages.
+
+    It skips the generic path's look-ups; values must be finite (the caller has checked them) and the layout must
+    fit one frame (always on FD; on classic CAN only layouts of at most 8 bytes)."""
+    s = _STRUCTS[command]
+    if not fd and s.size > CLASSIC_BYTES:
+        raise ValueError(f"{command.name} needs two classic frames; use encode()")
+    arb = make_id(command, src, dst)
+    pad = _FD_PAD[command] if fd else b""
+    pack = s.pack
+    msg = can.Message
+
+    def enc(*values: float | int) -> can.Message:
+        return msg(arbitration_id=arb, is_extended_id=True, is_fd=fd, bitrate_switch=fd, data=pack(*values) + pad)
+
+    return enc
+
+
+def _diagnose(arbitration_id: int, is_extended: bool) -> ProtocolError:
     if not is_extended:
-        raise ProtocolError(f"frame 0x{arbitration_id:X}: standard identifier, Gen2 frames use 29-bit identifiers")
+        return ProtocolError(f"frame 0x{arbitration_id:X}: standard identifier, Gen2 frames use 29-bit identifiers")
     if arbitration_id >> 29:
-        raise ProtocolError(f"frame 0x{arbitration_id:X}: identifier wider than 29 bits")
-    cmd, src, dst, part = split_id(arbitration_id)
-    try:
-        command = Command(cmd)
-    except ValueError:
-        raise ProtocolError(f"frame 0x{arbitration_id:08X}: unknown command 0x{cmd:03X}") from None
-    if src not in _VALID_ADDRESSES or dst not in _VALID_ADDRESSES:
-        raise ProtocolError(f"frame 0x{arbitration_id:08X}: unknown address (src 0x{src:02X}, dst 0x{dst:02X})")
-    return command, src, dst, part
+        return ProtocolError(f"frame 0x{arbitration_id:X}: identifier wider than 29 bits")
+    cmd, src, dst, _ = split_id(arbitration_id)
+    if cmd not in _COMMAND_BY_VALUE:
+        return ProtocolError(f"frame 0x{arbitration_id:08X}: unknown command 0x{cmd:03X}")
+    return ProtocolError(f"frame 0x{arbitration_id:08X}: unknown address (src 0x{src:02X}, dst 0x{dst:02X})")
+
+
+def _check_header(arbitration_id: int, is_extended: bool) -> tuple[Command, int, int, int]:
+    # one dict look-up validates command, addresses and part together; the slow path only words the error
+    info = _ID_TABLE.get(arbitration_id) if is_extended else None
+    if info is None:
+        raise _diagnose(arbitration_id, is_extended)
+    return info
 
 
 def decode_payload(command: Command, src: int, dst: int, payload: bytes) -> Gen2Message:
@@ -221,11 +248,10 @@ def decode_payload(command: Command, src: int, dst: int, payload: bytes) -> Gen2
     if len(payload) < s.size:
         raise ProtocolError(f"{command.name} from 0x{src:02X}: {len(payload)} data bytes, needs {s.size}")
     values = s.unpack_from(payload)
-    for i in _FLOAT_IDX[command]:
-        if not math.isfinite(values[i]):
-            raise ProtocolError(
-                f"{command.name} from 0x{src:02X}: field {LAYOUTS[command].fields[i].name} is not finite"
-            )
+    # a sum of float32 values cannot overflow a double, so it is finite exactly when every value is
+    if not math.isfinite(sum(values)):
+        bad = next(i for i in _FLOAT_IDX[command] if not math.isfinite(values[i]))
+        raise ProtocolError(f"{command.name} from 0x{src:02X}: field {LAYOUTS[command].fields[bad].name} is not finite")
     return Gen2Message(command, src, dst, values)
 
 
@@ -276,3 +302,12 @@ class Reassembler:
             self.orphans += 1
             raise ProtocolError(f"{command.name} from 0x{src:02X}: second half without its first")
         return decode_payload(command, src, dst, first + data)
+
+
+_ID_TABLE: dict[int, tuple[Command, int, int, int]] = {
+    make_id(c, a, b, p): (c, a, b, p)
+    for c in Command
+    for a in _VALID_ADDRESSES
+    for b in _VALID_ADDRESSES
+    for p in (0, 1)
+}

@@ -27,7 +27,10 @@ from kinova_bcil.drivers.sim.model import (
 from kinova_bcil.types import N_JOINTS, Vec6
 
 Vec3 = npt.NDArray[np.float64]
-Mode = Literal["idle", "velocity"]
+Mode = Literal["idle", "velocity", "position", "torque"]
+_MODES = ("idle", "velocity", "position", "torque")
+# Gain of the position servo of position mode, theta error to velocity command (1/s).
+POSITION_GAIN = 40.0
 Hook = Callable[["SimArm"], Any]
 
 MOP_LENGTH_MIN, MOP_LENGTH_MAX = 0.3, 0.7
@@ -84,6 +87,9 @@ class SimArm:
         self._k = 0
         self._cmd = np.zeros(N_JOINTS)
         self._cmd_eff = np.zeros(N_JOINTS)
+        self._pos_cmd = np.zeros(N_JOINTS)
+        self._tau_cmd = np.zeros(N_JOINTS)
+        self._ftorque = np.zeros(3)
         self._last_cmd = np.zeros(N_JOINTS)
         self._fresh = np.zeros(N_JOINTS, dtype=bool)
         self._braking = np.zeros(N_JOINTS, dtype=bool)
@@ -127,9 +133,11 @@ class SimArm:
         return self._mode
 
     def set_mode(self, mode: str) -> None:
-        """idle: the brake, the servo holds zero velocity; velocity: the servo follows the commands."""
-        if mode not in ("idle", "velocity"):
-            raise ValueError(f"mode must be 'idle' or 'velocity', got {mode!r}")
+        """idle: the brake, the servo holds zero velocity; velocity: the servo follows velocity commands;
+        position: a position loop (gain POSITION_GAIN) feeds the velocity servo; torque: the drive applies the
+        commanded torque directly (a torque-controlled arm, for the original method)."""
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
         if mode != self._mode:
             self._cmd[:] = 0.0
             self._fresh[:] = False
@@ -162,6 +170,40 @@ class SimArm:
         if self._mode == "velocity":
             self._braking[joint] = False
 
+    def _feed(self, joint: int) -> None:
+        self._last_cmd[joint] = self.time
+        self._fresh[joint] = True
+        if self._mode != "idle":
+            self._braking[joint] = False
+
+    def set_position_command(self, joint: int, theta_cmd: float) -> None:
+        """Position command for one joint (rad), used in position mode; feeds the watchdog."""
+        if not 0 <= joint < N_JOINTS:
+            raise IndexError(f"joint {joint} out of range 0..5")
+        v = float(theta_cmd)
+        self._pos_cmd[joint] = float(self._qpos[joint]) if math.isnan(v) else v
+        self._feed(joint)
+
+    def set_torque_command(self, joint: int, tau_cmd: float) -> None:
+        """Motor torque command for one joint (Nm), used in torque mode, clamped to the limit; feeds the watchdog."""
+        if not 0 <= joint < N_JOINTS:
+            raise IndexError(f"joint {joint} out of range 0..5")
+        v = 0.0 if math.isnan(float(tau_cmd)) else float(tau_cmd)
+        lim = self._tlim[joint]
+        self._tau_cmd[joint] = min(max(v, -lim), lim)
+        self._feed(joint)
+
+    @property
+    def watchdog_timeout(self) -> float:
+        """Time without a command after which a joint brakes (s)."""
+        return self._timeout
+
+    @watchdog_timeout.setter
+    def watchdog_timeout(self, value: float) -> None:
+        if not value > 0:
+            raise ValueError("watchdog timeout must be positive")
+        self._timeout = float(value)
+
     def set_velocity_commands(self, dtheta_cmd: npt.ArrayLike) -> None:
         """All six velocity commands at once (rad/s)."""
         v = np.asarray(dtheta_cmd, dtype=np.float64)
@@ -177,13 +219,21 @@ class SimArm:
         t = self.time
         dq = self._qvel
         cmd = self._cmd_eff
-        if self._mode == "velocity":
+        mode = self._mode
+        if mode != "idle":
             stale = self._fresh & ((t - self._last_cmd) > self._timeout)
             if stale.any():
                 self.watchdog_trips_per_joint += stale
                 self._fresh &= ~stale
                 self._brake(stale)
-            np.multiply(self._cmd, self._fresh, out=cmd)
+            if mode == "position":
+                v = POSITION_GAIN * (self._pos_cmd - self._qpos)
+                np.clip(v, -self._vlim, self._vlim, out=v)
+                np.multiply(v, self._fresh, out=cmd)
+            else:
+                np.multiply(self._cmd, self._fresh, out=cmd)
+            if mode == "torque":
+                cmd[:] = 0.0
         else:
             cmd[:] = 0.0
         err = cmd - dq
@@ -200,6 +250,10 @@ class SimArm:
         if self._braking.any():
             self._braking &= np.abs(dq) > BRAKE_RELEASE
             err[self._braking] = 0.0
+        if mode == "torque":
+            # a torque-controlled joint applies its command; a stale one falls back to the braking servo
+            u = np.where(self._fresh, self._tau_cmd, u)
+            err[self._fresh] = 0.0
         self._integral += self._ki * self.period * err
         np.clip(self._integral, -self._tlim, self._tlim, out=self._integral)
         self._drive[:] = u
@@ -273,9 +327,15 @@ class SimArm:
 
     def set_external_force(self, f_world: npt.ArrayLike) -> None:
         """A force (N, world frame) at the grasp point, held until changed; zeros removes it."""
+        self.set_external_wrench(f_world, (0.0, 0.0, 0.0))
+
+    def set_external_wrench(self, f_world: npt.ArrayLike, torque_world: npt.ArrayLike) -> None:
+        """A force (N) at the grasp point and a torque (Nm) on the hand, world frame, held until changed."""
         f = np.asarray(f_world, dtype=np.float64).reshape(3)
+        tq = np.asarray(torque_world, dtype=np.float64).reshape(3)
         self._fext[:] = f
-        self._has_fext = bool(np.any(f != 0.0))
+        self._ftorque[:] = tq
+        self._has_fext = bool(np.any(f != 0.0) or np.any(tq != 0.0))
         if not self._has_fext:
             self.data.xfrc_applied[self._hand_body] = 0.0
 
@@ -286,7 +346,10 @@ class SimArm:
         c = d.xipos[self._hand_body]
         rx, ry, rz = float(p[0] - c[0]), float(p[1] - c[1]), float(p[2] - c[2])
         fx, fy, fz = float(self._fext[0]), float(self._fext[1]), float(self._fext[2])
-        d.xfrc_applied[self._hand_body] = (fx, fy, fz, ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx)
+        tx, ty, tz = float(self._ftorque[0]), float(self._ftorque[1]), float(self._ftorque[2])
+        d.xfrc_applied[self._hand_body] = (
+            fx, fy, fz, tx + ry * fz - rz * fy, ty + rz * fx - rx * fz, tz + rx * fy - ry * fx
+        )
 
     @property
     def external_force(self) -> Vec3:
@@ -305,6 +368,12 @@ class SimArm:
         res = np.zeros(6)
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
         return res[3:].copy()
+
+    def ee_angular_velocity(self) -> Vec3:
+        """Angular velocity of the end-effector frame (rad/s, world)."""
+        res = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
+        return res[:3].copy()
 
     def pad_position(self) -> Vec3:
         """Centre of the pad's working face, the tip (m, world)."""

@@ -25,6 +25,7 @@ from kinova_bcil.errors import ProtocolError
 
 _DEG = 180.0 / 3.141592653589793
 _RAD = 3.141592653589793 / 180.0
+_CMD_STRUCT = P.LAYOUTS[P.Command.VELOCITY_CMD].struct  # velocity, position and torque commands share it
 _MODES = frozenset(int(m) for m in P.Mode)
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface"}
 
@@ -45,6 +46,12 @@ class KinovaSimBus(can.BusABC):
                 f"{sorted(sim_kwargs)}"
             )
         self.arm: SimArm = arm
+        self._cmd_ids: dict[int, tuple[Any, int, float]] = {}
+        for j in range(P.N_JOINTS):
+            a = P.JOINT_BASE + j
+            self._cmd_ids[P.make_id(P.Command.VELOCITY_CMD, P.HOST, a)] = (arm.set_velocity_command, j, _RAD)
+            self._cmd_ids[P.make_id(P.Command.POSITION_CMD, P.HOST, a)] = (arm.set_position_command, j, _RAD)
+            self._cmd_ids[P.make_id(P.Command.TORQUE_CMD, P.HOST, a)] = (arm.set_torque_command, j, 1.0)
         self._rx: collections.deque[can.Message] = collections.deque()
         self._ready = threading.Event()
         self._reasm = P.Reassembler()
@@ -56,14 +63,31 @@ class KinovaSimBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.capture is not None:
             self.capture.append(self._stamped(msg, is_rx=False))
+        fast = self._cmd_ids.get(msg.arbitration_id) if msg.is_fd else None
+        if fast is not None and len(msg.data) == P.MESSAGE_BYTES:
+            # the cyclic command frames: decoded here without the generic dispatch (same checks)
+            setter, joint, scale = fast
+            v = _CMD_STRUCT.unpack_from(msg.data)[0]
+            if v - v != 0.0:  # NaN or inf: a real actuator ignores a frame it cannot use
+                self.protocol_errors += 1
+                return
+            setter(joint, v * scale)
+            return
         try:
-            m = self._reasm.feed(msg)
+            m = P.decode(msg) if msg.is_fd else self._reasm.feed(msg)
         except ProtocolError:
             self.protocol_errors += 1  # a real actuator ignores a frame it cannot parse
             return
         if m is None or m.src != P.HOST:
             return
         self._handle(m)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        # Fast path when a reply is waiting and no filter is set: BusABC.recv would add its logging call and
+        # filter test to every frame, a quarter of a lock-step cycle's cost.
+        if self._rx and not self._filters:
+            return self._rx.popleft()
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if not self._rx:
@@ -100,12 +124,13 @@ class KinovaSimBus(can.BusABC):
         elif c is P.Command.STATE_REQUEST:
             arm.step()
             theta, dtheta, tau_raw, tau = arm.state()
+            th = (theta * _DEG).tolist()
+            dth = (dtheta * _DEG).tolist()
+            tr = tau_raw.tolist()
+            tg = tau.tolist()
             for j in range(P.N_JOINTS):
-                self._reply(
-                    P.Command.JOINT_STATE,
-                    j,
-                    (float(theta[j]) * _DEG, float(dtheta[j]) * _DEG, float(tau_raw[j]), float(tau[j])),
-                )
+                self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]), notify=False)
+            self._ready.set()
         elif c is P.Command.SET_MODE:
             mode = P.Mode(int(m.values[0])) if int(m.values[0]) in _MODES else P.Mode.IDLE
             if int(m.values[1]) > 0:
@@ -129,16 +154,18 @@ class KinovaSimBus(can.BusABC):
             f |= P.StatusFlag.WATCHDOG_TRIPPED
         return int(f)
 
-    def _reply(self, command: P.Command, joint: int, values: tuple[float | int, ...]) -> None:
+    def _reply(self, command: P.Command, joint: int, values: tuple[float | int, ...], notify: bool = True) -> None:
         if not 0 <= joint < P.N_JOINTS:
             return
+        now = self.arm.time
         for frame in P.encode(command, P.JOINT_BASE + joint, P.HOST, values, fd=self.fd):
-            frame.timestamp = self.arm.time
+            frame.timestamp = now
             frame.channel = self.channel_name
             if self.capture is not None:
                 self.capture.append(frame)
             self._rx.append(frame)
-        self._ready.set()
+        if notify:
+            self._ready.set()
 
     def _stamped(self, msg: can.Message, is_rx: bool) -> can.Message:
         return can.Message(

@@ -1,0 +1,106 @@
+"""Task metrics of mopping, from recorded signals (arrays in, numbers out).
+
+contact_share: the share of the stroke window in which the desk pushes on the pad by more than `contact_force`;
+normal force mean / RMS / peak over the window; excess-force events: separate stretches above `safe_force`;
+stroke length: the peak-to-peak travel of the pad along the stroke axis; stroke frequency: from the strongest
+component of the pad's travel (a zero-padded FFT, so the estimate is not locked to 1/window).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+Arr = npt.NDArray[np.float64]
+CONTACT_FORCE = 0.5  # N: above this the pad is said to touch the desk
+SAFE_FORCE = 60.0  # N: a normal force above this is an excess-force event
+
+
+@dataclass(slots=True)
+class MoppingMetrics:
+    window_s: float
+    contact_share: float
+    force_mean: float
+    force_rms: float
+    force_peak: float
+    excess_events: int
+    stroke_length: float
+    stroke_frequency: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+def _events(mask: npt.NDArray[np.bool_]) -> int:
+    if mask.size == 0:
+        return 0
+    m = mask.astype(np.int8)
+    return int(np.count_nonzero(np.diff(m) == 1) + (1 if m[0] else 0))
+
+
+def mopping_metrics(
+    time: Arr,
+    pad_force: Arr,
+    pad_xy: Arr,
+    window: tuple[float, float],
+    axis: tuple[float, float] = (1.0, 0.0),
+    contact_force: float = CONTACT_FORCE,
+    safe_force: float = SAFE_FORCE,
+) -> MoppingMetrics:
+    """Metrics over time in [window[0], window[1]); pad_force is the desk's normal force on the pad (N)."""
+    sel = (time >= window[0]) & (time < window[1])
+    f = np.asarray(pad_force)[sel]
+    xy = np.asarray(pad_xy)[sel]
+    if f.size < 2:
+        return MoppingMetrics(0.0, float("nan"), *(float("nan"),) * 3, 0, float("nan"), float("nan"))
+    dt = float(np.median(np.diff(time[sel])))
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    s = xy @ a
+    s0 = s - s.mean()
+    n = 1 << int(np.ceil(np.log2(max(len(s0), 2) * 8)))
+    spec = np.abs(np.fft.rfft(s0 * np.hanning(len(s0)), n))
+    freqs = np.fft.rfftfreq(n, dt)
+    spec[0] = 0.0
+    freq = float(freqs[int(np.argmax(spec))]) if spec.max() > 0 else float("nan")
+    return MoppingMetrics(
+        window_s=float(f.size * dt),
+        contact_share=float(np.mean(f > contact_force)),
+        force_mean=float(f.mean()),
+        force_rms=float(np.sqrt(np.mean(f * f))),
+        force_peak=float(f.max()),
+        excess_events=_events(f > safe_force),
+        stroke_length=float(s.max() - s.min()),
+        stroke_frequency=freq,
+    )
+
+
+class TrackingMonitor:
+    """A cheap listener accumulating, per joint, the RMS of theta_m - theta_s and of tau_m + tau_s."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.err2 = np.zeros(6)
+        self.fsum2 = np.zeros(6)
+        self.err_max = np.zeros(6)
+        self.contact = 0
+
+    def __call__(self, s: object) -> None:
+        m = s.master.state  # type: ignore[attr-defined]
+        sl = s.slave.state  # type: ignore[attr-defined]
+        e = m.theta - sl.theta
+        f = m.tau + sl.tau
+        self.err2 += e * e
+        self.fsum2 += f * f
+        np.maximum(self.err_max, np.abs(e), out=self.err_max)
+        if s.extras.get("pad_force", 0.0) > CONTACT_FORCE:  # type: ignore[attr-defined]
+            self.contact += 1
+        self.n += 1
+
+    def rms_error(self) -> Arr:
+        return np.sqrt(self.err2 / max(self.n, 1))
+
+    def rms_force_sum(self) -> Arr:
+        return np.sqrt(self.fsum2 / max(self.n, 1))

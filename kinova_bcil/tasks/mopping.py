@@ -1,0 +1,120 @@
+"""The mopping world of the paper's experiment, built in the simulator, and the signals it reports.
+
+The slave holds a mop over a desk (pad compliant like a sponge), the master has no tool, and a simulated operator
+acts on the master. Tests and this module are the only places above `drivers/` that build a simulated world; the
+control code still reaches the arms only through the transport (`kinova-sim` channels).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from kinova_bcil.drivers.sim import registry
+from kinova_bcil.drivers.sim.arm import SimArm
+from kinova_bcil.drivers.sim.config import SimConfig
+from kinova_bcil.tasks.operator import OperatorConfig, SimulatedOperator
+
+MOP_RANGE = (0.46, 0.55)  # m, grasp point to pad, as the task asks
+
+
+@dataclass
+class MoppingWorld:
+    master: SimArm | None
+    slave: SimArm
+    operator: SimulatedOperator | None
+    master_channel: str
+    slave_channel: str
+    length_changes: list[tuple[float, float]] = field(default_factory=list)  # (t, L) applied during the run
+
+    def extras(self) -> dict[str, float]:
+        """Ground-truth task signals for the recorder: the desk's force on the pad, and where the pad is."""
+        f = self.slave.contact_force()
+        p = self.slave.pad_position()
+        out = {
+            "pad_force": float(f[2]),
+            "pad_force_tangential": float(np.hypot(f[0], f[1])),
+            "pad_x": float(p[0]),
+            "pad_y": float(p[1]),
+            "pad_z": float(p[2]),
+            "mop_length": float(self.slave.mop_length),
+        }
+        if self.operator is not None:
+            hf = self.operator.last_force
+            out["hand_fx"], out["hand_fy"], out["hand_fz"] = float(hf[0]), float(hf[1]), float(hf[2])
+        return out
+
+    def schedule_length_change(self, t: float, length: float) -> None:
+        """Change the mop's length at loop time t (s), as in the paper's last experiment."""
+        done = {"flag": False}
+
+        def hook(arm: SimArm) -> None:
+            if not done["flag"] and arm.time >= t:
+                arm.set_mop_length(length)
+                done["flag"] = True
+                self.length_changes.append((arm.time, length))
+
+        self.slave.add_hook(hook)
+
+    def release(self) -> None:
+        registry.release(self.slave_channel)
+        if self.master is not None:
+            registry.release(self.master_channel)
+
+
+def build_world(
+    mop_length: float = 0.48,
+    operator: OperatorConfig | None = None,
+    with_master: bool = True,
+    sim: dict[str, Any] | None = None,
+    master_channel: str = "master",
+    slave_channel: str = "slave",
+) -> MoppingWorld:
+    """Create the simulated slave (with mop) and, for teleoperation, the master with its operator."""
+    overrides = dict(sim or {})
+    slave = registry.create(slave_channel, SimConfig(tool="mop", mop_length=mop_length, **overrides))
+    master: SimArm | None = None
+    op: SimulatedOperator | None = None
+    if with_master:
+        master = registry.create(master_channel, SimConfig(tool="none", **overrides))
+        if operator is not None:
+            op = attach_operator(master, operator)
+    return MoppingWorld(master, slave, op, master_channel, slave_channel)
+
+
+def attach_operator(master: SimArm, cfg: OperatorConfig) -> SimulatedOperator:
+    op = SimulatedOperator(cfg, master.ee_position(), master.ee_rotation(), master.period)
+
+    def hook(arm: SimArm) -> None:
+        f, torque = op.wrench(
+            arm.time, arm.ee_position(), arm.ee_velocity(), arm.ee_rotation(), arm.ee_angular_velocity()
+        )
+        arm.set_external_wrench(f, torque)
+
+    master.add_hook(hook)
+    return op
+
+
+def demo_operators(n: int, seed: int = 0, base: OperatorConfig | None = None) -> list[OperatorConfig]:
+    """Operator settings for n demonstrations: stroke length, period and pressing force vary with the seed."""
+    rng = np.random.default_rng(seed)
+    b = base or OperatorConfig()
+    out = []
+    for i in range(n):
+        out.append(
+            b.model_copy(
+                update={
+                    "stroke_length": float(b.stroke_length * rng.uniform(0.85, 1.15)),
+                    "stroke_period": float(b.stroke_period * rng.uniform(0.9, 1.1)),
+                    "press_force": float(b.press_force * rng.uniform(0.85, 1.15)),
+                    "seed": int(seed * 1000 + i),
+                }
+            )
+        )
+    return out
+
+
+def spread_lengths(n: int, lo: float = MOP_RANGE[0], hi: float = MOP_RANGE[1]) -> list[float]:
+    return [float(x) for x in (np.linspace(lo, hi, n) if n > 1 else [0.5 * (lo + hi)])]
