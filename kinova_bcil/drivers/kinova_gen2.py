@@ -177,11 +177,14 @@ class KinovaGen2:
         ids = self._state_ids
         unpack = self._state_unpack
         while remaining:
-            frame = t.recv(max(0.0, deadline - time.perf_counter()))
+            # replies already waiting are taken without a clock read; only an empty queue waits
+            frame = t.poll()
             if frame is None:
-                if time.perf_counter() >= deadline:
-                    break
-                continue
+                frame = t.recv(max(0.0, deadline - time.perf_counter()))
+                if frame is None:
+                    if time.perf_counter() >= deadline:
+                        break
+                    continue
             j = ids.get(frame.arbitration_id) if frame.is_fd else None
             if j is not None and len(frame.data) == P.MESSAGE_BYTES:
                 vals = unpack(frame.data)

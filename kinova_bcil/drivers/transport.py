@@ -97,6 +97,21 @@ class Transport:
             self.stats.rx_frames += 1
             return msg
 
+    def poll(self) -> can.Message | None:
+        """A frame already waiting, or None at once; error frames are counted and skipped."""
+        try:
+            msg = self.bus.recv(timeout=0.0)
+        except (can.CanError, OSError) as e:
+            self.stats.rx_errors += 1
+            raise TransportError(f"{self.cfg.interface}/{self.cfg.channel}: receive failed: {e}") from None
+        if msg is None:
+            return None
+        if msg.is_error_frame:
+            self.stats.error_frames += 1
+            return None
+        self.stats.rx_frames += 1
+        return msg
+
     def drain(self) -> int:
         """Drop every frame already waiting; returns how many (late replies of earlier cycles)."""
         n = 0

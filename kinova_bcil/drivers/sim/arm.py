@@ -152,9 +152,11 @@ class SimArm:
         # the integral slowly. Gravity stays held by the feedforward.
         # Until the joint has come to rest the integral stays frozen, or it would pull the joint back to where the
         # brake engaged.
+        # A joint already at rest keeps its integral: it is holding a load, and dropping it would let it sag.
+        moving = joints & (np.abs(self._qvel) > 0.01)
         if self._ff:
-            self._integral[joints] = 0.0
-        self._braking |= joints
+            self._integral[moving] = 0.0
+        self._braking |= moving
 
     def set_velocity_command(self, joint: int, dtheta_cmd: float) -> None:
         """Velocity command for one joint (rad/s), clamped to its speed limit; feeds the watchdog."""

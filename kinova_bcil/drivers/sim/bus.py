@@ -46,6 +46,12 @@ class KinovaSimBus(can.BusABC):
                 f"{sorted(sim_kwargs)}"
             )
         self.arm: SimArm = arm
+        # one-frame encoders of the six state replies (CAN FD); classic CAN splits them, through encode()
+        self._state_enc = (
+            [P.fast_encoder(P.Command.JOINT_STATE, P.JOINT_BASE + j, P.HOST, True) for j in range(P.N_JOINTS)]
+            if self.fd
+            else None
+        )
         self._cmd_ids: dict[int, tuple[Any, int, float]] = {}
         for j in range(P.N_JOINTS):
             a = P.JOINT_BASE + j
@@ -128,8 +134,18 @@ class KinovaSimBus(can.BusABC):
             dth = (dtheta * _DEG).tolist()
             tr = tau_raw.tolist()
             tg = tau.tolist()
-            for j in range(P.N_JOINTS):
-                self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]), notify=False)
+            if self._state_enc is None:
+                for j in range(P.N_JOINTS):
+                    self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]), notify=False)
+            else:
+                now = arm.time
+                for j, enc in enumerate(self._state_enc):
+                    frame = enc(th[j], dth[j], tr[j], tg[j])
+                    frame.timestamp = now
+                    if self.capture is not None:
+                        frame.channel = self.channel_name
+                        self.capture.append(frame)
+                    self._rx.append(frame)
             self._ready.set()
         elif c is P.Command.SET_MODE:
             mode = P.Mode(int(m.values[0])) if int(m.values[0]) in _MODES else P.Mode.IDLE

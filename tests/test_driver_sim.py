@@ -1,0 +1,152 @@
+"""The driver against the simulated arm, through the CAN transport: what a user of `bcil info` relies on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from kinova_bcil.cli.main import cli
+from kinova_bcil.config import DATA_DIR, TransportConfig
+from kinova_bcil.drivers import protocol as P
+from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+from kinova_bcil.drivers.sim import registry
+from kinova_bcil.drivers.sim.bus import KinovaSimBus
+from kinova_bcil.drivers.sim.config import SimConfig
+from kinova_bcil.errors import ReplyTimeout, SafetyError, TransportError
+
+
+def _driver(channel: str = "t", fd: bool = True, **kw: object) -> KinovaGen2:
+    return KinovaGen2(TransportConfig(interface="kinova-sim", channel=channel, fd=fd, kwargs=dict(kw)))
+
+
+@pytest.mark.parametrize("fd", [True, False])
+def test_read_matches_the_simulators_ground_truth(fd: bool) -> None:
+    arm = registry.create("t", SimConfig(tool="none"))
+    with _driver(fd=fd) as d:
+        d.enable()
+        for _ in range(5):
+            s = d.read()
+            d.command(np.zeros(6))
+        theta, dtheta, tau_raw, tau = arm.state()
+        # float32 on the wire: 1e-5 relative, a few micro-radians
+        np.testing.assert_allclose(s.theta, theta, atol=1e-5)
+        np.testing.assert_allclose(s.dtheta, dtheta, atol=1e-5)
+        np.testing.assert_allclose(s.tau_raw, tau_raw, rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(s.tau, tau, rtol=1e-6, atol=1e-5)
+        assert s.theta.shape == (6,) and s.theta.dtype == np.float64
+
+
+def test_velocity_step_through_the_driver_settles() -> None:
+    arm = registry.create("t", SimConfig(tool="none"))
+    with _driver() as d:
+        d.enable()
+        cmd = np.array([0.3, 0, 0, 0, 0, 0])
+        for _ in range(600):
+            s = d.read()
+            d.command(cmd)
+        assert abs(s.dtheta[0] - 0.3) < 0.015
+    assert arm.mode == "idle"  # leaving the context stopped the arm
+
+
+def test_commands_are_clamped_and_nan_refused() -> None:
+    arm = registry.create("t", SimConfig(tool="none"))
+    with _driver() as d:
+        d.enable()
+        d.read()
+        sent = d.command(np.array([5.0, -5.0, 0, 0, 0, 0]))
+        np.testing.assert_allclose(sent[:2], [0.6283185, -0.6283185], rtol=1e-6)
+        with pytest.raises(SafetyError, match="non-finite"):
+            d.command(np.array([np.nan, 0, 0, 0, 0, 0]))
+        assert arm.mode == "idle"  # refusing a NaN also stopped the arm
+        with pytest.raises(SafetyError, match="shape"):
+            d.command(np.zeros(5))
+
+
+def test_ctrl_c_inside_the_session_stops_the_arm() -> None:
+    arm = registry.create("t", SimConfig(tool="none"))
+    with pytest.raises(KeyboardInterrupt), _driver() as d:
+        d.enable()
+        d.read()
+        d.command(np.full(6, 0.2))
+        assert arm.mode == "velocity"
+        raise KeyboardInterrupt
+    assert arm.mode == "idle"
+
+
+def test_watchdog_brakes_a_moving_arm_when_commands_stop() -> None:
+    arm = registry.create("t", SimConfig(tool="none"))
+    with _driver() as d:
+        d.enable()
+        for _ in range(300):
+            d.read()
+            d.command(np.array([0.3, 0.2, 0, 0.3, 0, 0]))
+        assert np.abs(arm.qvel).max() > 0.15
+        # state requests go on, commands stop: the arm-side watchdog (50 ms) brakes; 100 ms later the arm is at
+        # rest. "At rest" is 5e-3 rad/s (0.3 deg/s): joints that were only held creep back to their latched angle
+        # at a few mrad/s, the slow pole of the servo's PI with the Coulomb friction's low-speed slope.
+        for _ in range(150):
+            s = d.read()
+        assert arm.watchdog_trips > 0
+        assert np.abs(s.dtheta[[0, 1, 3]]).max() < 1e-3  # the joints that were moving
+        assert np.abs(s.dtheta).max() < 5e-3
+
+
+def test_a_joint_that_does_not_answer_raises_a_typed_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    registry.create("t", SimConfig(tool="none"))
+    orig = KinovaSimBus._reply
+
+    def drop_joint_3(self: KinovaSimBus, command: P.Command, joint: int, values: tuple, notify: bool = True) -> None:
+        if joint != 3:
+            orig(self, command, joint, values, notify)
+
+    monkeypatch.setattr(KinovaSimBus, "_reply", drop_joint_3)
+    d = KinovaGen2(TransportConfig(channel="t", fd=False))  # classic CAN takes the generic reply path
+    with pytest.raises(ReplyTimeout, match=r"joint\(s\) 3"):
+        d.connect()
+    d.close()
+
+
+def test_unknown_interface_lists_the_available_ones() -> None:
+    with pytest.raises(TransportError, match="available: .*kinova-sim"):
+        KinovaGen2(TransportConfig(interface="no-such-can")).connect()
+
+
+def test_cantools_decodes_a_live_capture_to_the_drivers_values() -> None:
+    registry.create("cap", SimConfig(tool="mop"))
+    capture: list[can.Message] = []
+    db = cantools.database.load_file(str(DATA_DIR / "kinova_gen2.dbc"))
+    readings = []
+    with KinovaGen2(TransportConfig(channel="cap", kwargs={"capture": capture})) as d:
+        d.enable()
+        for k in range(20):
+            readings.append(d.read())
+            d.command(np.full(6, 0.01 * k))
+    states = [m for m in capture if P.split_id(m.arbitration_id)[0] == P.Command.JOINT_STATE]
+    assert len(states) == 6 * 20
+    cmds = [m for m in capture if P.split_id(m.arbitration_id)[0] == P.Command.VELOCITY_CMD]
+    for i, r in enumerate(readings):
+        for j in range(6):
+            dec = db.decode_message(states[6 * i + j].arbitration_id, bytes(states[6 * i + j].data))
+            assert db.get_message_by_frame_id(states[6 * i + j].arbitration_id).name == f"JOINT_STATE_J{j}_HOST"
+            assert np.deg2rad(dec["position"]) == pytest.approx(r.theta[j], abs=1e-9)
+            assert dec["torque_gf"] == pytest.approx(r.tau[j], abs=1e-12)
+    last = db.decode_message(cmds[-7].arbitration_id, bytes(cmds[-7].data))  # the 6 after it are the stop
+    assert np.deg2rad(last["velocity"]) == pytest.approx(0.19, rel=1e-6)
+
+
+def test_bcil_info_as_a_user_runs_it(tmp_path: Path) -> None:
+    r = CliRunner().invoke(cli, ["info", "--interface", "kinova-sim", "--channel", "slave"])
+    assert r.exit_code == 0, r.output
+    assert "interface 'kinova-sim', channel 'slave'" in r.output and "6 joints answered" in r.output
+    assert len([ln for ln in r.output.splitlines() if ln.strip()[:1].isdigit()]) == 6
+    bad = CliRunner().invoke(cli, ["info", "--interface", "nope"])
+    assert bad.exit_code != 0 and "unknown CAN interface 'nope'" in bad.output and "Traceback" not in bad.output
+    arm = tmp_path / "arm.yaml"
+    arm.write_text("torque_limit: [1, 2, 3]\n")
+    r = CliRunner().invoke(cli, ["info", "--arm", str(arm)])
+    assert r.exit_code != 0 and "field 'torque_limit'" in r.output and len(r.output.strip().splitlines()) == 1
