@@ -1,0 +1,128 @@
+"""`bcil identify`: excite each joint, fit J, D, Fc and gravity, write a calibration YAML."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+from kinova_bcil.cli.common import (
+    bcil_errors,
+    load_arm,
+    load_calibration,
+    load_loop,
+    make_transport,
+    table,
+    transport_options,
+)
+from kinova_bcil.errors import BcilError, ConfigError
+from kinova_bcil.types import N_JOINTS
+
+DEFAULT_NOISE = 0.05  # Nm: simulated torque-sensor noise, on unless asked otherwise
+
+
+def parse_joints(text: str) -> list[int]:
+    """'all' or a comma list such as '0,1,2' -> sorted distinct joint indices."""
+    if text.strip().lower() == "all":
+        return list(range(N_JOINTS))
+    try:
+        joints = sorted({int(x) for x in text.split(",") if x.strip()})
+    except ValueError:
+        raise ConfigError(f"--joints: expected 'all' or indices like 0,1,2, got '{text}'") from None
+    bad = [j for j in joints if not 0 <= j < N_JOINTS]
+    if not joints or bad:
+        raise ConfigError(f"--joints: joints are 0..{N_JOINTS - 1}, got '{text}'")
+    return joints
+
+
+@click.command("identify")
+@transport_options(default_channel="identify")
+@click.option("--joints", default="all", show_default=True, help="joints to identify: 'all' or e.g. 0,1,2")
+@click.option("--duration", type=float, default=20.0, show_default=True, help="excitation per joint (s)")
+@click.option("--speed-fraction", type=float, default=0.8, show_default=True,
+              help="peak excitation speed as a fraction of the speed limit (1)")
+@click.option("--out", "out_file", type=click.Path(dir_okay=False), required=True, help="calibration YAML to write")
+@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated sensor noise")
+@click.option("--noise", type=float, default=DEFAULT_NOISE, show_default=True,
+              help="simulated torque-sensor noise std (Nm); kinova-sim only")
+@click.option("--cutoff", type=float, default=50.0, show_default=True,
+              help="zero-phase low-pass and pseudo-derivative cut-off (rad/s)")
+@click.option("--realtime/--lockstep", default=False, show_default=True,
+              help="pace to the wall clock, or step the simulator as fast as possible")
+@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False),
+              help="nominal calibration shown beside the result and kept for joints not identified (default: Table I)")
+@click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
+@click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
+@click.option("--quiet", is_flag=True, help="no progress bar")
+@bcil_errors
+def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, duration: float,
+             speed_fraction: float, out_file: str, seed: int, noise: float, cutoff: float, realtime: bool,
+             calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool) -> None:
+    """Identify each joint's inertia J, viscous and Coulomb friction and gravity from an excitation run.
+
+    Each selected joint in turn follows a smooth multi-sine velocity trajectory from the current pose while the
+    others hold; the plan is checked against the speed, range and torque limits before anything moves. The file
+    is written only when every joint was fitted.
+    """
+    from kinova_bcil.calibration.excitation import ExcitationSpec
+    from kinova_bcil.calibration.session import identify_run, run_excitation, to_calibration
+    from kinova_bcil.config import save_yaml
+    from kinova_bcil.fileio import check_writable
+
+    out = Path(out_file)
+    try:
+        check_writable(out)  # before the arm moves: a run that cannot be saved is not started
+    except OSError as e:
+        raise click.ClickException(f"cannot write the calibration: {e}") from None
+    ids = parse_joints(joints)
+    arm = load_arm(arm_file)
+    loop = load_loop(loop_file)
+    nominal = load_calibration(calibration_file)
+    try:
+        spec = ExcitationSpec.model_validate({"duration": duration, "speed_fraction": speed_fraction})
+    except Exception as e:  # pydantic's message names the field
+        raise ConfigError(f"excitation: {str(e).splitlines()[-1].strip()}") from None
+    transport = make_transport(interface, channel, bitrate, fd)
+    extras: dict[str, Any] = {"interface": interface, "channel": channel, "realtime": realtime, "cutoff_rad_s": cutoff}
+    world = None
+    if interface == "kinova-sim":
+        from kinova_bcil.drivers.sim import registry
+        from kinova_bcil.drivers.sim.config import SimConfig
+
+        if noise < 0:
+            raise ConfigError("--noise must be non-negative (Nm)")
+        world = registry.get(channel)
+        if world is None:  # a test or a task may have built the world already; otherwise the bare arm
+            world = registry.create(channel, SimConfig(arm=arm, tool="none", sensor_noise=[noise] * N_JOINTS,
+                                                       seed=seed, control_period=loop.control_period))
+        extras["sim"] = {"sensor_noise_Nm": list(world.cfg.sensor_noise), "seed": world.cfg.seed}
+
+    last = [-1, -1]  # joint, percent shown
+
+    def progress(joint: int, done: int, total: int) -> None:
+        if quiet:
+            return
+        pct = 100 * done // max(total, 1)
+        if [joint, pct] != last:
+            last[:] = [joint, pct]
+            bar = "#" * (pct // 5)
+            click.echo(f"\rjoint {joint} [{bar:<20}] {pct:3d}%", nl=pct == 100, err=True)
+
+    try:
+        session = run_excitation(transport, ids, spec, arm, loop, realtime, progress)
+    except KeyboardInterrupt:
+        click.echo("\ninterrupted: arm stopped, nothing written", err=True)
+        raise SystemExit(130) from None
+    except BcilError as e:
+        raise click.ClickException(f"{e} (arm stopped, nothing written)") from None
+    fits = identify_run(session, cutoff)
+    cal = to_calibration(session, fits, nominal, arm.name, extras)
+    save_yaml(cal, out)
+    rows = []
+    for f in fits:
+        i = f.joint
+        rows.append([i, f"{f.J:.4g} ± {f.stderr['J']:.2g}", nominal.inertia[i], f"{f.D:.3g} ± {f.stderr['D']:.2g}",
+                     f"{f.Fc:.3g} ± {f.stderr['Fc']:.2g}", f"{f.r2:.5f}", f.residual_rms, f.n_samples])
+    click.echo(table(["joint", "J kg m^2", "J nominal", "D Nm s/rad", "Fc Nm", "R^2", "rms Nm", "samples"], rows))
+    click.echo(f"wrote {out} ({sum(r.theta.shape[0] for r in session.recordings)} samples, {session.wall:.1f} s)")
