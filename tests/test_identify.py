@@ -82,7 +82,7 @@ def test_check_plan_names_joint_and_limit() -> None:
 def test_unsafe_plan_refused_before_the_arm_moves() -> None:
     arm = registry.create(CH, SimConfig(tool="none"))
     q0 = arm.qpos
-    with pytest.raises(SafetyError, match="joint 0: .*speed limit"):
+    with pytest.raises(SafetyError, match=r"joint 0: .*speed limit"):
         run_excitation(TransportConfig(interface="kinova-sim", channel=CH), [0, 1],
                        ExcitationSpec.model_validate({"speed_fraction": 1.2}))
     assert arm.mode == "idle"
