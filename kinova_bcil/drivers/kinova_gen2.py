@@ -288,6 +288,9 @@ class KinovaGen2:
             send(enc(v, seq))
 
     def _set_mode(self, mode: P.Mode, wait: bool = True) -> None:
+        if wait:
+            # replies to an earlier unconfirmed mode change (stop() does not wait) must not count as this one's
+            self.stats.stale_frames += self.transport.drain()
         self._send(P.Command.SET_MODE, P.BROADCAST, (int(mode), self.watchdog_ms))
         if not wait:
             return
