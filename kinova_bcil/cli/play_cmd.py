@@ -1,0 +1,110 @@
+"""`bcil play`: the network takes the master's place; the slave's controller is the one of the demonstrations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.teleop_cmd import is_sim, print_summary, setup_from
+from kinova_bcil.errors import RecordingError
+from kinova_bcil.fileio import check_writable
+
+
+def parse_change(spec: str | None) -> tuple[float, float] | None:
+    if not spec:
+        return None
+    try:
+        t_s, l_s = spec.split(":", 1)
+        t, length = float(t_s), float(l_s)
+    except ValueError:
+        raise click.BadParameter(
+            f"'{spec}' is not T:L (time s, length m), e.g. 30:0.53", param_hint="--change-length"
+        ) from None
+    if t < 0 or not 0.3 <= length <= 0.7:
+        raise click.BadParameter(f"'{spec}': T must be >= 0 s and L within 0.3..0.7 m", param_hint="--change-length")
+    return t, length
+
+
+@click.command("play")
+@click.argument("model", required=False, type=click.Path(exists=True))
+@transport_options("slave", default_channel="slave")
+@click.option("--replay", "replay_file", type=click.Path(exists=True, dir_okay=False),
+              help="motion-copying baseline: replay the master response of an episode of this HDF5 file")
+@click.option("--episode", type=int, default=0, show_default=True, help="episode to replay with --replay")
+@click.option("--mop-length", type=float, default=0.48, show_default=True, help="simulated mop length (m)")
+@click.option("--change-length", "change", default=None, help="T:L, change the mop to L m at t = T s")
+@click.option("--duration", type=float, default=60.0, show_default=True, help="run length (s)")
+@click.option("--record", "record_file", type=click.Path(dir_okay=False), help="record the run (HDF5, appended)")
+@click.option("--backend", type=click.Choice(["fast", "torch", "onnx"]), default="fast", show_default=True,
+              help="single-step inference path")
+@click.option("--realtime/--lockstep", default=False, show_default=True)
+@click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)")
+@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
+@click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
+@click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
+@bcil_errors
+def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
+         replay_file: str | None, episode: int, mop_length: float, change: str | None, duration: float,
+         record_file: str | None, backend: str, realtime: bool, gains_file: str | None,
+         calibration_file: str | None, loop_file: str | None, arm_file: str | None) -> None:
+    """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
+    period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
+    played open loop through the same controller (the motion-copying baseline)."""
+    from kinova_bcil.tasks.experiment import play_run, replay_arrays
+    from kinova_bcil.tasks.record import episode_attrs
+
+    if (model is None) == (replay_file is None):
+        raise click.UsageError("give a MODEL to play, or --replay DATA.h5 for the motion-copying baseline")
+    ch = parse_change(change)
+    setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    if record_file:
+        try:
+            check_writable(Path(record_file))
+        except OSError as e:
+            raise RecordingError(str(e)) from None
+    predictor = None
+    replay = None
+    label = ""
+    if model is not None:
+        from kinova_bcil.learning.policy import Policy
+
+        predictor = Policy.load(model, backend=backend)  # type: ignore[arg-type]
+        label = f"policy {model}"
+    else:
+        assert replay_file is not None
+        th, dth, tau, rec_len = replay_arrays(replay_file, episode)
+        replay = (th, dth, tau)
+        label = f"replay {replay_file}#{episode} (recorded at {rec_len:.3f} m)"
+    slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
+    listeners = []
+    rec = ep = None
+    if record_file:
+        from kinova_bcil.recording.writer import RecordingFile
+
+        rec = RecordingFile(record_file, resume=True)
+        attrs = episode_attrs(setup, mop_length, label, -1, duration)
+        attrs["notes"] = f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else "")
+        extras = ["mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z"]
+        ep = rec.begin_episode(attrs, extras=extras)
+        listeners.append(ep)
+    report = None
+    try:
+        report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
+                          realtime=realtime, listeners=listeners, label=label,
+                          simulated=is_sim(slave_interface))
+    finally:
+        if ep is not None:
+            ep.end(completed=bool(report and report.result.completed))
+        if rec is not None:
+            rec.close()
+    print_summary(report.result)
+    m = report.metrics
+    click.echo(table(["task metric", "value"], [
+        ["contact share of stroke time %", 100 * m.contact_share], ["pad force mean N", m.force_mean],
+        ["pad force rms N", m.force_rms], ["pad force peak N", m.force_peak], ["excess-force events", m.excess_events],
+        ["stroke length m", m.stroke_length], ["stroke frequency Hz", m.stroke_frequency],
+    ]))
+    if record_file:
+        click.echo(f"recorded the run in {record_file}")

@@ -1,0 +1,119 @@
+"""`bcil record`: demonstrations by bilateral teleoperation, saved as HDF5 episodes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.teleop_cmd import is_sim, setup_from
+from kinova_bcil.errors import BcilError, RecordingError
+from kinova_bcil.fileio import check_writable
+
+
+@click.command("record")
+@transport_options("master", default_channel="master")
+@transport_options("slave", default_channel="slave")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="HDF5 episode file to write")
+@click.option("--episodes", type=click.IntRange(1, 10000), default=1, show_default=True, help="number of episodes")
+@click.option("--mop-length", default="0.48", show_default=True,
+              help="mop length (m): one value, or LO:HI spread over the episodes")
+@click.option("--duration", type=float, default=None, help="episode length (s); default: the operator's script")
+@click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
+@click.option("--realtime/--lockstep", default=False, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operators")
+@click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)")
+@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
+@click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
+@click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
+@click.option("--quiet", is_flag=True, help="no per-episode lines")
+@bcil_errors
+def record(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
+           slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool, out: str, episodes: int,
+           mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int,
+           gains_file: str | None, calibration_file: str | None, loop_file: str | None, arm_file: str | None,
+           quiet: bool) -> None:
+    """Record demonstrations: each episode is a teleoperation run saved in the HDF5 file OUT.
+
+    On the simulator a simulated operator demonstrates the mopping strokes, varying stroke length, period and
+    pressing force by seed. With real arms the command prompts between episodes.
+    """
+    from kinova_bcil.recording.reader import file_attrs
+    from kinova_bcil.tasks.record import RecordPlan, parse_lengths, record_simulated
+
+    path = Path(out)
+    try:
+        lengths = parse_lengths(mop_length, episodes)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--mop-length") from None
+    setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    # every check that can fail happens before an arm moves
+    try:
+        check_writable(path)
+    except OSError as e:
+        raise RecordingError(str(e)) from None
+    if path.exists():
+        if not resume:
+            raise RecordingError(f"{path}: file exists; pass --resume to append episodes, or choose another --out")
+        file_attrs(path)  # refuses a file of another format or an unknown version
+    master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
+    slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
+    if not is_sim(master_interface, slave_interface):
+        _record_real(path, episodes, lengths, duration or 60.0, resume, realtime, setup, master, slave, quiet)
+        return
+    plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime)
+
+    def started(i: int, length: float) -> None:
+        if not quiet:
+            click.echo(f"episode {i}: mop {length * 1000:.0f} mm ...", err=True)
+
+    rows: list[list[Any]] = []
+
+    def done(r: Any) -> None:
+        rows.append([r.name, f"{r.mop_length:.3f}", r.samples, "yes" if r.completed else "NO",
+                     f"{100 * r.contact_share:.1f}", f"{r.rms_error_max:.2e}", f"{r.stats.get('realtime_factor', 0):.1f}",
+                     int(r.recorder.get("max_queue_depth", 0)), int(r.recorder.get("queue_full_events", 0))])
+        if not quiet:
+            click.echo(f"  {r.name}: {r.samples} samples, {r.reason}", err=True)
+
+    reports = record_simulated(plan, setup, master, slave, on_episode=started, on_done=done)
+    click.echo(table(["episode", "mop m", "samples", "completed", "contact %", "rms err rad", "x realtime",
+                      "max queue", "queue full"], rows))
+    click.echo(f"wrote {len(reports)} episode(s) to {path}")
+
+
+def _record_real(path: Path, episodes: int, lengths: list[float], duration: float, resume: bool, realtime: bool,
+                 setup: Any, master: Any, slave: Any, quiet: bool) -> None:
+    """Real arms: a person teleoperates; between episodes Enter starts, r re-records the last, q quits.
+    Ctrl-C during an episode ends it early (kept, marked incomplete)."""
+    from kinova_bcil.recording.writer import RecordingFile
+    from kinova_bcil.tasks.record import episode_attrs
+    from kinova_bcil.tasks.session import StatusLine, run_teleop
+
+    if not realtime:
+        raise click.UsageError("real arms need --realtime: lock-step timing exists only on the simulator")
+    person = click.prompt("demonstrator's name", default="operator")
+    with RecordingFile(path, resume=resume) as rec:
+        i = 0
+        while i < episodes:
+            key = click.prompt(f"episode {i + 1}/{episodes} at mop {lengths[i]:.3f} m: [Enter] start, r re-record "
+                               "the last, q quit", default="", show_default=False).strip().lower()
+            if key == "q":
+                break
+            if key == "r" and i > 0:
+                i -= 1
+                click.echo("re-recording: the new episode is written after the old one, whose notes say so")
+            ep = rec.begin_episode({**episode_attrs(setup, lengths[i], person, -1, duration)})
+            result = None
+            try:
+                result = run_teleop(master, slave, setup, duration, True,
+                                    [ep, StatusLine(lambda s: click.echo(s, err=True))])
+            except KeyboardInterrupt:
+                click.echo("episode ended early", err=True)
+            except BcilError:
+                ep.end(completed=False)
+                raise
+            ep.end(completed=bool(result and result.completed))
+            i += 1

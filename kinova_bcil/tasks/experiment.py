@@ -1,0 +1,141 @@
+"""The paper's experiment: the slave mops on its own (network or motion-copying replay), and what it measures.
+
+A run builds the slave's simulated world (mop length, optional length change), drives it with `run_play`, keeps a
+trace of what matters for the metrics and the figures, and can record the run in the episode schema.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from kinova_bcil.config import TransportConfig
+from kinova_bcil.runtime.loop import Listener, Runner, RunResult
+from kinova_bcil.tasks.cycles import Predictor
+from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
+from kinova_bcil.tasks.mopping import build_world
+from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.session import ControlSetup, run_play
+from kinova_bcil.types import CycleSample
+
+Arr = npt.NDArray[np.float64]
+
+
+class Trace:
+    """Preallocated per-cycle arrays of the signals the metrics and figures use."""
+
+    def __init__(self, n: int) -> None:
+        self.n = 0
+        self.t = np.zeros(n)
+        self.theta_s = np.zeros((n, 6))
+        self.tau_s = np.zeros((n, 6))
+        self.theta_m = np.zeros((n, 6))
+        self.tau_m = np.zeros((n, 6))
+        self.pad_force = np.zeros(n)
+        self.pad_xy = np.zeros((n, 2))
+        self.mop_length = np.zeros(n)
+
+    def __call__(self, s: CycleSample) -> None:
+        i = self.n
+        if i >= len(self.t):
+            return
+        self.t[i] = s.t
+        self.theta_s[i] = s.slave.state.theta
+        self.tau_s[i] = s.slave.state.tau
+        self.theta_m[i] = s.master.state.theta
+        self.tau_m[i] = s.master.state.tau
+        e = s.extras
+        self.pad_force[i] = e.get("pad_force", 0.0)
+        self.pad_xy[i, 0] = e.get("pad_x", 0.0)
+        self.pad_xy[i, 1] = e.get("pad_y", 0.0)
+        self.mop_length[i] = e.get("mop_length", 0.0)
+        self.n = i + 1
+
+    def trimmed(self) -> Trace:
+        out = Trace(0)
+        for k, v in vars(self).items():
+            if isinstance(v, np.ndarray):
+                setattr(out, k, v[: self.n])
+        out.n = self.n
+        return out
+
+
+@dataclass
+class PlayReport:
+    label: str
+    mop_length: float
+    change: tuple[float, float] | None
+    result: RunResult
+    metrics: MoppingMetrics
+    trace: Trace
+    refused: int = 0
+
+
+def stroke_window(op: OperatorConfig | None = None) -> tuple[float, float]:
+    """The demonstrations' stroke phase (s): where the metrics are taken, in play as in teleoperation."""
+    o = op or OperatorConfig()
+    return o.strokes_start, o.strokes_start + o.n_strokes * o.stroke_period
+
+
+def play_run(
+    setup: ControlSetup,
+    mop_length: float,
+    duration: float,
+    predictor: Predictor | None = None,
+    replay: tuple[Arr, Arr, Arr] | None = None,
+    change: tuple[float, float] | None = None,
+    slave: TransportConfig | None = None,
+    realtime: bool = False,
+    listeners: Sequence[Listener] = (),
+    label: str = "",
+    window: tuple[float, float] | None = None,
+    simulated: bool = True,
+) -> PlayReport:
+    """One autonomous run on the slave; on the simulator the mopping world is built for it."""
+    tcfg = slave or TransportConfig(channel="slave")
+    world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
+    if world is not None and change is not None:
+        world.schedule_length_change(*change)
+    trace = Trace(round(duration / setup.loop.control_period) + 1)
+    holder: dict[str, Any] = {}
+
+    def keep(r: Runner) -> None:
+        holder["runner"] = r
+
+    try:
+        result = run_play(
+            tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
+            listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep,
+        )
+    finally:
+        if world is not None:
+            world.release()
+    tr = trace.trimmed()
+    m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
+    refused = getattr(holder.get("runner").cycle, "refused", 0) if holder.get("runner") else 0
+    return PlayReport(label, mop_length, change, result, m, tr, refused)
+
+
+def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:
+    """The recorded master response (theta, dtheta, tau) of one episode, and its mop length."""
+    from kinova_bcil.errors import RecordingError
+    from kinova_bcil.recording.reader import read_episodes
+
+    eps = read_episodes(path, include_incomplete=True)
+    if not 0 <= episode < len(eps):
+        raise RecordingError(f"{path}: no episode {episode} (the file has {len(eps)})")
+    ep = eps[episode]
+    return ep.master.theta, ep.master.dtheta, ep.master.tau, float(ep.mop_length)
+
+
+def amplitude(x: Arr) -> float:
+    """Robust peak-to-peak amplitude: the 2nd to 98th percentile range."""
+    if x.size == 0:
+        return float("nan")
+    lo, hi = np.percentile(x, [2, 98])
+    return float(hi - lo)

@@ -1,0 +1,131 @@
+"""Recording demonstrations: teleoperation episodes written as HDF5, one after another, never lost.
+
+Each episode opens the arms, runs teleoperation with the recorder as a listener, and ends the episode as completed
+only when the run reached its duration. A fault or Ctrl-C ends the episode as incomplete (everything flushed so far
+stays on disk) and stops the arms; earlier episodes are untouched.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+from kinova_bcil.config import TransportConfig
+from kinova_bcil.recording.writer import RecordingFile
+from kinova_bcil.runtime.loop import Listener, RunResult
+from kinova_bcil.tasks.metrics import TrackingMonitor
+from kinova_bcil.tasks.mopping import build_world, demo_operators
+from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.session import ControlSetup, run_teleop
+
+
+def software_version() -> str:
+    try:
+        return version("kinova-bcil")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def parse_lengths(spec: str, n: int) -> list[float]:
+    """'0.48' -> n times 0.48; '0.46:0.55' -> n values spread evenly over the range (m)."""
+    try:
+        if ":" in spec:
+            lo_s, hi_s = spec.split(":", 1)
+            lo, hi = float(lo_s), float(hi_s)
+            if n == 1:
+                return [0.5 * (lo + hi)]
+            return [lo + (hi - lo) * i / (n - 1) for i in range(n)]
+        return [float(spec)] * n
+    except ValueError:
+        raise ValueError(f"mop length '{spec}' is neither a number nor a range LO:HI (m)") from None
+
+
+@dataclass
+class EpisodeReport:
+    name: str
+    mop_length: float
+    completed: bool
+    reason: str
+    samples: int
+    stats: dict[str, float]
+    recorder: dict[str, float]
+    rms_error_max: float
+    contact_share: float
+
+
+@dataclass
+class RecordPlan:
+    out: Path
+    episodes: int
+    mop_lengths: list[float]
+    duration: float | None = None  # s; None: the operator's script length
+    seed: int = 0
+    resume: bool = False
+    realtime: bool = False
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+
+
+def episode_attrs(setup: ControlSetup, mop_length: float, operator: dict[str, Any] | str, seed: int,
+                  duration: float) -> dict[str, Any]:
+    return {
+        "control_period": setup.loop.control_period,
+        "mop_length": mop_length,
+        "operator": json.dumps(operator) if isinstance(operator, dict) else operator,
+        "seed": seed,
+        "gains": setup.gains.model_dump(mode="json"),
+        "calibration": setup.calibration.model_dump(mode="json"),
+        "loop": setup.loop.model_dump(mode="json"),
+        "arm": setup.arm.model_dump(mode="json"),
+        "software_version": software_version(),
+        "start_time": dt.datetime.now(dt.UTC).isoformat(),
+        "planned_duration": duration,
+        "cmd_unit": {"velocity": "rad/s", "position": "rad", "torque": "Nm"}[setup.gains.mode],
+    }
+
+
+def record_simulated(
+    plan: RecordPlan,
+    setup: ControlSetup,
+    master: TransportConfig,
+    slave: TransportConfig,
+    listeners: Sequence[Listener] = (),
+    on_episode: Callable[[int, float], None] | None = None,
+    on_done: Callable[[EpisodeReport], None] | None = None,
+) -> list[EpisodeReport]:
+    """Record `plan.episodes` demonstrations on the simulator, each with its own operator settings and seed."""
+    ops = demo_operators(plan.episodes, plan.seed, plan.operator)
+    reports: list[EpisodeReport] = []
+    with RecordingFile(plan.out, resume=plan.resume) as rec:
+        first = rec.episodes_before
+        for i, (length, op) in enumerate(zip(plan.mop_lengths, ops, strict=True)):
+            duration = plan.duration if plan.duration is not None else op.duration
+            if on_episode:
+                on_episode(first + i, length)
+            world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel)
+            monitor = TrackingMonitor()
+            ep = rec.begin_episode(
+                episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration),
+                extras=sorted(world.extras()),
+            )
+            result: RunResult | None = None
+            try:
+                result = run_teleop(master, slave, setup, duration, plan.realtime, [ep, monitor, *listeners],
+                                    extras=world.extras)
+            finally:
+                # an exception (fault, Ctrl-C) ends the episode as incomplete; its flushed part stays on disk
+                stats = ep.end(completed=bool(result and result.completed))
+                world.release()
+            report = EpisodeReport(
+                ep.name, length, result.completed, result.reason, stats.samples_recorded, result.stats,
+                {k: float(v) for k, v in stats.as_dict().items()}, float(monitor.rms_error().max()),
+                monitor.contact / max(monitor.n, 1),
+            )
+            reports.append(report)
+            if on_done:
+                on_done(report)
+    return reports
