@@ -72,8 +72,9 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     rows: list[list[Any]] = []
 
     def done(r: Any) -> None:
+        rt = r.stats.get("realtime_factor", 0.0)
         rows.append([r.name, f"{r.mop_length:.3f}", r.samples, "yes" if r.completed else "NO",
-                     f"{100 * r.contact_share:.1f}", f"{r.rms_error_max:.2e}", f"{r.stats.get('realtime_factor', 0):.1f}",
+                     f"{100 * r.contact_share:.1f}", f"{r.rms_error_max:.2e}", f"{rt:.1f}",
                      int(r.recorder.get("max_queue_depth", 0)), int(r.recorder.get("queue_full_events", 0))])
         if not quiet:
             click.echo(f"  {r.name}: {r.samples} samples, {r.reason}", err=True)
