@@ -112,7 +112,7 @@ def test_a_joint_that_does_not_answer_raises_a_typed_error(monkeypatch: pytest.M
 
 
 def test_unknown_interface_lists_the_available_ones() -> None:
-    with pytest.raises(TransportError, match="available: .*kinova-sim"):
+    with pytest.raises(TransportError, match=r"available: .*kinova-sim"):
         KinovaGen2(TransportConfig(interface="no-such-can")).connect()
 
 
