@@ -1,0 +1,350 @@
+"""`bcil demo`: the whole pipeline on the simulator, and a report folder a reader can check the paper against.
+
+Stages: identify the arm, record demonstrations at mop lengths spread over 0.46-0.55 m, train the LSTM, then play at
+480 mm, at 530 mm, and with a change from 480 to 530 mm during the run, each beside the motion-copying baseline
+that replays a demonstration made at another length. Every stage's output is a file in the report folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from kinova_bcil.config import (
+    CalibrationConfig,
+    DataConfig,
+    ModelConfig,
+    TrainConfig,
+    TransportConfig,
+    default_arm,
+    default_loop,
+    paper_calibration,
+    paper_gains,
+    save_yaml,
+)
+from kinova_bcil.fileio import atomic_write_text
+from kinova_bcil.tasks.experiment import PlayReport, amplitude, play_run, stroke_window
+from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.session import ControlSetup
+
+Emit = Callable[[str], None]
+
+
+class DemoConfig(BaseModel):
+    """Sizes of the demo; the defaults are the paper's experiment, `quick()` a small version for the tests."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(default=0, description="seed of operators, training and noise (1)")
+    identify_joints: list[int] = Field(default=[0, 1, 2, 3, 4, 5], description="joints to identify (index)")
+    identify_duration: float = Field(default=20.0, gt=0, description="excitation per joint (s)")
+    n_demos: int = Field(default=15, ge=2, description="demonstrations to record (1)")
+    demo_lengths: tuple[float, float] = Field(default=(0.46, 0.55), description="mop lengths spread over demos (m)")
+    operator: OperatorConfig = Field(default_factory=OperatorConfig, description="the simulated demonstrator")
+    model: ModelConfig = Field(default_factory=ModelConfig, description="LSTM sizes (paper: 4 x 200)")
+    data: DataConfig = Field(default_factory=lambda: DataConfig(window=200, stride=100), description="windows")
+    train: TrainConfig = Field(
+        default_factory=lambda: TrainConfig(max_epochs=12, patience=4), description="training (batch 100 series)"
+    )
+    play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
+    change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
+    play_duration: float | None = Field(default=None, description="play run length (s); None: the operator's script")
+
+    @staticmethod
+    def quick() -> DemoConfig:
+        op = OperatorConfig(approach_time=4.0, settle_time=2.0, n_strokes=1, stroke_period=5.0)
+        return DemoConfig(
+            identify_joints=[0],
+            identify_duration=4.0,
+            n_demos=2,
+            operator=op,
+            model=ModelConfig(hidden_size=16, num_layers=1),
+            data=DataConfig(window=50, stride=25),
+            train=TrainConfig(max_epochs=1, patience=1),
+            change_time=6.0,
+        )
+
+
+@dataclass
+class DemoResult:
+    out: Path
+    stage_times: dict[str, float] = field(default_factory=dict)
+    plays: list[tuple[PlayReport, PlayReport]] = field(default_factory=list)
+    observations: dict[str, Any] = field(default_factory=dict)
+
+
+def _closest(lengths: list[float], target: float) -> int:
+    return int(np.argmin([abs(x - target) for x in lengths]))
+
+
+def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
+    out.mkdir(parents=True, exist_ok=True)
+    res = DemoResult(out)
+    loop, arm = default_loop(), default_arm()
+    t_all = time.perf_counter()
+
+    # 1. identify ----------------------------------------------------------------------------------------------
+    emit(f"[1/5] identify: joints {cfg.identify_joints}, {cfg.identify_duration:.0f} s each")
+    t0 = time.perf_counter()
+    calibration = _identify(out, cfg, emit)
+    res.stage_times["identify"] = time.perf_counter() - t0
+    setup = ControlSetup(paper_gains(), calibration, loop, arm)
+
+    # 2. record ------------------------------------------------------------------------------------------------
+    from kinova_bcil.tasks.record import RecordPlan, record_simulated
+
+    lengths = list(np.linspace(cfg.demo_lengths[0], cfg.demo_lengths[1], cfg.n_demos))
+    demos = out / "demos.h5"
+    if demos.exists():
+        demos.unlink()  # the demo's own output from an earlier run; a user's recordings are never in out/
+    emit(f"[2/5] record: {cfg.n_demos} demonstrations, mop {lengths[0]:.3f}-{lengths[-1]:.3f} m")
+    t0 = time.perf_counter()
+    reports = record_simulated(
+        RecordPlan(demos, cfg.n_demos, lengths, None, cfg.seed, False, False, cfg.operator),
+        setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
+        on_done=lambda r: emit(
+            f"      {r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, pad on desk "
+            f"{100 * r.contact_share:.0f}% of the run, {r.stats.get('realtime_factor', 0):.1f}x real time"
+        ),
+    )
+    res.stage_times["record"] = time.perf_counter() - t0
+    teleop_stats = reports[0].stats
+
+    # 3. train -------------------------------------------------------------------------------------------------
+    from kinova_bcil.learning.dataset import fingerprint, load_episodes
+    from kinova_bcil.learning.trainer import train
+
+    emit(f"[3/5] train: LSTM {cfg.model.num_layers} x {cfg.model.hidden_size}, up to {cfg.train.max_epochs} epochs")
+    t0 = time.perf_counter()
+    eps = load_episodes([demos])
+    model_dir = out / "model"
+    tr = train(eps, model_dir, cfg.model, cfg.data, cfg.train.model_copy(update={"seed": cfg.seed}),
+               files=[str(demos)], data_fingerprint=fingerprint([demos]), progress=lambda s: emit("      " + s))
+    res.stage_times["train"] = time.perf_counter() - t0
+
+    # 4. play --------------------------------------------------------------------------------------------------
+    from kinova_bcil.learning.policy import Policy
+    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.recording.writer import RecordingFile
+    from kinova_bcil.tasks.record import episode_attrs
+
+    emit("[4/5] play: policy and motion-copying baseline at 480 mm, 530 mm, and 480 -> 530 mm")
+    t0 = time.perf_counter()
+    demo_eps = read_episodes(demos)
+    duration = cfg.play_duration or cfg.operator.duration
+    window = stroke_window(cfg.operator)
+    l480, l530 = cfg.play_lengths
+    conditions = [
+        ("480 mm", l480, None, _closest(lengths, l530)),
+        ("530 mm", l530, None, _closest(lengths, l480)),
+        ("480 -> 530 mm", l480, (cfg.change_time, l530), _closest(lengths, l480)),
+    ]
+    play_h5 = out / "play.h5"
+    if play_h5.exists():
+        play_h5.unlink()
+    with RecordingFile(play_h5) as rec:
+        for name, length, change, k in conditions:
+            pair = []
+            for kind in ("policy", "baseline"):
+                policy = Policy.load(model_dir, backend="fast") if kind == "policy" else None
+                replay = None
+                label = f"{kind} {name}"
+                if kind == "baseline":
+                    ep = demo_eps[k]
+                    replay = (ep.master.theta, ep.master.dtheta, ep.master.tau)
+                    label += f" (replays {ep.name}, recorded at {ep.mop_length * 1000:.0f} mm)"
+                attrs = episode_attrs(setup, length, label, cfg.seed, duration)
+                attrs["notes"] = label
+                ep_rec = rec.begin_episode(
+                    attrs, extras=["mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z"]
+                )
+                try:
+                    pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
+                                  listeners=[ep_rec], label=label, window=window)
+                finally:
+                    ep_rec.end(completed=True)
+                m = pr.metrics
+                emit(f"      {label}: pad on desk {100 * m.contact_share:.1f}% of stroke time, force mean "
+                     f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events")
+                pair.append(pr)
+            res.plays.append((pair[0], pair[1]))
+    res.stage_times["play"] = time.perf_counter() - t0
+
+    # 5. report ------------------------------------------------------------------------------------------------
+    emit("[5/5] report")
+    t0 = time.perf_counter()
+    res.observations = _observations(res.plays[0][0], res.plays[1][0], window)
+    figures = _figures(out, play_h5)
+    res.stage_times["report"] = time.perf_counter() - t0
+    res.stage_times["total"] = time.perf_counter() - t_all
+    _write_report(out, cfg, res, calibration, reports, tr, teleop_stats, figures, demo_eps, window)
+    emit(f"report written to {out / 'report.md'} ({res.stage_times['total']:.0f} s in all)")
+    return res
+
+
+def _identify(out: Path, cfg: DemoConfig, emit: Emit) -> CalibrationConfig:
+    from kinova_bcil.calibration.excitation import ExcitationSpec
+    from kinova_bcil.calibration.session import identify_run, run_excitation, to_calibration
+    from kinova_bcil.drivers.sim import registry
+    from kinova_bcil.drivers.sim.config import SimConfig
+
+    noise = 0.05
+    registry.create("identify", SimConfig(tool="none", sensor_noise=[noise] * 6, seed=cfg.seed))
+    try:
+        spec = ExcitationSpec(duration=cfg.identify_duration)
+        session = run_excitation(TransportConfig(channel="identify"), cfg.identify_joints, spec)
+        fits = identify_run(session)
+        cal = to_calibration(session, fits, paper_calibration(), "j2n6s300 (simulated)")
+    finally:
+        registry.release("identify")
+    save_yaml(cal, out / "calibration.yaml")
+    for f in fits:
+        emit(f"      joint {f.joint}: J = {f.J:.4f} kg m^2 (Table I {paper_calibration().inertia[f.joint]:.3f}), "
+             f"D = {f.D:.3f} Nm s/rad, R^2 = {f.r2:.5f}")
+    return cal
+
+
+def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float]) -> dict[str, Any]:
+    a, b = p480.trace, p530.trace
+    n = min(a.n, b.n)
+    sel = (a.t[:n] >= window[0]) & (a.t[:n] < window[1])
+    if not sel.any():
+        return {"angle_holds": None, "torque_holds": None}
+    d = a.theta_s[:n][sel] - b.theta_s[:n][sel]
+    rms_diff = np.sqrt(np.mean(d * d, axis=0))
+    stroke_amp = np.array([amplitude(a.theta_s[:n][sel][:, j]) for j in range(6)])
+    moving = stroke_amp > 0.02
+    ratio = float(np.max(rms_diff[moving] / stroke_amp[moving])) if moving.any() else float("nan")
+    sa = (a.t >= window[0]) & (a.t < window[1])
+    sb = (b.t >= window[0]) & (b.t < window[1])
+    amp480 = amplitude(a.tau_s[sa, 1])
+    amp530 = amplitude(b.tau_s[sb, 1])
+    return {
+        "angle_rms_diff": rms_diff.tolist(),
+        "angle_stroke_amplitude": stroke_amp.tolist(),
+        "angle_ratio": ratio,
+        "angle_holds": bool(ratio < 0.25) if math.isfinite(ratio) else None,
+        "tau1_amp_480": amp480,
+        "tau1_amp_530": amp530,
+        "tau1_mean_480": float(np.mean(a.tau_s[sa, 1])),
+        "tau1_mean_530": float(np.mean(b.tau_s[sb, 1])),
+        "torque_holds": bool(amp480 > amp530),
+    }
+
+
+def _figures(out: Path, play_h5: Path) -> list[str]:
+    from kinova_bcil.recording.plot import plot_episode
+    from kinova_bcil.recording.reader import read_episodes
+
+    eps = read_episodes(play_h5, include_incomplete=True)
+    names = []
+    # the policy runs at 480 and 530 mm: the paper's figures 5-8, angles and torques
+    for idx, tag in ((0, "480"), (2, "530"), (4, "480_to_530")):
+        if idx >= len(eps):
+            continue
+        for what, fig in (("theta", "angle"), ("tau", "torque")):
+            name = f"fig_{fig}_{tag}.png"
+            plot_episode(eps[idx], out / name, what=(what,))
+            names.append(name)
+    return names
+
+
+def _fmt(x: float, spec: str = ".3g") -> str:
+    return "n/a" if not math.isfinite(x) else format(x, spec)
+
+
+def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationConfig, reports: list[Any], tr: Any,
+                  teleop_stats: dict[str, float], figures: list[str], demo_eps: list[Any],
+                  window: tuple[float, float]) -> None:
+    from kinova_bcil.tasks.metrics import mopping_metrics
+
+    lines = ["# kinova-bcil demo report", "",
+             f"Simulated Kinova Gen2 pair, Table II gains; {cfg.n_demos} demonstrations; LSTM "
+             f"{cfg.model.num_layers} x {cfg.model.hidden_size}. Metrics over the stroke phase "
+             f"{window[0]:.0f}-{window[1]:.0f} s of each run.", "", "## Stage wall times", "",
+             "| stage | wall time (s) |", "| --- | --- |"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in res.stage_times.items()]
+    lines += ["", "## Identification", "", "| joint | J identified (kg m^2) | J Table I | std. error |",
+              "| --- | --- | --- | --- |"]
+    table_i = paper_calibration().inertia
+    se = cal.inertia_stderr or [float("nan")] * 6
+    for j in range(6):
+        lines.append(f"| {j} | {cal.inertia[j]:.4f} | {table_i[j]:.3f} | {_fmt(se[j])} |")
+    lines += ["", "## Demonstrations", "",
+              "| episode | mop (m) | samples | pad on desk (% of run) | stroke length (m) | stroke frequency (Hz) |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    demo_m = []
+    for r, ep in zip(reports, demo_eps, strict=False):
+        xy = np.stack([ep.extras["pad_x"], ep.extras["pad_y"]], axis=1) if "pad_x" in ep.extras else None
+        if xy is not None:
+            m = mopping_metrics(ep.time, ep.extras["pad_force"], xy, window)
+            demo_m.append(m)
+            lines.append(f"| {r.name} | {r.mop_length:.3f} | {r.samples} | {100 * r.contact_share:.1f} | "
+                         f"{_fmt(m.stroke_length)} | {_fmt(m.stroke_frequency)} |")
+    lines += ["", "## Training", "",
+              f"{tr.epochs_run} epochs, best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
+              f"{tr.best_epoch}{', stopped early' if tr.stopped_early else ''}. Metrics per epoch: "
+              "`model/metrics.csv`.", "", "## Autonomous mopping: policy beside the motion-copying baseline", "",
+              "| run | pad on desk (% of stroke time) | force mean (N) | force RMS (N) | force peak (N) | "
+              "excess-force events | stroke length (m) | stroke frequency (Hz) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for pol, base in res.plays:
+        for p in (pol, base):
+            m = p.metrics
+            lines.append(f"| {p.label} | {_fmt(100 * m.contact_share, '.1f')} | {_fmt(m.force_mean)} | "
+                         f"{_fmt(m.force_rms)} | {_fmt(m.force_peak)} | {m.excess_events} | "
+                         f"{_fmt(m.stroke_length)} | {_fmt(m.stroke_frequency)} |")
+    if demo_m:
+        lines += ["", f"Demonstrations for comparison: stroke length "
+                  f"{np.nanmean([m.stroke_length for m in demo_m]):.3f} m, frequency "
+                  f"{np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz (means)."]
+    pol_ok = all(p.metrics.contact_share >= 0.9 and p.metrics.excess_events == 0 for p, _ in res.plays)
+    base_ok = all(b.metrics.contact_share >= 0.9 and b.metrics.excess_events == 0 for _, b in res.plays)
+    lines += ["", f"Policy keeps the pad on the desk >= 90% of stroke time without excess force in every run: "
+              f"**{'yes' if pol_ok else 'no'}**. Baseline: **{'yes' if base_ok else 'no'}**."]
+    if base_ok:
+        lines += ["", "The motion-copying baseline does as well here. Why: the simulated pad is a compliant sponge "
+                  "(3 kN/m) and the four-channel law stays in force on the slave, so a replayed master response "
+                  "that ends a few cm above or below the desk still yields contact through the position and force "
+                  "channels; the world was not tuned to make it fail."]
+    o = res.observations
+    lines += ["", "## The paper's two observations", ""]
+    if o.get("angle_holds") is None:
+        lines.append("Not evaluated: the runs are shorter than the stroke window.")
+    else:
+        lines += [
+            f"1. Angle responses at 480 and 530 mm are close: largest RMS difference / stroke amplitude over the "
+            f"moving joints = {o['angle_ratio']:.3f} (criterion < 0.25): "
+            f"**{'holds' if o['angle_holds'] else 'does not hold'}**. "
+            f"RMS differences (rad): {np.round(o['angle_rms_diff'], 4).tolist()}; stroke amplitudes (rad): "
+            f"{np.round(o['angle_stroke_amplitude'], 4).tolist()}.",
+            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm: {o['tau1_amp_480']:.3f} Nm vs "
+            f"{o['tau1_amp_530']:.3f} Nm (means {o['tau1_mean_480']:.3f} vs {o['tau1_mean_530']:.3f} Nm): "
+            f"**{'holds' if o['torque_holds'] else 'does not hold'}**.",
+        ]
+        if not o["torque_holds"]:
+            lines.append("   In this world the shorter mop needs the shoulder lowered further, which changes the lever "
+                         "of the pad force on joint 1 as well as its size; the amplitude of the stroke-driving torque "
+                         "then dominates the pressing part. See the torque figures.")
+    play_work = res.plays[0][0].result.stats
+    lines += ["", "## Loop timing", "", "| loop | cycle work median (us) | p99 (us) | x real time |",
+              "| --- | --- | --- | --- |",
+              f"| teleoperation (2 arms) | {teleop_stats.get('work_median_us', float('nan')):.0f} | "
+              f"{teleop_stats.get('work_p99_us', float('nan')):.0f} | {teleop_stats.get('realtime_factor', 0):.1f} |",
+              f"| play with the network (1 arm) | {play_work.get('work_median_us', float('nan')):.0f} | "
+              f"{play_work.get('work_p99_us', float('nan')):.0f} | {play_work.get('realtime_factor', 0):.1f} |",
+              "", "## Figures", ""]
+    lines += [f"![{f}]({f})" for f in figures]
+    lines += ["", "Files: `calibration.yaml`, `demos.h5`, `model/`, `play.h5`, `observations.json`.", ""]
+    atomic_write_text(out / "report.md", "\n".join(lines))
+    atomic_write_text(out / "observations.json", json.dumps(
+        {"stage_times": res.stage_times, "observations": o,
+         "plays": [{"label": p.label, **p.metrics.as_dict()} for pair in res.plays for p in pair]}, indent=2))
