@@ -1,0 +1,120 @@
+"""The user's pipeline through the CLI: record, inspect, train, play, demo; checked with plain h5py."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from kinova_bcil.cli.main import cli
+from kinova_bcil.config import CalibrationConfig, TransportConfig, default_arm, default_loop, load_yaml
+from kinova_bcil.config import paper_calibration, paper_gains
+from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.record import RecordPlan, record_simulated
+from kinova_bcil.tasks.session import ControlSetup
+from kinova_bcil.types import CycleSample
+
+
+class Copy:
+    def __init__(self) -> None:
+        self.t: list[float] = []
+        self.theta_m: list[np.ndarray] = []
+        self.tau_s: list[np.ndarray] = []
+        self.cmd_s: list[np.ndarray] = []
+
+    def __call__(self, s: CycleSample) -> None:
+        self.t.append(s.t)
+        self.theta_m.append(s.master.state.theta.copy())
+        self.tau_s.append(s.slave.state.tau.copy())
+        self.cmd_s.append(s.slave.cmd.copy())
+
+
+def test_recorded_values_are_exactly_what_the_loop_saw(tmp_path: Path) -> None:
+    out = tmp_path / "demo.h5"
+    seen = Copy()
+    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+    op = OperatorConfig(approach_time=2.0, settle_time=0.5, n_strokes=0)
+    reports = record_simulated(
+        RecordPlan(out, 1, [0.5], 3.0, 0, False, False, op), setup,
+        TransportConfig(channel="master"), TransportConfig(channel="slave"), listeners=[seen],
+    )
+    assert reports[0].completed and reports[0].samples == 3000
+    with h5py.File(out, "r") as f:
+        ep = f["episodes/ep_0000"]
+        t = ep["time"][:]
+        assert t.shape == (3000,) and np.all(np.diff(t) > 0)
+        np.testing.assert_allclose(np.diff(t), 0.001, rtol=0, atol=1e-12)  # no gap
+        np.testing.assert_array_equal(t, np.asarray(seen.t))
+        np.testing.assert_array_equal(ep["master/theta"][:], np.asarray(seen.theta_m))
+        np.testing.assert_array_equal(ep["slave/tau"][:], np.asarray(seen.tau_s))
+        np.testing.assert_array_equal(ep["slave/cmd"][:], np.asarray(seen.cmd_s))
+        assert bool(ep.attrs["completed"]) and float(ep.attrs["mop_length"]) == 0.5
+
+
+def test_record_cli_resume_and_refusals(tmp_path: Path) -> None:
+    out = tmp_path / "d.h5"
+    r = CliRunner().invoke(cli, ["record", "--out", str(out), "--episodes", "2", "--mop-length", "0.46:0.55",
+                                 "--duration", "1", "--quiet"])
+    assert r.exit_code == 0, r.output
+    again = CliRunner().invoke(cli, ["record", "--out", str(out), "--duration", "1", "--quiet"])
+    assert again.exit_code != 0 and "--resume" in again.output and "Traceback" not in again.output
+    r = CliRunner().invoke(cli, ["record", "--out", str(out), "--resume", "--duration", "1", "--quiet"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "r") as f:
+        assert sorted(f["episodes"]) == ["ep_0000", "ep_0001", "ep_0002"]
+        assert [round(float(f[f"episodes/ep_000{i}"].attrs["mop_length"]), 3) for i in range(3)] == [0.46, 0.55, 0.48]
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f.attrs["format"] = "something-else"
+    bad = CliRunner().invoke(cli, ["record", "--out", str(other), "--resume", "--duration", "1"])
+    assert bad.exit_code != 0 and "Traceback" not in bad.output and len(bad.output.strip().splitlines()) == 1
+    nowhere = CliRunner().invoke(cli, ["record", "--out", str(tmp_path / "no" / "dir" / "x.h5"), "--duration", "1"])
+    assert nowhere.exit_code != 0 and "does not exist" in nowhere.output
+    insp = CliRunner().invoke(cli, ["inspect", str(out)])
+    assert insp.exit_code == 0 and "ep_0002" in insp.output
+
+
+def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
+    data = tmp_path / "d.h5"
+    r = CliRunner().invoke(cli, ["record", "--out", str(data), "--episodes", "2", "--duration", "3", "--quiet"])
+    assert r.exit_code == 0, r.output
+    model = tmp_path / "m"
+    r = CliRunner().invoke(cli, ["train", str(data), "--out", str(model), "--epochs", "1", "--hidden", "8",
+                                 "--layers", "1", "--window", "20", "--stride", "10", "--quiet"])
+    assert r.exit_code == 0, r.output
+    log = tmp_path / "play.h5"
+    r = CliRunner().invoke(cli, ["play", str(model), "--duration", "2", "--change-length", "1:0.53",
+                                 "--record", str(log)])
+    assert r.exit_code == 0, r.output
+    assert "contact share of stroke time" in r.output
+    with h5py.File(log, "r") as f:
+        ep = f["episodes/ep_0000"]
+        assert ep["time"].shape == (2000,)
+        length = ep["extras/mop_length"][:]
+        assert length[0] == pytest.approx(0.48) and length[-1] == pytest.approx(0.53)  # the change happened
+    r = CliRunner().invoke(cli, ["play", "--replay", str(data), "--episode", "1", "--duration", "2"])
+    assert r.exit_code == 0, r.output
+    bad = CliRunner().invoke(cli, ["play", str(model), "--change-length", "soon"])
+    assert bad.exit_code != 0 and "T:L" in bad.output
+    none = CliRunner().invoke(cli, ["play"])
+    assert none.exit_code != 0 and "MODEL" in none.output
+
+
+def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    text = (out / "report.md").read_text()
+    for section in ("## Stage wall times", "## Identification", "## Demonstrations", "## Training",
+                    "## Autonomous mopping", "## The paper's two observations", "## Loop timing", "## Figures"):
+        assert section in text
+    assert text.count("| policy ") == 3 and text.count("| baseline ") == 3
+    for fig in ("fig_angle_480.png", "fig_torque_530.png"):
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    cal = load_yaml(out / "calibration.yaml", CalibrationConfig)
+    assert cal.inertia_stderr is not None
+    with h5py.File(out / "play.h5", "r") as f:
+        assert len(f["episodes"]) == 6
