@@ -10,8 +10,15 @@ import pytest
 from click.testing import CliRunner
 
 from kinova_bcil.cli.main import cli
-from kinova_bcil.config import CalibrationConfig, TransportConfig, default_arm, default_loop, load_yaml
-from kinova_bcil.config import paper_calibration, paper_gains
+from kinova_bcil.config import (
+    CalibrationConfig,
+    TransportConfig,
+    default_arm,
+    default_loop,
+    load_yaml,
+    paper_calibration,
+    paper_gains,
+)
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.record import RecordPlan, record_simulated
 from kinova_bcil.tasks.session import ControlSetup

@@ -69,19 +69,19 @@ def load_or_default(path: str | Path | None, model: type[Any], default: Callable
 
 
 def load_arm(path: str | None) -> ArmConfig:
-    return load_or_default(path, ArmConfig, default_arm)  # type: ignore[no-any-return]
+    return load_or_default(path, ArmConfig, default_arm)
 
 
 def load_gains(path: str | None) -> GainsConfig:
-    return load_or_default(path, GainsConfig, paper_gains)  # type: ignore[no-any-return]
+    return load_or_default(path, GainsConfig, paper_gains)
 
 
 def load_calibration(path: str | None) -> CalibrationConfig:
-    return load_or_default(path, CalibrationConfig, paper_calibration)  # type: ignore[no-any-return]
+    return load_or_default(path, CalibrationConfig, paper_calibration)
 
 
 def load_loop(path: str | None) -> LoopConfig:
-    return load_or_default(path, LoopConfig, default_loop)  # type: ignore[no-any-return]
+    return load_or_default(path, LoopConfig, default_loop)
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:

@@ -185,8 +185,9 @@ class KinovaGen2:
                     if time.perf_counter() >= deadline:
                         break
                     continue
-            j = ids.get(frame.arbitration_id) if frame.is_fd else None
-            if j is not None and len(frame.data) == P.MESSAGE_BYTES:
+            fast_j = ids.get(frame.arbitration_id) if frame.is_fd else None
+            if fast_j is not None and len(frame.data) == P.MESSAGE_BYTES:
+                j = fast_j
                 vals = unpack(frame.data)
                 if not math.isfinite(sum(vals)):
                     self.stats.protocol_errors += 1  # counted and dropped, never used

@@ -28,7 +28,8 @@ from kinova_bcil.types import ArmState, CycleSample, Vec6
 
 
 class ArmLike(Protocol):
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def read(self) -> ArmState: ...
 

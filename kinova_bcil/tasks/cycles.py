@@ -8,6 +8,7 @@ law used: theta, the (pseudo-differentiated) dtheta and the gravity-free tau.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -58,14 +59,12 @@ class TeleopCycle:
         )
 
 
-class Predictor:
+class Predictor(Protocol):
     """What play needs of a policy: reset(), and step(theta_s, dtheta_s, tau_s) -> master response 20 ms ahead."""
 
-    def reset(self) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+    def reset(self) -> None: ...
 
-    def step(self, theta_s: Vec6, dtheta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]:  # pragma: no cover
-        raise NotImplementedError
+    def step(self, theta_s: Vec6, dtheta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]: ...
 
 
 class PlayCycle:

@@ -117,7 +117,8 @@ def play_run(
             world.release()
     tr = trace.trimmed()
     m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
-    refused = getattr(holder.get("runner").cycle, "refused", 0) if holder.get("runner") else 0
+    runner = holder.get("runner")
+    refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
     return PlayReport(label, mop_length, change, result, m, tr, refused)
 
 
