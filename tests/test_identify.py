@@ -47,12 +47,7 @@ def test_inertia_within_5_percent_of_mujoco(runs, joint: int) -> None:  # type: 
     assert f.r2 > 0.99
 
 
-@pytest.mark.parametrize("joint", [
-    0, 1, 2,
-    # Known, reported, not hidden: joint 3 reads D about 12 % high (2.3 standard errors) with seed 0 and 20 s.
-    pytest.param(3, marks=pytest.mark.xfail(reason="joint 3 D +11.6 % at seed 0, see docs/calibration.md")),
-    4, 5,
-])
+@pytest.mark.parametrize("joint", range(6))
 def test_viscous_within_10_percent(runs, joint: int) -> None:  # type: ignore[no-untyped-def]
     fits, _, cfg = runs[0]
     f = fits[joint]
@@ -127,3 +122,22 @@ def test_cli_end_to_end_writes_a_loadable_calibration(tmp_path: Path) -> None:
     assert cal.r2 is not None and cal.r2[0] > 0.99
     assert "J kg m^2" in r.output and "wrote" in r.output
     assert [p.name for p in tmp_path.iterdir()] == ["cal.yaml"]
+
+
+def test_sensor_delay_matches_zero_order_hold_torque() -> None:
+    # Synthetic joint whose torque row k balances the motion over [t_{k-1}, t_k] (ZOH), gravity with a steep
+    # slope: the default timing recovers D, a torque taken as simultaneous with the state does not.
+    from kinova_bcil.calibration.identify import identify_joint
+
+    T, n = 0.001, 20001
+    t = np.arange(n) * T
+    w = 2 * np.pi * 0.2 * np.array([1, 2, 3, 5, 8, 13])
+    v = (np.cos(np.outer(t, w) + np.arange(6)) * 0.3).sum(axis=1) * np.sin(np.pi * t / t[-1]) ** 2
+    th = 0.3 + np.concatenate([[0.0], np.cumsum((v[1:] + v[:-1]) / 2 * T)])
+    J, D, Fc, G = 0.3, 0.05, 0.05, 20.0
+    vm, thm = np.r_[v[0], (v[1:] + v[:-1]) / 2], np.r_[th[0], (th[1:] + th[:-1]) / 2]
+    tau = J * np.r_[0.0, np.diff(v) / T] + D * vm + Fc * np.sign(vm) + G * np.sin(thm) + 0.2
+    good = identify_joint(th, v, tau, T)
+    late = identify_joint(th, v, tau, T, sensor_delay=0.0)
+    assert abs(good.D / D - 1) < 0.01 and abs(good.J / J - 1) < 0.01, (good.D, good.J)
+    assert abs(late.D / D - 1) > 0.05, late.D  # G cos(theta) T/2 = 0.01 Nm s/rad lands on D

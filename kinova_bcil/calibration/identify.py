@@ -2,7 +2,7 @@
 
 With every other joint held, joint i rotates its distal subtree about an axis fixed in space, and its torque is
 
-    tau_raw = J ddtheta + D dtheta + Fc sign(dtheta) + a cos(theta) + b sin(theta) + c
+    tau_raw = J ddtheta + D dtheta + Fc sign(dtheta) + a cos(theta) + b sin(theta) + c + sum_j M_ij ddtheta_j
 
 - J is the mass-matrix diagonal M_ii. It does not depend on theta_i (turning a body about an axis does not change
   its inertia about that axis), so it is constant along the run, and there is no Coriolis term
@@ -11,15 +11,32 @@ With every other joint held, joint i rotates its distal subtree about an axis fi
   -d/dtheta (m g . R(theta) r) = a cos(theta) + b sin(theta), for any axis orientation (a vertical axis gives
   a = b = 0; a tilted one only shrinks the amplitude). No constant comes from gravity, so c absorbs what is
   constant: the torque sensor's offset, and any steady load.
+- The held joints j are held by their velocity servos, not locked: joint i's motion makes them deflect a little,
+  and their acceleration reaches joint i through the off-diagonal inertia M_ij. The servo's response lags joint
+  i's acceleration, so part of it is in phase with dtheta_i: left out of the model, it reads as viscous friction
+  (+1..+7 % on D in the simulator, ~0 on J). `held_dtheta` adds one column per held joint, ddtheta_j, with a
+  constant coefficient (the held joints barely move; M_ij changes little over the short arc). The held joints
+  all answer the same excitation, so these columns are nearly collinear: their sum removes the bias, but each
+  coefficient is not a usable estimate of M_ij (in the simulator they come out 10x or more the true M_ij).
+  Columns that cannot matter are left out (`held_inertia`, `coupling_threshold`), as they only add variance.
 - sign(dtheta) is the Coulomb model; a real joint (and the simulator, Fc tanh(dtheta / 0.01 rad/s)) rounds it
   near zero speed, which the fit sees as a small residual.
+
+Timing model (which instant each recorded column of row k represents). theta[k] and dtheta[k] are the state at
+the end of period k, t_k. tau_raw[k] is the drive torque: computed from the state at t_{k-1}, held (zero-order
+hold) over [t_{k-1}, t_k], and reported with the state at t_k. It balances the motion averaged over that period,
+so it belongs to the middle of the period, `sensor_delay` = 0.5 periods before t_k. Every state column is moved
+to that instant by linear interpolation between samples (theta[k] - 0.5 (theta[k] - theta[k-1]) for the default);
+the backward difference (dtheta[k] - dtheta[k-1]) / T is already centred there, so the acceleration moves by
+sensor_delay - 0.5. Left at t_k, the angle makes the gravity column half a period early: gravity's slope dg/dtheta
+times T/2 then reads as viscous friction (-2..+2 % on D in the simulator, joint 1 the most). A backend whose
+sensor is sampled at another instant (a torque sensor read with the state, a bus delay of whole periods) sets
+`sensor_delay` accordingly.
 
 Signal path (offline, so zero-phase): acceleration is the pseudo-derivative of the reported velocity, i.e. the
 backward difference low-passed; every regressor column and the torque go through the same first-order low-pass
 forward and then backward, so gains and phases match (filtering both sides of a linear equation with one linear
-filter keeps it true, and the nonlinear columns sign, cos, sin are formed before filtering). The backward
-difference (dtheta[k] - dtheta[k-1]) / T is the mean acceleration over the period in which tau[k] acted, so the
-two are aligned to the sample.
+filter keeps it true, and the nonlinear columns sign, cos, sin are formed before filtering).
 
 Uncertainty: the residual variance times (A^T A)^-1 assumes independent residuals; filtered samples are not
 independent, so the covariance is inflated by the residual's integrated autocorrelation time (N / N_eff). That
@@ -28,6 +45,7 @@ is still an approximation (the regressors are coloured too) and it does not cove
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +81,10 @@ class JointFit:
     n_eff: float  # effective number of independent samples behind the standard errors
     cond: float  # condition number of the scaled regressor matrix
     residual: Array = field(repr=False, default_factory=lambda: np.zeros(0))
+    # Coefficient (kg m^2) of each held joint j's acceleration that entered the fit, and its standard error.
+    # Nearly collinear columns: together they absorb the held joints' coupling, one alone is not M_ij.
+    coupling: dict[int, float] = field(default_factory=dict)
+    coupling_stderr: dict[int, float] = field(default_factory=dict)
 
     def values(self) -> dict[str, float]:
         return {p: float(getattr(self, p)) for p in PARAMS}
@@ -82,21 +104,33 @@ def _forward_backward(cols: Array, cutoff: float, period: float) -> Array:
 
 
 def _acceleration(dtheta: Array, cutoff: float, period: float) -> Array:
-    """The pseudo-derivative of the velocity, run forward then the same low-pass backward (zero phase)."""
-    pd = PseudoDerivative(cutoff, period, (1,))
-    pd.reset(dtheta[:1], 0.0)
-    fwd = np.empty(len(dtheta))
-    x = np.empty(1)
-    for k in range(len(dtheta)):
-        x[0] = dtheta[k]
-        fwd[k] = pd.step(x)[0]
-    lp = LowPass(cutoff, period, (1,))
-    lp.reset(fwd[-1:])
+    """The pseudo-derivative of each velocity column (n, m), run forward then the same low-pass backward (zero
+    phase). All columns go through one pass: the loop is over samples, so columns come almost free."""
+    n, m = dtheta.shape
+    pd = PseudoDerivative(cutoff, period, (m,))
+    pd.reset(dtheta[0], np.zeros(m))
+    fwd = np.empty_like(dtheta)
+    for k in range(n):
+        fwd[k] = pd.step(dtheta[k])
+    lp = LowPass(cutoff, period, (m,))
+    lp.reset(fwd[-1])
     out = np.empty_like(fwd)
-    for k in range(len(fwd) - 1, -1, -1):
-        x[0] = fwd[k]
-        out[k] = lp.step(x)[0]
+    for k in range(n - 1, -1, -1):
+        out[k] = lp.step(fwd[k])
     return out
+
+
+def _delay(x: Array, samples: float) -> Array:
+    """x moved `samples` periods later in time (x(t_k - samples T)) by linear interpolation between samples;
+    negative values move it earlier. The first/last sample is held where the neighbour is missing."""
+    if samples == 0.0:
+        return x
+    whole = int(np.floor(samples))
+    frac = samples - whole
+    n = len(x)
+    idx = np.clip(np.arange(n) - whole, 0, n - 1)
+    prev = np.clip(idx - 1, 0, n - 1)
+    return (1.0 - frac) * x[idx] + frac * x[prev]
 
 
 def _integrated_autocorrelation(r: Array) -> float:
@@ -122,10 +156,23 @@ def identify_joint(
     joint: int = 0,
     trim: float | None = None,
     min_speed: float = 0.05,
+    held_dtheta: npt.ArrayLike | None = None,
+    held_joints: Sequence[int] | None = None,
+    sensor_delay: float = 0.5,
+    held_inertia: Sequence[float] | None = None,
+    coupling_threshold: float = 0.05,
 ) -> JointFit:
     """Fit one joint's model to its recorded angle (rad), velocity (rad/s) and raw torque (Nm), sampled every
     `period` s. `cutoff` (rad/s) is the low-pass of the zero-phase filter and of the pseudo-derivative; `trim`
-    (s, default 5 time constants) is dropped at both ends, where the filters start."""
+    (s, default 5 time constants) is dropped at both ends, where the filters start.
+
+    held_dtheta: (n, m) velocities of the held joints (rad/s), named by `held_joints` (default 0..m-1), for the
+    coupling columns M_ij ddtheta_j; a held joint that did not move at all is left out. sensor_delay: periods
+    between the instant the torque sample represents and the state of the same row (0.5: zero-order-hold drive
+    torque over the period ending at the state; 0: torque sampled with the state). held_inertia: nominal M_jj
+    of the held joints (kg m^2); with it, a held joint's column enters only if its largest possible torque,
+    sqrt(M_ii M_jj) rms(ddtheta_j) (|M_ij| <= sqrt(M_ii M_jj) for a positive definite M), reaches
+    `coupling_threshold` times the viscous torque rms(D dtheta) of a first fit without coupling columns."""
     th = np.asarray(theta, dtype=np.float64).ravel()
     v = np.asarray(dtheta, dtype=np.float64).ravel()
     tau = np.asarray(tau_raw, dtype=np.float64).ravel()
@@ -133,18 +180,38 @@ def identify_joint(
         raise IdentificationError(f"joint {joint}: theta, dtheta and tau_raw differ in length")
     if not (np.all(np.isfinite(th)) and np.all(np.isfinite(v)) and np.all(np.isfinite(tau))):
         raise IdentificationError(f"joint {joint}: the recording holds non-finite samples")
+    if not -1.0 <= sensor_delay <= 5.0:
+        raise IdentificationError(f"joint {joint}: sensor_delay {sensor_delay} periods is outside [-1, 5]")
+    hv = np.zeros((len(th), 0)) if held_dtheta is None else np.asarray(held_dtheta, dtype=np.float64)
+    if hv.ndim == 1:
+        hv = hv[:, None]
+    if hv.ndim != 2 or hv.shape[0] != len(th):
+        raise IdentificationError(f"joint {joint}: held_dtheta needs shape ({len(th)}, m), got {hv.shape}")
+    if not np.all(np.isfinite(hv)):
+        raise IdentificationError(f"joint {joint}: the held joints' velocities hold non-finite samples")
+    held = list(range(hv.shape[1])) if held_joints is None else [int(j) for j in held_joints]
+    if len(held) != hv.shape[1]:
+        raise IdentificationError(f"joint {joint}: {len(held)} held joint names for {hv.shape[1]} columns")
+    # A joint standing exactly still (a locked or braked one) gives an all-zero column: nothing to estimate.
+    moved = [c for c in range(hv.shape[1]) if float(np.ptp(hv[:, c])) > 0.0]
     n_trim = round((5.0 / cutoff if trim is None else trim) / period)
     n = len(th)
     if n - 2 * n_trim < 10 * len(PARAMS):
         raise IdentificationError(f"joint {joint}: {n} samples are too few to fit {len(PARAMS)} parameters")
     if float(np.ptp(v)) <= 0.0:
         raise IdentificationError(f"joint {joint}: the joint did not move; nothing to identify")
-    acc = _acceleration(v, cutoff, period)
-    v_f = _forward_backward(v[:, None], cutoff, period)[:, 0]
+    # Every state column at the torque's instant (see the timing model above); the backward difference inside
+    # the acceleration is already half a period early.
+    accs = _delay(_acceleration(np.column_stack([v, hv[:, moved]]), cutoff, period), sensor_delay - 0.5)
+    acc = accs[:, 0]
+    acc_held = [accs[:, 1 + q] for q in range(len(moved))]
+    v_d = _delay(v, sensor_delay)
+    th_d = _delay(th, sensor_delay)
+    v_f = _forward_backward(v_d[:, None], cutoff, period)[:, 0]
     th0 = float(th[0])
     # cos/sin about the start angle span the same functions as cos/sin(theta) but stay well conditioned
     # over the short arc the joint sweeps; converted back below.
-    raw = np.column_stack([v, np.sign(v_f), np.cos(th - th0), np.sin(th - th0), np.ones(n), tau])
+    raw = np.column_stack([v_d, np.sign(v_f), np.cos(th_d - th0), np.sin(th_d - th0), np.ones(n), tau])
     filt = _forward_backward(raw, cutoff, period)
     keep = np.zeros(n, dtype=bool)
     keep[n_trim : n - n_trim] = True
@@ -160,14 +227,33 @@ def identify_joint(
         raise IdentificationError(
             f"joint {joint}: only {int(keep.sum())} samples above {min_speed} rad/s; the run was not exciting"
         )
-    A = np.column_stack([acc, filt[:, :5]])[keep]
     y = filt[keep, 5]
-    scale = np.sqrt((A**2).mean(axis=0))
-    if np.any(scale == 0):
-        raise IdentificationError(f"joint {joint}: a regressor is identically zero; the run was not exciting")
-    As = A / scale
-    xs, *_ = np.linalg.lstsq(As, y, rcond=None)
-    x = xs / scale
+
+    def solve(cols: list[Array]) -> tuple[Array, Array, Array, Array]:
+        A = np.column_stack([acc, filt[:, :5], *cols])[keep]
+        scale = np.sqrt((A**2).mean(axis=0))
+        if np.any(scale == 0):
+            raise IdentificationError(f"joint {joint}: a regressor is identically zero; the run was not exciting")
+        As = A / scale
+        xs, *_ = np.linalg.lstsq(As, y, rcond=None)
+        return A, As, scale, xs / scale
+
+    if held_inertia is not None and moved:
+        if len(held_inertia) != hv.shape[1]:
+            raise IdentificationError(f"joint {joint}: {len(held_inertia)} held inertias for {hv.shape[1]} columns")
+        # A held joint that barely moves cannot reach joint i's torque at the level that matters, and its
+        # coefficient is then not identifiable (the held joints all answer the same excitation, so their
+        # columns are nearly collinear): keeping it only adds variance. The bound uses a fit without coupling.
+        _, _, _, x0 = solve([])
+        floor = coupling_threshold * abs(float(x0[1])) * float(np.sqrt((v[keep] ** 2).mean()))
+        J0 = abs(float(x0[0]))
+        sel = [
+            q for q, c in enumerate(moved)
+            if np.sqrt(J0 * held_inertia[c]) * float(np.sqrt((acc_held[q][keep] ** 2).mean())) >= floor
+        ]
+        moved = [moved[q] for q in sel]
+        acc_held = [acc_held[q] for q in sel]
+    A, As, scale, x = solve(acc_held)
     res = y - A @ x
     m, p = A.shape
     rss = float(res @ res)
@@ -177,7 +263,7 @@ def identify_joint(
     se = np.sqrt(np.maximum(np.diag(cov_s), 0.0)) / scale
     sst = float(((y - y.mean()) ** 2).sum())
     r2 = 1.0 - rss / sst if sst > 0 else 0.0
-    J, D, Fc, a0, b0, c = (float(z) for z in x)
+    J, D, Fc, a0, b0, c = (float(z) for z in x[: len(PARAMS)])
     # a0 cos(th - th0) + b0 sin(th - th0) = a cos th + b sin th
     ct, st = np.cos(th0), np.sin(th0)
     a = a0 * ct - b0 * st
@@ -199,4 +285,6 @@ def identify_joint(
         n_eff=float(m / tau_int),
         cond=float(np.linalg.cond(As)),
         residual=res,
+        coupling={held[c]: float(x[len(PARAMS) + q]) for q, c in enumerate(moved)},
+        coupling_stderr={held[c]: float(se[len(PARAMS) + q]) for q, c in enumerate(moved)},
     )

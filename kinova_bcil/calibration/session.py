@@ -159,12 +159,20 @@ def run_excitation(
     return SessionResult(theta0, plans, recordings, time.perf_counter() - wall0)
 
 
-def identify_run(session: SessionResult, cutoff: float = 50.0) -> list[JointFit]:
-    """Fit every recorded joint; raises IdentificationError on the first that cannot be fitted."""
+def identify_run(session: SessionResult, cutoff: float = 50.0, sensor_delay: float = 0.5) -> list[JointFit]:
+    """Fit every recorded joint, with the held joints' coupling columns; raises IdentificationError on the first
+    that cannot be fitted. `sensor_delay` (periods): see `identify_joint`; 0.5 matches the zero-order-hold drive
+    torque of the Kinova actuators and the simulator."""
     fits = []
+    spec = session.plans[0].spec if session.plans else ExcitationSpec.model_validate({})
     for rec in session.recordings:
         i = rec.joint
-        fits.append(identify_joint(rec.theta[:, i], rec.dtheta[:, i], rec.tau_raw[:, i], rec.period, cutoff, i))
+        held = [j for j in range(rec.dtheta.shape[1]) if j != i]
+        fits.append(identify_joint(
+            rec.theta[:, i], rec.dtheta[:, i], rec.tau_raw[:, i], rec.period, cutoff, i,
+            held_dtheta=rec.dtheta[:, held], held_joints=held, sensor_delay=sensor_delay,
+            held_inertia=[spec.nominal_inertia[j] for j in held],
+        ))
     return fits
 
 
