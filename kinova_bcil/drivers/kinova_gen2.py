@@ -5,9 +5,10 @@ mode with the arm-side watchdog armed), then read / command once a cycle, and st
 manager, an exception or Ctrl-C stops the arm: zero velocity, then idle (the joints brake and hold).
 
 Safety at this layer: a NaN or inf command is refused (SafetyError), commands are clamped to the speed limits, a
-joint near its limit may not be driven further into it, a reply that does not come in time raises ReplyTimeout,
-a reading outside the physical range is refused, and every SET_MODE arms the arm's own watchdog, which brakes the
-joints when velocity commands stop.
+joint near its limit may not be driven further into it, a reply that does not come in time is asked for once more
+(a state request to that joint alone) and, still missing, raises ReplyTimeout, a reading outside the physical range
+is refused (ReadingRefused), and every SET_MODE arms the arm's own watchdog, which brakes the joints when velocity
+commands stop. docs/safety.md is the contract.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
 from kinova_bcil.drivers import protocol as P
-from kinova_bcil.drivers.transport import Transport
+from kinova_bcil.drivers.transport import Transport, TransportStats
 from kinova_bcil.errors import ProtocolError, ReplyTimeout, SafetyError, TransportError
 from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 
@@ -33,6 +34,11 @@ _DEG = 180.0 / math.pi
 _MAX_ABS_ANGLE = 100.0  # rad (joints turn continuously, so only absurd values are refused)
 _SPEED_FACTOR = 4.0  # x the velocity limit
 _TORQUE_FACTOR = 2.0  # x the torque limit
+
+
+class ReadingRefused(SafetyError):
+    """A complete set of replies arrived but a value is outside the physical range: a corrupted frame or a sensor
+    fault. The runner treats it like a missed reply (docs/safety.md)."""
 
 
 @dataclass(slots=True)
@@ -45,6 +51,7 @@ class DriverStats:
     protocol_errors: int = 0
     stale_frames: int = 0
     refused_readings: int = 0
+    retries: int = 0  # cycles in which missing joints were asked once more
     joint_errors: list[tuple[int, int]] = field(default_factory=list)  # (joint index, error code)
 
 
@@ -62,6 +69,7 @@ class KinovaGen2:
         self.watchdog_ms = max(1, round(watchdog_timeout * 1000))
         self.stats = DriverStats()
         self._t: Transport | None = None
+        self._tstats = TransportStats()  # the last transport's counts, kept after close for the run's summary
         self._reasm = P.Reassembler()
         self._seq = 0
         self._enabled = False
@@ -104,6 +112,7 @@ class KinovaGen2:
         """Open the bus and check that all six joints answer a status request."""
         if self._t is None:
             self._t = Transport(self.transport_cfg)
+            self._tstats = self._t.stats
         self._t.drain()
         for j in range(N_JOINTS):
             self._send(P.Command.STATUS_REQUEST, P.joint_address(j), (self._next_seq(),))
@@ -170,36 +179,44 @@ class KinovaGen2:
         self.stats.stale_frames += t.drain()
         t.send(self._state_request(self._next_seq()))
         rows = self._rows
-        for j in range(N_JOINTS):
-            rows[j] = None
+        for i in range(N_JOINTS):
+            rows[i] = None
         remaining = N_JOINTS
-        deadline = time.perf_counter() + self.loop.reply_timeout
         ids = self._state_ids
         unpack = self._state_unpack
-        while remaining:
-            # replies already waiting are taken without a clock read; only an empty queue waits
-            frame = t.poll()
-            if frame is None:
-                frame = t.recv(max(0.0, deadline - time.perf_counter()))
+        for attempt in (0, 1):
+            deadline = time.perf_counter() + self.loop.reply_timeout
+            while remaining:
+                # replies already waiting are taken without a clock read; only an empty queue waits
+                frame = t.poll()
                 if frame is None:
-                    if time.perf_counter() >= deadline:
-                        break
-                    continue
-            fast_j = ids.get(frame.arbitration_id) if frame.is_fd else None
-            if fast_j is not None and len(frame.data) == P.MESSAGE_BYTES:
-                j = fast_j
-                vals = unpack(frame.data)
-                if not math.isfinite(sum(vals)):
-                    self.stats.protocol_errors += 1  # counted and dropped, never used
-                    continue
-            else:
-                m = self._decode_other(frame)
-                if m is None or m.command is not P.Command.JOINT_STATE:
-                    continue
-                j, vals = m.src - P.JOINT_BASE, m.values
-            if rows[j] is None:
-                remaining -= 1
-            rows[j] = vals
+                    frame = t.recv(max(0.0, deadline - time.perf_counter()))
+                    if frame is None:
+                        if time.perf_counter() >= deadline:
+                            break
+                        continue
+                j = ids.get(frame.arbitration_id) if frame.is_fd else None
+                if j is not None and len(frame.data) == P.MESSAGE_BYTES:
+                    vals = unpack(frame.data)
+                    if not math.isfinite(sum(vals)):
+                        self.stats.protocol_errors += 1  # counted and dropped, never used
+                        continue
+                else:
+                    m = self._decode_other(frame)
+                    if m is None or m.command is not P.Command.JOINT_STATE:
+                        continue
+                    j, vals = m.src - P.JOINT_BASE, m.values
+                if rows[j] is None:
+                    remaining -= 1
+                rows[j] = vals
+            if not remaining or attempt:
+                break
+            # One lost frame should not cost a cycle: ask the missing joints once more, each on its own (a targeted
+            # request does not advance a simulated world). Costs one reply timeout more, only on this cold path.
+            self.stats.retries += 1
+            for i in range(N_JOINTS):
+                if rows[i] is None:
+                    self._send(P.Command.STATE_REQUEST, P.joint_address(i), (self._seq,))
         if remaining:
             missing = [j for j in range(N_JOINTS) if rows[j] is None]
             self.stats.timeouts += 1
@@ -334,9 +351,26 @@ class KinovaGen2:
             got[j] = m
         return got
 
+    def fault_counts(self) -> dict[str, int]:
+        """Every fault this arm met, for the run's summary and the episode's attributes."""
+        s, ts = self.stats, self._tstats
+        return {
+            "timeouts": s.timeouts,
+            "retries": s.retries,
+            "protocol_errors": s.protocol_errors,
+            "stale_frames": s.stale_frames,
+            "refused_readings": s.refused_readings,
+            "joint_errors": len(s.joint_errors),
+            "clamped": s.clamped,
+            "limit_blocks": s.limit_blocks,
+            "tx_errors": ts.tx_errors,
+            "rx_errors": ts.rx_errors,
+            "error_frames": ts.error_frames,
+        }
+
     def _refuse_reading(self, wire: np.ndarray) -> None:
         self.stats.refused_readings += 1
-        raise SafetyError(
+        raise ReadingRefused(
             f"{self.name}: refused a reading outside the physical range "
             f"(theta deg {np.round(wire[0], 1).tolist()}, dtheta deg/s {np.round(wire[1], 1).tolist()}, "
             f"tau Nm {np.round(wire[2], 1).tolist()}, tau_gf Nm {np.round(wire[3], 1).tolist()})"

@@ -123,6 +123,9 @@ class Transport:
                 return n
             if msg is None:
                 return n
+            if msg.is_error_frame:
+                self.stats.error_frames += 1  # a bus condition, not a late reply
+                continue
             n += 1
 
     def close(self) -> None:

@@ -28,6 +28,7 @@ import atexit
 import collections
 import contextlib
 import datetime as _dt
+import json
 import math
 import multiprocessing as mp
 import multiprocessing.process
@@ -208,8 +209,17 @@ class _FileSink:
         self.episodes[name].append(data, extras_names)
         self.flush()
 
-    def end(self, name: str, completed: bool, dropped: int) -> None:
+    def end(
+        self, name: str, completed: bool, dropped: int, attrs: dict[str, Any] | None = None,
+        json_keys: Sequence[str] = (),
+    ) -> None:
         ep = self.episodes.pop(name)
+        if attrs:
+            # attributes known only at the end (the run's fault counts); JSON names join those of begin
+            for key, value in attrs.items():
+                ep.group.attrs[key] = value
+            old = json.loads(str(ep.group.attrs.get("json_attrs", "[]")))
+            ep.group.attrs["json_attrs"] = schema.json_dumps_list(sorted(set(old) | set(json_keys)))
         ep.group.attrs["dropped_samples"] = dropped
         ep.group.attrs["duration"] = ep.duration()
         ep.group.attrs["n_samples"] = ep.n
@@ -316,7 +326,7 @@ def _serve(
                         sink.begin(msg[1], msg[2])
                 elif kind == "end":
                     if error is None:
-                        sink.end(msg[1], msg[2], msg[3])
+                        sink.end(*msg[1:])
                     outbox.put(("ok", None) if error is None else ("error", error))
                     error = None
                 elif kind == "close":
@@ -688,8 +698,10 @@ class EpisodeRecorder:
             listener_time_max=self.listener_time_max,
         )
 
-    def end(self, completed: bool = True) -> RecordingStats:
+    def end(self, completed: bool = True, attrs: dict[str, Any] | None = None) -> RecordingStats:
         """Hand over the partial block, wait until everything is on disk, write duration and completion.
+
+        attrs: further episode attributes known only now (e.g. the run's fault counts), stored like begin's.
 
         Raises RecordingError when the writer failed or samples were dropped (the file is finished first).
         """
@@ -701,7 +713,11 @@ class EpisodeRecorder:
             tail = self._buf[: self._i].copy()
             # The tail is not time-critical: wait as long as needed rather than drop it.
             owner._send(("block", self.name, tail, self._keys))
-        owner._send(("end", self.name, bool(completed), self.dropped_samples))
+        try:
+            encoded, json_keys = schema.encode_attrs(attrs or {})
+        except TypeError as exc:  # never lose the episode's end over a bad extra attribute
+            encoded, json_keys = {"end_attrs_error": str(exc)}, []
+        owner._send(("end", self.name, bool(completed), self.dropped_samples, encoded, json_keys))
         reply = owner._reply(f"end {self.name}")
         stats = self.stats()
         if reply[0] != "ok":

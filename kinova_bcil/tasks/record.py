@@ -2,7 +2,9 @@
 
 Each episode opens the arms, runs teleoperation with the recorder as a listener, and ends the episode as completed
 only when the run reached its duration. A fault or Ctrl-C ends the episode as incomplete (everything flushed so far
-stays on disk) and stops the arms; earlier episodes are untouched.
+stays on disk) and stops the arms; earlier episodes are untouched. Each episode's attributes end with `faults`
+(the runner's and both drivers' fault counters, docs/safety.md) and `end_reason`; the `stale` extra marks the
+cycles the runner held.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import Any
 
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.recording.writer import RecordingFile
-from kinova_bcil.runtime.loop import Listener, RunResult
+from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.mopping import build_world, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
@@ -56,6 +58,7 @@ class EpisodeReport:
     recorder: dict[str, float]
     rms_error_max: float
     contact_share: float
+    faults: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -110,20 +113,28 @@ def record_simulated(
             monitor = TrackingMonitor()
             ep = rec.begin_episode(
                 episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration),
-                extras=sorted(world.extras()),
+                extras=[*sorted(world.extras()), "stale"],
             )
             result: RunResult | None = None
+            holder: list[Runner] = []
+            end_reason = "interrupted"
             try:
                 result = run_teleop(master, slave, setup, duration, plan.realtime, [ep, monitor, *listeners],
-                                    extras=world.extras)
+                                    extras=world.extras, on_runner=holder.append)
+                end_reason = result.reason
+            except BaseException as exc:
+                end_reason = f"{type(exc).__name__}: {exc}"
+                raise
             finally:
                 # an exception (fault, Ctrl-C) ends the episode as incomplete; its flushed part stays on disk
-                stats = ep.end(completed=bool(result and result.completed))
+                faults = holder[0].fault_counts() if holder else {}
+                stats = ep.end(completed=bool(result and result.completed),
+                               attrs={"faults": faults, "end_reason": end_reason})
                 world.release()
             report = EpisodeReport(
                 ep.name, length, result.completed, result.reason, stats.samples_recorded, result.stats,
                 {k: float(v) for k, v in stats.as_dict().items()}, float(monitor.rms_error().max()),
-                monitor.contact / max(monitor.n, 1),
+                monitor.contact / max(monitor.n, 1), result.faults,
             )
             reports.append(report)
             if on_done:

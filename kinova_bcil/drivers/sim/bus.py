@@ -7,6 +7,10 @@ STATE_REQUEST advances the arm exactly one control period, then the six JOINT_ST
 deterministic and as fast as the host can go.
 
 Pass `capture=[]` to collect every frame that crosses the bus (both directions) for offline decoding.
+
+Pass `faults=FaultConfig(...)` (or a mapping of its fields) to inject faults (`drivers/sim/faults.py`): the bus then
+sends through `_send_faulty`; without it the plain path below runs untouched. A STATE_REQUEST addressed to one joint
+(the host's retry of a missing reply) re-sends that joint's current state without advancing the world.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from typing import Any
 import can
 
 from kinova_bcil.drivers import protocol as P
+from kinova_bcil.drivers.sim import faults as F
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
@@ -27,7 +32,8 @@ _DEG = 180.0 / 3.141592653589793
 _RAD = 3.141592653589793 / 180.0
 _CMD_STRUCT = P.LAYOUTS[P.Command.VELOCITY_CMD].struct  # velocity, position and torque commands share it
 _MODES = frozenset(int(m) for m in P.Mode)
-_BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface"}
+_BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface", "faults"}
+_BCAST_REQUEST = P.make_id(P.Command.STATE_REQUEST, P.HOST, P.BROADCAST)
 
 
 class KinovaSimBus(can.BusABC):
@@ -63,6 +69,12 @@ class KinovaSimBus(can.BusABC):
         self._reasm = P.Reassembler()
         self.protocol_errors = 0
         self._heartbeat = 0
+        self._last_state: tuple[list[float], list[float], list[float], list[float]] | None = None
+        spec = kwargs.get("faults")
+        self.faults: F.FaultInjector | None = F.make(spec, self.channel_name) if spec is not None else None
+        if self.faults is not None:
+            # an instance attribute shadows the method: the healthy bus keeps its plain send with no fault test
+            self.send = self._send_faulty  # type: ignore[method-assign]
         super().__init__(channel=channel, can_filters=can_filters)
 
     # ------------------------------------------------------------------ python-can face
@@ -128,12 +140,17 @@ class KinovaSimBus(can.BusABC):
                 if 0 <= j < P.N_JOINTS:
                     arm.set_torque_command(j, float(m.values[0]))
         elif c is P.Command.STATE_REQUEST:
+            if m.dst != P.BROADCAST:
+                # a retry for one joint: its reading of this period again, the world does not advance
+                if self._last_state is None:
+                    self._last_state = self._read_state()
+                th, dth, tr, tg = self._last_state
+                for j in targets:
+                    if 0 <= j < P.N_JOINTS:
+                        self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]))
+                return
             arm.step()
-            theta, dtheta, tau_raw, tau = arm.state()
-            th = (theta * _DEG).tolist()
-            dth = (dtheta * _DEG).tolist()
-            tr = tau_raw.tolist()
-            tg = tau.tolist()
+            self._last_state = th, dth, tr, tg = self._read_state()
             if self._state_enc is None:
                 for j in range(P.N_JOINTS):
                     self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]), notify=False)
@@ -161,6 +178,67 @@ class KinovaSimBus(can.BusABC):
             self._heartbeat += 1
             for j in targets:
                 self._reply(P.Command.HEARTBEAT, j, (self._heartbeat, self._flags(), float(arm.time)))
+
+    def _read_state(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        theta, dtheta, tau_raw, tau = self.arm.state()
+        return (theta * _DEG).tolist(), (dtheta * _DEG).tolist(), tau_raw.tolist(), tau.tolist()
+
+    # ------------------------------------------------------------------ faults
+    def _send_faulty(self, msg: can.Message, timeout: float | None = None) -> None:
+        """send() with the configured faults: the host frame may be lost, the joints' answers dropped, held back,
+        corrupted or silenced, and while bus-off nothing is sent at all."""
+        inj = self.faults
+        assert inj is not None
+        arm = self.arm
+        t = arm.time
+        aid = msg.arbitration_id
+        request = aid == _BCAST_REQUEST
+        if inj.bus_off(t):
+            inj.counts.bus_off_sends += 1
+            if request:
+                arm.step()  # the world goes on while the host cannot reach it
+            raise can.CanOperationError(f"kinova-sim arm '{self.channel_name}': bus-off")
+        cap = self.capture
+        if cap is not None:
+            cap.append(self._stamped(msg, is_rx=False))
+        command, _, dst, _ = P.split_id(aid)
+        if request:
+            inj.begin_cycle(round(t / arm.period) + 1)  # the cycle index the world is about to reach
+        rx = self._rx
+        if inj.drop_host_frame(command, dst == P.BROADCAST, t):
+            if request:
+                arm.step()  # lost on the way: the period still passes, but no joint answers
+                self._last_state = self._read_state()
+                inj.end_first_request()
+            return
+        n0 = len(rx)
+        self.capture = None  # the answers are captured below, as the host will see them
+        try:
+            KinovaSimBus.send(self, msg, timeout)
+        finally:
+            self.capture = cap
+        new = [rx.pop() for _ in range(len(rx) - n0)]
+        new.reverse()
+        t = arm.time
+        if request and inj.error_passive(t):
+            err = can.Message(timestamp=t, is_error_frame=True, channel=self.channel_name)
+            rx.append(err)
+            inj.counts.error_frames += 1
+        for f in new:
+            out = inj.reply(f, t)
+            if out is not None:
+                rx.append(out)
+                if cap is not None:
+                    cap.append(out)
+        if request:
+            inj.end_first_request()
+            # replies held back from earlier cycles arrive now, behind this cycle's own
+            for f in inj.release():
+                rx.append(f)
+                if cap is not None:
+                    cap.append(f)
+        if rx:
+            self._ready.set()
 
     def _flags(self) -> int:
         f = 0
