@@ -117,3 +117,12 @@ def run_play(
         if on_runner:
             on_runner(runner)
         return runner.run(duration)
+
+
+def format_faults(faults: dict[str, int]) -> str:
+    """One line of the run's non-zero fault counters (RunResult.faults), for a summary; "no faults" when clean.
+
+    Names are the runner's (missed_cycles, refused_cycles, max_consecutive_missed) and each arm's driver counters
+    prefixed arm0 / arm1 (master, slave in teleoperation); docs/safety.md says what each one means."""
+    shown = [f"{k}={v}" for k, v in sorted(faults.items()) if v and k not in ("arm0.clamped", "arm1.clamped")]
+    return "faults: " + (", ".join(shown) if shown else "none")
