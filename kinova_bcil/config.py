@@ -29,7 +29,10 @@ def _six(v: Any) -> list[float]:
         v = [float(v)] * N_JOINTS
     if not isinstance(v, list | tuple) or len(v) != N_JOINTS:
         raise ValueError(f"needs exactly {N_JOINTS} values, one per joint")
-    out = [float(x) for x in v]
+    try:
+        out = [float(x) for x in v]
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError("every value must be a number") from None
     if any(math.isnan(x) for x in out):
         raise ValueError("contains NaN")
     return out

@@ -139,11 +139,6 @@ def test_reader_on_corrupted_files_raises_only_recording_error(flips: list[tuple
     _read_all(p)
 
 
-@pytest.mark.xfail(
-    reason="recording/reader.py _info() converts n_samples/duration with int()/float() unguarded: an episode "
-    "attribute of the wrong type escapes as ValueError/TypeError instead of RecordingError (reported, not my file)",
-    raises=(ValueError, TypeError, ExceptionGroup), strict=False,
-)
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(attrs=st.dictionaries(st.sampled_from(["control_period", "n_samples", "completed", "json_attrs", "gains",
                                         "duration", "mop_length"]),

@@ -134,12 +134,23 @@ def _info(path: str, g: h5py.Group) -> EpisodeInfo:
         if key not in attrs:
             raise RecordingError(f"{where} has no attribute {key!r}")
     mop = attrs.get("mop_length", math.nan)
+    try:
+        n_samples = int(attrs["n_samples"])
+        duration = float(attrs.get("duration", 0.0))
+        mop_length = float(mop) if mop is not None else math.nan
+    except (TypeError, ValueError, OverflowError):
+        raise RecordingError(
+            f"{where}: attribute n_samples, duration or mop_length is not a number "
+            f"({attrs.get('n_samples')!r}, {attrs.get('duration')!r}, {mop!r})"
+        ) from None
+    if n_samples < 0:
+        raise RecordingError(f"{where}: negative n_samples {n_samples}")
     return EpisodeInfo(
         name=g.name.rsplit("/", 1)[-1],
-        n_samples=int(attrs["n_samples"]),
-        duration=float(attrs.get("duration", 0.0)),
+        n_samples=n_samples,
+        duration=duration,
         completed=bool(attrs["completed"]),
-        mop_length=float(mop) if mop is not None else math.nan,
+        mop_length=mop_length,
         attrs=attrs,
     )
 
