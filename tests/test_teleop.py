@@ -67,7 +67,11 @@ def _setup(mode: str = "velocity") -> ControlSetup:
 
 def _run(setup: ControlSetup, duration: float, log: Log, extras: object = None) -> None:
     r = run_teleop(
-        TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, duration, listeners=[log],
+        TransportConfig(channel="master"),
+        TransportConfig(channel="slave"),
+        setup,
+        duration,
+        listeners=[log],
         extras=extras,  # type: ignore[arg-type]
     )
     assert r.completed, r.reason
@@ -138,7 +142,9 @@ def test_stroke_position_error_follows_the_linear_model_and_force_is_felt() -> N
 
 @pytest.mark.parametrize("mode", ["velocity", "position", "torque"])
 def test_steady_pressing_balances_forces_and_positions(mode: str) -> None:
-    op = OperatorConfig(approach_time=5.0, settle_time=9.0, n_strokes=0, posture_offset=(0.0, 0.0, -0.085))
+    # The operator reaches its posture (pad 5 mm above the desk) in 12 s, as in a demonstration, then presses; with
+    # Table II's slow coupling the pair touches down at about 20 s, then rings down (period ~20 s) for 30 s more.
+    op = OperatorConfig(approach_time=12.0, settle_time=44.0, n_strokes=0)
     w = build_world(0.50, op)
     log = Log(every=10)
     _run(_setup(mode), op.strokes_start, log, w.extras)
@@ -159,7 +165,9 @@ def test_every_mop_length_is_stable_and_mops(length: float) -> None:
     _run(_setup(), 60.0, log, w.extras)
     t = log.a("t")
     assert np.all(np.isfinite(log.a("th_s"))) and np.abs(log.a("th_m") - log.a("th_s")).max() < 0.05
-    m = mopping_metrics(t, log.a("pad_force"), log.a("pad_xy"), (op.strokes_start, op.strokes_start + 4 * op.stroke_period))
+    m = mopping_metrics(
+        t, log.a("pad_force"), log.a("pad_xy"), (op.strokes_start, op.strokes_start + 4 * op.stroke_period)
+    )
     assert m.contact_share >= 0.90, m
     assert m.excess_events == 0 and m.stroke_length > 0.06, m
 

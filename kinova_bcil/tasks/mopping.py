@@ -80,16 +80,30 @@ def build_world(
     if with_master:
         master = registry.create(master_channel, SimConfig(tool="none", **overrides))
         if operator is not None:
-            op = attach_operator(master, operator)
+            # the operator sees the slave's scene: where the desk top is and how long the mop is
+            scfg = slave.cfg
+            op = attach_operator(master, operator, desk_top=scfg.desk_height, mop_length=mop_length, slave=slave)
     return MoppingWorld(master, slave, op, master_channel, slave_channel)
 
 
-def attach_operator(master: SimArm, cfg: OperatorConfig) -> SimulatedOperator:
-    op = SimulatedOperator(cfg, master.ee_position(), master.ee_rotation(), master.period)
+def attach_operator(
+    master: SimArm,
+    cfg: OperatorConfig,
+    desk_top: float | None = None,
+    mop_length: float | None = None,
+    slave: SimArm | None = None,
+) -> SimulatedOperator:
+    """Hook a simulated operator onto the master. What it sees of the slave's scene: desk_top and mop_length (m),
+    from which it picks its posture (see `OperatorConfig.posture_clearance`), and, with `slave`, whether the pad
+    is on the desk."""
+    op = SimulatedOperator(
+        cfg, master.ee_position(), master.ee_rotation(), master.period, desk_top=desk_top, mop_length=mop_length
+    )
 
     def hook(arm: SimArm) -> None:
+        seen = None if slave is None else slave.in_contact()
         f, torque = op.wrench(
-            arm.time, arm.ee_position(), arm.ee_velocity(), arm.ee_rotation(), arm.ee_angular_velocity()
+            arm.time, arm.ee_position(), arm.ee_velocity(), arm.ee_rotation(), arm.ee_angular_velocity(), seen
         )
         arm.set_external_wrench(f, torque)
 

@@ -7,6 +7,21 @@ the desk. Vertically the operator regulates what it feels: it moves its target d
 apply downward is below the pressing force it wants, and up while above. Through the bilateral coupling that force
 is the desk's reaction on the slave's pad, so a shorter mop is pushed further down.
 
+What a human does and this operator copies, because the coupling of Table II is slow (Kf/(M w) = 3.3 mrad/s per Nm
+on the shoulder and elbow, 20 times more on the wrist) and every unbalanced wrench keeps both arms creeping:
+- it sees the desk and the mop: the posture puts the pad a small clearance above the desk (`posture_clearance`,
+  from the desk top and the mop length `tasks.mopping` passes in), so contact comes right after the approach;
+- it holds the mop upright and firmly (`upright`, `rot_stiffness`, `rot_integral`): a wrist of 8 Nm/rad let the
+  vertical push tilt the hand by 10 degrees through the fast wrist joints (the approach line misses the wrist axes),
+  and the tilted pad then stood on one corner, a hinge about which the arms kept turning; a slow integral
+  correction (a human straightening a hand that keeps tilting) removes the lasting tilt;
+- the force it feels is mostly the sluggish master's own admittance while the arms move, not the desk, so it
+  presses only once it has reached the posture, and when it sees the pad off the desk (`watches_pad`) it pushes
+  down harder (at most `lifted_push` times press_force) instead of trusting what it feels;
+- while it presses without stroking (settle, hold) it gives up any sideways push and any twist about the vertical
+  (`relax_time`): those can only be held by the pad's friction, and MuJoCo's soft friction creeps under them, so
+  the arms would never come to rest. Pushing straight down through an upright mop needs no friction at all.
+
 Everything here is pure maths on the hand's pose (arrays in, arrays out); `tasks.mopping` connects it to a world.
 """
 
@@ -30,7 +45,19 @@ class OperatorConfig(BaseModel):
     approach_time: float = Field(12.0, gt=0, description="time to reach the mopping posture (s)")
     settle_time: float = Field(4.0, ge=0, description="time pressing at the posture before the strokes (s)")
     posture_offset: tuple[float, float, float] = Field(
-        (0.0, 0.0, -0.06), description="hand target at the posture, relative to the hand's start position (m)"
+        (0.0, 0.0, -0.06),
+        description="hand target at the posture, relative to the hand's start position (m); its z is used only "
+        "when the desk is not known or posture_clearance is None",
+    )
+    posture_clearance: float | None = Field(
+        0.005,
+        ge=0,
+        le=0.1,
+        description="pad tip above the desk top at the posture (m): the hand's target height is desk top + mop "
+        "length + this, when the world tells the operator where the desk is; None keeps posture_offset's z",
+    )
+    upright: bool = Field(
+        True, description="hold the mop upright: the orientation target turns the approach axis exactly vertical"
     )
     stroke_length: float = Field(0.12, gt=0, le=0.4, description="stroke length along the desk (m)")
     stroke_period: float = Field(10.0, gt=0, description="duration of one forward-and-back stroke (s)")
@@ -38,10 +65,29 @@ class OperatorConfig(BaseModel):
     stroke_axis: tuple[float, float] = Field((1.0, 0.0), description="stroke direction on the desk, x and y (1)")
     press_force: float = Field(12.0, ge=0, description="downward force the operator wants to feel (N)")
     press_gain: float = Field(0.004, gt=0, description="speed of the vertical target per N of force error (m/s/N)")
-    stiffness: tuple[float, float, float] = Field((600.0, 600.0, 600.0), description="hand stiffness x, y, z (N/m)")
-    damping: tuple[float, float, float] = Field((60.0, 60.0, 60.0), description="hand damping x, y, z (N s/m)")
-    rot_stiffness: float = Field(8.0, ge=0, description="wrist rotational stiffness (Nm/rad)")
-    rot_damping: float = Field(0.8, ge=0, description="wrist rotational damping (Nm s/rad)")
+    stiffness: tuple[float, float, float] = Field((1500.0, 1500.0, 1500.0), description="hand stiffness x, y, z (N/m)")
+    damping: tuple[float, float, float] = Field((120.0, 120.0, 120.0), description="hand damping x, y, z (N s/m)")
+    rot_stiffness: float = Field(30.0, ge=0, description="wrist rotational stiffness (Nm/rad)")
+    rot_damping: float = Field(3.0, ge=0, description="wrist rotational damping (Nm s/rad)")
+    rot_integral: float = Field(
+        2.0,
+        ge=0,
+        description="corner of the wrist's slow correction of a lasting tilt, integral gain / stiffness (1/s): a "
+        "human notices the hand tilting and straightens it, so the master's push on its fast wrist joints is held",
+    )
+    watches_pad: bool = Field(
+        True, description="the operator looks at the slave: seeing the pad off the desk it pushes down harder (on/off)"
+    )
+    lifted_push: float = Field(
+        3.0, gt=0, description="seeing the pad off the desk, the hand pushes down by at most this many press_force (1)"
+    )
+    max_torque: float = Field(6.0, gt=0, description="the wrist's strength: largest torque it applies (Nm)")
+    relax_time: float | None = Field(
+        1.0,
+        gt=0,
+        description="while pressing without stroking (settle, hold), the hand gives up a sideways push and a twist "
+        "about the vertical with this time constant (s); None holds the targets stiffly",
+    )
     max_force: float = Field(70.0, gt=0, description="the hand's strength: largest force it applies (N)")
     max_dip: float = Field(0.15, gt=0, description="deepest the vertical target goes below the posture (m)")
     tremor: float = Field(0.0, ge=0, description="standard deviation of a slow random wobble of the target (m)")
@@ -73,6 +119,27 @@ def rotation_error(R: Arr, R_ref: Arr) -> Arr:
     return v * (math.atan2(s, c) / s)
 
 
+def upright_rotation(R: Arr) -> Arr:
+    """R turned by the smallest rotation that makes its approach axis (column 2) point straight down."""
+    a = R[:, 2] / max(float(np.linalg.norm(R[:, 2])), 1e-12)
+    down = np.array([0.0, 0.0, -1.0])
+    v = np.cross(a, down)
+    s = float(np.linalg.norm(v))
+    c = float(a @ down)
+    if s < 1e-12:
+        return R.copy() if c > 0 else R @ np.diag([1.0, -1.0, -1.0])
+    k = v / s
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    ang = math.atan2(s, c)
+    Rot = np.eye(3) + math.sin(ang) * Kx + (1.0 - math.cos(ang)) * (Kx @ Kx)
+    return Rot @ R
+
+
+def _rz(a: float) -> Arr:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 @dataclass(slots=True)
 class Phase:
     name: str  # approach, settle, stroke, hold
@@ -82,12 +149,25 @@ class Phase:
 class SimulatedOperator:
     """The hand's wrench on the master, cycle by cycle."""
 
-    def __init__(self, cfg: OperatorConfig, start_pos: Arr, start_rot: Arr, period: float) -> None:
+    def __init__(
+        self,
+        cfg: OperatorConfig,
+        start_pos: Arr,
+        start_rot: Arr,
+        period: float,
+        desk_top: float | None = None,
+        mop_length: float | None = None,
+    ) -> None:
+        """desk_top (m, z of the desk in the world) and mop_length (m, grasp point to pad tip): what the operator
+        sees of the slave's scene; with both and cfg.posture_clearance set, the posture's height comes from them."""
         self.cfg = cfg
         self.period = period
         self.start = np.array(start_pos, dtype=np.float64)
-        self.R_ref = np.array(start_rot, dtype=np.float64)
+        R0 = np.array(start_rot, dtype=np.float64)
+        self.R_ref = upright_rotation(R0) if cfg.upright else R0
         self.posture = self.start + np.asarray(cfg.posture_offset)
+        if cfg.posture_clearance is not None and desk_top is not None and mop_length is not None:
+            self.posture[2] = desk_top + mop_length + cfg.posture_clearance
         ax = np.array([cfg.stroke_axis[0], cfg.stroke_axis[1], 0.0])
         self.axis = ax / max(float(np.linalg.norm(ax)), 1e-12)
         self.K = np.asarray(cfg.stiffness, dtype=np.float64)
@@ -97,6 +177,8 @@ class SimulatedOperator:
         self._wobble = np.zeros(3)
         self.last_force = np.zeros(3)
         self.target = self.start.copy()
+        self._rot_int = np.zeros(3)  # integral of the orientation error (rad s)
+        self.shift = np.zeros(3)  # how far the hand has let its posture drift sideways while pressing (m)
 
     def phase(self, t: float) -> Phase:
         c = self.cfg
@@ -113,15 +195,23 @@ class SimulatedOperator:
         c = self.cfg
         if t < c.approach_time:
             return self.start + _min_jerk(t / c.approach_time) * (self.posture - self.start)
+        base = self.posture + self.shift
         tau = t - c.strokes_start
         if tau <= 0 or tau >= c.n_strokes * c.stroke_period:
-            return self.posture.copy()
+            return base
         # forward and back once a period, starting and ending at the posture with zero speed
         s = 0.5 * (1.0 - math.cos(2.0 * math.pi * tau / c.stroke_period))
-        return self.posture + c.stroke_length * s * self.axis
+        return base + c.stroke_length * s * self.axis
 
-    def wrench(self, t: float, pos: Arr, vel: Arr, rot: Arr, omega: Arr) -> tuple[Arr, Arr]:
-        """Force (N) and torque (Nm), world frame, that the hand applies at the grasp point at time t."""
+    def wrench(
+        self, t: float, pos: Arr, vel: Arr, rot: Arr, omega: Arr, pad_contact: bool | None = None
+    ) -> tuple[Arr, Arr]:
+        """Force (N) and torque (Nm), world frame, that the hand applies at the grasp point at time t.
+
+        pad_contact: whether the operator sees the slave's pad on the desk (None: it does not look). Through the
+        slow coupling much of the force the hand feels is the master's own admittance, not the desk; a human who
+        sees the pad lifted off knows it is not pressing, and pushes down more.
+        """
         c = self.cfg
         target = self._horizontal_target(t)
         if c.tremor > 0:
@@ -135,14 +225,47 @@ class SimulatedOperator:
         else:
             # regulate the felt downward force: the hand applies -F_z upward-positive, wants press_force downward
             pushed_down = -float(self.last_force[2])
+            if not c.watches_pad:
+                pad_contact = None
+            if pad_contact is False:
+                pushed_down = min(pushed_down, 0.0)
             self.z_target -= c.press_gain * (c.press_force - pushed_down) * self.period
-            self.z_target = min(max(self.z_target, float(self.posture[2]) - c.max_dip), float(self.posture[2]) + 0.05)
+            # never above the posture: while the master still lags behind the posture the hand pushes harder than
+            # press_force, and that is the approach, not the desk; pressing starts once the posture is reached
+            self.z_target = min(max(self.z_target, float(self.posture[2]) - c.max_dip), float(self.posture[2]))
+            if pad_contact is False:
+                # seeing the pad off the desk, the hand pushes down harder, but by at most lifted_push press_force
+                lim = c.lifted_push * c.press_force / max(float(self.K[2]), 1e-9)
+                self.z_target = max(self.z_target, float(pos[2]) - lim)
         target[2] = self.z_target
+        rot_err = rotation_error(rot, self.R_ref)
+        ph = self.phase(t).name
+        if c.relax_time is not None and ph in ("settle", "hold"):
+            # pressing without stroking: give up the sideways push and the twist about the vertical, which only
+            # the pad's friction could hold
+            a = self.period / c.relax_time
+            d = a * (pos[:2] - target[:2])
+            self.shift[:2] += d
+            target[:2] += d
+            twist = a * float(rot_err[2])
+            self.R_ref = _rz(-twist) @ self.R_ref
+            rot_err[2] -= twist
         self.target = target
         f = self.K * (target - pos) - self.B * vel
         n = float(np.linalg.norm(f))
         if n > c.max_force:
             f *= c.max_force / n
-        torque = c.rot_stiffness * rotation_error(rot, self.R_ref) - c.rot_damping * omega
+        torque = c.rot_stiffness * rot_err - c.rot_damping * omega
+        if c.rot_integral > 0 and c.rot_stiffness > 0:
+            self._rot_int += rot_err * self.period
+            held = c.rot_stiffness * c.rot_integral * self._rot_int
+            hn = float(np.linalg.norm(held))
+            if hn > c.max_torque:  # anti-windup: the wrist's strength bounds what the slow correction holds
+                self._rot_int *= c.max_torque / hn
+                held *= c.max_torque / hn
+            torque = torque + held
+        tn = float(np.linalg.norm(torque))
+        if tn > c.max_torque:
+            torque *= c.max_torque / tn
         self.last_force = f
         return f, torque
