@@ -186,9 +186,11 @@ M_ = TypeVar("M_", bound=BaseModel)
 
 def _format_error(path: Path | str, err: ValidationError) -> str:
     first = err.errors()[0]
-    loc = ".".join(str(x) for x in first["loc"]) or "(top level)"
+    # one line whatever the input: a field name or a value from the file may itself hold line breaks
+    loc = " ".join(".".join(str(x) for x in first["loc"]).split()) or "(top level)"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{path}: field '{loc}': {first['msg']}{more}"
+    msg = " ".join(str(first["msg"]).split())
+    return f"{path}: field '{loc}': {msg}{more}"
 
 
 def validate(model: type[M_], data: Any, source: str = "<config>") -> M_:

@@ -59,6 +59,9 @@ def print_summary(result: RunResult, monitor: TrackingMonitor | None = None) -> 
     keys = ["work_median_us", "work_p99_us", "work_max_us", "period_error_median_us", "period_error_p99_us",
             "overruns", "overruns_per_min", "wall_s", "realtime_factor"]
     click.echo(table(["cycle statistic", "value"], [[k, float(s.get(k, float("nan")))] for k in keys]))
+    from kinova_bcil.tasks.session import format_faults
+
+    click.echo(format_faults(result.faults))
     if monitor is not None and monitor.n:
         e, f = monitor.rms_error(), monitor.rms_force_sum()
         click.echo(table(["joint", "rms theta_m-theta_s rad", "max |err| rad", "rms tau_m+tau_s Nm"],
