@@ -123,5 +123,8 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cal = load_yaml(out / "calibration.yaml", CalibrationConfig)
     assert cal.inertia_stderr is not None
-    with h5py.File(out / "play.h5", "r") as f:
-        assert len(f["episodes"]) == 6
+    n_played = 0
+    for path in sorted(out.glob("play*.h5")):
+        with h5py.File(path, "r") as f:
+            n_played += len(f["episodes"])
+    assert n_played == 6

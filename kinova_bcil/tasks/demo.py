@@ -57,6 +57,10 @@ class DemoConfig(BaseModel):
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
     play_duration: float | None = Field(default=None, description="play run length (s); None: the operator's script")
+    workers: int = Field(
+        default=2, ge=1, le=8,
+        description="simulator processes for the record and play stages: lock-step episodes are independent (1)",
+    )
 
     @staticmethod
     def quick() -> DemoConfig:
@@ -99,22 +103,27 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     setup = ControlSetup(paper_gains(), calibration, loop, arm)
 
     # 2. record ------------------------------------------------------------------------------------------------
-    from kinova_bcil.tasks.record import RecordPlan, record_simulated
 
-    lengths = list(np.linspace(cfg.demo_lengths[0], cfg.demo_lengths[1], cfg.n_demos))
-    demos = out / "demos.h5"
-    if demos.exists():
-        demos.unlink()  # the demo's own output from an earlier run; a user's recordings are never in out/
-    emit(f"[2/5] record: {cfg.n_demos} demonstrations, mop {lengths[0]:.3f}-{lengths[-1]:.3f} m")
+    from kinova_bcil.tasks.mopping import demo_operators
+
+    lengths = [float(x) for x in np.linspace(cfg.demo_lengths[0], cfg.demo_lengths[1], cfg.n_demos)]
+    operators = demo_operators(cfg.n_demos, cfg.seed, cfg.operator)
+    workers = min(cfg.workers, cfg.n_demos)
+    demo_files = [out / (f"demos_{w}.h5" if workers > 1 else "demos.h5") for w in range(workers)]
+    for f in [*demo_files, out / "demos.h5"]:
+        if f.exists():
+            f.unlink()  # the demo's own output from an earlier run; a user's recordings are never in out/
+    emit(f"[2/5] record: {cfg.n_demos} demonstrations, mop {lengths[0]:.3f}-{lengths[-1]:.3f} m, "
+         f"{workers} simulator process(es)")
     t0 = time.perf_counter()
-    reports = record_simulated(
-        RecordPlan(demos, cfg.n_demos, lengths, None, cfg.seed, False, False, cfg.operator),
-        setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
-        on_done=lambda r: emit(
-            f"      {r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, pad on desk "
-            f"{100 * r.contact_share:.0f}% of the run, {r.stats.get('realtime_factor', 0):.1f}x real time"
-        ),
-    )
+    jobs = [
+        ("record", demo_files[w], [lengths[i] for i in range(w, cfg.n_demos, workers)],
+         [operators[i] for i in range(w, cfg.n_demos, workers)], setup, cfg.seed)
+        for w in range(workers)
+    ]
+    per_worker = _run_workers(jobs, emit)
+    # episodes in the order of the demonstrations: worker w recorded demonstrations w, w + workers, ...
+    reports = [per_worker[i % workers][i // workers] for i in range(cfg.n_demos)]
     res.stage_times["record"] = time.perf_counter() - t0
     teleop_stats = reports[0].stats
 
@@ -124,21 +133,20 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
 
     emit(f"[3/5] train: LSTM {cfg.model.num_layers} x {cfg.model.hidden_size}, up to {cfg.train.max_epochs} epochs")
     t0 = time.perf_counter()
-    eps = load_episodes([demos])
+    eps = load_episodes(demo_files)
     model_dir = out / "model"
     tr = train(eps, model_dir, cfg.model, cfg.data, cfg.train.model_copy(update={"seed": cfg.seed}),
-               files=[str(demos)], data_fingerprint=fingerprint([demos]), progress=lambda s: emit("      " + s))
+               files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
+               progress=lambda s: emit("      " + s))
     res.stage_times["train"] = time.perf_counter() - t0
 
     # 4. play --------------------------------------------------------------------------------------------------
-    from kinova_bcil.learning.policy import Policy
     from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.recording.writer import RecordingFile
-    from kinova_bcil.tasks.record import episode_attrs
 
     emit("[4/5] play: policy and motion-copying baseline at 480 mm, 530 mm, and 480 -> 530 mm")
     t0 = time.perf_counter()
-    demo_eps = read_episodes(demos)
+    demo_eps = [ep for f in demo_files for ep in read_episodes(f)]
+    demo_eps = [demo_eps[_file_index(i, workers, cfg.n_demos)] for i in range(cfg.n_demos)]
     duration = cfg.play_duration or cfg.operator.duration
     window = stroke_window(cfg.operator)
     l480, l530 = cfg.play_lengths
@@ -147,42 +155,29 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
         ("530 mm", l530, None, _closest(lengths, l480)),
         ("480 -> 530 mm", l480, (cfg.change_time, l530), _closest(lengths, l480)),
     ]
-    play_h5 = out / "play.h5"
-    if play_h5.exists():
-        play_h5.unlink()
-    with RecordingFile(play_h5) as rec:
-        for name, length, change, k in conditions:
-            pair = []
-            for kind in ("policy", "baseline"):
-                policy = Policy.load(model_dir, backend="fast") if kind == "policy" else None
-                replay = None
-                label = f"{kind} {name}"
-                if kind == "baseline":
-                    ep = demo_eps[k]
-                    replay = (ep.master.theta, ep.master.dtheta, ep.master.tau)
-                    label += f" (replays {ep.name}, recorded at {ep.mop_length * 1000:.0f} mm)"
-                attrs = episode_attrs(setup, length, label, cfg.seed, duration)
-                attrs["notes"] = label
-                ep_rec = rec.begin_episode(
-                    attrs, extras=["mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z"]
-                )
-                try:
-                    pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
-                                  listeners=[ep_rec], label=label, window=window)
-                finally:
-                    ep_rec.end(completed=True)
-                m = pr.metrics
-                emit(f"      {label}: pad on desk {100 * m.contact_share:.1f}% of stroke time, force mean "
-                     f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events")
-                pair.append(pr)
-            res.plays.append((pair[0], pair[1]))
+    runs: list[tuple[str, str, float, tuple[float, float] | None, Any]] = []
+    for name, length, change, k in conditions:
+        runs.append((f"policy {name}", "policy", length, change, None))
+        ep = demo_eps[k]
+        runs.append((f"baseline {name} (replays demonstration {k}, recorded at {ep.mop_length * 1000:.0f} mm)",
+                     "baseline", length, change, (ep.master.theta, ep.master.dtheta, ep.master.tau)))
+    pworkers = min(cfg.workers, len(runs))
+    play_files = [out / (f"play_{w}.h5" if pworkers > 1 else "play.h5") for w in range(pworkers)]
+    for f in [*play_files, out / "play.h5"]:
+        if f.exists():
+            f.unlink()
+    pjobs = [("play", play_files[w], [runs[i] for i in range(w, len(runs), pworkers)], model_dir, setup,
+              (cfg.seed, duration, window)) for w in range(pworkers)]
+    pres = _run_workers(pjobs, emit)
+    played: list[PlayReport] = [pres[i % pworkers][i // pworkers] for i in range(len(runs))]
+    res.plays = [(played[2 * c], played[2 * c + 1]) for c in range(len(conditions))]
     res.stage_times["play"] = time.perf_counter() - t0
 
     # 5. report ------------------------------------------------------------------------------------------------
     emit("[5/5] report")
     t0 = time.perf_counter()
     res.observations = _observations(res.plays[0][0], res.plays[1][0], window)
-    figures = _figures(out, play_h5)
+    figures = _figures(out, play_files, pworkers)
     res.stage_times["report"] = time.perf_counter() - t0
     res.stage_times["total"] = time.perf_counter() - t_all
     _write_report(out, cfg, res, calibration, reports, tr, teleop_stats, figures, demo_eps, window)
@@ -240,21 +235,115 @@ def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float
     }
 
 
-def _figures(out: Path, play_h5: Path) -> list[str]:
+def _figures(out: Path, play_files: list[Path], workers: int) -> list[str]:
     from kinova_bcil.recording.plot import plot_episode
-    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.recording.reader import read_episode
 
-    eps = read_episodes(play_h5, include_incomplete=True)
     names = []
-    # the policy runs at 480 and 530 mm: the paper's figures 5-8, angles and torques
-    for idx, tag in ((0, "480"), (2, "530"), (4, "480_to_530")):
-        if idx >= len(eps):
-            continue
+    # the policy runs (run 0, 2, 4) at 480 mm, 530 mm and through the change: the paper's figures 5-8
+    for run, tag in ((0, "480"), (2, "530"), (4, "480_to_530")):
+        f, idx = play_files[run % workers], run // workers
+        ep = read_episode(f, idx)
         for what, fig in (("theta", "angle"), ("tau", "torque")):
             name = f"fig_{fig}_{tag}.png"
-            plot_episode(eps[idx], out / name, what=(what,))
+            plot_episode(ep, out / name, what=(what,))
             names.append(name)
     return names
+
+
+def _file_index(i: int, workers: int, n: int) -> int:
+    """Where demonstration i sits in the concatenation of the workers' files (worker w holds w, w+workers, ...)."""
+    w, j = i % workers, i // workers
+    before = sum(len(range(v, n, workers)) for v in range(w))
+    return before + j
+
+
+def _run_workers(jobs: list[tuple[Any, ...]], emit: Emit) -> list[list[Any]]:
+    """Run each job in its own simulator process (spawned: a fresh registry and no inherited locks)."""
+    import multiprocessing as mp
+
+    if len(jobs) == 1:
+        return [_job(jobs[0], emit)]
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_worker_main, args=(w, job, q), name=f"bcil-demo-{w}") for w, job in enumerate(jobs)]
+    for p in procs:
+        p.start()
+    results: dict[int, list[Any]] = {}
+    error: str | None = None
+    try:
+        while len(results) < len(jobs) and error is None:
+            try:
+                kind, w, payload = q.get(timeout=5.0)
+            except Exception:
+                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
+                if dead:
+                    error = f"demo worker {dead[0].name} died (exit code {dead[0].exitcode})"
+                continue
+            if kind == "log":
+                emit(payload)
+            elif kind == "done":
+                results[w] = payload
+            else:
+                error = payload
+    finally:
+        for p in procs:
+            if error is not None and p.is_alive():
+                p.terminate()
+            p.join()
+    if error is not None:
+        from kinova_bcil.errors import BcilError
+
+        raise BcilError(error)
+    return [results[w] for w in range(len(jobs))]
+
+
+def _worker_main(w: int, job: tuple[Any, ...], q: Any) -> None:
+    try:
+        q.put(("done", w, _job(job, lambda text: q.put(("log", w, text)))))
+    except BaseException as e:  # reported to the parent as one line; the arms were stopped by the runner
+        q.put(("error", w, f"demo worker {w}: {type(e).__name__}: {e}"))
+
+
+def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
+    kind = job[0]
+    if kind == "record":
+        from kinova_bcil.tasks.record import RecordPlan, record_simulated
+
+        _, path, lengths, operators, setup, seed = job
+        return record_simulated(
+            RecordPlan(path, len(lengths), lengths, None, seed, False, False, operators=operators),
+            setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
+            on_done=lambda r: emit(
+                f"      {Path(path).name}/{r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, pad on desk "
+                f"{100 * r.contact_share:.0f}% of the run, {r.stats.get('realtime_factor', 0):.1f}x real time"
+            ),
+        )
+    from kinova_bcil.learning.policy import Policy
+    from kinova_bcil.recording.writer import RecordingFile
+    from kinova_bcil.tasks.record import episode_attrs
+
+    _, path, runs, model_dir, setup, (seed, duration, window) = job
+    out: list[PlayReport] = []
+    with RecordingFile(path) as rec:
+        for label, kind_, length, change, replay in runs:
+            policy = Policy.load(model_dir, backend="fast") if kind_ == "policy" else None
+            attrs = episode_attrs(setup, length, label, seed, duration)
+            attrs["notes"] = label
+            ep_rec = rec.begin_episode(
+                attrs, extras=["mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z"]
+            )
+            pr = None
+            try:
+                pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
+                              listeners=[ep_rec], label=label, window=window)
+            finally:
+                ep_rec.end(completed=bool(pr and pr.result.completed))
+            m = pr.metrics
+            emit(f"      {label}: pad on desk {100 * m.contact_share:.1f}% of stroke time, force mean "
+                 f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events")
+            out.append(pr)
+    return out
 
 
 def _fmt(x: float, spec: str = ".3g") -> str:
@@ -343,7 +432,8 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
               f"{play_work.get('work_p99_us', float('nan')):.0f} | {play_work.get('realtime_factor', 0):.1f} |",
               "", "## Figures", ""]
     lines += [f"![{f}]({f})" for f in figures]
-    lines += ["", "Files: `calibration.yaml`, `demos.h5`, `model/`, `play.h5`, `observations.json`.", ""]
+    lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`, `play*.h5`, "
+              "`observations.json`.", ""]
     atomic_write_text(out / "report.md", "\n".join(lines))
     atomic_write_text(out / "observations.json", json.dumps(
         {"stage_times": res.stage_times, "observations": o,

@@ -46,14 +46,26 @@ class MoppingWorld:
             out["hand_fx"], out["hand_fy"], out["hand_fz"] = float(hf[0]), float(hf[1]), float(hf[2])
         return out
 
-    def schedule_length_change(self, t: float, length: float) -> None:
-        """Change the mop's length at loop time t (s), as in the paper's last experiment."""
-        done = {"flag": False}
+    def schedule_length_change(self, t: float, length: float, ramp: float = 1.0) -> None:
+        """Change the mop's length from loop time t (s) to `length` (m) over `ramp` seconds, as in the paper's last
+        experiment. The handle telescopes in 10 ms steps: an instant 5 cm jump would put the pad inside the desk,
+        which no real mop does."""
+        state: dict[str, float] = {}
+        step_every = 10  # control periods between length steps
 
         def hook(arm: SimArm) -> None:
-            if not done["flag"] and arm.time >= t:
-                arm.set_mop_length(length)
-                done["flag"] = True
+            if state.get("done") or arm.time < t:
+                return
+            if "from" not in state:
+                state["from"] = arm.mop_length
+                state["k"] = 0
+            state["k"] += 1
+            if (state["k"] - 1) % step_every:
+                return
+            a = min(1.0, (arm.time - t) / ramp) if ramp > 0 else 1.0
+            arm.set_mop_length(state["from"] + a * (length - state["from"]))
+            if a >= 1.0:
+                state["done"] = 1.0
                 self.length_changes.append((arm.time, length))
 
         self.slave.add_hook(hook)
@@ -96,11 +108,19 @@ def attach_operator(
     """Hook a simulated operator onto the master. What it sees of the slave's scene: desk_top and mop_length (m),
     from which it picks its posture (see `OperatorConfig.posture_clearance`), and, with `slave`, whether the pad
     is on the desk."""
+    # The hand's wrench is recomputed every update_period and held in between: the master only moves through
+    # the slow force channel, so a 5 ms hold changes nothing it feels, and the hook is a large part of a cycle.
+    every = max(1, round(cfg.update_period / master.period))
     op = SimulatedOperator(
-        cfg, master.ee_position(), master.ee_rotation(), master.period, desk_top=desk_top, mop_length=mop_length
+        cfg, master.ee_position(), master.ee_rotation(), master.period * every, desk_top=desk_top,
+        mop_length=mop_length,
     )
+    count = [0]
 
     def hook(arm: SimArm) -> None:
+        count[0] += 1
+        if (count[0] - 1) % every:
+            return
         seen = None if slave is None else slave.in_contact()
         f, torque = op.wrench(
             arm.time, arm.ee_position(), arm.ee_velocity(), arm.ee_rotation(), arm.ee_angular_velocity(), seen

@@ -82,6 +82,10 @@ class OperatorConfig(BaseModel):
         3.0, gt=0, description="seeing the pad off the desk, the hand pushes down by at most this many press_force (1)"
     )
     max_torque: float = Field(6.0, gt=0, description="the wrist's strength: largest torque it applies (Nm)")
+    update_period: float = Field(
+        0.005, gt=0, le=0.05,
+        description="how often the hand's force is updated (s); a human's force changes far slower than 200 Hz",
+    )
     relax_time: float | None = Field(
         1.0,
         gt=0,
