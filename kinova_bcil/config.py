@@ -278,6 +278,11 @@ class DataConfig(Model):
         default=None, ge=0, description="episodes held out for validation; overrides val_fraction (1)"
     )
     norm_range: Literal["-1..1", "0..1"] = Field(default="-1..1", description="range of the min-max normaliser (1)")
+    stateful: bool = Field(
+        default=False,
+        description="train on whole series from t=0 by truncated backpropagation: a batch row is one series, its "
+        "consecutive windows are fed in order and the LSTM state is carried between them, as in play (on/off)",
+    )
     seed: int = Field(default=0, description="seed of the train/validation episode split (1)")
 
     @model_validator(mode="after")

@@ -413,3 +413,21 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
         r = runner.invoke(cmd, argv)
         assert r.exit_code == 1 and msg in r.output, r.output
         assert r.output.strip().count("\n") == 0, r.output
+
+
+def test_stateful_training_runs_whole_series_from_t0(episodes: list[Ep], tmp_path: Path) -> None:
+    """Stateful mode: series batches are the series' own first steps, and the model learns the causal map when
+    evaluated as play runs it (whole series from a zero state), under the same bounds as windowed training."""
+    dcfg = DCFG.model_copy(update={"stateful": True})
+    p = prepare(episodes, dcfg)
+    ws = p.train
+    assert ws.bounds is not None and ws.bounds.shape == (ws.n_series, 2)
+    x, y = ws.series_batch(np.array([0, 3]), 10)
+    np.testing.assert_array_equal(x[1], ws.x[ws.bounds[3, 0] : ws.bounds[3, 0] + 10])
+    # stride = window here (consecutive windows), a fifth of the windowed run's steps per epoch: more epochs
+    res = train(episodes, tmp_path / "s", SMALL, dcfg, TCFG.model_copy(update={"max_epochs": 50, "patience": 10}))
+    assert p.val is not None
+    baseline = float(np.mean((p.y_norm.transform(p.x_norm.inverse(p.val.x)) - p.val.y) ** 2))
+    variance = float(np.mean(np.var(p.val.y, axis=0)))
+    assert res.best_val < 0.25 * baseline, (res.best_val, baseline)
+    assert res.best_val < 0.05 * variance, (res.best_val, variance)

@@ -17,6 +17,9 @@ from kinova_bcil.errors import BcilError
 @click.option("--batch-size", type=int, default=100, show_default=True, help="series per mini-batch")
 @click.option("--window", type=int, default=200, show_default=True, help="window length (20 ms steps)")
 @click.option("--stride", type=int, default=50, show_default=True, help="window stride (20 ms steps)")
+@click.option("--stateful/--windows", default=False, show_default=True,
+              help="whole series from t=0 with the LSTM state carried across windows (as in play), or independent "
+              "windows from a zero state")
 @click.option("--hidden", type=int, default=200, show_default=True, help="units per LSTM layer")
 @click.option("--layers", type=int, default=4, show_default=True, help="LSTM layers")
 @click.option("--lr", type=float, default=1e-3, show_default=True, help="Adam learning rate")
@@ -41,6 +44,7 @@ def train(
     batch_size: int,
     window: int,
     stride: int,
+    stateful: bool,
     hidden: int,
     layers: int,
     lr: float,
@@ -65,6 +69,7 @@ def train(
             {
                 "window": window,
                 "stride": stride,
+                "stateful": stateful,
                 "val_episodes": val_episodes,
                 "val_fraction": val_fraction,
                 "seed": seed,

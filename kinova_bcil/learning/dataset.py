@@ -115,6 +115,13 @@ class WindowSet:
     starts: IntArray  # (W,) row in x where each window starts
     window: int  # network steps per window
     n_series: int
+    bounds: IntArray | None = None  # (n_series, 2): row in x where each series starts, and its length
+
+    def series_batch(self, which: IntArray, length: int) -> tuple[FloatArray, FloatArray]:
+        """(B, length, 18) inputs and targets: the first `length` steps of series `which` (for stateful training)."""
+        assert self.bounds is not None
+        rows = self.bounds[which, 0][:, None] + np.arange(length)[None, :]
+        return self.x[rows], self.y[rows]
 
     def __len__(self) -> int:
         return int(self.starts.shape[0])
@@ -129,7 +136,7 @@ def make_windows(series: Sequence[tuple[FloatArray, FloatArray]], window: int, s
     """Cut windows of `window` steps every `stride` steps from each series; a window never spans two series."""
     if window < 1 or stride < 1:
         raise LearningError("window and stride must be >= 1 network step")
-    xs, ys, starts = [], [], []
+    xs, ys, starts, bounds = [], [], [], []
     offset = 0
     for x, y in series:
         t = x.shape[0]
@@ -137,12 +144,14 @@ def make_windows(series: Sequence[tuple[FloatArray, FloatArray]], window: int, s
             starts.append(offset + np.arange(0, t - window + 1, stride, dtype=np.int64))
         xs.append(x)
         ys.append(y)
+        bounds.append((offset, t))
         offset += t
     if not xs:
         raise LearningError("no series to cut windows from")
     st = np.concatenate(starts) if starts else np.zeros(0, dtype=np.int64)
     return WindowSet(
-        x=np.concatenate(xs, axis=0), y=np.concatenate(ys, axis=0), starts=st, window=window, n_series=len(xs)
+        x=np.concatenate(xs, axis=0), y=np.concatenate(ys, axis=0), starts=st, window=window, n_series=len(xs),
+        bounds=np.asarray(bounds, dtype=np.int64),
     )
 
 

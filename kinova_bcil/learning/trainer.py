@@ -143,8 +143,36 @@ def mkldnn(enabled: bool) -> Iterator[None]:
         setattr(torch.backends.mkldnn, "enabled", before)  # noqa: B010
 
 
-def evaluate(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.device) -> float:
+def _series_batches(ws: WindowSet, order: np.ndarray, batch_size: int) -> list[tuple[np.ndarray, int]]:
+    """Batches of whole series for stateful training: (series indices, common length in whole windows)."""
+    assert ws.bounds is not None
+    out = []
+    for i in range(0, len(order), batch_size):
+        idx = order[i : i + batch_size]
+        n_win = int(ws.bounds[idx, 1].min()) // ws.window
+        if n_win > 0:
+            out.append((idx, n_win * ws.window))
+    return out
+
+
+def evaluate_series(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.device) -> float:
+    """Mean squared error of whole series, each run from a zero state at t=0: how the policy runs in play."""
+    model.eval()
+    total, count = 0.0, 0
+    with torch.inference_mode():
+        for idx, length in _series_batches(ws, np.arange(ws.n_series), batch_size):
+            x, y = ws.series_batch(idx, length)
+            pred, _ = model(torch.from_numpy(x).to(device=device, dtype=torch.float32))
+            yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
+            total += float(torch.sum((pred - yt) ** 2))
+            count += yt.numel()
+    return total / max(count, 1)
+
+
+def evaluate(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.device, stateful: bool = False) -> float:
     """Mean squared error over all windows of `ws` (normalised units); each window starts from a zero state."""
+    if stateful:
+        return evaluate_series(model, ws, batch_size, device)
     model.eval()
     total, count = 0.0, 0
     with torch.inference_mode():
@@ -271,27 +299,49 @@ def train(
         while epoch < tcfg.max_epochs and not stopped:
             epoch += 1
             model.train()
-            order = np.random.default_rng((tcfg.seed, epoch)).permutation(len(data.train))
+            rng = np.random.default_rng((tcfg.seed, epoch))
             t0 = time.perf_counter()
-            total, n_batches = 0.0, 0
-            for i in range(0, len(order), tcfg.batch_size):
-                x, y = data.train.batch(order[i : i + tcfg.batch_size])
+            total, n_batches, n_windows = 0.0, 0, 0
+            if dcfg.stateful:
+                # Truncated backpropagation through whole series: window after window of the same series, the
+                # state carried (detached) from one to the next, so the network learns to run from t=0 on.
+                chunks: list[tuple[np.ndarray, np.ndarray, bool]] = []
+                for idx, length in _series_batches(data.train, rng.permutation(data.train.n_series),
+                                                   tcfg.batch_size):
+                    x, y = data.train.series_batch(idx, length)
+                    for c in range(0, length, dcfg.window):
+                        chunks.append((x[:, c : c + dcfg.window], y[:, c : c + dcfg.window], c == 0))
+            else:
+                order = rng.permutation(len(data.train))
+                chunks = [
+                    (*data.train.batch(order[i : i + tcfg.batch_size]), True)
+                    for i in range(0, len(order), tcfg.batch_size)
+                ]
+            state = None
+            for x, y, first in chunks:
                 xt = torch.from_numpy(x).to(device=device, dtype=torch.float32)
                 yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
+                if first:
+                    state = None
                 opt.zero_grad(set_to_none=True)
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tcfg.precision == "bf16"):
-                    pred, _ = model(xt)
+                    pred, new_state = model(xt, state)
                 loss = loss_fn(pred.float(), yt)  # the loss and its gradient's start stay float32
                 if not torch.isfinite(loss):
                     raise LearningError(f"epoch {epoch}: training loss became {float(loss)}; lower --lr")
                 loss.backward()
                 opt.step()
+                if dcfg.stateful:
+                    state = (new_state[0].detach().float(), new_state[1].detach().float())
                 total += float(loss.detach())
                 n_batches += 1
+                n_windows += xt.shape[0]
             seconds = time.perf_counter() - t0
             train_mse = total / max(n_batches, 1)
             # Without validation episodes the stopping rule falls back to the training loss.
-            val_mse = evaluate(model, data.val, tcfg.batch_size, device) if data.val is not None else train_mse
+            val_mse = (
+                evaluate(model, data.val, tcfg.batch_size, device, dcfg.stateful) if data.val is not None else train_mse
+            )
             improved = val_mse < best_val - tcfg.min_delta
             if improved:
                 best_val, bad, best_epoch = val_mse, 0, epoch
@@ -304,7 +354,7 @@ def train(
                 "best_val_mse": best_val,
                 "lr": tcfg.lr,
                 "seconds": seconds,
-                "series_per_s": len(order) / seconds if seconds > 0 else 0.0,
+                "series_per_s": n_windows / seconds if seconds > 0 else 0.0,
             }
             history.append(row)
             if improved:
