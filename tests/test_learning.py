@@ -424,6 +424,7 @@ def test_stateful_training_runs_whole_series_from_t0(episodes: list[Ep], tmp_pat
     assert ws.bounds is not None and ws.bounds.shape == (ws.n_series, 2)
     x, y = ws.series_batch(np.array([0, 3]), 10)
     np.testing.assert_array_equal(x[1], ws.x[ws.bounds[3, 0] : ws.bounds[3, 0] + 10])
+    np.testing.assert_array_equal(y[0], ws.y[ws.bounds[0, 0] : ws.bounds[0, 0] + 10])
     # stride = window here (consecutive windows), a fifth of the windowed run's steps per epoch: more epochs
     res = train(episodes, tmp_path / "s", SMALL, dcfg, TCFG.model_copy(update={"max_epochs": 50, "patience": 10}))
     assert p.val is not None
