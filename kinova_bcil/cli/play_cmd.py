@@ -39,6 +39,8 @@ def parse_change(spec: str | None) -> tuple[float, float] | None:
 @click.option("--record", "record_file", type=click.Path(dir_okay=False), help="record the run (HDF5, appended)")
 @click.option("--backend", type=click.Choice(["fast", "torch", "onnx"]), default="fast", show_default=True,
               help="single-step inference path")
+@click.option("--blend-in", type=float, default=1.0, show_default=True,
+              help="s over which the slave's target moves from its own response to the prediction")
 @click.option("--realtime/--lockstep", default=False, show_default=True)
 @click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)")
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
@@ -47,7 +49,7 @@ def parse_change(spec: str | None) -> tuple[float, float] | None:
 @bcil_errors
 def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
          replay_file: str | None, episode: int, mop_length: float, change: str | None, duration: float,
-         record_file: str | None, backend: str, realtime: bool, gains_file: str | None,
+         record_file: str | None, backend: str, blend_in: float, realtime: bool, gains_file: str | None,
          calibration_file: str | None, loop_file: str | None, arm_file: str | None) -> None:
     """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
@@ -93,7 +95,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     try:
         report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
                           realtime=realtime, listeners=listeners, label=label,
-                          simulated=is_sim(slave_interface))
+                          simulated=is_sim(slave_interface), blend_in=blend_in)
     finally:
         if ep is not None:
             ep.end(completed=bool(report and report.result.completed))

@@ -90,6 +90,7 @@ class PlayCycle:
         replay: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         limits: tuple[Vec6, Vec6, Vec6, Vec6] | None = None,
         extras: ExtrasFn | None = None,
+        blend_in: float = 0.0,
     ) -> None:
         if (predictor is None) == (replay is None):
             raise ValueError("give exactly one of predictor or replay")
@@ -99,6 +100,9 @@ class PlayCycle:
         self.replay = replay
         self.limits = limits  # (lower, upper, velocity limit, torque limit)
         self.extras = extras
+        # s over which the target moves from the slave's own response to the prediction: the LSTM starts from a
+        # zero state, and its first outputs (least constrained by training) would otherwise kick the arm
+        self.blend_in = blend_in
         self.refused = 0
         self._prev: tuple[Vec6, Vec6, Vec6] | None = None
         self._cur: tuple[Vec6, Vec6, Vec6] | None = None
@@ -158,6 +162,11 @@ class PlayCycle:
         a = phase / self.decimation
         p, c = self._prev, self._cur
         self._hat = (p[0] + a * (c[0] - p[0]), p[1] + a * (c[1] - p[1]), p[2] + a * (c[2] - p[2]))
+        if self.blend_in > 0 and tick.t < self.blend_in:
+            b = tick.t / self.blend_in
+            th, dth, tau = self._hat
+            # from "master = slave, forces balanced" to the prediction
+            self._hat = (s.theta + b * (th - s.theta), b * dth + (1 - b) * s.dtheta, b * tau - (1 - b) * s.tau)
         out = self.controller.step_slave(self._hat[0], self._hat[1], self._hat[2], s.theta, s.dtheta, s.tau)
         self._last_res_dtheta = out.res_s.dtheta
         self._out = (out.tau_ref_s, out.res_s.dtheta)

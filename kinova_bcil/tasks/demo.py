@@ -50,9 +50,13 @@ class DemoConfig(BaseModel):
     demo_lengths: tuple[float, float] = Field(default=(0.46, 0.55), description="mop lengths spread over demos (m)")
     operator: OperatorConfig = Field(default_factory=OperatorConfig, description="the simulated demonstrator")
     model: ModelConfig = Field(default_factory=ModelConfig, description="LSTM sizes (paper: 4 x 200)")
-    data: DataConfig = Field(default_factory=lambda: DataConfig(window=200, stride=100), description="windows")
+    data: DataConfig = Field(
+        default_factory=lambda: DataConfig(window=200, stride=200, stateful=True),
+        description="whole series from t=0, 4 s windows with the state carried (as the policy runs in play)",
+    )
     train: TrainConfig = Field(
-        default_factory=lambda: TrainConfig(max_epochs=12, patience=4), description="training (batch 100 series)"
+        default_factory=lambda: TrainConfig(max_epochs=24, patience=6, precision="bf16"),
+        description="training: batches of 100 series; bf16 autocast (float32 weights) to fit the 15 min budget",
     )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
@@ -71,7 +75,7 @@ class DemoConfig(BaseModel):
             n_demos=2,
             operator=op,
             model=ModelConfig(hidden_size=16, num_layers=1),
-            data=DataConfig(window=50, stride=25),
+            data=DataConfig(window=50, stride=50, stateful=True),
             train=TrainConfig(max_epochs=1, patience=1),
             change_time=6.0,
         )

@@ -95,6 +95,7 @@ def play_run(
     label: str = "",
     window: tuple[float, float] | None = None,
     simulated: bool = True,
+    blend_in: float = 1.0,
 ) -> PlayReport:
     """One autonomous run on the slave; on the simulator the mopping world is built for it."""
     tcfg = slave or TransportConfig(channel="slave")
@@ -110,7 +111,7 @@ def play_run(
     try:
         result = run_play(
             tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
-            listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep,
+            listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep, blend_in=blend_in,
         )
     finally:
         if world is not None:

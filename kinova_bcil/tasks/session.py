@@ -101,6 +101,7 @@ def run_play(
     listeners: Sequence[Listener] = (),
     extras: ExtrasFn | None = None,
     on_runner: Callable[[Runner], None] | None = None,
+    blend_in: float = 0.0,
 ) -> RunResult:
     arm = setup.arm
     limits = (
@@ -111,7 +112,8 @@ def run_play(
     )
     with open_arms([slave], setup) as arms:
         cycle = PlayCycle(
-            setup.controller(), setup.loop.decimation, predictor=predictor, replay=replay, limits=limits, extras=extras
+            setup.controller(), setup.loop.decimation, predictor=predictor, replay=replay, limits=limits, extras=extras,
+            blend_in=blend_in,
         )
         runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=listeners)
         if on_runner:
