@@ -72,7 +72,8 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     if model is not None:
         from kinova_bcil.learning.policy import Policy
 
-        predictor = Policy.load(model, backend=backend)  # type: ignore[arg-type]
+        # the fast backend splits each step: the recurrent half runs in the cycle after (PlayCycle)
+        predictor = Policy.load(model, backend=backend, deferred=backend == "fast")  # type: ignore[arg-type]
         label = f"policy {model}"
     else:
         assert replay_file is not None

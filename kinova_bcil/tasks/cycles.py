@@ -103,6 +103,7 @@ class PlayCycle:
         # s over which the target moves from the slave's own response to the prediction: the LSTM starts from a
         # zero state, and its first outputs (least constrained by training) would otherwise kick the arm
         self.blend_in = blend_in
+        self._prepare = getattr(predictor, "prepare_next", None) if getattr(predictor, "deferred", False) else None
         self.refused = 0
         self._prev: tuple[Vec6, Vec6, Vec6] | None = None
         self._cur: tuple[Vec6, Vec6, Vec6] | None = None
@@ -158,6 +159,10 @@ class PlayCycle:
             new = self._check(self._predict(tick, s), tick.t)
             self._prev = self._cur if self._cur is not None else new
             self._cur = new
+        elif phase == 1 and self._prepare is not None:
+            # the recurrent half of the next network step does not depend on the next input: do it now, in a
+            # cycle with nothing else to do, so the step at phase 0 costs only the input half
+            self._prepare()
         assert self._prev is not None
         a = phase / self.decimation
         p, c = self._prev, self._cur

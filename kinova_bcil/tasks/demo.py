@@ -331,7 +331,7 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
     out: list[PlayReport] = []
     with RecordingFile(path) as rec:
         for label, kind_, length, change, replay in runs:
-            policy = Policy.load(model_dir, backend="fast") if kind_ == "policy" else None
+            policy = Policy.load(model_dir, backend="fast", deferred=True) if kind_ == "policy" else None
             attrs = episode_attrs(setup, length, label, seed, duration)
             attrs["notes"] = label
             ep_rec = rec.begin_episode(
