@@ -317,3 +317,9 @@ class TrainConfig(Model):
         description="arithmetic of forward/backward: float32, or bf16 autocast (about 2x faster on CPUs with AMX; "
         "weights and the optimiser stay float32)",
     )
+    clip_grad: float | None = Field(
+        default=None, gt=0, description="clip the gradient's global norm to this (1); None: no clipping"
+    )
+    lr_schedule: Literal["constant", "cosine"] = Field(
+        default="constant", description="learning rate over the epochs: constant, or cosine decay to lr/20"
+    )

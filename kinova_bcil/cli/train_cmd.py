@@ -35,6 +35,9 @@ from kinova_bcil.errors import BcilError
     show_default=True,
     help="bf16 autocast trains about 2x faster on CPUs with AMX",
 )
+@click.option("--clip-grad", type=float, default=None, help="clip the gradient's global norm (off by default)")
+@click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant", show_default=True,
+              help="cosine: decay the learning rate to lr/20 over the epochs")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
 @click.option("--quiet", is_flag=True, help="print only the summary")
 def train(
@@ -54,6 +57,8 @@ def train(
     val_fraction: float,
     device: str,
     precision: str,
+    clip_grad: float | None,
+    lr_schedule: str,
     resume: bool,
     quiet: bool,
 ) -> None:
@@ -86,6 +91,8 @@ def train(
                 "seed": seed,
                 "device": device,
                 "precision": precision,
+                "clip_grad": clip_grad,
+                "lr_schedule": lr_schedule,
             },
             "options",
         )

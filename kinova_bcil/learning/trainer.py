@@ -299,6 +299,12 @@ def train(
         while epoch < tcfg.max_epochs and not stopped:
             epoch += 1
             model.train()
+            if tcfg.lr_schedule == "cosine":
+                # from lr down to lr/20 over max_epochs: a noisy TBPTT loss settles instead of jumping between epochs
+                frac = (epoch - 1) / max(tcfg.max_epochs - 1, 1)
+                lr_now = tcfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+                for group in opt.param_groups:
+                    group["lr"] = lr_now
             rng = np.random.default_rng((tcfg.seed, epoch))
             t0 = time.perf_counter()
             total, n_batches, n_windows = 0.0, 0, 0
@@ -330,6 +336,8 @@ def train(
                 if not torch.isfinite(loss):
                     raise LearningError(f"epoch {epoch}: training loss became {float(loss)}; lower --lr")
                 loss.backward()
+                if tcfg.clip_grad is not None:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.clip_grad)
                 opt.step()
                 if dcfg.stateful:
                     state = (new_state[0].detach().float(), new_state[1].detach().float())
@@ -352,7 +360,7 @@ def train(
                 "train_mse": train_mse,
                 "val_mse": val_mse,
                 "best_val_mse": best_val,
-                "lr": tcfg.lr,
+                "lr": float(opt.param_groups[0]["lr"]),
                 "seconds": seconds,
                 "series_per_s": n_windows / seconds if seconds > 0 else 0.0,
             }
