@@ -93,7 +93,7 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
                                  "--layers", "1", "--window", "20", "--stride", "10", "--quiet"])
     assert r.exit_code == 0, r.output
     log = tmp_path / "play.h5"
-    r = CliRunner().invoke(cli, ["play", str(model), "--duration", "2", "--change-length", "1:0.53",
+    r = CliRunner().invoke(cli, ["play", str(model), "--duration", "2", "--change-length", "1:0.53:0.5",
                                  "--record", str(log)])
     assert r.exit_code == 0, r.output
     assert "contact share of stroke time" in r.output

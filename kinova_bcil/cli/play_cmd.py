@@ -12,19 +12,25 @@ from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
 
 
-def parse_change(spec: str | None) -> tuple[float, float] | None:
+def parse_change(spec: str | None) -> tuple[float, float, float] | None:
+    """T:L or T:L:RAMP (s, m, s); the handle extends over RAMP seconds (default 3 s, as a person does it)."""
     if not spec:
         return None
     try:
-        t_s, l_s = spec.split(":", 1)
-        t, length = float(t_s), float(l_s)
+        parts = [float(x) for x in spec.split(":")]
+        if len(parts) not in (2, 3):
+            raise ValueError(spec)
+        t, length = parts[0], parts[1]
+        ramp = parts[2] if len(parts) == 3 else 3.0
     except ValueError:
         raise click.BadParameter(
             f"'{spec}' is not T:L (time s, length m), e.g. 30:0.53", param_hint="--change-length"
         ) from None
-    if t < 0 or not 0.3 <= length <= 0.7:
-        raise click.BadParameter(f"'{spec}': T must be >= 0 s and L within 0.3..0.7 m", param_hint="--change-length")
-    return t, length
+    if t < 0 or ramp < 0 or not 0.3 <= length <= 0.7:
+        raise click.BadParameter(
+            f"'{spec}': T and RAMP must be >= 0 s and L within 0.3..0.7 m", param_hint="--change-length"
+        )
+    return t, length, ramp
 
 
 @click.command("play")
@@ -34,7 +40,8 @@ def parse_change(spec: str | None) -> tuple[float, float] | None:
               help="motion-copying baseline: replay the master response of an episode of this HDF5 file")
 @click.option("--episode", type=int, default=0, show_default=True, help="episode to replay with --replay")
 @click.option("--mop-length", type=float, default=0.48, show_default=True, help="simulated mop length (m)")
-@click.option("--change-length", "change", default=None, help="T:L, change the mop to L m at t = T s")
+@click.option("--change-length", "change", default=None,
+              help="T:L[:RAMP], extend/shorten the mop to L m from t = T s over RAMP s (default 3)")
 @click.option("--duration", type=float, default=60.0, show_default=True, help="run length (s)")
 @click.option("--record", "record_file", type=click.Path(dir_okay=False), help="record the run (HDF5, appended)")
 @click.option("--backend", type=click.Choice(["fast", "torch", "onnx"]), default="fast", show_default=True,

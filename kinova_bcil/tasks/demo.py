@@ -55,11 +55,17 @@ class DemoConfig(BaseModel):
         description="whole series from t=0, 4 s windows with the state carried (as the policy runs in play)",
     )
     train: TrainConfig = Field(
-        default_factory=lambda: TrainConfig(max_epochs=24, patience=6, precision="bf16"),
-        description="training: batches of 100 series; bf16 autocast (float32 weights) to fit the 15 min budget",
+        default_factory=lambda: TrainConfig(
+            max_epochs=24, patience=8, precision="bf16", clip_grad=1.0, lr_schedule="cosine"
+        ),
+        description="training: batches of 100 series; bf16 autocast (float32 weights) to fit the 15 min budget; "
+        "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run",
     )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
+    change_ramp: float = Field(
+        default=3.0, ge=0, description="how long the telescopic handle takes to extend, as a person does it (s)"
+    )
     play_duration: float | None = Field(default=None, description="play run length (s); None: the operator's script")
     workers: int = Field(
         default=2, ge=1, le=8,
@@ -157,9 +163,9 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     conditions = [
         ("480 mm", l480, None, _closest(lengths, l530)),
         ("530 mm", l530, None, _closest(lengths, l480)),
-        ("480 -> 530 mm", l480, (cfg.change_time, l530), _closest(lengths, l480)),
+        ("480 -> 530 mm", l480, (cfg.change_time, l530, cfg.change_ramp), _closest(lengths, l480)),
     ]
-    runs: list[tuple[str, str, float, tuple[float, float] | None, Any]] = []
+    runs: list[tuple[str, str, float, tuple[float, ...] | None, Any]] = []
     for name, length, change, k in conditions:
         runs.append((f"policy {name}", "policy", length, change, None))
         ep = demo_eps[k]

@@ -69,7 +69,7 @@ class Trace:
 class PlayReport:
     label: str
     mop_length: float
-    change: tuple[float, float] | None
+    change: tuple[float, ...] | None  # (t s, length m[, ramp s])
     result: RunResult
     metrics: MoppingMetrics
     trace: Trace
@@ -88,7 +88,7 @@ def play_run(
     duration: float,
     predictor: Predictor | None = None,
     replay: tuple[Arr, Arr, Arr] | None = None,
-    change: tuple[float, float] | None = None,
+    change: tuple[float, ...] | None = None,
     slave: TransportConfig | None = None,
     realtime: bool = False,
     listeners: Sequence[Listener] = (),

@@ -46,7 +46,7 @@ class MoppingWorld:
             out["hand_fx"], out["hand_fy"], out["hand_fz"] = float(hf[0]), float(hf[1]), float(hf[2])
         return out
 
-    def schedule_length_change(self, t: float, length: float, ramp: float = 1.0) -> None:
+    def schedule_length_change(self, t: float, length: float, ramp: float = 3.0) -> None:
         """Change the mop's length from loop time t (s) to `length` (m) over `ramp` seconds, as in the paper's last
         experiment. The handle telescopes in 10 ms steps: an instant 5 cm jump would put the pad inside the desk,
         which no real mop does."""
