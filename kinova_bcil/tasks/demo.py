@@ -429,6 +429,16 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
             f"{o['tau1_amp_530']:.3f} Nm (means {o['tau1_mean_480']:.3f} vs {o['tau1_mean_530']:.3f} Nm): "
             f"**{'holds' if o['torque_holds'] else 'does not hold'}**.",
         ]
+        if not o["angle_holds"]:
+            f480 = res.plays[0][0].metrics.stroke_frequency
+            f530 = res.plays[1][0].metrics.stroke_frequency
+            lines.append(
+                "   Why: the two autonomous runs are not aligned in time. Nothing clocks the policy's strokes but its "
+                f"own state, and here they ran at {f480:.3f} Hz at 480 mm and {f530:.3f} Hz at 530 mm, so a "
+                "sample-by-sample difference compares different phases of a stroke and is as large as the stroke. "
+                "The paper's figures compare shapes by eye; compare the angle figures below, or stroke length and "
+                "frequency in the table above."
+            )
         if not o["torque_holds"]:
             lines.append("   In this world the shorter mop needs the shoulder lowered further, which changes the lever "
                          "of the pad force on joint 1 as well as its size; the amplitude of the stroke-driving torque "
