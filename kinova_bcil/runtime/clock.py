@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_SPIN = 0.0004  # s of busy-waiting before each deadline
+_SPIN = 0.0009  # s of busy-waiting before each deadline (sleep wakes up to ~0.5 ms late on this VM)
 
 
 @dataclass(slots=True)
