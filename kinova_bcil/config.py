@@ -47,6 +47,16 @@ def _positive(name: str, v: list[float]) -> list[float]:
     return v
 
 
+def periods_ratio(network_period: float, control_period: float) -> int:
+    """Control periods per network period; ValueError unless the network period is a whole multiple."""
+    ratio = network_period / control_period
+    if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
+        raise ValueError(
+            f"network_period ({network_period} s) must be a whole multiple of control_period ({control_period} s)"
+        )
+    return round(ratio)
+
+
 class Model(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
 
@@ -156,18 +166,13 @@ class LoopConfig(Model):
 
     @model_validator(mode="after")
     def _multiple(self) -> LoopConfig:
-        ratio = self.network_period / self.control_period
-        if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
-            raise ValueError(
-                f"network_period ({self.network_period} s) must be a whole multiple of "
-                f"control_period ({self.control_period} s)"
-            )
+        periods_ratio(self.network_period, self.control_period)
         return self
 
     @property
     def decimation(self) -> int:
         """Control periods per network period (20 in the paper)."""
-        return round(self.network_period / self.control_period)
+        return periods_ratio(self.network_period, self.control_period)
 
 
 class TransportConfig(Model):
@@ -287,18 +292,13 @@ class DataConfig(Model):
 
     @model_validator(mode="after")
     def _multiple(self) -> DataConfig:
-        ratio = self.network_period / self.control_period
-        if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
-            raise ValueError(
-                f"network_period ({self.network_period} s) must be a whole multiple of "
-                f"control_period ({self.control_period} s)"
-            )
+        periods_ratio(self.network_period, self.control_period)
         return self
 
     @property
     def factor(self) -> int:
         """Augmentation factor: phase offsets per network period (20 in the paper)."""
-        return round(self.network_period / self.control_period)
+        return periods_ratio(self.network_period, self.control_period)
 
 
 class TrainConfig(Model):
