@@ -114,6 +114,10 @@ class KinovaGen2:
             self._t = Transport(self.transport_cfg)
             self._tstats = self._t.stats
         self._t.drain()
+        self.status()
+
+    def status(self) -> list[P.Gen2Message]:
+        """Each joint's STATUS reply; ReplyTimeout naming the joints that did not answer."""
         for j in range(N_JOINTS):
             self._send(P.Command.STATUS_REQUEST, P.joint_address(j), (self._next_seq(),))
         got = self._collect(P.Command.STATUS, self.loop.reply_timeout * 20)
@@ -121,13 +125,6 @@ class KinovaGen2:
         if missing:
             self.stats.timeouts += 1
             raise ReplyTimeout(f"{self.name}: no answer from joint(s) {', '.join(map(str, missing))}")
-
-    def status(self) -> list[P.Gen2Message]:
-        for j in range(N_JOINTS):
-            self._send(P.Command.STATUS_REQUEST, P.joint_address(j), (self._next_seq(),))
-        got = self._collect(P.Command.STATUS, self.loop.reply_timeout * 20)
-        if any(g is None for g in got):
-            raise ReplyTimeout(f"{self.name}: status request unanswered")
         return [g for g in got if g is not None]
 
     def enable(self, mode: str = "velocity") -> None:
@@ -232,8 +229,9 @@ class KinovaGen2:
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
 
-    def _decode_other(self, frame: can.Message) -> P.Gen2Message | None:
-        """The generic path: split classic frames, errors raised by joints, anything not for the host."""
+    def _decode_other(self, frame: can.Message, expected: P.Command = P.Command.JOINT_STATE) -> P.Gen2Message | None:
+        """The generic path: split classic frames, errors raised by joints, anything not for the host; a message of
+        another command than `expected` is counted as stale and still returned."""
         try:
             m = self._reasm.feed(frame)
         except ProtocolError:
@@ -244,7 +242,7 @@ class KinovaGen2:
         if m.command is P.Command.ERROR:
             self.stats.joint_errors.append((m.src - P.JOINT_BASE, int(m.values[0])))
             return None
-        if m.command is not P.Command.JOINT_STATE:
+        if m.command is not expected:
             self.stats.stale_frames += 1
         return m
 
@@ -330,22 +328,10 @@ class KinovaGen2:
                 if time.perf_counter() >= deadline:
                     break
                 continue
-            try:
-                m = self._reasm.feed(frame)
-            except ProtocolError:
-                self.stats.protocol_errors += 1  # counted and dropped, never used
-                continue
-            if m is None or m.dst not in (P.HOST, P.BROADCAST):
+            m = self._decode_other(frame, command)
+            if m is None or m.command is not command:
                 continue
             j = m.src - P.JOINT_BASE
-            if not 0 <= j < N_JOINTS:
-                continue
-            if m.command is P.Command.ERROR:
-                self.stats.joint_errors.append((j, int(m.values[0])))
-                continue
-            if m.command is not command:
-                self.stats.stale_frames += 1
-                continue
             if got[j] is None:
                 remaining -= 1
             got[j] = m

@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from kinova_bcil.control.bilateral import BilateralController, BilateralOutput, Responses
+from kinova_bcil.control.bilateral import BilateralController, BilateralOutput, Responses, SlaveOutput
 from kinova_bcil.runtime.clock import Tick
 from kinova_bcil.types import ArmSample, ArmState, CycleSample, Vec6
 
@@ -109,12 +109,13 @@ class PlayCycle:
         self._cur: tuple[Vec6, Vec6, Vec6] | None = None
         self._hat: tuple[Vec6, Vec6, Vec6] = (np.zeros(6), np.zeros(6), np.zeros(6))
         self._last_res_dtheta = np.zeros(6)
-        self._out: tuple[Vec6, Vec6] = (np.zeros(6), np.zeros(6))
+        self._last: SlaveOutput | None = None  # the law's last output: tau_ref and the responses it used
 
     def reset(self, states: Sequence[ArmState]) -> None:
         (s,) = states
         self.controller.reset(s.theta, s.dtheta, s.theta, s.dtheta)
         self._last_res_dtheta = s.dtheta.copy()
+        self._last = None
         self._prev = self._cur = None
         if self.predictor is not None:
             self.predictor.reset()
@@ -174,8 +175,7 @@ class PlayCycle:
             self._hat = (s.theta + b * (th - s.theta), b * dth + (1 - b) * s.dtheta, b * tau - (1 - b) * s.tau)
         out = self.controller.step_slave(self._hat[0], self._hat[1], self._hat[2], s.theta, s.dtheta, s.tau)
         self._last_res_dtheta = out.res_s.dtheta
-        self._out = (out.tau_ref_s, out.res_s.dtheta)
-        self._res = out.res_s
+        self._last = out
         return [out.cmd_s]
 
     def sample(self, tick: Tick, states: Sequence[ArmState], sent: Sequence[Vec6]) -> CycleSample:
@@ -183,6 +183,8 @@ class PlayCycle:
         th, dth, tau = self._hat
         z = np.zeros(6)
         master = ArmSample(ArmState(th.copy(), dth.copy(), tau.copy(), z, s.stamp), z, z)
-        res = getattr(self, "_res", Responses(s.theta, s.dtheta, s.tau))
-        slave = _arm_sample(res, s, sent[0], self._out[0])
+        if self._last is None:  # a held cycle before the first compute: report the raw state
+            slave = _arm_sample(Responses(s.theta, s.dtheta, s.tau), s, sent[0], z)
+        else:
+            slave = _arm_sample(self._last.res_s, s, sent[0], self._last.tau_ref_s)
         return CycleSample(tick.k, tick.t, master, slave, self.extras() if self.extras else {})
