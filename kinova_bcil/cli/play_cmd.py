@@ -61,7 +61,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline)."""
-    from kinova_bcil.tasks.experiment import play_run, replay_arrays
+    from kinova_bcil.tasks.experiment import PLAY_EXTRAS, play_run, replay_arrays
     from kinova_bcil.tasks.record import episode_attrs
 
     if (model is None) == (replay_file is None):
@@ -96,8 +96,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
         rec = RecordingFile(record_file, resume=True)
         attrs = episode_attrs(setup, mop_length, label, -1, duration)
         attrs["notes"] = f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else "")
-        extras = ["mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z"]
-        ep = rec.begin_episode(attrs, extras=extras)
+        ep = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
         listeners.append(ep)
     report = None
     try:

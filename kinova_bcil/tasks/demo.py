@@ -31,7 +31,7 @@ from kinova_bcil.config import (
     save_yaml,
 )
 from kinova_bcil.fileio import atomic_write_text
-from kinova_bcil.tasks.experiment import PlayReport, amplitude, play_run, stroke_window
+from kinova_bcil.tasks.experiment import PLAY_EXTRAS, PlayReport, amplitude, play_run, stroke_window
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup
 
@@ -341,7 +341,7 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
             attrs = episode_attrs(setup, length, label, seed, duration)
             attrs["notes"] = label
             ep_rec = rec.begin_episode(
-                attrs, extras=["mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z"]
+                attrs, extras=list(PLAY_EXTRAS)
             )
             pr = None
             try:

@@ -24,6 +24,8 @@ from kinova_bcil.tasks.session import ControlSetup, run_play
 from kinova_bcil.types import CycleSample
 
 Arr = npt.NDArray[np.float64]
+# the world's signals a recorded play run keeps (the slave's world has no operator, so no hand force)
+PLAY_EXTRAS = ("mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z")
 
 
 class Trace:
