@@ -41,6 +41,36 @@ def test_read_matches_the_simulators_ground_truth(fd: bool) -> None:
         assert s.theta.shape == (6,) and s.theta.dtype == np.float64
 
 
+@pytest.mark.parametrize("mode", ["velocity", "position", "torque"])
+def test_group_commands_on_fd_move_the_arm_as_per_joint_commands_on_classic_can(mode: str) -> None:
+    # The same command sequence through one group frame a cycle (CAN FD) and six single frames (classic CAN):
+    # the simulated joints must end up in the same state, to float32 wire precision.
+    finals = []
+    for fd, ch in ((True, "fd"), (False, "classic")):
+        arm = registry.create(ch, SimConfig(tool="none"))
+        capture: list[can.Message] = []
+        with _driver(channel=ch, fd=fd, capture=capture) as d:
+            d.enable(mode)
+            s = d.read()
+            theta0 = s.theta.copy()
+            for k in range(300):
+                s = d.read()
+                w = np.sin(0.01 * k + np.arange(6))
+                if mode == "velocity":
+                    d.command(0.2 * w)
+                elif mode == "position":
+                    d.command(theta0 + 0.05 * w)
+                else:
+                    d.command(s.tau_raw - s.tau + 0.5 * w)  # gravity plus a small torque
+            finals.append(arm.qpos)
+        kinds = {P.split_id(m.arbitration_id)[0] for m in capture if not m.is_rx}
+        single = {"velocity": P.Command.VELOCITY_CMD, "position": P.Command.POSITION_CMD,
+                  "torque": P.Command.TORQUE_CMD}[mode]
+        assert (P.GROUP_OF[single] in kinds) == fd and (single in kinds) == (not fd)
+    np.testing.assert_allclose(finals[0], finals[1], atol=1e-6)
+    assert np.abs(finals[0] - theta0).max() > 1e-3  # the commands did move the arm
+
+
 def test_velocity_step_through_the_driver_settles() -> None:
     arm = registry.create("t", SimConfig(tool="none"))
     with _driver() as d:
@@ -128,15 +158,19 @@ def test_cantools_decodes_a_live_capture_to_the_drivers_values() -> None:
             d.command(np.full(6, 0.01 * k))
     states = [m for m in capture if P.split_id(m.arbitration_id)[0] == P.Command.JOINT_STATE]
     assert len(states) == 6 * 20
-    cmds = [m for m in capture if P.split_id(m.arbitration_id)[0] == P.Command.VELOCITY_CMD]
+    cmds = [m for m in capture if P.split_id(m.arbitration_id)[0] == P.Command.GROUP_VELOCITY_CMD]
+    assert len(cmds) == 20 + 1  # one group frame a cycle on CAN FD, and the stop's zero command
     for i, r in enumerate(readings):
         for j in range(6):
             dec = db.decode_message(states[6 * i + j].arbitration_id, bytes(states[6 * i + j].data))
             assert db.get_message_by_frame_id(states[6 * i + j].arbitration_id).name == f"JOINT_STATE_J{j}_HOST"
             assert np.deg2rad(dec["position"]) == pytest.approx(r.theta[j], abs=1e-9)
             assert dec["torque_gf"] == pytest.approx(r.tau[j], abs=1e-12)
-    last = db.decode_message(cmds[-7].arbitration_id, bytes(cmds[-7].data))  # the 6 after it are the stop
-    assert np.deg2rad(last["velocity"]) == pytest.approx(0.19, rel=1e-6)
+    for k, frame in enumerate(cmds):
+        dec = db.decode_message(frame.arbitration_id, bytes(frame.data))
+        sent = 0.0 if k == 20 else 0.01 * k
+        for j in range(6):
+            assert np.deg2rad(dec[f"velocity_{j}"]) == pytest.approx(sent, rel=1e-6, abs=1e-12)
 
 
 def test_bcil_info_as_a_user_runs_it(tmp_path: Path) -> None:

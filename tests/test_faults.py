@@ -34,6 +34,7 @@ T = 0.001
 LOOP = LoopConfig(reply_timeout=2e-4)
 VEL_LIMIT_DEG = np.asarray(default_arm().velocity_limit) * 180.0 / math.pi
 _CMD = P.LAYOUTS[P.Command.VELOCITY_CMD].struct
+_GROUP = P.LAYOUTS[P.Command.GROUP_VELOCITY_CMD].struct
 
 
 @pytest.fixture(autouse=True)
@@ -58,17 +59,22 @@ class FrameCheck:
         if src != P.HOST:
             return
         if cmd == P.Command.VELOCITY_CMD:
-            self.commands += 1
-            v = _CMD.unpack_from(bytes(msg.data))[0]
-            j = dst - P.JOINT_BASE
-            if not math.isfinite(v) or abs(v) > VEL_LIMIT_DEG[j] * (1 + 1e-6):
-                self.bad.append(f"joint {j}: {v} deg/s at t={msg.timestamp}")
-            if v == 0.0 and j == 0:
-                self.zero_cmd_times.append(msg.timestamp)
+            self._check(dst - P.JOINT_BASE, _CMD.unpack_from(bytes(msg.data))[0], msg.timestamp)
+        elif cmd == P.Command.GROUP_VELOCITY_CMD:  # CAN FD: the six joints' commands in one frame
+            for j, v in enumerate(_GROUP.unpack_from(bytes(msg.data))[:6]):
+                self._check(j, v, msg.timestamp)
         elif cmd == P.Command.SET_MODE:
             mode = struct.unpack_from("<I", bytes(msg.data))[0]
             if mode == P.Mode.IDLE:
                 self.stops.append(msg.timestamp)
+
+
+    def _check(self, j: int, v: float, t: float) -> None:
+        self.commands += 1
+        if not math.isfinite(v) or abs(v) > VEL_LIMIT_DEG[j] * (1 + 1e-6):
+            self.bad.append(f"joint {j}: {v} deg/s at t={t}")
+        if v == 0.0 and j == 0:
+            self.zero_cmd_times.append(t)
 
 
 def _setup(loop: LoopConfig = LOOP) -> ControlSetup:
@@ -141,7 +147,8 @@ def test_one_percent_drops_on_both_arms_for_60_s() -> None:
     assert r.missed == f["missed_cycles"] == len(set(gm.incomplete_cycles) | set(gs.incomplete_cycles))
     assert f["max_consecutive_missed"] <= LOOP.max_missed_cycles
     # lost command frames: the joint keeps its last command (1 ms old), nothing to detect or count on the host
-    assert gm.dropped_commands > 2000 and gs.dropped_commands > 2000
+    # (CAN FD: one group command frame a cycle, so 1% of 60000 frames; each lost one held all six joints)
+    assert gm.dropped_commands > 450 and gs.dropped_commands > 450
     assert f["arm0.protocol_errors"] == f["arm1.protocol_errors"] == 0
     assert not cm.bad and not cs.bad and cm.commands > 6 * 59000
     print(f"\n60 s at 1% drops: master {gm.as_dict()}\nslave {gs.as_dict()}\nrunner/driver {f}")

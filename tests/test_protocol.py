@@ -32,8 +32,13 @@ def messages(draw: st.DrawFn) -> tuple[P.Command, int, int, tuple[float | int, .
 @settings(max_examples=400, deadline=None)
 def test_encode_then_decode_is_identity(m: tuple[P.Command, int, int, tuple[float | int, ...]], fd: bool) -> None:
     cmd, src, dst, vals = m
+    if cmd in P.GROUP_COMMANDS and not fd:
+        with pytest.raises(ProtocolError, match="needs CAN FD"):
+            P.encode(cmd, src, dst, vals, fd=fd)
+        return
     frames = P.encode(cmd, src, dst, vals, fd=fd)
-    assert all(len(f.data) <= (16 if fd else 8) for f in frames)
+    assert all(len(f.data) <= (P.FD_BYTES[cmd] if fd else 8) for f in frames)
+    assert not fd or len(frames[0].data) == (32 if cmd in P.GROUP_COMMANDS else 16)
     r = P.Reassembler()
     out = [r.feed(f) for f in frames]
     msg = out[-1]
@@ -79,6 +84,38 @@ def test_decode_refuses_each_fault_with_a_reason() -> None:
         P.decode(can.Message(arbitration_id=P.make_id(P.Command.JOINT_STATE, 0x33, 0), data=ok.data, is_fd=True))
     with pytest.raises(ProtocolError, match="not finite"):
         P.encode(P.Command.VELOCITY_CMD, P.HOST, 0x10, (float("inf"), 1))
+
+
+def test_group_command_is_one_fd_frame_and_refused_on_classic_can() -> None:
+    vals = (1.5, -2.0, 3.25, 0.0, -0.5, 7.0, 42)
+    [f] = P.encode(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST, vals)
+    assert f.is_fd and len(f.data) == 32
+    assert struct.unpack_from("<6fI", bytes(f.data)) == vals  # joint 0 first, then the sequence number
+    assert P.decode(f).values == vals
+    fast = P.fast_encoder(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST)(*vals)
+    assert fast.equals(f, timestamp_delta=None)
+    with pytest.raises(ProtocolError, match="expected 32"):
+        P.decode(can.Message(arbitration_id=f.arbitration_id, data=bytes(f.data[:16]), is_fd=True))
+    classic = can.Message(arbitration_id=f.arbitration_id, data=bytes(f.data[:8]))
+    with pytest.raises(ProtocolError, match="only on CAN FD"):
+        P.Reassembler().feed(classic)
+    with pytest.raises(ValueError, match="two classic frames"):
+        P.fast_encoder(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST, fd=False)
+
+
+def test_fast_encoder_builds_the_same_frame_as_encode() -> None:
+    for cmd, src, dst, vals in [
+        (P.Command.VELOCITY_CMD, P.HOST, 0x12, (-12.5, 7)),
+        (P.Command.STATE_REQUEST, P.HOST, P.BROADCAST, (99,)),
+        (P.Command.JOINT_STATE, 0x15, P.HOST, (1.0, 2.0, 3.0, 4.0)),
+    ]:
+        for fd in (True, False):
+            if not fd and P.LAYOUTS[cmd].struct.size > 8:
+                continue
+            [ref] = P.encode(cmd, src, dst, vals, fd=fd)
+            got = P.fast_encoder(cmd, src, dst, fd)(*vals)
+            assert got.equals(ref, timestamp_delta=None), (got, ref)
+            assert (got.dlc, got.is_rx, got.channel, got.error_state_indicator) == (ref.dlc, ref.is_rx, None, False)
 
 
 def test_classic_split_needs_both_halves() -> None:

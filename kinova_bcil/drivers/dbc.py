@@ -2,7 +2,8 @@
 
 Generated from `protocol.LAYOUTS`, so the file cannot drift from the code: `python -m kinova_bcil.drivers.dbc`
 prints it, and a test compares it with the copy shipped in `data/kinova_gen2.dbc`. It describes the CAN FD form
-(one 16-byte frame a message); classic-CAN captures split the 16-byte messages in two frames (see protocol.py).
+(one 16-byte frame a message, 32 bytes for a group command); classic-CAN captures split the 16-byte messages in
+two frames (see protocol.py).
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ _FROM_HOST = {
     P.Command.VELOCITY_CMD: list(P.JOINTS),
     P.Command.POSITION_CMD: list(P.JOINTS),
     P.Command.TORQUE_CMD: list(P.JOINTS),
+    P.Command.GROUP_VELOCITY_CMD: [P.BROADCAST],
+    P.Command.GROUP_POSITION_CMD: [P.BROADCAST],
+    P.Command.GROUP_TORQUE_CMD: [P.BROADCAST],
     P.Command.STATE_REQUEST: [P.BROADCAST],
     P.Command.STATUS_REQUEST: list(P.JOINTS),
     P.Command.HEARTBEAT: [P.BROADCAST],
@@ -48,7 +52,7 @@ def dbc_text() -> str:
         can_id = P.make_id(command, src, dst)
         dbc_id = can_id | 0x80000000
         name = f"{command.name}_{_NODE[src]}_{_NODE[dst]}"
-        lines.append(f"BO_ {dbc_id} {name}: {P.MESSAGE_BYTES} {_NODE[src]}")
+        lines.append(f"BO_ {dbc_id} {name}: {P.FD_BYTES[command]} {_NODE[src]}")
         for i, f in enumerate(lay.fields):
             sign = "-" if f.fmt == "f" else "+"
             rng = "[-3.4E+038|3.4E+038]" if f.fmt == "f" else "[0|4294967295]"

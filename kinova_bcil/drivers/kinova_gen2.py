@@ -30,6 +30,11 @@ from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
+# Array factors: numpy multiplies two (6,) arrays in two thirds of the time it takes for an array and a float, and
+# np.count_nonzero answers "any?" in a third of the time of ndarray.any(); both matter in a 1 kHz Python loop.
+_RAD6 = np.full(N_JOINTS, _RAD)
+_DEG6 = np.full(N_JOINTS, _DEG)
+_count = np.count_nonzero
 # Readings beyond these are not physical for a Gen2 and mark a corrupted or faulty sensor.
 _MAX_ABS_ANGLE = 100.0  # rad (joints turn continuously, so only absurd values are refused)
 _SPEED_FACTOR = 4.0  # x the velocity limit
@@ -78,15 +83,23 @@ class KinovaGen2:
         self._tau_limit = self.arm.arr("torque_limit")
         self._lower = self.arm.arr("joint_lower") + self.arm.joint_margin
         self._upper = self.arm.arr("joint_upper") - self.arm.joint_margin
+        # |theta - centre| >= half: at or within a nano-radian of a margin; one test a cycle tells command() whether
+        # it must run the exact per-joint check (the slack only ever makes it check more often)
+        self._centre = (self._lower + self._upper) / 2
+        self._half = (self._upper - self._lower) / 2 - 1e-9
+        self._near_limit = False
+        self._neg_vel_limit = -self._vel_limit
+        self._neg_tau_limit = -self._tau_limit
+        self._reply_timeout = self.loop.reply_timeout
         self._last_theta: Vec6 | None = None
         self._buf = np.zeros((4, N_JOINTS))
         self._encoders: dict[P.Command, list[Callable[..., can.Message]]] = {}
         self._rows: list[tuple[float | int, ...] | None] = [None] * N_JOINTS
         self._state_ids = {P.make_id(P.Command.JOINT_STATE, a, P.HOST): a - P.JOINT_BASE for a in P.JOINTS}
         self._state_unpack = P.LAYOUTS[P.Command.JOINT_STATE].struct.unpack_from
-        self._state_request: Callable[..., can.Message] = lambda seq: P.encode(
-            P.Command.STATE_REQUEST, P.HOST, P.BROADCAST, (seq,), self.transport.fd
-        )[0]
+        self._state_request: Callable[..., can.Message] = P.fast_encoder(
+            P.Command.STATE_REQUEST, P.HOST, P.BROADCAST, self.transport_cfg.fd
+        )
         # the physical range of a reading, in wire units (deg, deg/s, Nm, Nm), checked in one comparison
         self._wire_limit = np.vstack(
             [
@@ -181,11 +194,12 @@ class KinovaGen2:
         remaining = N_JOINTS
         ids = self._state_ids
         unpack = self._state_unpack
+        poll = t.poll
         for attempt in (0, 1):
-            deadline = time.perf_counter() + self.loop.reply_timeout
+            deadline = time.perf_counter() + self._reply_timeout
             while remaining:
                 # replies already waiting are taken without a clock read; only an empty queue waits
-                frame = t.poll()
+                frame = poll()
                 if frame is None:
                     frame = t.recv(max(0.0, deadline - time.perf_counter()))
                     if frame is None:
@@ -219,13 +233,14 @@ class KinovaGen2:
             self.stats.timeouts += 1
             raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
         b = np.array(rows, dtype=np.float64).T
-        if np.any(np.abs(b) > self._wire_limit):
+        if _count(np.abs(b) > self._wire_limit):
             self._refuse_reading(b)
-        theta = b[0] * _RAD
-        dtheta = b[1] * _RAD
+        theta = b[0] * _RAD6
+        dtheta = b[1] * _RAD6
         tau_raw = b[2].copy()
         tau = b[3].copy()
         self._last_theta = theta
+        self._near_limit = bool(_count(np.abs(theta - self._centre) >= self._half))
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
 
@@ -253,21 +268,21 @@ class KinovaGen2:
         cmd = np.asarray(cmd, dtype=np.float64)
         if cmd.shape != (N_JOINTS,):
             raise SafetyError(f"{self.name}: command must have shape (6,), got {cmd.shape}")
-        if not np.all(np.isfinite(cmd)):
+        if not math.isfinite(sum(cmd.tolist())):  # a sum is finite exactly when every term is (or 1e308 overflows)
             self.stop()
             raise SafetyError(f"{self.name}: refused a non-finite command {cmd.tolist()}")
         if not self._enabled:
             raise SafetyError(f"{self.name}: command before enable()")
         if self._mode is P.Mode.VELOCITY:
-            out = np.clip(cmd, -self._vel_limit, self._vel_limit)
-            if self._last_theta is not None:
+            out = np.minimum(np.maximum(cmd, self._neg_vel_limit), self._vel_limit)
+            if self._near_limit and self._last_theta is not None:
                 # a joint at its margin may move away from the limit, never further into it
                 th = self._last_theta
                 into = ((th <= self._lower) & (out < 0)) | ((th >= self._upper) & (out > 0))
-                if into.any():
+                if _count(into):
                     out = np.where(into, 0.0, out)
                     self.stats.limit_blocks += 1
-            wire, command = out * _DEG, P.Command.VELOCITY_CMD
+            wire, command = out * _DEG6, P.Command.VELOCITY_CMD
         elif self._mode is P.Mode.POSITION:
             out = np.clip(cmd, self._lower, self._upper)
             if self._last_theta is not None:
@@ -276,9 +291,9 @@ class KinovaGen2:
                 out = np.clip(out, self._last_theta - step, self._last_theta + step)
             wire, command = out * _DEG, P.Command.POSITION_CMD
         else:
-            out = np.clip(cmd, -self._tau_limit, self._tau_limit)
+            out = np.minimum(np.maximum(cmd, self._neg_tau_limit), self._tau_limit)
             wire, command = out, P.Command.TORQUE_CMD
-        if not np.array_equal(out, cmd):
+        if _count(out != cmd):
             self.stats.clamped += 1
         self._send_cmd(command, wire)
         self.stats.commands += 1
@@ -293,14 +308,22 @@ class KinovaGen2:
         self.transport.send_all(P.encode(command, P.HOST, dst, values, fd=self.transport.fd))
 
     def _send_cmd(self, command: P.Command, wire_values: Vec6) -> None:
+        """The six commands: one group frame on CAN FD, one frame per joint on classic CAN."""
         seq = self._next_seq()
         t = self.transport
         encs = self._encoders.get(command)
         if encs is None:
-            encs = [P.fast_encoder(command, P.HOST, P.JOINT_BASE + j, t.fd) for j in range(N_JOINTS)]
+            if t.fd:
+                encs = [P.fast_encoder(P.GROUP_OF[command], P.HOST, P.BROADCAST, True)]
+            else:
+                encs = [P.fast_encoder(command, P.HOST, P.JOINT_BASE + j, False) for j in range(N_JOINTS)]
             self._encoders[command] = encs
+        values = wire_values.tolist()
+        if len(encs) == 1:
+            t.send(encs[0](*values, seq))
+            return
         send = t.send
-        for enc, v in zip(encs, wire_values.tolist(), strict=True):
+        for enc, v in zip(encs, values, strict=True):
             send(enc(v, seq))
 
     def _set_mode(self, mode: P.Mode, wait: bool = True) -> None:

@@ -11,6 +11,13 @@ header fields go in a 29-bit extended identifier and the data in the payload:
 With CAN FD a message is one frame of 16 data bytes. On classic CAN (8 bytes a frame) a message whose layout needs
 more than 8 bytes is split into two frames, part 0 and part 1, that `Reassembler` joins again.
 
+Group commands (CAN FD only) carry all six joints' commands in one broadcast frame of 32 data bytes: six float32
+values, joint 0 first, and the sequence number. Each joint takes its own value, exactly as if it had received its
+own command message. They exist because the cyclic command is the bulk of the host's traffic: one frame instead
+of six per period means five fewer arbitrations on the bus and five fewer frames for the host to build and send
+(a Gen2 actuator message is 16 bytes, which is why the classic and per-joint forms stay: classic CAN would need
+four frames for a group, no better than six single ones, and a single joint can still be commanded alone).
+
 Wire units are the Gen2's own (degrees, degrees per second, Nm); the driver converts to SI at its interface.
 Addresses: host 0x00, joints 0x10-0x15, broadcast 0xFF. The command numbers are this project's mapping of the Gen2
 actuator commands; `data/kinova_gen2.dbc` publishes the same layout for standard CAN tools.
@@ -52,6 +59,9 @@ class Command(IntEnum):
     VELOCITY_CMD = 0x020  # host -> joint: joint velocity command
     POSITION_CMD = 0x021  # host -> joint: joint position command (position-controlled arms)
     TORQUE_CMD = 0x022  # host -> joint: joint torque command (torque-controlled arms, the original method)
+    GROUP_VELOCITY_CMD = 0x023  # host -> all joints (broadcast, CAN FD): the six velocity commands in one frame
+    GROUP_POSITION_CMD = 0x024  # host -> all joints (broadcast, CAN FD): the six position commands
+    GROUP_TORQUE_CMD = 0x025  # host -> all joints (broadcast, CAN FD): the six torque commands
     STATE_REQUEST = 0x030  # host -> joints (broadcast): cyclic state request; the simulator steps one period
     JOINT_STATE = 0x031  # joint -> host: position, velocity, torque, gravity-free torque
     STATUS_REQUEST = 0x040  # host -> joint
@@ -115,6 +125,21 @@ LAYOUTS: dict[Command, Layout] = {
         Command.POSITION_CMD, (_f("position", "deg"), _u("seq")), "joint position command"
     ),
     Command.TORQUE_CMD: Layout(Command.TORQUE_CMD, (_f("torque", "Nm"), _u("seq")), "joint torque command"),
+    Command.GROUP_VELOCITY_CMD: Layout(
+        Command.GROUP_VELOCITY_CMD,
+        (*(_f(f"velocity_{j}", "deg/s") for j in range(N_JOINTS)), _u("seq")),
+        "the six joints' velocity commands, joint 0 first",
+    ),
+    Command.GROUP_POSITION_CMD: Layout(
+        Command.GROUP_POSITION_CMD,
+        (*(_f(f"position_{j}", "deg") for j in range(N_JOINTS)), _u("seq")),
+        "the six joints' position commands, joint 0 first",
+    ),
+    Command.GROUP_TORQUE_CMD: Layout(
+        Command.GROUP_TORQUE_CMD,
+        (*(_f(f"torque_{j}", "Nm") for j in range(N_JOINTS)), _u("seq")),
+        "the six joints' torque commands, joint 0 first",
+    ),
     Command.STATE_REQUEST: Layout(Command.STATE_REQUEST, (_u("seq"),), "cyclic state request"),
     Command.JOINT_STATE: Layout(
         Command.JOINT_STATE,
@@ -136,8 +161,17 @@ _STRUCTS: dict[Command, struct.Struct] = {
 _FLOAT_IDX: dict[Command, tuple[int, ...]] = {
     c: tuple(i for i, f in enumerate(lay.fields) if f.fmt == "f") for c, lay in LAYOUTS.items()
 }
-# The 16 data bytes of the Gen2 message: shorter layouts are zero-padded on FD.
-_FD_PAD: dict[Command, bytes] = {c: bytes(MESSAGE_BYTES - s.size) for c, s in _STRUCTS.items()}
+# The single command of a joint for each group command, and the reverse.
+GROUP_OF: dict[Command, Command] = {
+    Command.VELOCITY_CMD: Command.GROUP_VELOCITY_CMD,
+    Command.POSITION_CMD: Command.GROUP_POSITION_CMD,
+    Command.TORQUE_CMD: Command.GROUP_TORQUE_CMD,
+}
+GROUP_COMMANDS = frozenset(GROUP_OF.values())
+GROUP_BYTES = 32  # the CAN FD length that holds a group command's 28 bytes
+# Data bytes of each message's CAN FD frame: the Gen2 message's 16 (shorter layouts zero-padded), 32 for a group.
+FD_BYTES: dict[Command, int] = {c: GROUP_BYTES if c in GROUP_COMMANDS else MESSAGE_BYTES for c in Command}
+_FD_PAD: dict[Command, bytes] = {c: bytes(FD_BYTES[c] - s.size) for c, s in _STRUCTS.items()}
 _VALID_ADDRESSES = frozenset((HOST, BROADCAST, *JOINTS))
 _COMMAND_BY_VALUE = {int(c): c for c in Command}
 
@@ -197,6 +231,8 @@ def encode(command: Command, src: int, dst: int, values: tuple[float | int, ...]
                 data=payload + _FD_PAD[command],
             )
         ]
+    if command in GROUP_COMMANDS:
+        raise ProtocolError(f"{command.name}: a group command needs CAN FD; send one command per joint on classic CAN")
     if len(payload) <= CLASSIC_BYTES:
         return [can.Message(arbitration_id=make_id(command, src, dst), is_extended_id=True, data=payload)]
     return [
@@ -217,11 +253,41 @@ def fast_encoder(command: Command, src: int, dst: int, fd: bool = True) -> Calla
     pad = _FD_PAD[command] if fd else b""
     pack = s.pack
     msg = can.Message
+    if not _SLOTS_KNOWN:
+        def enc_kw(*values: float | int) -> can.Message:
+            return msg(arbitration_id=arb, is_extended_id=True, is_fd=fd, bitrate_switch=fd, data=pack(*values) + pad)
+
+        return enc_kw
+    new = msg.__new__
+    dlc = s.size + len(pad)
 
     def enc(*values: float | int) -> can.Message:
-        return msg(arbitration_id=arb, is_extended_id=True, is_fd=fd, bitrate_switch=fd, data=pack(*values) + pad)
+        # every slot of can.Message set directly: the keyword constructor costs three times as much, and this
+        # runs for each of the 13 frames an arm exchanges per period
+        m = new(msg)
+        m.timestamp = 0.0
+        m.arbitration_id = arb
+        m.is_extended_id = True
+        m.is_remote_frame = False
+        m.is_error_frame = False
+        m.channel = None
+        m.dlc = dlc
+        m.data = bytearray(pack(*values) + pad)
+        m.is_fd = fd
+        m.is_rx = True
+        m.bitrate_switch = fd
+        m.error_state_indicator = False
+        return m
 
     return enc
+
+
+# fast_encoder fills can.Message's slots itself only while they are the ones it knows; a python-can that adds one
+# gets the keyword constructor instead, so no frame ever lacks an attribute.
+_SLOTS_KNOWN = set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} == {
+    "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
+    "is_fd", "is_rx", "bitrate_switch", "error_state_indicator",
+}
 
 
 def _diagnose(arbitration_id: int, is_extended: bool) -> ProtocolError:
@@ -264,8 +330,12 @@ def decode(msg: can.Message) -> Gen2Message:
         raise ProtocolError(f"{command.name} from 0x{src:02X}: second half of a split message without its first")
     data = bytes(msg.data)
     s = _STRUCTS[command]
-    if msg.is_fd and len(data) != MESSAGE_BYTES:
-        raise ProtocolError(f"{command.name} from 0x{src:02X}: FD frame of {len(data)} bytes, expected 16")
+    if msg.is_fd and len(data) != FD_BYTES[command]:
+        raise ProtocolError(
+            f"{command.name} from 0x{src:02X}: FD frame of {len(data)} bytes, expected {FD_BYTES[command]}"
+        )
+    if not msg.is_fd and command in GROUP_COMMANDS:
+        raise ProtocolError(f"{command.name} from 0x{src:02X}: a group command comes only on CAN FD")
     if not msg.is_fd and s.size > CLASSIC_BYTES:
         raise ProtocolError(f"{command.name} from 0x{src:02X}: needs two classic frames, got one")
     return decode_payload(command, src, dst, data)
@@ -283,6 +353,8 @@ class Reassembler:
         if msg.is_fd or msg.is_error_frame or msg.is_remote_frame:
             return decode(msg)
         command, src, dst, part = _check_header(msg.arbitration_id, msg.is_extended_id)
+        if command in GROUP_COMMANDS:
+            raise ProtocolError(f"{command.name} from 0x{src:02X}: a group command comes only on CAN FD")
         s = _STRUCTS[command]
         if s.size <= CLASSIC_BYTES:
             if part:

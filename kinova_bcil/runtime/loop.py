@@ -16,6 +16,7 @@ other pairing. Safety lives here as much as in the driver:
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -162,7 +163,8 @@ class Runner:
                 consecutive = 0
                 cmds = self.cycle.compute(tick, states)
                 for c in cmds:
-                    if not np.all(np.isfinite(c)):
+                    # a sum is finite exactly when every term is (barring an overflow past 1e308, refused too)
+                    if not math.isfinite(sum(c.tolist())):
                         raise SafetyError(f"the controller produced a non-finite command at t={tick.t:.3f} s")
                 sent = [a.command(c) for a, c in zip(self.arms, cmds, strict=True)]
                 self._last_states = states

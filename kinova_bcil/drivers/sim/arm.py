@@ -36,6 +36,7 @@ Hook = Callable[["SimArm"], Any]
 MOP_LENGTH_MIN, MOP_LENGTH_MAX = 0.3, 0.7
 # Speed below which a braking joint counts as stopped and its servo latches the angle (rad/s).
 BRAKE_RELEASE = 1e-4
+_ZEROS: list[float] = [0.0] * N_JOINTS
 
 
 class SimArm:
@@ -56,6 +57,8 @@ class SimArm:
         self._ki = c.servo_integral * self._kv
         self._tlim = c.arm.arr("torque_limit")
         self._vlim = c.arm.arr("velocity_limit")
+        self._vlim_l: list[float] = self._vlim.tolist()
+        self._tlim_l: list[float] = self._tlim.tolist()
         self._fc = c.arr("coulomb")
         self._inv_vc = 1.0 / c.coulomb_velocity
         self._noise_std = c.arr("sensor_noise")
@@ -85,15 +88,21 @@ class SimArm:
         self._hooks: list[Hook] = []
         self._mode: Mode = "idle"
         self._k = 0
-        self._cmd = np.zeros(N_JOINTS)
-        self._cmd_eff = np.zeros(N_JOINTS)
-        self._pos_cmd = np.zeros(N_JOINTS)
-        self._tau_cmd = np.zeros(N_JOINTS)
+        # The per-joint command state is kept in Python lists: the bus sets it one joint at a time, six times a
+        # period, and a list item costs a fifth of a numpy element; step() reads it once as an array.
+        self._cmd: list[float] = [0.0] * N_JOINTS
+        self._zeros = np.zeros(N_JOINTS)
+        self._pos_cmd: list[float] = [0.0] * N_JOINTS
+        self._tau_cmd: list[float] = [0.0] * N_JOINTS
         self._ftorque = np.zeros(3)
-        self._last_cmd = np.zeros(N_JOINTS)
-        self._fresh = np.zeros(N_JOINTS, dtype=bool)
-        self._braking = np.zeros(N_JOINTS, dtype=bool)
-        self._integral = np.zeros(N_JOINTS)
+        self._last_cmd: list[float] = [0.0] * N_JOINTS
+        self._fresh: list[bool] = [False] * N_JOINTS
+        self._braking: list[bool] = [False] * N_JOINTS
+        self._integral: list[float] = [0.0] * N_JOINTS
+        # the servo's constants as lists: step() runs its six joints as plain floats (see there)
+        self._kv_l: list[float] = self._kv.tolist()
+        self._ki_t: list[float] = (self._ki * self.period).tolist()
+        self._fc_l: list[float] = self._fc.tolist()
         self._drive = np.zeros(N_JOINTS)
         self._tau_raw = np.zeros(N_JOINTS)
         self._bias = np.zeros(m.nv)
@@ -114,10 +123,10 @@ class SimArm:
         mujoco.mj_resetData(self.model, d)
         self._qpos[:] = q
         d.time = self._k * self.period
-        self._integral[:] = 0.0
-        self._cmd[:] = 0.0
-        self._fresh[:] = False
-        self._braking[:] = False
+        self._integral = [0.0] * N_JOINTS
+        self._cmd = [0.0] * N_JOINTS
+        self._fresh = [False] * N_JOINTS
+        self._braking = [False] * N_JOINTS
         mujoco.mj_forward(self.model, d)
         self._update_gravity()
         self._drive[:] = self._ff * self._g
@@ -139,8 +148,8 @@ class SimArm:
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
         if mode != self._mode:
-            self._cmd[:] = 0.0
-            self._fresh[:] = False
+            self._cmd = [0.0] * N_JOINTS
+            self._fresh = [False] * N_JOINTS
             if mode == "idle":
                 self._brake(np.ones(N_JOINTS, dtype=bool))
         self._mode = mode  # type: ignore[assignment]
@@ -155,25 +164,25 @@ class SimArm:
         # A joint already at rest keeps its integral: it is holding a load, and dropping it would let it sag.
         moving = joints & (np.abs(self._qvel) > 0.01)
         if self._ff:
-            self._integral[moving] = 0.0
-        self._braking |= moving
+            self._integral = [0.0 if m else i for i, m in zip(self._integral, moving.tolist(), strict=True)]
+        self._braking = (np.array(self._braking) | moving).tolist()
 
     def set_velocity_command(self, joint: int, dtheta_cmd: float) -> None:
         """Velocity command for one joint (rad/s), clamped to its speed limit; feeds the watchdog."""
         if not 0 <= joint < N_JOINTS:
             raise IndexError(f"joint {joint} out of range 0..5")
         v = float(dtheta_cmd)
-        if math.isnan(v):
+        if v != v:  # NaN
             v = 0.0
-        lim = self._vlim[joint]
-        self._cmd[joint] = min(max(v, -lim), lim)
-        self._last_cmd[joint] = self.time
+        lim = self._vlim_l[joint]
+        self._cmd[joint] = lim if v > lim else (-lim if v < -lim else v)
+        self._last_cmd[joint] = self._k * self.period
         self._fresh[joint] = True
         if self._mode == "velocity":
             self._braking[joint] = False
 
     def _feed(self, joint: int) -> None:
-        self._last_cmd[joint] = self.time
+        self._last_cmd[joint] = self._k * self.period
         self._fresh[joint] = True
         if self._mode != "idle":
             self._braking[joint] = False
@@ -183,7 +192,7 @@ class SimArm:
         if not 0 <= joint < N_JOINTS:
             raise IndexError(f"joint {joint} out of range 0..5")
         v = float(theta_cmd)
-        self._pos_cmd[joint] = float(self._qpos[joint]) if math.isnan(v) else v
+        self._pos_cmd[joint] = float(self._qpos[joint]) if v != v else v
         self._feed(joint)
 
     def set_torque_command(self, joint: int, tau_cmd: float) -> None:
@@ -191,7 +200,7 @@ class SimArm:
         if not 0 <= joint < N_JOINTS:
             raise IndexError(f"joint {joint} out of range 0..5")
         v = 0.0 if math.isnan(float(tau_cmd)) else float(tau_cmd)
-        lim = self._tlim[joint]
+        lim = self._tlim_l[joint]
         self._tau_cmd[joint] = min(max(v, -lim), lim)
         self._feed(joint)
 
@@ -218,53 +227,67 @@ class SimArm:
             for fn in tuple(self._hooks):
                 fn(self)
         d = self.data
-        t = self.time
-        dq = self._qvel
-        cmd = self._cmd_eff
+        t = self._k * self.period
+        dq = self._qvel.tolist()
         mode = self._mode
+        fresh = self._fresh
+        # The servo runs on plain floats, joint by joint: on (6,) arrays each numpy call costs about as much as
+        # the whole arithmetic of one joint, and this is a large part of a lock-step cycle.
+        cmd: list[float]
         if mode != "idle":
-            stale = self._fresh & ((t - self._last_cmd) > self._timeout)
-            if stale.any():
-                self.watchdog_trips_per_joint += stale
-                self._fresh &= ~stale
-                self._brake(stale)
-            if mode == "position":
-                v = POSITION_GAIN * (self._pos_cmd - self._qpos)
-                np.clip(v, -self._vlim, self._vlim, out=v)
-                np.multiply(v, self._fresh, out=cmd)
+            last = self._last_cmd
+            if t - min(last) > self._timeout:  # some joint's command may have gone stale
+                stale = [f and (t - lc) > self._timeout for f, lc in zip(fresh, last, strict=True)]
+                if any(stale):
+                    st = np.array(stale)
+                    self.watchdog_trips_per_joint += st
+                    fresh = self._fresh = [f and not x for f, x in zip(fresh, stale, strict=True)]
+                    self._brake(st)
+            if mode == "velocity":
+                cmd = self._cmd if all(fresh) else [c if f else 0.0 for c, f in zip(self._cmd, fresh, strict=True)]
+            elif mode == "position":
+                cmd = []
+                for pc, q, vl, f in zip(self._pos_cmd, self._qpos.tolist(), self._vlim_l, fresh, strict=True):
+                    v = POSITION_GAIN * (pc - q)
+                    cmd.append((vl if v > vl else (-vl if v < -vl else v)) if f else 0.0)
             else:
-                np.multiply(self._cmd, self._fresh, out=cmd)
-            if mode == "torque":
-                cmd[:] = 0.0
+                cmd = _ZEROS
         else:
-            cmd[:] = 0.0
-        err = cmd - dq
-        u = self._kv * err
-        u += self._integral
-        u += self._ff * self._g
-        sat = np.abs(u) > self._tlim
-        if sat.any():
-            self.saturations += sat
-            # Conditional integration: a saturated joint stops winding up in the direction it saturates.
-            wind = sat & (np.sign(err) == np.sign(u))
-            err[wind] = 0.0
-            np.clip(u, -self._tlim, self._tlim, out=u)
-        if self._braking.any():
-            self._braking &= np.abs(dq) > BRAKE_RELEASE
-            err[self._braking] = 0.0
-        if mode == "torque":
-            # a torque-controlled joint applies its command; a stale one falls back to the braking servo
-            u = np.where(self._fresh, self._tau_cmd, u)
-            err[self._fresh] = 0.0
-        self._integral += self._ki * self.period * err
-        np.clip(self._integral, -self._tlim, self._tlim, out=self._integral)
-        self._drive[:] = u
-        d.ctrl[:] = u
+            cmd = _ZEROS
+        g = self._g.tolist() if self._ff else _ZEROS
+        integ = self._integral
+        kv, kit, tl = self._kv_l, self._ki_t, self._tlim_l
+        braking = self._braking
+        any_braking = True in braking
+        torque = mode == "torque"
+        u_out = [0.0] * N_JOINTS
+        for j in range(N_JOINTS):
+            e = cmd[j] - dq[j]
+            u = kv[j] * e + integ[j] + g[j]
+            lim = tl[j]
+            if u > lim or u < -lim:
+                self.saturations[j] += 1
+                # Conditional integration: a saturated joint stops winding up in the direction it saturates.
+                if (e > 0.0) == (u > 0.0):
+                    e = 0.0
+                u = lim if u > 0.0 else -lim
+            if any_braking and braking[j]:
+                if abs(dq[j]) > BRAKE_RELEASE:
+                    e = 0.0
+                else:
+                    braking[j] = False
+            if torque and fresh[j]:
+                # a torque-controlled joint applies its command; a stale one falls back to the braking servo
+                u = self._tau_cmd[j]
+                e = 0.0
+            i = integ[j] + kit[j] * e
+            integ[j] = lim if i > lim else (-lim if i < -lim else i)
+            u_out[j] = u
+        self._drive[:] = u_out
+        d.ctrl[:] = u_out
         # Smooth Coulomb friction against motion, held over the period like the servo torque.
-        fr = d.qfrc_applied[:N_JOINTS]
-        np.multiply(dq, self._inv_vc, out=fr)
-        np.tanh(fr, out=fr)
-        fr *= -self._fc
+        inv_vc = self._inv_vc
+        d.qfrc_applied[:N_JOINTS] = [-fc * math.tanh(v * inv_vc) for fc, v in zip(self._fc_l, dq, strict=True)]
         if self._has_fext:
             self._apply_external()
         mujoco.mj_step(self.model, d, self._nsub)
@@ -464,7 +487,7 @@ class SimArm:
 
     @property
     def integral(self) -> Vec6:
-        return self._integral.copy()
+        return np.array(self._integral)
 
     @property
     def watchdog_trips(self) -> int:

@@ -16,10 +16,12 @@ sends through `_send_faulty`; without it the plain path below runs untouched. A 
 from __future__ import annotations
 
 import collections
+import math
 import threading
 from typing import Any
 
 import can
+import numpy as np
 
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.sim import faults as F
@@ -30,10 +32,13 @@ from kinova_bcil.errors import ProtocolError
 
 _DEG = 180.0 / 3.141592653589793
 _RAD = 3.141592653589793 / 180.0
+_DEG6 = np.full(P.N_JOINTS, _DEG)
 _CMD_STRUCT = P.LAYOUTS[P.Command.VELOCITY_CMD].struct  # velocity, position and torque commands share it
+_GROUP_STRUCT = P.LAYOUTS[P.Command.GROUP_VELOCITY_CMD].struct  # and so do the three group commands
 _MODES = frozenset(int(m) for m in P.Mode)
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface", "faults"}
 _BCAST_REQUEST = P.make_id(P.Command.STATE_REQUEST, P.HOST, P.BROADCAST)
+_REQUEST_BYTES = P.LAYOUTS[P.Command.STATE_REQUEST].struct.size  # classic CAN: the payload, unpadded
 
 
 class KinovaSimBus(can.BusABC):
@@ -64,6 +69,11 @@ class KinovaSimBus(can.BusABC):
             self._cmd_ids[P.make_id(P.Command.VELOCITY_CMD, P.HOST, a)] = (arm.set_velocity_command, j, _RAD)
             self._cmd_ids[P.make_id(P.Command.POSITION_CMD, P.HOST, a)] = (arm.set_position_command, j, _RAD)
             self._cmd_ids[P.make_id(P.Command.TORQUE_CMD, P.HOST, a)] = (arm.set_torque_command, j, 1.0)
+        self._group_ids: dict[int, tuple[Any, float]] = {
+            P.make_id(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST): (arm.set_velocity_command, _RAD),
+            P.make_id(P.Command.GROUP_POSITION_CMD, P.HOST, P.BROADCAST): (arm.set_position_command, _RAD),
+            P.make_id(P.Command.GROUP_TORQUE_CMD, P.HOST, P.BROADCAST): (arm.set_torque_command, 1.0),
+        }
         self._rx: collections.deque[can.Message] = collections.deque()
         self._ready = threading.Event()
         self._reasm = P.Reassembler()
@@ -81,7 +91,12 @@ class KinovaSimBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.capture is not None:
             self.capture.append(self._stamped(msg, is_rx=False))
-        fast = self._cmd_ids.get(msg.arbitration_id) if msg.is_fd else None
+        aid = msg.arbitration_id
+        if aid == _BCAST_REQUEST and len(msg.data) == (P.MESSAGE_BYTES if msg.is_fd else _REQUEST_BYTES):
+            # the cyclic state request (the payload is only a sequence number): one period, six replies
+            self._advance()
+            return
+        fast = self._cmd_ids.get(aid) if msg.is_fd else None
         if fast is not None and len(msg.data) == P.MESSAGE_BYTES:
             # the cyclic command frames: decoded here without the generic dispatch (same checks)
             setter, joint, scale = fast
@@ -90,6 +105,16 @@ class KinovaSimBus(can.BusABC):
                 self.protocol_errors += 1
                 return
             setter(joint, v * scale)
+            return
+        group = self._group_ids.get(aid) if msg.is_fd else None
+        if group is not None and len(msg.data) == P.GROUP_BYTES:
+            vals = _GROUP_STRUCT.unpack_from(msg.data)
+            if not math.isfinite(sum(vals)):  # the joints ignore a frame they cannot use, all six of them
+                self.protocol_errors += 1
+                return
+            gsetter, scale = group
+            for j in range(P.N_JOINTS):
+                gsetter(j, vals[j] * scale)
             return
         try:
             m = P.decode(msg) if msg.is_fd else self._reasm.feed(msg)
@@ -103,8 +128,11 @@ class KinovaSimBus(can.BusABC):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         # Fast path when a reply is waiting and no filter is set: BusABC.recv would add its logging call and
         # filter test to every frame, a quarter of a lock-step cycle's cost.
-        if self._rx and not self._filters:
-            return self._rx.popleft()
+        if not self._filters:
+            if self._rx:
+                return self._rx.popleft()
+            if timeout == 0:
+                return None
         return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -139,6 +167,10 @@ class KinovaSimBus(can.BusABC):
             for j in targets:
                 if 0 <= j < P.N_JOINTS:
                     arm.set_torque_command(j, float(m.values[0]))
+        elif c in P.GROUP_COMMANDS:
+            single = {v: k for k, v in P.GROUP_OF.items()}[c]
+            for j in range(P.N_JOINTS):
+                self._handle(P.Gen2Message(single, m.src, P.JOINT_BASE + j, (m.values[j], m.values[-1])))
         elif c is P.Command.STATE_REQUEST:
             if m.dst != P.BROADCAST:
                 # a retry for one joint: its reading of this period again, the world does not advance
@@ -149,21 +181,7 @@ class KinovaSimBus(can.BusABC):
                     if 0 <= j < P.N_JOINTS:
                         self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]))
                 return
-            arm.step()
-            self._last_state = th, dth, tr, tg = self._read_state()
-            if self._state_enc is None:
-                for j in range(P.N_JOINTS):
-                    self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]), notify=False)
-            else:
-                now = arm.time
-                for j, enc in enumerate(self._state_enc):
-                    frame = enc(th[j], dth[j], tr[j], tg[j])
-                    frame.timestamp = now
-                    if self.capture is not None:
-                        frame.channel = self.channel_name
-                        self.capture.append(frame)
-                    self._rx.append(frame)
-            self._ready.set()
+            self._advance()
         elif c is P.Command.SET_MODE:
             mode = P.Mode(int(m.values[0])) if int(m.values[0]) in _MODES else P.Mode.IDLE
             if int(m.values[1]) > 0:
@@ -179,9 +197,30 @@ class KinovaSimBus(can.BusABC):
             for j in targets:
                 self._reply(P.Command.HEARTBEAT, j, (self._heartbeat, self._flags(), float(arm.time)))
 
+    def _advance(self) -> None:
+        """One control period of the world, then the six joints' state replies."""
+        self.arm.step()
+        self._last_state = th, dth, tr, tg = self._read_state()
+        if self._state_enc is None:
+            for j in range(P.N_JOINTS):
+                self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]), notify=False)
+        else:
+            now = self.arm.time
+            rx = self._rx
+            cap = self.capture
+            for j, enc in enumerate(self._state_enc):
+                frame = enc(th[j], dth[j], tr[j], tg[j])
+                frame.timestamp = now
+                if cap is not None:
+                    frame.channel = self.channel_name
+                    cap.append(frame)
+                rx.append(frame)
+        if not self._ready.is_set():  # set() takes a lock and notifies: most periods nobody is waiting
+            self._ready.set()
+
     def _read_state(self) -> tuple[list[float], list[float], list[float], list[float]]:
         theta, dtheta, tau_raw, tau = self.arm.state()
-        return (theta * _DEG).tolist(), (dtheta * _DEG).tolist(), tau_raw.tolist(), tau.tolist()
+        return (theta * _DEG6).tolist(), (dtheta * _DEG6).tolist(), tau_raw.tolist(), tau.tolist()
 
     # ------------------------------------------------------------------ faults
     def _send_faulty(self, msg: can.Message, timeout: float | None = None) -> None:

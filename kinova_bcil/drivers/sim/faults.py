@@ -9,9 +9,10 @@ The bus then routes every frame through a `FaultInjector` (`bus.faults`; also `i
 never see the bus object). Without the keyword the bus keeps its plain fast path: no per-frame cost.
 
 What can be injected (times are simulated time, s; random faults start at `start`):
-- drop_rate: each cyclic frame (state request, velocity/position/torque command, joint state reply) is lost with
-  this probability. A lost state request still lets the world run its period (time passes on the real arm), but no
-  joint answers it; a lost command leaves that joint on its previous command; a lost reply never arrives.
+- drop_rate: each cyclic frame (state request, velocity/position/torque command, single or group, joint state reply)
+  is lost with this probability. A lost state request still lets the world run its period (time passes on the real
+  arm), but no joint answers it; a lost command leaves that joint (all six, for a group command) on its previous
+  command; a lost reply never arrives.
 - delay_rate, delay_cycles: a joint state reply is held back a uniform whole number of cycles in [lo, hi] and then
   queued behind the replies of the cycle it arrives in (the Gen2 reply has no sequence number, see docs/safety.md).
 - corrupt_rate, corrupt_mode: a joint state reply has a float field set to NaN ("nan") or one random bit of its
@@ -46,7 +47,7 @@ from kinova_bcil.drivers import protocol as P
 
 _STATE = P.LAYOUTS[P.Command.JOINT_STATE].struct
 _CYCLIC_TX = frozenset(
-    (P.Command.STATE_REQUEST, P.Command.VELOCITY_CMD, P.Command.POSITION_CMD, P.Command.TORQUE_CMD)
+    (P.Command.STATE_REQUEST, P.Command.VELOCITY_CMD, P.Command.POSITION_CMD, P.Command.TORQUE_CMD, *P.GROUP_COMMANDS)
 )
 
 
