@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from kinova_bcil.cli.main import cli
-from kinova_bcil.config import DATA_DIR, TransportConfig
+from kinova_bcil.config import DATA_DIR, TransportConfig, default_arm
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
 from kinova_bcil.drivers.sim import registry
@@ -95,6 +95,32 @@ def test_commands_are_clamped_and_nan_refused() -> None:
         assert arm.mode == "idle"  # refusing a NaN also stopped the arm
         with pytest.raises(SafetyError, match="shape"):
             d.command(np.zeros(5))
+
+
+def test_a_joint_at_its_margin_may_leave_it_but_never_go_further() -> None:
+    arm_cfg = default_arm()
+    lo = arm_cfg.arr("joint_lower") + arm_cfg.joint_margin
+    pose = np.array(SimConfig().initial_pose)
+    pose[1] = lo[1] + 0.004  # 4 mrad inside the margin of joint 1
+    arm = registry.create("t", SimConfig(tool="none", initial_pose=pose.tolist()))
+    with KinovaGen2(TransportConfig(channel="t"), arm_cfg) as d:
+        d.enable()
+        push = np.zeros(6)
+        push[1] = -0.2  # towards the lower limit
+        lowest = np.inf
+        for _ in range(400):
+            s = d.read()
+            lowest = min(lowest, s.theta[1])
+            sent = d.command(push)
+        assert d.stats.limit_blocks > 0 and sent[1] == 0.0  # blocked once at the margin
+        assert lowest > lo[1] - 0.003  # the servo stops it within a few mrad of the margin (ground truth below)
+        assert arm.qpos[1] > lo[1] - 0.003
+        away = -push
+        for _ in range(200):
+            d.read()
+            sent = d.command(away)
+        assert sent[1] == pytest.approx(0.2)  # moving away from the limit is allowed
+        assert arm.qpos[1] > lo[1] + 0.01
 
 
 def test_ctrl_c_inside_the_session_stops_the_arm() -> None:

@@ -154,8 +154,12 @@ class BilateralController:
         dth_m = self._velocity(self.pd_m, th_m, dtheta_m)
         dth_s = self._velocity(self.pd_s, th_s, dtheta_s)
         tau_sum = t_m + t_s
-        tau_ref_m = self._law(th_m, dth_m, th_s, dth_s, tau_sum)
-        tau_ref_s = self._law(th_s, dth_s, th_m, dth_m, tau_sum)
+        # the slave's position and velocity terms are the master's negated, exactly (IEEE negation and rounding
+        # are symmetric), so eq. (2)-(3) cost one evaluation of them instead of two
+        pd_m = self._jkp * (th_s - th_m) + self._jkd * (dth_s - dth_m)
+        f = self.kf * tau_sum
+        tau_ref_m = pd_m - f
+        tau_ref_s = -pd_m - f
         cmd_m = self.out_m.step(tau_ref_m, th_m, dth_m)
         cmd_s = self.out_s.step(tau_ref_s, th_s, dth_s)
         return BilateralOutput(

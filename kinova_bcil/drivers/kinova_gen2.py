@@ -83,11 +83,7 @@ class KinovaGen2:
         self._tau_limit = self.arm.arr("torque_limit")
         self._lower = self.arm.arr("joint_lower") + self.arm.joint_margin
         self._upper = self.arm.arr("joint_upper") - self.arm.joint_margin
-        # |theta - centre| >= half: at or within a nano-radian of a margin; one test a cycle tells command() whether
-        # it must run the exact per-joint check (the slack only ever makes it check more often)
-        self._centre = (self._lower + self._upper) / 2
-        self._half = (self._upper - self._lower) / 2 - 1e-9
-        self._near_limit = False
+        self._near_limit = False  # the last reading had a joint at its margin: command() runs the exact check
         self._neg_vel_limit = -self._vel_limit
         self._neg_tau_limit = -self._tau_limit
         self._reply_timeout = self.loop.reply_timeout
@@ -109,6 +105,15 @@ class KinovaGen2:
                 2 * _TORQUE_FACTOR * self._tau_limit,
             ]
         )
+        # read()'s one test, in wire units: an angle within 1 nrad of a joint margin (the slack only ever makes
+        # command() check more often), or a speed or torque beyond the range above
+        centre = (self._lower + self._upper) / 2
+        half = (self._upper - self._lower) / 2 - 1e-9
+        self._wire_centre = np.zeros((4, N_JOINTS))
+        self._wire_centre[0] = centre * _DEG
+        self._wire_bound = self._wire_limit.copy()
+        self._wire_bound[0] = half * _DEG
+        self._si_scale = np.vstack([_RAD6, _RAD6, np.ones(N_JOINTS), np.ones(N_JOINTS)])
 
     # ----------------------------------------------------------------- life cycle
     @property
@@ -233,14 +238,15 @@ class KinovaGen2:
             self.stats.timeouts += 1
             raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
         b = np.array(rows, dtype=np.float64).T
-        if _count(np.abs(b) > self._wire_limit):
-            self._refuse_reading(b)
-        theta = b[0] * _RAD6
-        dtheta = b[1] * _RAD6
-        tau_raw = b[2].copy()
-        tau = b[3].copy()
+        # One test for the two rare cases: a joint at (or within 1 nrad of) its margin, or a reading out of range.
+        self._near_limit = False
+        if _count(np.abs(b - self._wire_centre) > self._wire_bound):
+            if _count(np.abs(b) > self._wire_limit):
+                self._refuse_reading(b)
+            self._near_limit = True  # the velocity and torque rows share the range's bound, so it was an angle
+        si = b * self._si_scale  # deg -> rad, deg/s -> rad/s; Nm stay (x 1.0 is exact)
+        theta, dtheta, tau_raw, tau = si[0], si[1], si[2], si[3]
         self._last_theta = theta
-        self._near_limit = bool(_count(np.abs(theta - self._centre) >= self._half))
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
 

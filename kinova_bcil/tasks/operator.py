@@ -107,6 +107,12 @@ class OperatorConfig(BaseModel):
         return self.strokes_start + self.n_strokes * self.stroke_period + 2.0
 
 
+def _norm3(v: Arr) -> float:
+    # the length of a 3-vector: np.linalg.norm's dispatch costs more than the sum, four times per update
+    x, y, z = v.tolist()
+    return math.sqrt(x * x + y * y + z * z)
+
+
 def _min_jerk(s: float) -> float:
     s = min(max(s, 0.0), 1.0)
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
@@ -116,7 +122,7 @@ def rotation_error(R: Arr, R_ref: Arr) -> Arr:
     """Axis-angle vector (world frame) rotating R onto R_ref, for small to moderate errors."""
     E = R_ref @ R.T
     v = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-    s = float(np.linalg.norm(v))
+    s = _norm3(v)
     c = 0.5 * (float(np.trace(E)) - 1.0)
     if s < 1e-12:
         return np.zeros(3)
@@ -256,19 +262,19 @@ class SimulatedOperator:
             rot_err[2] -= twist
         self.target = target
         f = self.K * (target - pos) - self.B * vel
-        n = float(np.linalg.norm(f))
+        n = _norm3(f)
         if n > c.max_force:
             f *= c.max_force / n
         torque = c.rot_stiffness * rot_err - c.rot_damping * omega
         if c.rot_integral > 0 and c.rot_stiffness > 0:
             self._rot_int += rot_err * self.period
             held = c.rot_stiffness * c.rot_integral * self._rot_int
-            hn = float(np.linalg.norm(held))
+            hn = _norm3(held)
             if hn > c.max_torque:  # anti-windup: the wrist's strength bounds what the slow correction holds
                 self._rot_int *= c.max_torque / hn
                 held *= c.max_torque / hn
             torque = torque + held
-        tn = float(np.linalg.norm(torque))
+        tn = _norm3(torque)
         if tn > c.max_torque:
             torque *= c.max_torque / tn
         self.last_force = f
