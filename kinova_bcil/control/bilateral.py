@@ -78,6 +78,11 @@ class SlaveOutput(NamedTuple):
     res_s: Responses
 
 
+def _own(x: Array) -> Array:
+    """A float64 copy the output may keep (ndarray.copy is a third of np.array's cost on a (6,) array)."""
+    return x.copy() if type(x) is np.ndarray and x.dtype == np.float64 else np.array(x, dtype=np.float64)
+
+
 class BilateralController:
     """Four-channel bilateral control of a master and a slave arm, with a selectable output stage.
 
@@ -147,10 +152,7 @@ class BilateralController:
         tau_s: Array,
     ) -> BilateralOutput:
         """One control period of teleoperation (eq. (2)-(3) and the output stages), from both arms' responses."""
-        th_m = np.array(theta_m, dtype=np.float64)
-        th_s = np.array(theta_s, dtype=np.float64)
-        t_m = np.array(tau_m, dtype=np.float64)
-        t_s = np.array(tau_s, dtype=np.float64)
+        th_m, th_s, t_m, t_s = _own(theta_m), _own(theta_s), _own(tau_m), _own(tau_s)
         dth_m = self._velocity(self.pd_m, th_m, dtheta_m)
         dth_s = self._velocity(self.pd_s, th_s, dtheta_s)
         tau_sum = t_m + t_s

@@ -122,9 +122,8 @@ def attach_operator(
         if (count[0] - 1) % every:
             return
         seen = None if slave is None else slave.in_contact()
-        f, torque = op.wrench(
-            arm.time, arm.ee_position(), arm.ee_velocity(), arm.ee_rotation(), arm.ee_angular_velocity(), seen
-        )
+        vel, omega = arm.ee_twist()
+        f, torque = op.wrench(arm.time, arm.ee_position(), vel, arm.ee_rotation(), omega, seen)
         arm.set_external_wrench(f, torque)
 
     master.add_hook(hook)

@@ -108,6 +108,8 @@ class SimArm:
         self._bias = np.zeros(m.nv)
         self._g = self._bias[:N_JOINTS]
         self._fext = np.zeros(3)
+        self._fext_l: list[float] = [0.0] * 3
+        self._ftorque_l: list[float] = [0.0] * 3
         self._has_fext = False
         self.watchdog_trips_per_joint = np.zeros(N_JOINTS, dtype=np.int64)
         self.saturations = np.zeros(N_JOINTS, dtype=np.int64)
@@ -360,6 +362,7 @@ class SimArm:
         tq = np.asarray(torque_world, dtype=np.float64).reshape(3)
         self._fext[:] = f
         self._ftorque[:] = tq
+        self._fext_l, self._ftorque_l = f.tolist(), tq.tolist()
         self._has_fext = bool(np.any(f != 0.0) or np.any(tq != 0.0))
         if not self._has_fext:
             self.data.xfrc_applied[self._hand_body] = 0.0
@@ -367,11 +370,9 @@ class SimArm:
     def _apply_external(self) -> None:
         # xfrc_applied acts at the body's centre of mass: add the moment that moves it to the grasp point.
         d = self.data
-        p = d.site_xpos[self._ee_site]
-        c = d.xipos[self._hand_body]
-        rx, ry, rz = float(p[0] - c[0]), float(p[1] - c[1]), float(p[2] - c[2])
-        fx, fy, fz = float(self._fext[0]), float(self._fext[1]), float(self._fext[2])
-        tx, ty, tz = float(self._ftorque[0]), float(self._ftorque[1]), float(self._ftorque[2])
+        rx, ry, rz = (d.site_xpos[self._ee_site] - d.xipos[self._hand_body]).tolist()
+        fx, fy, fz = self._fext_l
+        tx, ty, tz = self._ftorque_l
         d.xfrc_applied[self._hand_body] = (
             fx, fy, fz, tx + ry * fz - rz * fy, ty + rz * fx - rx * fz, tz + rx * fy - ry * fx
         )
@@ -393,6 +394,12 @@ class SimArm:
         res = np.zeros(6)
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
         return res[3:].copy()
+
+    def ee_twist(self) -> tuple[Vec3, Vec3]:
+        """(linear m/s, angular rad/s) velocity of the end-effector frame, world, from one evaluation."""
+        res = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
+        return res[3:], res[:3]
 
     def ee_angular_velocity(self) -> Vec3:
         """Angular velocity of the end-effector frame (rad/s, world)."""
