@@ -120,10 +120,10 @@ def _min_jerk(s: float) -> float:
 
 def rotation_error(R: Arr, R_ref: Arr) -> Arr:
     """Axis-angle vector (world frame) rotating R onto R_ref, for small to moderate errors."""
-    E = R_ref @ R.T
-    v = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+    e00, e01, e02, e10, e11, e12, e20, e21, e22 = (R_ref @ R.T).ravel().tolist()
+    v = 0.5 * np.array([e21 - e12, e02 - e20, e10 - e01])
     s = _norm3(v)
-    c = 0.5 * (float(np.trace(E)) - 1.0)
+    c = 0.5 * (e00 + e11 + e22 - 1.0)
     if s < 1e-12:
         return np.zeros(3)
     return v * (math.atan2(s, c) / s)

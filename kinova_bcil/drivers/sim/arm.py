@@ -37,6 +37,7 @@ MOP_LENGTH_MIN, MOP_LENGTH_MAX = 0.3, 0.7
 # Speed below which a braking joint counts as stopped and its servo latches the angle (rad/s).
 BRAKE_RELEASE = 1e-4
 _ZEROS: list[float] = [0.0] * N_JOINTS
+_DEG6 = np.full(N_JOINTS, 180.0 / math.pi)
 
 
 class SimArm:
@@ -311,6 +312,16 @@ class SimArm:
         theta = self._qpos.copy()
         return theta, self._qvel.copy(), self._tau_raw.copy(), self._tau_raw - self._g
 
+    def wire_readings(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        """What the six actuators report, in their own units: theta (deg), dtheta (deg/s), tau_raw and tau (Nm);
+        the same values as state(), straight from the buffers into floats for the bus."""
+        return (
+            (self._qpos * _DEG6).tolist(),
+            (self._qvel * _DEG6).tolist(),
+            self._tau_raw.tolist(),
+            (self._tau_raw - self._g).tolist(),
+        )
+
     def _update_gravity(self) -> None:
         g = self._gdata
         g.qpos[:] = self.data.qpos
@@ -363,7 +374,7 @@ class SimArm:
         self._fext[:] = f
         self._ftorque[:] = tq
         self._fext_l, self._ftorque_l = f.tolist(), tq.tolist()
-        self._has_fext = bool(np.any(f != 0.0) or np.any(tq != 0.0))
+        self._has_fext = any(self._fext_l) or any(self._ftorque_l)
         if not self._has_fext:
             self.data.xfrc_applied[self._hand_body] = 0.0
 
@@ -417,12 +428,13 @@ class SimArm:
         if not self._has_mop:
             return []
         d = self.data
-        out = []
-        for i in range(d.ncon):
-            g1, g2 = int(d.contact.geom1[i]), int(d.contact.geom2[i])
-            if {g1, g2} == {self._pad_geom, self._desk_geom} and d.contact.dist[i] <= 0.0:
-                out.append(i)
-        return out
+        n = d.ncon
+        if not n:
+            return []
+        c = d.contact
+        pair = {self._pad_geom, self._desk_geom}
+        g1, g2, dist = c.geom1[:n].tolist(), c.geom2[:n].tolist(), c.dist[:n].tolist()
+        return [i for i in range(n) if dist[i] <= 0.0 and {g1[i], g2[i]} == pair]
 
     def _contact_sum(self) -> tuple[Vec3, Vec3 | None]:
         d = self.data

@@ -21,7 +21,6 @@ import threading
 from typing import Any
 
 import can
-import numpy as np
 
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.sim import faults as F
@@ -30,9 +29,7 @@ from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import ProtocolError
 
-_DEG = 180.0 / 3.141592653589793
 _RAD = 3.141592653589793 / 180.0
-_DEG6 = np.full(P.N_JOINTS, _DEG)
 _CMD_STRUCT = P.LAYOUTS[P.Command.VELOCITY_CMD].struct  # velocity, position and torque commands share it
 _GROUP_STRUCT = P.LAYOUTS[P.Command.GROUP_VELOCITY_CMD].struct  # and so do the three group commands
 _MODES = frozenset(int(m) for m in P.Mode)
@@ -219,8 +216,7 @@ class KinovaSimBus(can.BusABC):
             self._ready.set()
 
     def _read_state(self) -> tuple[list[float], list[float], list[float], list[float]]:
-        theta, dtheta, tau_raw, tau = self.arm.state()
-        return (theta * _DEG6).tolist(), (dtheta * _DEG6).tolist(), tau_raw.tolist(), tau.tolist()
+        return self.arm.wire_readings()
 
     # ------------------------------------------------------------------ faults
     def _send_faulty(self, msg: can.Message, timeout: float | None = None) -> None:
