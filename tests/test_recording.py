@@ -65,11 +65,15 @@ def test_60s_round_trip_exact_against_h5py(tmp_path: Path, writer: str) -> None:
     n = 60_000  # 60 s at 1 ms
     data = make_data(n)
     path = tmp_path / "demo.h5"
+    # The 60 s of samples arrive here in about half a second, a hundred times the control rate; on a loaded machine
+    # the writer may then fall 64 blocks behind and the drop policy (tested on its own below) would rightly drop
+    # one. This test is about exactness, so the producer waits for room instead.
     record(
         path,
         data,
         {"mop_length": 0.48, "operator": Operator(), "seed": 7, "gains": {"kp": [1.0] * 6}, "notes": "hello"},
         writer=writer,
+        put_timeout=30.0,
     )
     with h5py.File(path, "r") as f:
         assert f.attrs["format"] == FORMAT_NAME and f.attrs["format_version"] == 1
