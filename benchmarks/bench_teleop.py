@@ -4,17 +4,22 @@
 
 1. Lock-step: two simulated arms through the CAN transport with the operator and the mopping world, as a multiple
    of real time, beside the bare physics stepping rate of the same two arms (no transport, no control).
-2. Real-time mode at 1 ms: period error (start lateness) median and p99, overruns per minute.
+2. What a lock-step cycle is made of: each part timed on its own in the same run (best of several repeats, so the
+   sum comes out below the loop's mean, which also pays for cache misses and the operator's 5 ms tail).
+3. Real-time mode at 1 ms: period error (start lateness) median and p99, overruns per minute.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+import timeit
+from collections.abc import Callable
 
 import numpy as np
 
 from kinova_bcil.config import TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
+from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.tasks.mopping import build_world
@@ -41,6 +46,52 @@ def bare_physics(seconds: float) -> float:
     return n / wall
 
 
+def _best_us(fn: Callable[[], object], n: int = 2000, repeat: int = 5) -> float:
+    return min(timeit.repeat(fn, number=n, repeat=repeat)) / n * 1e6
+
+
+def cycle_parts() -> list[tuple[str, float]]:
+    """Microseconds per control period of each part of a two-arm lock-step cycle, timed alone."""
+    parts: list[tuple[str, float]] = []
+    w = build_world(0.50, OperatorConfig())
+    try:
+        for arm in (w.master, w.slave):
+            assert arm is not None
+            arm.set_mode("velocity")
+            arm.watchdog_timeout = 1e9
+            for j in range(6):
+                arm.set_velocity_command(j, 0.0)
+        m, s = w.master, w.slave
+        assert m is not None
+        hooks = list(m._hooks)
+        m._hooks.clear()
+        parts.append(("physics + servo, master (MuJoCo 2 substeps, gravity)", _best_us(m.step)))
+        parts.append(("physics + servo, slave (mop, desk)", _best_us(s.step)))
+        op_hook = hooks[0]
+        parts.append(("simulated operator, per period (updates every 5 ms)", _best_us(lambda: op_hook(m), 5000)))
+        m._hooks.extend(hooks)
+    finally:
+        w.release()
+    name = "parts-arm"
+    arm = registry.create(name, SimConfig(tool="mop"))
+    arm.step = lambda: None  # type: ignore[method-assign]
+    drv = KinovaGen2(TransportConfig(channel=name))
+    z = np.full(6, 0.01)
+    with drv:
+        drv.enable()
+        drv.read()
+        read_us = _best_us(drv.read)
+        parts.append(("driver read, transport only (request, 6 replies), x2 arms", 2 * read_us))
+        parts.append(("driver command (limits, 1 group frame), x2 arms", 2 * _best_us(lambda: drv.command(z))))
+    registry.release(name)
+    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+    c = setup.controller()
+    a = [np.random.default_rng(0).standard_normal(6) for _ in range(6)]
+    c.reset(a[0], a[1], a[3], a[4])
+    parts.append(("four-channel law + admittance, both arms", _best_us(lambda: c.step(*a))))
+    return parts
+
+
 def teleop(seconds: float, realtime: bool) -> dict[str, float]:
     setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
     w = build_world(0.50, OperatorConfig())
@@ -59,6 +110,7 @@ def main() -> None:
     a = ap.parse_args()
     phys = bare_physics(a.seconds)
     lock = teleop(a.seconds, realtime=False)
+    parts = cycle_parts()
     rt = teleop(a.realtime_seconds, realtime=True)
     print(f"{'measure':<52} {'value':>10}")
     print(f"{'bare physics, two arms (control periods per s)':<52} {phys:10.0f}")
@@ -67,6 +119,12 @@ def main() -> None:
     print(f"{'lock-step cycle work median (us)':<52} {lock['work_median_us']:10.1f}")
     print(f"{'lock-step cycle work p99 (us)':<52} {lock['work_p99_us']:10.1f}")
     print(f"{'ratio bare physics / lock-step teleop':<52} {phys / 1000 / lock['realtime_factor']:10.2f}")
+    per_cycle = 1e6 / (1000 * lock["realtime_factor"])
+    print(f"{'lock-step wall time per cycle, mean (us)':<52} {per_cycle:10.1f}")
+    for name, us in parts:
+        print(f"  {name:<62} {us:8.1f} us")
+    total = sum(us for _, us in parts)
+    print(f"  {'sum of the parts (the rest: runner, cache misses, tails)':<62} {total:8.1f} us")
     print(f"{'real-time 1 ms: period error median (us)':<52} {rt['period_error_median_us']:10.1f}")
     print(f"{'real-time 1 ms: period error p99 (us)':<52} {rt['period_error_p99_us']:10.1f}")
     print(f"{'real-time 1 ms: overruns per minute':<52} {rt['overruns_per_min']:10.1f}")

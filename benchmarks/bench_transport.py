@@ -1,7 +1,8 @@
 """One arm's full cycle through the transport, and the physics step alone, in the same run.
 
-A cycle = state request, six JOINT_STATE replies decoded, six velocity commands encoded and sent. "Excluding the
-physics step" is measured by running the same cycle against a simulated arm whose step() is a no-op.
+A cycle = state request, six JOINT_STATE replies decoded, the six velocity commands encoded and sent (one group
+frame on CAN FD, six frames on classic CAN). "Excluding the physics step" is measured by running the same cycle
+against a simulated arm whose step() is a no-op.
 
     python benchmarks/bench_transport.py [--cycles N]
 """
