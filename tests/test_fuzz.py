@@ -139,11 +139,16 @@ def test_reader_on_corrupted_files_raises_only_recording_error(flips: list[tuple
     _read_all(p)
 
 
+# Text an HDF5 attribute can hold: h5py refuses surrogates (not UTF-8) and NUL (variable-length strings end there)
+# when the test writes the attribute, before the reader under test ever runs.
+_H5_TEXT = st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=10)
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(attrs=st.dictionaries(st.sampled_from(["control_period", "n_samples", "completed", "json_attrs", "gains",
                                         "duration", "mop_length"]),
-                       st.one_of(st.integers(-5, 10**6), st.floats(allow_nan=True), st.text(max_size=10),
-                                 st.booleans()), max_size=4),
+                       st.one_of(st.integers(-5, 10**6), st.floats(allow_nan=True), _H5_TEXT, st.booleans()),
+                       max_size=4),
        drop=st.sampled_from(["time", "master/theta", "slave/tau", "extras/f", None]), shape=st.integers(0, 3))
 def test_reader_on_well_formed_hdf5_with_wrong_contents(attrs: dict[str, Any], drop: str | None, shape: int,
                                                         good_bytes: Good, tmp_path: Path) -> None:
