@@ -320,6 +320,11 @@ class TrainConfig(Model):
     clip_grad: float | None = Field(
         default=None, gt=0, description="clip the gradient's global norm to this (1); None: no clipping"
     )
+    input_noise: float = Field(
+        default=0.0, ge=0, description="std of Gaussian noise added to the normalised training inputs, fresh every "
+        "epoch, targets unchanged: the network must not just copy its input, which in play is its own last output "
+        "(1); 0: none"
+    )
     lr_schedule: Literal["constant", "cosine"] = Field(
         default="constant", description="learning rate over the epochs: constant, or cosine decay to lr/20"
     )

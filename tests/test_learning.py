@@ -415,6 +415,24 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
         assert r.output.strip().count("\n") == 0, r.output
 
 
+def test_input_noise_is_repeatable_and_only_on_training_inputs(episodes: list[Ep], tmp_path: Path) -> None:
+    """Input noise changes training (not the data, not validation) and is drawn from the epoch's seeded generator,
+    so two runs with the same seed agree exactly; the noisy model still learns the causal map."""
+    tcfg = TCFG.model_copy(update={"max_epochs": 3})
+    noisy = tcfg.model_copy(update={"input_noise": 0.05})
+    a = train(episodes, tmp_path / "a", SMALL, DCFG, noisy)
+    b = train(episodes, tmp_path / "b", SMALL, DCFG, noisy)
+    c = train(episodes, tmp_path / "c", SMALL, DCFG, tcfg)
+    assert [r["train_mse"] for r in a.history] == [r["train_mse"] for r in b.history]
+    assert a.history[0]["train_mse"] != c.history[0]["train_mse"]
+    ck = load_checkpoint(tmp_path / "a" / "last.pt")
+    assert ck.train_cfg.input_noise == 0.05
+    p = prepare(episodes, DCFG)
+    assert p.val is not None
+    baseline = float(np.mean((p.y_norm.transform(p.x_norm.inverse(p.val.x)) - p.val.y) ** 2))
+    assert a.best_val < 0.5 * baseline, (a.best_val, baseline)
+
+
 def test_stateful_training_runs_whole_series_from_t0(episodes: list[Ep], tmp_path: Path) -> None:
     """Stateful mode: series batches are the series' own first steps, and the model learns the causal map when
     evaluated as play runs it (whole series from a zero state), under the same bounds as windowed training."""

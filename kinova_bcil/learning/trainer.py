@@ -4,7 +4,8 @@ Validation every epoch on held-out episodes, early stopping on the validation MS
 `last.pt` in the output folder, `metrics.csv` rewritten atomically each epoch, resume from `last.pt`.
 
 Repeatable: the weights are initialised from torch.manual_seed(seed) and epoch e shuffles with
-numpy.random.default_rng((seed, e)), so a resumed run draws the same batches as an uninterrupted one.
+numpy.random.default_rng((seed, e)), so a resumed run draws the same batches as an uninterrupted one; the optional
+input noise (TrainConfig.input_noise) is drawn from the same generator.
 """
 
 from __future__ import annotations
@@ -153,6 +154,13 @@ def _series_batches(ws: WindowSet, order: np.ndarray, batch_size: int) -> list[t
         if n_win > 0:
             out.append((idx, n_win * ws.window))
     return out
+
+
+def _noisy(x: np.ndarray, tcfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """Training inputs plus Gaussian noise of std tcfg.input_noise (normalised units) on every channel."""
+    if tcfg.input_noise <= 0:
+        return x
+    return x + rng.normal(0.0, tcfg.input_noise, x.shape)
 
 
 def evaluate_series(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.device) -> float:
@@ -315,14 +323,16 @@ def train(
                 for idx, length in _series_batches(data.train, rng.permutation(data.train.n_series),
                                                    tcfg.batch_size):
                     x, y = data.train.series_batch(idx, length)
+                    x = _noisy(x, tcfg, rng)
                     for c in range(0, length, dcfg.window):
                         chunks.append((x[:, c : c + dcfg.window], y[:, c : c + dcfg.window], c == 0))
             else:
                 order = rng.permutation(len(data.train))
-                chunks = [
-                    (*data.train.batch(order[i : i + tcfg.batch_size]), True)
-                    for i in range(0, len(order), tcfg.batch_size)
-                ]
+                chunks = []
+                for i in range(0, len(order), tcfg.batch_size):
+                    x, y = data.train.batch(order[i : i + tcfg.batch_size])
+                    x = _noisy(x, tcfg, rng)
+                    chunks.append((x, y, True))
             state = None
             for x, y, first in chunks:
                 xt = torch.from_numpy(x).to(device=device, dtype=torch.float32)

@@ -56,10 +56,13 @@ class DemoConfig(BaseModel):
     )
     train: TrainConfig = Field(
         default_factory=lambda: TrainConfig(
-            max_epochs=24, patience=8, precision="bf16", clip_grad=1.0, lr_schedule="cosine"
+            max_epochs=24, patience=8, precision="bf16", clip_grad=1.0, lr_schedule="cosine", input_noise=0.05
         ),
         description="training: batches of 100 series; bf16 autocast (float32 weights) to fit the 15 min budget; "
-        "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run",
+        "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run; "
+        "Gaussian input noise (std 0.05 in normalised units, 2.5% of each channel's range), without which the "
+        "network mostly copies its input (master ~ slave) and in play, where that input follows its own last "
+        "output, strokes at a third of the demonstrations' rate",
     )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
