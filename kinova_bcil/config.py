@@ -320,6 +320,10 @@ class TrainConfig(Model):
     clip_grad: float | None = Field(
         default=None, gt=0, description="clip the gradient's global norm to this (1); None: no clipping"
     )
+    snapshot_epochs: list[int] = Field(
+        default=[], description="also keep these epochs' checkpoints as epoch_NNN.pt, e.g. to choose one by a "
+        "closed-loop run: the validation MSE of 20 ms predictions does not rank policies by how they act"
+    )
     input_noise: float = Field(
         default=0.0, ge=0, description="std of Gaussian noise added to the normalised training inputs, fresh every "
         "epoch, targets unchanged: the network must not just copy its input, which in play is its own last output "

@@ -31,6 +31,11 @@ def atomic_write_text(target: Path, text: str) -> None:
         tmp.write_text(text, encoding="utf-8")
 
 
+def atomic_write_bytes(target: Path, data: bytes) -> None:
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(data)
+
+
 def check_writable(target: Path) -> None:
     """Raise OSError with a clear message when `target` cannot be created or replaced."""
     target = Path(target)

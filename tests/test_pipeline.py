@@ -127,4 +127,14 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     for path in sorted(out.glob("play*.h5")):
         with h5py.File(path, "r") as f:
             n_played += len(f["episodes"])
-    assert n_played == 6
+    assert n_played == 6  # the selection runs are not recorded
+    # the played checkpoint is one of the two snapshots, byte for byte, and the report says which and why
+    assert "## Checkpoint selection" in text and "[4/5] play (selected.pt)" in r.output
+    snaps = {e: (out / "model" / f"epoch_{e:03d}.pt").read_bytes() for e in (1, 2)}
+    chosen = (out / "model" / "selected.pt").read_bytes()
+    picked = [e for e, b in snaps.items() if b == chosen]
+    assert len(picked) == 1 and f"Played: **epoch {picked[0]}**" in text
+    section = text.split("## Checkpoint selection", 1)[1].split("\n## ", 1)[0]
+    rows = [ln for ln in section.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
+    assert [int(ln.split("|")[1]) for ln in rows] == [1, 2]  # one row per candidate epoch
+    assert "| select |" in text and "select epoch" not in text  # a stage time; the runs are not in the play table

@@ -378,6 +378,8 @@ def train(
             if improved:
                 save_checkpoint(best_path, snapshot(epoch), opt)
             save_checkpoint(last_path, snapshot(epoch), opt)
+            if epoch in tcfg.snapshot_epochs:
+                save_checkpoint(out / f"epoch_{epoch:03d}.pt", snapshot(epoch))
             _write_metrics(out / "metrics.csv", history)
             if tb is not None:
                 tb.add_scalar("mse/train", train_mse, epoch)

@@ -7,6 +7,7 @@ that replays a demonstration made at another length. Every stage's output is a f
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -30,7 +31,7 @@ from kinova_bcil.config import (
     paper_gains,
     save_yaml,
 )
-from kinova_bcil.fileio import atomic_write_text
+from kinova_bcil.fileio import atomic_write_bytes, atomic_write_text
 from kinova_bcil.tasks.experiment import PLAY_EXTRAS, PlayReport, amplitude, play_run, stroke_window
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup
@@ -64,6 +65,15 @@ class DemoConfig(BaseModel):
         "network mostly copies its input (master ~ slave) and in play, where that input follows its own last "
         "output, strokes at a third of the demonstrations' rate",
     )
+    select_epochs: list[int] = Field(
+        default=[16, 20, 24],
+        description="checkpoints to choose from by closed-loop runs before play (epochs); [] plays best.pt. The "
+        "validation MSE of 20 ms predictions did not rank policies by how they mop (a lower one played worse)",
+    )
+    select_lengths: list[float] = Field(
+        default=[0.46, 0.505, 0.55],
+        description="mop lengths of the selection runs (m): across the range, none of the reported play lengths",
+    )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
     change_ramp: float = Field(
@@ -85,7 +95,9 @@ class DemoConfig(BaseModel):
             operator=op,
             model=ModelConfig(hidden_size=16, num_layers=1),
             data=DataConfig(window=50, stride=50, stateful=True),
-            train=TrainConfig(max_epochs=1, patience=1),
+            train=TrainConfig(max_epochs=2, patience=2),
+            select_epochs=[1, 2],
+            select_lengths=[0.5],
             change_time=6.0,
         )
 
@@ -96,6 +108,9 @@ class DemoResult:
     stage_times: dict[str, float] = field(default_factory=dict)
     plays: list[tuple[PlayReport, PlayReport]] = field(default_factory=list)
     observations: dict[str, Any] = field(default_factory=dict)
+    # (epoch, mean pad-on-desk share over the selection runs, excess-force events, all runs completed)
+    selection: list[tuple[int, float, int, bool]] = field(default_factory=list)
+    selected: str = "best.pt"
 
 
 def _closest(lengths: list[float], target: float) -> int:
@@ -148,20 +163,23 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     t0 = time.perf_counter()
     eps = load_episodes(demo_files)
     model_dir = out / "model"
-    tr = train(eps, model_dir, cfg.model, cfg.data, cfg.train.model_copy(update={"seed": cfg.seed}),
+    tcfg = cfg.train.model_copy(update={"seed": cfg.seed, "snapshot_epochs": sorted(set(cfg.select_epochs))})
+    tr = train(eps, model_dir, cfg.model, cfg.data, tcfg,
                files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
                progress=lambda s: emit("      " + s))
     res.stage_times["train"] = time.perf_counter() - t0
 
+    duration = cfg.play_duration or cfg.operator.duration
+    window = stroke_window(cfg.operator)
+    policy_path = _select(out, model_dir, cfg, res, setup, duration, window, emit)
+
     # 4. play --------------------------------------------------------------------------------------------------
     from kinova_bcil.recording.reader import read_episodes
 
-    emit("[4/5] play: policy and motion-copying baseline at 480 mm, 530 mm, and 480 -> 530 mm")
+    emit(f"[4/5] play ({policy_path.name}): policy and motion-copying baseline at 480 mm, 530 mm, and 480 -> 530 mm")
     t0 = time.perf_counter()
     demo_eps = [ep for f in demo_files for ep in read_episodes(f)]
     demo_eps = [demo_eps[_file_index(i, workers, cfg.n_demos)] for i in range(cfg.n_demos)]
-    duration = cfg.play_duration or cfg.operator.duration
-    window = stroke_window(cfg.operator)
     l480, l530 = cfg.play_lengths
     conditions = [
         ("480 mm", l480, None, _closest(lengths, l530)),
@@ -170,7 +188,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     ]
     runs: list[tuple[str, str, float, tuple[float, ...] | None, Any]] = []
     for name, length, change, k in conditions:
-        runs.append((f"policy {name}", "policy", length, change, None))
+        runs.append((f"policy {name}", "policy", length, change, policy_path))
         ep = demo_eps[k]
         runs.append((f"baseline {name} (replays demonstration {k}, recorded at {ep.mop_length * 1000:.0f} mm)",
                      "baseline", length, change, (ep.master.theta, ep.master.dtheta, ep.master.tau)))
@@ -179,7 +197,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     for f in [*play_files, out / "play.h5"]:
         if f.exists():
             f.unlink()
-    pjobs = [("play", play_files[w], [runs[i] for i in range(w, len(runs), pworkers)], model_dir, setup,
+    pjobs = [("play", play_files[w], [runs[i] for i in range(w, len(runs), pworkers)], setup,
               (cfg.seed, duration, window)) for w in range(pworkers)]
     pres = _run_workers(pjobs, emit)
     played: list[PlayReport] = [pres[i % pworkers][i // pworkers] for i in range(len(runs))]
@@ -336,27 +354,72 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
     from kinova_bcil.recording.writer import RecordingFile
     from kinova_bcil.tasks.record import episode_attrs
 
-    _, path, runs, model_dir, setup, (seed, duration, window) = job
+    _, path, runs, setup, (seed, duration, window) = job
     out: list[PlayReport] = []
-    with RecordingFile(path) as rec:
-        for label, kind_, length, change, replay in runs:
-            policy = Policy.load(model_dir, backend="fast", deferred=True) if kind_ == "policy" else None
-            attrs = episode_attrs(setup, length, label, seed, duration)
-            attrs["notes"] = label
-            ep_rec = rec.begin_episode(
-                attrs, extras=list(PLAY_EXTRAS)
-            )
+    # a play run's source: the checkpoint of a policy, or the recorded master response a baseline replays
+    with contextlib.ExitStack() as stack:
+        rec = stack.enter_context(RecordingFile(path)) if path is not None else None
+        for label, kind_, length, change, source in runs:
+            policy = Policy.load(source, backend="fast", deferred=True) if kind_ == "policy" else None
+            replay = None if kind_ == "policy" else source
+            ep_rec = None
+            if rec is not None:
+                attrs = episode_attrs(setup, length, label, seed, duration)
+                attrs["notes"] = label
+                ep_rec = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
             pr = None
             try:
                 pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
-                              listeners=[ep_rec], label=label, window=window)
+                              listeners=[ep_rec] if ep_rec is not None else [], label=label, window=window)
             finally:
-                ep_rec.end(completed=bool(pr and pr.result.completed))
+                if ep_rec is not None:
+                    ep_rec.end(completed=bool(pr and pr.result.completed))
             m = pr.metrics
             emit(f"      {label}: pad on desk {100 * m.contact_share:.1f}% of stroke time, force mean "
                  f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events")
             out.append(pr)
     return out
+
+
+def _select(out: Path, model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
+            window: tuple[float, float], emit: Emit) -> Path:
+    """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop runs at cfg.select_lengths keep the pad
+    on the desk longest without an excess-force event or a stop (best.pt when there is nothing to choose from).
+
+    This is model selection by rollouts (as robomimic does), on mop lengths the report does not play at, so the
+    reported runs stay out of the choice."""
+    cands = [(e, model_dir / f"epoch_{e:03d}.pt") for e in sorted(set(cfg.select_epochs))]
+    cands = [(e, p) for e, p in cands if p.exists()]
+    if len(cands) < 2 or not cfg.select_lengths:
+        return model_dir / "best.pt"
+    emit(f"      select: epochs {[e for e, _ in cands]} by closed-loop runs at "
+         f"{', '.join(f'{1000 * x:.0f}' for x in cfg.select_lengths)} mm")
+    t0 = time.perf_counter()
+    runs = [(f"select epoch {e} at {1000 * L:.0f} mm", "policy", L, None, p)
+            for e, p in cands for L in cfg.select_lengths]
+    workers = min(cfg.workers, len(runs))
+    jobs = [("play", None, [runs[i] for i in range(w, len(runs), workers)], setup, (cfg.seed, duration, window))
+            for w in range(workers)]
+    done = _run_workers(jobs, emit)
+    played = [done[i % workers][i // workers] for i in range(len(runs))]
+    n = len(cfg.select_lengths)
+    for c, (e, _) in enumerate(cands):
+        mine = played[c * n:(c + 1) * n]
+        res.selection.append((
+            e,
+            float(np.mean([p.metrics.contact_share for p in mine])),
+            int(sum(p.metrics.excess_events for p in mine)),
+            all(p.result.completed for p in mine),
+        ))
+    # safe and complete first, then the longest contact, then the later epoch
+    best = max(res.selection, key=lambda s: (s[2] == 0 and s[3], s[1], s[0]))
+    chosen = model_dir / "selected.pt"
+    atomic_write_bytes(chosen, (model_dir / f"epoch_{best[0]:03d}.pt").read_bytes())
+    res.selected = f"epoch {best[0]}"
+    res.stage_times["select"] = time.perf_counter() - t0
+    emit(f"      selected epoch {best[0]}: pad on desk {100 * best[1]:.1f}% of stroke time (mean), "
+         f"{best[2]} excess-force events")
+    return chosen
 
 
 def _fmt(x: float, spec: str = ".3g") -> str:
@@ -394,7 +457,19 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
     lines += ["", "## Training", "",
               f"{tr.epochs_run} epochs, best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
               f"{tr.best_epoch}{', stopped early' if tr.stopped_early else ''}. Metrics per epoch: "
-              "`model/metrics.csv`.", "", "## Autonomous mopping: policy beside the motion-copying baseline", "",
+              "`model/metrics.csv`.", ""]
+    if res.selection:
+        val = {int(r["epoch"]): float(r["val_mse"]) for r in tr.history}
+        lines += ["## Checkpoint selection", "",
+                  f"Played: **{res.selected}**, chosen among epochs {[s[0] for s in res.selection]} by closed-loop "
+                  f"runs at {', '.join(f'{1000 * x:.0f}' for x in cfg.select_lengths)} mm (none of the lengths "
+                  "reported below): safe and complete first, then the longest pad-on-desk share.", "",
+                  "| epoch | validation MSE | pad on desk, mean of the runs (%) | excess-force events | completed |",
+                  "| --- | --- | --- | --- | --- |"]
+        lines += [f"| {e} | {_fmt(val.get(e, float('nan')), '.4g')} | {100 * c:.1f} | {x} | {'yes' if ok else 'no'} |"
+                  for e, c, x, ok in res.selection]
+        lines.append("")
+    lines += ["## Autonomous mopping: policy beside the motion-copying baseline", "",
               "| run | pad on desk (% of stroke time) | force mean (N) | force RMS (N) | force peak (N) | "
               "excess-force events | stroke length (m) | stroke frequency (Hz) |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
