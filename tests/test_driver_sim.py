@@ -20,8 +20,10 @@ from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import ReplyTimeout, SafetyError, TransportError
 
 
-def _driver(channel: str = "t", fd: bool = True, **kw: object) -> KinovaGen2:
-    return KinovaGen2(TransportConfig(interface="kinova-sim", channel=channel, fd=fd, kwargs=dict(kw)))
+def _driver(channel: str = "t", fd: bool = True, group: bool = True, **kw: object) -> KinovaGen2:
+    return KinovaGen2(
+        TransportConfig(interface="kinova-sim", channel=channel, fd=fd, group_commands=group, kwargs=dict(kw))
+    )
 
 
 @pytest.mark.parametrize("fd", [True, False])
@@ -43,13 +45,14 @@ def test_read_matches_the_simulators_ground_truth(fd: bool) -> None:
 
 @pytest.mark.parametrize("mode", ["velocity", "position", "torque"])
 def test_group_commands_on_fd_move_the_arm_as_per_joint_commands_on_classic_can(mode: str) -> None:
-    # The same command sequence through one group frame a cycle (CAN FD) and six single frames (classic CAN):
-    # the simulated joints must end up in the same state, to float32 wire precision.
+    # The same command sequence through one group frame a cycle (CAN FD), six single frames on CAN FD (group
+    # commands off) and six on classic CAN: the simulated joints must end up in the same state, to float32 wire
+    # precision.
     finals = []
-    for fd, ch in ((True, "fd"), (False, "classic")):
+    for fd, group, ch in ((True, True, "fd"), (True, False, "fd-single"), (False, True, "classic")):
         arm = registry.create(ch, SimConfig(tool="none"))
         capture: list[can.Message] = []
-        with _driver(channel=ch, fd=fd, capture=capture) as d:
+        with _driver(channel=ch, fd=fd, group=group, capture=capture) as d:
             d.enable(mode)
             s = d.read()
             theta0 = s.theta.copy()
@@ -66,8 +69,10 @@ def test_group_commands_on_fd_move_the_arm_as_per_joint_commands_on_classic_can(
         kinds = {P.split_id(m.arbitration_id)[0] for m in capture if not m.is_rx}
         single = {"velocity": P.Command.VELOCITY_CMD, "position": P.Command.POSITION_CMD,
                   "torque": P.Command.TORQUE_CMD}[mode]
-        assert (P.GROUP_OF[single] in kinds) == fd and (single in kinds) == (not fd)
+        grouped = fd and group
+        assert (P.GROUP_OF[single] in kinds) == grouped and (single in kinds) == (not grouped)
     np.testing.assert_allclose(finals[0], finals[1], atol=1e-6)
+    np.testing.assert_allclose(finals[0], finals[2], atol=1e-6)
     assert np.abs(finals[0] - theta0).max() > 1e-3  # the commands did move the arm
 
 

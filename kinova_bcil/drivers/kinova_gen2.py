@@ -314,15 +314,16 @@ class KinovaGen2:
         self.transport.send_all(P.encode(command, P.HOST, dst, values, fd=self.transport.fd))
 
     def _send_cmd(self, command: P.Command, wire_values: Vec6) -> None:
-        """The six commands: one group frame on CAN FD, one frame per joint on classic CAN."""
+        """The six commands: one group frame on CAN FD (unless transport.group_commands is off), else one frame per
+        joint."""
         seq = self._next_seq()
         t = self.transport
         encs = self._encoders.get(command)
         if encs is None:
-            if t.fd:
+            if t.fd and self.transport_cfg.group_commands:
                 encs = [P.fast_encoder(P.GROUP_OF[command], P.HOST, P.BROADCAST, True)]
             else:
-                encs = [P.fast_encoder(command, P.HOST, P.JOINT_BASE + j, False) for j in range(N_JOINTS)]
+                encs = [P.fast_encoder(command, P.HOST, P.JOINT_BASE + j, t.fd) for j in range(N_JOINTS)]
             self._encoders[command] = encs
         values = wire_values.tolist()
         if len(encs) == 1:
