@@ -66,9 +66,10 @@ class DemoConfig(BaseModel):
         "output, strokes at a third of the demonstrations' rate",
     )
     select_epochs: list[int] = Field(
-        default=[16, 20, 24],
+        default=[20, 21, 22, 23, 24],
         description="checkpoints to choose from by closed-loop runs before play (epochs); [] plays best.pt. The "
-        "validation MSE of 20 ms predictions did not rank policies by how they mop (a lower one played worse)",
+        "validation MSE of 20 ms predictions did not rank policies by how they mop (a lower one played worse), and "
+        "neighbouring epochs, alike offline, can mop 10 points apart",
     )
     select_lengths: list[float] = Field(
         default=[0.46, 0.505, 0.55],
