@@ -389,10 +389,12 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
         "1",
         "--quiet",
     ]
-    r = runner.invoke(train_cmd, args)
+    r = runner.invoke(train_cmd, [*args, "--input-noise", "0.05", "--snapshot", "1"])
     assert r.exit_code == 0, r.output
     assert "best validation MSE" in r.output and (tmp_path / "m" / "best.pt").is_file()
+    assert load_checkpoint(tmp_path / "m" / "epoch_001.pt").epoch == 1
     ck = load_checkpoint(tmp_path / "m")
+    assert ck.train_cfg.input_noise == 0.05 and ck.train_cfg.snapshot_epochs == [1]
     assert ck.files == [str(data)] and len(ck.fingerprint) == 64
     r = runner.invoke(train_cmd, [*args[:-1], "--epochs", "3", "--resume"])
     assert r.exit_code == 0, r.output
@@ -408,6 +410,7 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
     for cmd, argv, msg in (
         (train_cmd, [str(empty), "--out", str(tmp_path / "x")], "no episodes"),
         (train_cmd, [str(missing), "--out", str(tmp_path / "x")], "master/tau"),
+        (train_cmd, [str(data), "--out", str(tmp_path / "x"), "--input-noise", "-1"], "input_noise"),
         (export, [str(other), "--onnx", str(tmp_path / "o.onnx")], "schema is 'not-ours'"),
     ):
         r = runner.invoke(cmd, argv)

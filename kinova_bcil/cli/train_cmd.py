@@ -38,6 +38,10 @@ from kinova_bcil.errors import BcilError
 @click.option("--clip-grad", type=float, default=None, help="clip the gradient's global norm (off by default)")
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant", show_default=True,
               help="cosine: decay the learning rate to lr/20 over the epochs")
+@click.option("--input-noise", type=float, default=0.0, show_default=True,
+              help="std of Gaussian noise on the normalised training inputs (the demo uses 0.05)")
+@click.option("--snapshot", "snapshot_epochs", type=int, multiple=True,
+              help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
 @click.option("--quiet", is_flag=True, help="print only the summary")
 def train(
@@ -59,6 +63,8 @@ def train(
     precision: str,
     clip_grad: float | None,
     lr_schedule: str,
+    input_noise: float,
+    snapshot_epochs: tuple[int, ...],
     resume: bool,
     quiet: bool,
 ) -> None:
@@ -93,6 +99,8 @@ def train(
                 "precision": precision,
                 "clip_grad": clip_grad,
                 "lr_schedule": lr_schedule,
+                "input_noise": input_noise,
+                "snapshot_epochs": list(snapshot_epochs),
             },
             "options",
         )
