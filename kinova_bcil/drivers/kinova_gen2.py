@@ -88,7 +88,6 @@ class KinovaGen2:
         self._neg_tau_limit = -self._tau_limit
         self._reply_timeout = self.loop.reply_timeout
         self._last_theta: Vec6 | None = None
-        self._buf = np.zeros((4, N_JOINTS))
         self._encoders: dict[P.Command, list[Callable[..., can.Message]]] = {}
         self._rows: list[tuple[float | int, ...] | None] = [None] * N_JOINTS
         self._state_ids = {P.make_id(P.Command.JOINT_STATE, a, P.HOST): a - P.JOINT_BASE for a in P.JOINTS}

@@ -161,12 +161,13 @@ _STRUCTS: dict[Command, struct.Struct] = {
 _FLOAT_IDX: dict[Command, tuple[int, ...]] = {
     c: tuple(i for i, f in enumerate(lay.fields) if f.fmt == "f") for c, lay in LAYOUTS.items()
 }
-# The single command of a joint for each group command, and the reverse.
+# The group command of each single-joint command, and the reverse.
 GROUP_OF: dict[Command, Command] = {
     Command.VELOCITY_CMD: Command.GROUP_VELOCITY_CMD,
     Command.POSITION_CMD: Command.GROUP_POSITION_CMD,
     Command.TORQUE_CMD: Command.GROUP_TORQUE_CMD,
 }
+SINGLE_OF: dict[Command, Command] = {g: c for c, g in GROUP_OF.items()}
 GROUP_COMMANDS = frozenset(GROUP_OF.values())
 GROUP_BYTES = 32  # the CAN FD length that holds a group command's 28 bytes
 # Data bytes of each message's CAN FD frame: the Gen2 message's 16 (shorter layouts zero-padded), 32 for a group.

@@ -89,13 +89,11 @@ class SimArm:
         self._hooks: list[Hook] = []
         self._mode: Mode = "idle"
         self._k = 0
-        # The per-joint command state is kept in Python lists: the bus sets it one joint at a time, six times a
-        # period, and a list item costs a fifth of a numpy element; step() reads it once as an array.
+        # The per-joint command and servo state is kept in Python lists: the bus sets it one joint at a time, six
+        # times a period, a list item costs a fifth of a numpy element, and step() runs the servo on floats.
         self._cmd: list[float] = [0.0] * N_JOINTS
-        self._zeros = np.zeros(N_JOINTS)
         self._pos_cmd: list[float] = [0.0] * N_JOINTS
         self._tau_cmd: list[float] = [0.0] * N_JOINTS
-        self._ftorque = np.zeros(3)
         self._last_cmd: list[float] = [0.0] * N_JOINTS
         self._fresh: list[bool] = [False] * N_JOINTS
         self._braking: list[bool] = [False] * N_JOINTS
@@ -372,7 +370,6 @@ class SimArm:
         f = np.asarray(f_world, dtype=np.float64).reshape(3)
         tq = np.asarray(torque_world, dtype=np.float64).reshape(3)
         self._fext[:] = f
-        self._ftorque[:] = tq
         self._fext_l, self._ftorque_l = f.tolist(), tq.tolist()
         self._has_fext = any(self._fext_l) or any(self._ftorque_l)
         if not self._has_fext:
@@ -402,9 +399,7 @@ class SimArm:
 
     def ee_velocity(self) -> Vec3:
         """Linear velocity of the grasp point (m/s, world)."""
-        res = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
-        return res[3:].copy()
+        return self.ee_twist()[0].copy()
 
     def ee_twist(self) -> tuple[Vec3, Vec3]:
         """(linear m/s, angular rad/s) velocity of the end-effector frame, world, from one evaluation."""
@@ -414,9 +409,7 @@ class SimArm:
 
     def ee_angular_velocity(self) -> Vec3:
         """Angular velocity of the end-effector frame (rad/s, world)."""
-        res = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
-        return res[:3].copy()
+        return self.ee_twist()[1].copy()
 
     def pad_position(self) -> Vec3:
         """Centre of the pad's working face, the tip (m, world)."""

@@ -165,14 +165,14 @@ class KinovaSimBus(can.BusABC):
                 if 0 <= j < P.N_JOINTS:
                     arm.set_torque_command(j, float(m.values[0]))
         elif c in P.GROUP_COMMANDS:
-            single = {v: k for k, v in P.GROUP_OF.items()}[c]
+            single = P.SINGLE_OF[c]
             for j in range(P.N_JOINTS):
                 self._handle(P.Gen2Message(single, m.src, P.JOINT_BASE + j, (m.values[j], m.values[-1])))
         elif c is P.Command.STATE_REQUEST:
             if m.dst != P.BROADCAST:
                 # a retry for one joint: its reading of this period again, the world does not advance
                 if self._last_state is None:
-                    self._last_state = self._read_state()
+                    self._last_state = self.arm.wire_readings()
                 th, dth, tr, tg = self._last_state
                 for j in targets:
                     if 0 <= j < P.N_JOINTS:
@@ -197,7 +197,7 @@ class KinovaSimBus(can.BusABC):
     def _advance(self) -> None:
         """One control period of the world, then the six joints' state replies."""
         self.arm.step()
-        self._last_state = th, dth, tr, tg = self._read_state()
+        self._last_state = th, dth, tr, tg = self.arm.wire_readings()
         if self._state_enc is None:
             for j in range(P.N_JOINTS):
                 self._reply(P.Command.JOINT_STATE, j, (th[j], dth[j], tr[j], tg[j]), notify=False)
@@ -214,9 +214,6 @@ class KinovaSimBus(can.BusABC):
                 rx.append(frame)
         if not self._ready.is_set():  # set() takes a lock and notifies: most periods nobody is waiting
             self._ready.set()
-
-    def _read_state(self) -> tuple[list[float], list[float], list[float], list[float]]:
-        return self.arm.wire_readings()
 
     # ------------------------------------------------------------------ faults
     def _send_faulty(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -243,7 +240,7 @@ class KinovaSimBus(can.BusABC):
         if inj.drop_host_frame(command, dst == P.BROADCAST, t):
             if request:
                 arm.step()  # lost on the way: the period still passes, but no joint answers
-                self._last_state = self._read_state()
+                self._last_state = self.arm.wire_readings()
                 inj.end_first_request()
             return
         n0 = len(rx)
