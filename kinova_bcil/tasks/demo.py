@@ -172,7 +172,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
 
     duration = cfg.play_duration or cfg.operator.duration
     window = stroke_window(cfg.operator)
-    policy_path = _select(out, model_dir, cfg, res, setup, duration, window, emit)
+    policy_path = _select(model_dir, cfg, res, setup, duration, window, emit)
 
     # 4. play --------------------------------------------------------------------------------------------------
     from kinova_bcil.recording.reader import read_episodes
@@ -198,10 +198,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     for f in [*play_files, out / "play.h5"]:
         if f.exists():
             f.unlink()
-    pjobs = [("play", play_files[w], [runs[i] for i in range(w, len(runs), pworkers)], setup,
-              (cfg.seed, duration, window)) for w in range(pworkers)]
-    pres = _run_workers(pjobs, emit)
-    played: list[PlayReport] = [pres[i % pworkers][i // pworkers] for i in range(len(runs))]
+    played = _play_runs(list(play_files), runs, setup, (cfg.seed, duration, window), emit)
     res.plays = [(played[2 * c], played[2 * c + 1]) for c in range(len(conditions))]
     res.stage_times["play"] = time.perf_counter() - t0
 
@@ -382,7 +379,16 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
     return out
 
 
-def _select(out: Path, model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
+def _play_runs(files: list[Path | None], runs: list[tuple[Any, ...]], setup: ControlSetup,
+               params: tuple[int, float, tuple[float, float]], emit: Emit) -> list[PlayReport]:
+    """Play `runs` in len(files) simulator processes: run i in process i % n, recorded to files[i % n] (not at all
+    where that is None); the reports come back in the order of the runs."""
+    n = len(files)
+    done = _run_workers([("play", files[w], runs[w::n], setup, params) for w in range(n)], emit)
+    return [done[i % n][i // n] for i in range(len(runs))]
+
+
+def _select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
             window: tuple[float, float], emit: Emit) -> Path:
     """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop runs at cfg.select_lengths keep the pad
     on the desk longest without an excess-force event or a stop (best.pt when there is nothing to choose from).
@@ -398,11 +404,7 @@ def _select(out: Path, model_dir: Path, cfg: DemoConfig, res: DemoResult, setup:
     t0 = time.perf_counter()
     runs = [(f"select epoch {e} at {1000 * L:.0f} mm", "policy", L, None, p)
             for e, p in cands for L in cfg.select_lengths]
-    workers = min(cfg.workers, len(runs))
-    jobs = [("play", None, [runs[i] for i in range(w, len(runs), workers)], setup, (cfg.seed, duration, window))
-            for w in range(workers)]
-    done = _run_workers(jobs, emit)
-    played = [done[i % workers][i // workers] for i in range(len(runs))]
+    played = _play_runs([None] * min(cfg.workers, len(runs)), runs, setup, (cfg.seed, duration, window), emit)
     n = len(cfg.select_lengths)
     for c, (e, _) in enumerate(cands):
         mine = played[c * n:(c + 1) * n]
