@@ -42,7 +42,7 @@ class BcilGroup(click.Group):
 
 
 def transport_options(prefix: str = "", default_channel: str = "slave") -> Callable[[F], F]:
-    """--interface/--channel (optionally prefixed, e.g. --master-interface) and a --transport YAML."""
+    """--interface/--channel/--bitrate/--fd (optionally prefixed, e.g. --master-interface)."""
     p = f"{prefix}-" if prefix else ""
     k = f"{prefix}_" if prefix else ""
 
