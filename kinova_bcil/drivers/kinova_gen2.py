@@ -14,10 +14,12 @@ commands stop. docs/safety.md is the contract.
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Any
 
 import can
 import numpy as np
@@ -89,13 +91,20 @@ class KinovaGen2:
         self._reply_timeout = self.loop.reply_timeout
         self._last_theta: Vec6 | None = None
         self._encoders: dict[P.Command, list[Callable[..., can.Message]]] = {}
-        self._rows: list[tuple[float | int, ...] | None] = [None] * N_JOINTS
+        # each joint's JOINT_STATE payload of this cycle (16 bytes, wire layout), decoded all six at once
+        self._rows: list[bytes | bytearray | None] = [None] * N_JOINTS
         self._state_ids = {P.make_id(P.Command.JOINT_STATE, a, P.HOST): a - P.JOINT_BASE for a in P.JOINTS}
-        self._state_unpack = P.LAYOUTS[P.Command.JOINT_STATE].struct.unpack_from
+        state_struct = P.LAYOUTS[P.Command.JOINT_STATE].struct
+        self._state_unpack = state_struct.unpack_from
+        self._state_pack = state_struct.pack
+        # the six payloads in one call; through struct rather than np.frombuffer, whose float32 -> float64 cast
+        # warns on a signalling NaN (a flipped bit can make one)
+        self._block_unpack = struct.Struct("<" + state_struct.format[1:] * N_JOINTS).unpack
         self._state_request: Callable[..., can.Message] = P.fast_encoder(
             P.Command.STATE_REQUEST, P.HOST, P.BROADCAST, self.transport_cfg.fd
         )
-        # the physical range of a reading, in wire units (deg, deg/s, Nm, Nm), checked in one comparison
+        # The tables below are laid out as the six payloads decode, (6 joints, 4 fields), so the block needs no
+        # transpose. The physical range of a reading, in wire units (deg, deg/s, Nm, Nm):
         self._wire_limit = np.vstack(
             [
                 np.full(N_JOINTS, _MAX_ABS_ANGLE * _DEG),
@@ -103,16 +112,17 @@ class KinovaGen2:
                 _TORQUE_FACTOR * self._tau_limit,
                 2 * _TORQUE_FACTOR * self._tau_limit,
             ]
-        )
+        ).T.copy()
         # read()'s one test, in wire units: an angle within 1 nrad of a joint margin (the slack only ever makes
-        # command() check more often), or a speed or torque beyond the range above
+        # command() check more often), or a speed or torque beyond the range above. It is written "inside", so a
+        # NaN fails it too and one comparison also finds a reply that was not yet checked to be finite.
         centre = (self._lower + self._upper) / 2
         half = (self._upper - self._lower) / 2 - 1e-9
-        self._wire_centre = np.zeros((4, N_JOINTS))
-        self._wire_centre[0] = centre * _DEG
+        self._wire_centre = np.zeros((N_JOINTS, 4))
+        self._wire_centre[:, 0] = centre * _DEG
         self._wire_bound = self._wire_limit.copy()
-        self._wire_bound[0] = half * _DEG
-        self._si_scale = np.vstack([_RAD6, _RAD6, np.ones(N_JOINTS), np.ones(N_JOINTS)])
+        self._wire_bound[:, 0] = half * _DEG
+        self._si_scale = np.vstack([_RAD6, _RAD6, np.ones(N_JOINTS), np.ones(N_JOINTS)]).T.copy()
 
     # ----------------------------------------------------------------- life cycle
     @property
@@ -196,34 +206,59 @@ class KinovaGen2:
         for i in range(N_JOINTS):
             rows[i] = None
         remaining = N_JOINTS
+        # A reply carrying NaN or inf is dropped and counted, as if it never came. Checking each frame on arrival
+        # costs a decode per frame, so the payloads are kept as bytes and the six are checked at once when they are
+        # complete (the range test below fails on a non-finite value); `checked` switches to the frame-by-frame
+        # check for the rest of the read once the block held a bad reply or a joint answered twice (a late reply
+        # of an earlier cycle). Either way a bad reply is dropped, counted once, and its joint is still awaited.
+        checked = False
         ids = self._state_ids
-        unpack = self._state_unpack
         poll = t.poll
+        inside: int | np.signedinteger[Any] = 0
         for attempt in (0, 1):
             deadline = time.perf_counter() + self._reply_timeout
-            while remaining:
-                # replies already waiting are taken without a clock read; only an empty queue waits
-                frame = poll()
-                if frame is None:
-                    frame = t.recv(max(0.0, deadline - time.perf_counter()))
+            while True:
+                while remaining:
+                    # replies already waiting are taken without a clock read; only an empty queue waits
+                    frame = poll()
                     if frame is None:
-                        if time.perf_counter() >= deadline:
-                            break
-                        continue
-                j = ids.get(frame.arbitration_id) if frame.is_fd else None
-                if j is not None and len(frame.data) == P.MESSAGE_BYTES:
-                    vals = unpack(frame.data)
-                    if not math.isfinite(sum(vals)):
+                        frame = t.recv(max(0.0, deadline - time.perf_counter()))
+                        if frame is None:
+                            if time.perf_counter() >= deadline:
+                                break
+                            continue
+                    j = ids.get(frame.arbitration_id) if frame.is_fd else None
+                    if j is not None and len(frame.data) == P.MESSAGE_BYTES:
+                        data: bytes | bytearray = frame.data
+                    else:
+                        m = self._decode_other(frame)
+                        if m is None or m.command is not P.Command.JOINT_STATE:
+                            continue
+                        j, data = m.src - P.JOINT_BASE, self._state_pack(*m.values)  # exact: float32 values
+                    if not checked:
+                        if rows[j] is None:
+                            rows[j] = data
+                            remaining -= 1
+                            continue
+                        remaining += self._drop_nonfinite()
+                        checked = True
+                    if not math.isfinite(sum(self._state_unpack(data))):
                         self.stats.protocol_errors += 1  # counted and dropped, never used
                         continue
-                else:
-                    m = self._decode_other(frame)
-                    if m is None or m.command is not P.Command.JOINT_STATE:
-                        continue
-                    j, vals = m.src - P.JOINT_BASE, m.values
-                if rows[j] is None:
-                    remaining -= 1
-                rows[j] = vals
+                    if rows[j] is None:
+                        remaining -= 1
+                    rows[j] = data
+                if remaining:
+                    if not checked:
+                        remaining += self._drop_nonfinite()
+                        checked = True
+                    break
+                b = np.array(self._block_unpack(b"".join(rows))).reshape(N_JOINTS, 4)  # type: ignore[arg-type]
+                inside = _count(np.abs(b - self._wire_centre) <= self._wire_bound)
+                if inside == b.size or checked or math.isfinite(b.sum()):
+                    break
+                remaining += self._drop_nonfinite()
+                checked = True
             if not remaining or attempt:
                 break
             # One lost frame should not cost a cycle: ask the missing joints once more, each on its own (a targeted
@@ -236,18 +271,29 @@ class KinovaGen2:
             missing = [j for j in range(N_JOINTS) if rows[j] is None]
             self.stats.timeouts += 1
             raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
-        b = np.array(rows, dtype=np.float64).T
-        # One test for the two rare cases: a joint at (or within 1 nrad of) its margin, or a reading out of range.
+        # The two rare cases of the test: a joint at (or within 1 nrad of) its margin, or a reading out of range.
         self._near_limit = False
-        if _count(np.abs(b - self._wire_centre) > self._wire_bound):
+        if inside != b.size:
             if _count(np.abs(b) > self._wire_limit):
-                self._refuse_reading(b)
+                self._refuse_reading(b.T)
             self._near_limit = True  # the velocity and torque rows share the range's bound, so it was an angle
         si = b * self._si_scale  # deg -> rad, deg/s -> rad/s; Nm stay (x 1.0 is exact)
-        theta, dtheta, tau_raw, tau = si[0], si[1], si[2], si[3]
+        theta, dtheta, tau_raw, tau = si.T
         self._last_theta = theta
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
+
+    def _drop_nonfinite(self) -> int:
+        """Check the replies kept so far one by one: drop (and count) those carrying NaN or inf. How many."""
+        rows, unpack = self._rows, self._state_unpack
+        n = 0
+        for j in range(N_JOINTS):
+            r = rows[j]
+            if r is not None and not math.isfinite(sum(unpack(r))):
+                self.stats.protocol_errors += 1
+                rows[j] = None
+                n += 1
+        return n
 
     def _decode_other(self, frame: can.Message, expected: P.Command = P.Command.JOINT_STATE) -> P.Gen2Message | None:
         """The generic path: split classic frames, errors raised by joints, anything not for the host; a message of
