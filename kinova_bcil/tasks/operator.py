@@ -118,15 +118,25 @@ def _min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
-def rotation_error(R: Arr, R_ref: Arr) -> Arr:
-    """Axis-angle vector (world frame) rotating R onto R_ref, for small to moderate errors."""
+def _xyz(v: npt.ArrayLike) -> list[float]:
+    return v.tolist() if type(v) is np.ndarray else np.asarray(v, dtype=np.float64).tolist()
+
+
+def _rotation_error(R: Arr, R_ref: Arr) -> tuple[float, float, float]:
+    # the matrix product stays numpy's: BLAS rounds it differently from a sum of products written out
     e00, e01, e02, e10, e11, e12, e20, e21, e22 = (R_ref @ R.T).ravel().tolist()
-    v = 0.5 * np.array([e21 - e12, e02 - e20, e10 - e01])
-    s = _norm3(v)
+    x, y, z = 0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01)
+    s = math.sqrt(x * x + y * y + z * z)
     c = 0.5 * (e00 + e11 + e22 - 1.0)
     if s < 1e-12:
-        return np.zeros(3)
-    return v * (math.atan2(s, c) / s)
+        return 0.0, 0.0, 0.0
+    k = math.atan2(s, c) / s
+    return x * k, y * k, z * k
+
+
+def rotation_error(R: Arr, R_ref: Arr) -> Arr:
+    """Axis-angle vector (world frame) rotating R onto R_ref, for small to moderate errors."""
+    return np.array(_rotation_error(R, R_ref))
 
 
 def upright_rotation(R: Arr) -> Arr:
@@ -186,9 +196,16 @@ class SimulatedOperator:
         self._rng = np.random.default_rng(cfg.seed)
         self._wobble = np.zeros(3)
         self.last_force = np.zeros(3)
-        self.target = self.start.copy()
-        self._rot_int = np.zeros(3)  # integral of the orientation error (rad s)
-        self.shift = np.zeros(3)  # how far the hand has let its posture drift sideways while pressing (m)
+        # the state wrench() works on, as Python floats (see there)
+        self._last_f: list[float] = [0.0, 0.0, 0.0]
+        self._target: list[float] = self.start.tolist()
+        self._rot_int: list[float] = [0.0, 0.0, 0.0]  # integral of the orientation error (rad s)
+        self._shift: list[float] = [0.0, 0.0, 0.0]
+        self._start_l: list[float] = self.start.tolist()
+        self._posture_l: list[float] = self.posture.tolist()
+        self._axis_l: list[float] = self.axis.tolist()
+        self._K: list[float] = self.K.tolist()
+        self._B: list[float] = self.B.tolist()
 
     def phase(self, t: float) -> Phase:
         c = self.cfg
@@ -201,17 +218,38 @@ class SimulatedOperator:
             return Phase("stroke", i)
         return Phase("hold", -1)
 
-    def _horizontal_target(self, t: float) -> Arr:
+    def _pressing_still(self, t: float) -> bool:
+        """phase(t) is settle or hold."""
         c = self.cfg
         if t < c.approach_time:
-            return self.start + _min_jerk(t / c.approach_time) * (self.posture - self.start)
-        base = self.posture + self.shift
+            return False
+        if t < c.strokes_start:
+            return True
+        return int((t - c.strokes_start) // c.stroke_period) >= c.n_strokes
+
+    def _horizontal_target(self, t: float) -> list[float]:
+        c = self.cfg
+        if t < c.approach_time:
+            s = _min_jerk(t / c.approach_time)
+            return [a + s * (b - a) for a, b in zip(self._start_l, self._posture_l, strict=True)]
+        base = [p + d for p, d in zip(self._posture_l, self._shift, strict=True)]
         tau = t - c.strokes_start
         if tau <= 0 or tau >= c.n_strokes * c.stroke_period:
             return base
         # forward and back once a period, starting and ending at the posture with zero speed
         s = 0.5 * (1.0 - math.cos(2.0 * math.pi * tau / c.stroke_period))
-        return base + c.stroke_length * s * self.axis
+        k = c.stroke_length * s
+        return [b + k * a for b, a in zip(base, self._axis_l, strict=True)]
+
+    @property
+    def shift(self) -> Arr:
+        """How far the hand has let its posture drift sideways while pressing (m)."""
+        return np.array(self._shift)
+
+    @property
+    def target(self) -> Arr:
+        """The hand's target position of the last update (m, world)."""
+        return np.array(self._target)
 
     def wrench(
         self, t: float, pos: Arr, vel: Arr, rot: Arr, omega: Arr, pad_contact: bool | None = None
@@ -222,6 +260,9 @@ class SimulatedOperator:
         slow coupling much of the force the hand feels is the master's own admittance, not the desk; a human who
         sees the pad lifted off knows it is not pressing, and pushes down more.
         """
+        # Written on Python floats, component by component, in the order numpy evaluated the same expressions on
+        # 3-vectors (so the results are the same to the bit): a numpy call on three numbers costs more than the
+        # arithmetic, and this runs every update_period.
         c = self.cfg
         target = self._horizontal_target(t)
         if c.tremor > 0:
@@ -229,12 +270,13 @@ class SimulatedOperator:
             self._wobble += self.period * (-0.5 * self._wobble) + math.sqrt(self.period) * c.tremor * (
                 self._rng.standard_normal(3) * 0.7
             )
-            target = target + self._wobble
+            target = [a + w for a, w in zip(target, self._wobble.tolist(), strict=True)]
+        px, py, pz = _xyz(pos)
         if t < c.approach_time:
-            self.z_target = float(target[2])
+            self.z_target = target[2]
         else:
             # regulate the felt downward force: the hand applies -F_z upward-positive, wants press_force downward
-            pushed_down = -float(self.last_force[2])
+            pushed_down = -self._last_f[2]
             if not c.watches_pad:
                 pad_contact = None
             if pad_contact is False:
@@ -242,40 +284,57 @@ class SimulatedOperator:
             self.z_target -= c.press_gain * (c.press_force - pushed_down) * self.period
             # never above the posture: while the master still lags behind the posture the hand pushes harder than
             # press_force, and that is the approach, not the desk; pressing starts once the posture is reached
-            self.z_target = min(max(self.z_target, float(self.posture[2]) - c.max_dip), float(self.posture[2]))
+            top = self._posture_l[2]
+            self.z_target = min(max(self.z_target, top - c.max_dip), top)
             if pad_contact is False:
                 # seeing the pad off the desk, the hand pushes down harder, but by at most lifted_push press_force
-                lim = c.lifted_push * c.press_force / max(float(self.K[2]), 1e-9)
-                self.z_target = max(self.z_target, float(pos[2]) - lim)
-        target[2] = self.z_target
-        rot_err = rotation_error(rot, self.R_ref)
-        ph = self.phase(t).name
-        if c.relax_time is not None and ph in ("settle", "hold"):
+                lim = c.lifted_push * c.press_force / max(self._K[2], 1e-9)
+                self.z_target = max(self.z_target, pz - lim)
+        tx, ty = target[0], target[1]
+        tz = self.z_target
+        ex, ey, ez = _rotation_error(rot, self.R_ref)
+        if c.relax_time is not None and self._pressing_still(t):
             # pressing without stroking: give up the sideways push and the twist about the vertical, which only
             # the pad's friction could hold
             a = self.period / c.relax_time
-            d = a * (pos[:2] - target[:2])
-            self.shift[:2] += d
-            target[:2] += d
-            twist = a * float(rot_err[2])
+            dx, dy = a * (px - tx), a * (py - ty)
+            sh = self._shift
+            sh[0] += dx
+            sh[1] += dy
+            tx += dx
+            ty += dy
+            twist = a * ez
             self.R_ref = _rz(-twist) @ self.R_ref
-            rot_err[2] -= twist
-        self.target = target
-        f = self.K * (target - pos) - self.B * vel
-        n = _norm3(f)
+            ez -= twist
+        self._target = [tx, ty, tz]
+        (kx, ky, kz), (bx, by, bz) = self._K, self._B
+        vx, vy, vz = _xyz(vel)
+        fx, fy, fz = kx * (tx - px) - bx * vx, ky * (ty - py) - by * vy, kz * (tz - pz) - bz * vz
+        n = math.sqrt(fx * fx + fy * fy + fz * fz)
         if n > c.max_force:
-            f *= c.max_force / n
-        torque = c.rot_stiffness * rot_err - c.rot_damping * omega
+            k = c.max_force / n
+            fx, fy, fz = fx * k, fy * k, fz * k
+        ks, kd = c.rot_stiffness, c.rot_damping
+        ox, oy, oz = _xyz(omega)
+        qx, qy, qz = ks * ex - kd * ox, ks * ey - kd * oy, ks * ez - kd * oz
         if c.rot_integral > 0 and c.rot_stiffness > 0:
-            self._rot_int += rot_err * self.period
-            held = c.rot_stiffness * c.rot_integral * self._rot_int
-            hn = _norm3(held)
+            ri = self._rot_int
+            T = self.period
+            ix, iy, iz = ri[0] + ex * T, ri[1] + ey * T, ri[2] + ez * T
+            kh = c.rot_stiffness * c.rot_integral
+            hx, hy, hz = kh * ix, kh * iy, kh * iz
+            hn = math.sqrt(hx * hx + hy * hy + hz * hz)
             if hn > c.max_torque:  # anti-windup: the wrist's strength bounds what the slow correction holds
-                self._rot_int *= c.max_torque / hn
-                held *= c.max_torque / hn
-            torque = torque + held
-        tn = _norm3(torque)
+                k = c.max_torque / hn
+                ix, iy, iz = ix * k, iy * k, iz * k
+                hx, hy, hz = hx * k, hy * k, hz * k
+            self._rot_int = [ix, iy, iz]
+            qx, qy, qz = qx + hx, qy + hy, qz + hz
+        tn = math.sqrt(qx * qx + qy * qy + qz * qz)
         if tn > c.max_torque:
-            torque *= c.max_torque / tn
+            k = c.max_torque / tn
+            qx, qy, qz = qx * k, qy * k, qz * k
+        self._last_f = [fx, fy, fz]
+        f = np.array(self._last_f)
         self.last_force = f
-        return f, torque
+        return f, np.array([qx, qy, qz])
