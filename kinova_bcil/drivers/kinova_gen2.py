@@ -89,6 +89,10 @@ class KinovaGen2:
         self._neg_vel_limit = -self._vel_limit
         self._neg_tau_limit = -self._tau_limit
         self._reply_timeout = self.loop.reply_timeout
+        # command()'s intermediates: allocating them costs more than the arithmetic on six numbers
+        self._scratch = np.zeros(N_JOINTS)
+        self._wire = np.zeros(N_JOINTS)
+        self._differs = np.zeros(N_JOINTS, dtype=bool)
         self._last_theta: Vec6 | None = None
         self._encoders: dict[P.Command, list[Callable[..., can.Message]]] = {}
         # each joint's JOINT_STATE payload of this cycle (16 bytes, wire layout), decoded all six at once
@@ -325,7 +329,7 @@ class KinovaGen2:
         if not self._enabled:
             raise SafetyError(f"{self.name}: command before enable()")
         if self._mode is P.Mode.VELOCITY:
-            out = np.minimum(np.maximum(cmd, self._neg_vel_limit), self._vel_limit)
+            out = np.minimum(np.maximum(cmd, self._neg_vel_limit, out=self._scratch), self._vel_limit)
             if self._near_limit and self._last_theta is not None:
                 # a joint at its margin may move away from the limit, never further into it
                 th = self._last_theta
@@ -333,7 +337,7 @@ class KinovaGen2:
                 if _count(into):
                     out = np.where(into, 0.0, out)
                     self.stats.limit_blocks += 1
-            wire, command = out * _DEG6, P.Command.VELOCITY_CMD
+            wire, command = np.multiply(out, _DEG6, out=self._wire), P.Command.VELOCITY_CMD
         elif self._mode is P.Mode.POSITION:
             out = np.clip(cmd, self._lower, self._upper)
             if self._last_theta is not None:
@@ -344,7 +348,7 @@ class KinovaGen2:
         else:
             out = np.minimum(np.maximum(cmd, self._neg_tau_limit), self._tau_limit)
             wire, command = out, P.Command.TORQUE_CMD
-        if _count(out != cmd):
+        if _count(np.not_equal(out, cmd, out=self._differs)):
             self.stats.clamped += 1
         self._send_cmd(command, wire)
         self.stats.commands += 1

@@ -75,8 +75,18 @@ class SimArm:
         assert list(self._qadr) == list(range(N_JOINTS)) and list(self._dadr) == list(range(N_JOINTS))
         self._qpos = self.data.qpos[:N_JOINTS]
         self._qvel = self.data.qvel[:N_JOINTS]
+        # Views of the MjData buffers step() writes and reads every period (MuJoCo never reallocates them), so
+        # the bindings' attribute look-up and row indexing are paid once.
+        self._ctrl = self.data.ctrl
+        self._qfrc = self.data.qfrc_applied[:N_JOINTS]
+        self._all_qpos = self.data.qpos
+        self._gqpos = self._gdata.qpos
         self._ee_site = m.site("ee").id
         self._hand_body = m.body("link_5").id
+        self._ee_xpos = self.data.site_xpos[self._ee_site]
+        self._ee_xmat = self.data.site_xmat[self._ee_site].reshape(3, 3)
+        self._hand_xipos = self.data.xipos[self._hand_body]
+        self._hand_xfrc = self.data.xfrc_applied[self._hand_body]
         self._has_mop = c.tool == "mop"
         self._pad_body = m.body("pad").id if self._has_mop else -1
         self._pad_geom = m.geom("pad").id if self._has_mop else -1
@@ -216,11 +226,29 @@ class SimArm:
             raise ValueError("watchdog timeout must be positive")
         self._timeout = float(value)
 
-    def set_velocity_commands(self, dtheta_cmd: npt.ArrayLike) -> None:
-        """All six velocity commands at once (rad/s)."""
-        v = np.asarray(dtheta_cmd, dtype=np.float64)
-        for i in range(N_JOINTS):
-            self.set_velocity_command(i, float(v[i]))
+    def set_velocity_commands(self, dtheta_cmd: npt.ArrayLike, scale: float = 1.0) -> None:
+        """All six velocity commands at once (rad/s, times `scale`: the bus passes deg/s and pi/180), each joint's
+        exactly as set_velocity_command takes it."""
+        if not (type(dtheta_cmd) is list or type(dtheta_cmd) is tuple) or len(dtheta_cmd) != N_JOINTS:
+            arr = np.asarray(dtheta_cmd, dtype=np.float64)
+            for i in range(N_JOINTS):
+                self.set_velocity_command(i, float(arr[i]) * scale)
+            return
+        # set_velocity_command's body for the six joints in one call: the group command lands here every period
+        t = self._k * self.period
+        lims, cmd, last, fresh = self._vlim_l, self._cmd, self._last_cmd, self._fresh
+        for j in range(N_JOINTS):
+            v = float(dtheta_cmd[j] * scale)
+            if v != v:  # NaN
+                v = 0.0
+            lim = lims[j]
+            cmd[j] = lim if v > lim else (-lim if v < -lim else v)
+            last[j] = t
+            fresh[j] = True
+        if self._mode == "velocity":
+            braking = self._braking
+            for j in range(N_JOINTS):
+                braking[j] = False
 
     def step(self) -> None:
         """Advance exactly one control period: hooks, then the servo, then the physics substeps."""
@@ -285,10 +313,10 @@ class SimArm:
             integ[j] = lim if i > lim else (-lim if i < -lim else i)
             u_out[j] = u
         self._drive[:] = u_out
-        d.ctrl[:] = u_out
+        self._ctrl[:] = self._drive
         # Smooth Coulomb friction against motion, held over the period like the servo torque.
         inv_vc = self._inv_vc
-        d.qfrc_applied[:N_JOINTS] = [-fc * math.tanh(v * inv_vc) for fc, v in zip(self._fc_l, dq, strict=True)]
+        self._qfrc[:] = [-fc * math.tanh(v * inv_vc) for fc, v in zip(self._fc_l, dq, strict=True)]
         if self._has_fext:
             self._apply_external()
         mujoco.mj_step(self.model, d, self._nsub)
@@ -322,7 +350,7 @@ class SimArm:
 
     def _update_gravity(self) -> None:
         g = self._gdata
-        g.qpos[:] = self.data.qpos
+        self._gqpos[:] = self._all_qpos
         mujoco.mj_kinematics(self.model, g)
         mujoco.mj_comPos(self.model, g)
         mujoco.mj_rne(self.model, g, 0, self._bias)
@@ -373,15 +401,14 @@ class SimArm:
         self._fext_l, self._ftorque_l = f.tolist(), tq.tolist()
         self._has_fext = any(self._fext_l) or any(self._ftorque_l)
         if not self._has_fext:
-            self.data.xfrc_applied[self._hand_body] = 0.0
+            self._hand_xfrc[:] = 0.0
 
     def _apply_external(self) -> None:
         # xfrc_applied acts at the body's centre of mass: add the moment that moves it to the grasp point.
-        d = self.data
-        rx, ry, rz = (d.site_xpos[self._ee_site] - d.xipos[self._hand_body]).tolist()
+        rx, ry, rz = (self._ee_xpos - self._hand_xipos).tolist()
         fx, fy, fz = self._fext_l
         tx, ty, tz = self._ftorque_l
-        d.xfrc_applied[self._hand_body] = (
+        self._hand_xfrc[:] = (
             fx, fy, fz, tx + ry * fz - rz * fy, ty + rz * fx - rx * fz, tz + rx * fy - ry * fx
         )
 
@@ -391,11 +418,11 @@ class SimArm:
 
     def ee_position(self) -> Vec3:
         """Grasp point (m, world)."""
-        return self.data.site_xpos[self._ee_site].copy()
+        return self._ee_xpos.copy()
 
     def ee_rotation(self) -> npt.NDArray[np.float64]:
         """Orientation of the end-effector frame (3,3); column 2 is the approach axis."""
-        return self.data.site_xmat[self._ee_site].reshape(3, 3).copy()
+        return self._ee_xmat.copy()
 
     def ee_velocity(self) -> Vec3:
         """Linear velocity of the grasp point (m/s, world)."""

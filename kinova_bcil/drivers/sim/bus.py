@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections
 import math
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -36,6 +37,16 @@ _MODES = frozenset(int(m) for m in P.Mode)
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface", "faults"}
 _BCAST_REQUEST = P.make_id(P.Command.STATE_REQUEST, P.HOST, P.BROADCAST)
 _REQUEST_BYTES = P.LAYOUTS[P.Command.STATE_REQUEST].struct.size  # classic CAN: the payload, unpadded
+
+
+def _each_joint(setter: Callable[[int, float], None]) -> Callable[[tuple[float, ...], float], None]:
+    """A setter of all six joints from a setter of one: joint j takes values[j] * scale."""
+
+    def set_all(values: tuple[float, ...], scale: float) -> None:
+        for j in range(P.N_JOINTS):
+            setter(j, values[j] * scale)
+
+    return set_all
 
 
 class KinovaSimBus(can.BusABC):
@@ -66,10 +77,11 @@ class KinovaSimBus(can.BusABC):
             self._cmd_ids[P.make_id(P.Command.VELOCITY_CMD, P.HOST, a)] = (arm.set_velocity_command, j, _RAD)
             self._cmd_ids[P.make_id(P.Command.POSITION_CMD, P.HOST, a)] = (arm.set_position_command, j, _RAD)
             self._cmd_ids[P.make_id(P.Command.TORQUE_CMD, P.HOST, a)] = (arm.set_torque_command, j, 1.0)
-        self._group_ids: dict[int, tuple[Any, float]] = {
-            P.make_id(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST): (arm.set_velocity_command, _RAD),
-            P.make_id(P.Command.GROUP_POSITION_CMD, P.HOST, P.BROADCAST): (arm.set_position_command, _RAD),
-            P.make_id(P.Command.GROUP_TORQUE_CMD, P.HOST, P.BROADCAST): (arm.set_torque_command, 1.0),
+        # the group commands: a setter of all six joints (velocity: the arm's own, in one call) and the unit scale
+        self._group_ids: dict[int, tuple[Callable[[tuple[float, ...], float], None], float]] = {
+            P.make_id(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST): (arm.set_velocity_commands, _RAD),
+            P.make_id(P.Command.GROUP_POSITION_CMD, P.HOST, P.BROADCAST): (_each_joint(arm.set_position_command), _RAD),
+            P.make_id(P.Command.GROUP_TORQUE_CMD, P.HOST, P.BROADCAST): (_each_joint(arm.set_torque_command), 1.0),
         }
         self._rx: collections.deque[can.Message] = collections.deque()
         self._ready = threading.Event()
@@ -93,6 +105,15 @@ class KinovaSimBus(can.BusABC):
             # the cyclic state request (the payload is only a sequence number): one period, six replies
             self._advance()
             return
+        group = self._group_ids.get(aid) if msg.is_fd else None
+        if group is not None and len(msg.data) == P.GROUP_BYTES:
+            vals = _GROUP_STRUCT.unpack_from(msg.data)
+            if not math.isfinite(sum(vals)):  # the joints ignore a frame they cannot use, all six of them
+                self.protocol_errors += 1
+                return
+            gsetter, gscale = group
+            gsetter(vals[: P.N_JOINTS], gscale)
+            return
         fast = self._cmd_ids.get(aid) if msg.is_fd else None
         if fast is not None and len(msg.data) == P.MESSAGE_BYTES:
             # the cyclic command frames: decoded here without the generic dispatch (same checks)
@@ -102,16 +123,6 @@ class KinovaSimBus(can.BusABC):
                 self.protocol_errors += 1
                 return
             setter(joint, v * scale)
-            return
-        group = self._group_ids.get(aid) if msg.is_fd else None
-        if group is not None and len(msg.data) == P.GROUP_BYTES:
-            vals = _GROUP_STRUCT.unpack_from(msg.data)
-            if not math.isfinite(sum(vals)):  # the joints ignore a frame they cannot use, all six of them
-                self.protocol_errors += 1
-                return
-            gsetter, scale = group
-            for j in range(P.N_JOINTS):
-                gsetter(j, vals[j] * scale)
             return
         try:
             m = P.decode(msg) if msg.is_fd else self._reasm.feed(msg)
