@@ -24,7 +24,8 @@ from kinova_bcil.control.filters import Array, pole
 class Admittance:
     """Per-joint virtual mass M (kg m^2) and damping D = omega M behind a torque reference.
 
-    M: (6,) virtual masses (Table II); omega: cut-off (rad/s, 30 in Table II); period: T (s).
+    M: (6,) virtual masses (Table II), or (n, 6) for n arms at once; omega: cut-off (rad/s, 30 in Table II);
+    period: T (s).
     """
 
     def __init__(self, M: npt.ArrayLike, omega: float, period: float) -> None:
@@ -43,6 +44,12 @@ class Admittance:
     def reset(self, dtheta0: npt.ArrayLike = 0.0) -> None:
         """Start the virtual mass moving at dtheta0 (rad/s); the measured velocity gives a bumpless start."""
         self.y[...] = np.asarray(dtheta0, dtype=np.float64)
+
+    def row(self, i: int) -> Admittance:
+        """The filter of row i of a stacked (n, 6) one, its state a view of that row (see `filters`)."""
+        r = Admittance(self.M[i], self.omega, self.period)  # see LowPass.row
+        r.y = self.y[i]
+        return r
 
     def step(self, tau_ref: Array) -> Array:
         """One period: tau_ref (Nm) in, dtheta_cmd (rad/s) out (the internal buffer; copy it to keep it)."""

@@ -29,6 +29,7 @@ import numpy.typing as npt
 from kinova_bcil.config import CalibrationConfig, GainsConfig
 from kinova_bcil.control.filters import Array, PseudoDerivative
 from kinova_bcil.control.modes import Mode, OutputStage, make_output
+from kinova_bcil.types import N_JOINTS
 
 VelocitySource = Literal["pseudo", "arm"]
 
@@ -78,11 +79,6 @@ class SlaveOutput(NamedTuple):
     res_s: Responses
 
 
-def _own(x: Array) -> Array:
-    """A float64 copy the output may keep (ndarray.copy is a third of np.array's cost on a (6,) array)."""
-    return x.copy() if type(x) is np.ndarray and x.dtype == np.float64 else np.array(x, dtype=np.float64)
-
-
 class BilateralController:
     """Four-channel bilateral control of a master and a slave arm, with a selectable output stage.
 
@@ -111,10 +107,14 @@ class BilateralController:
         # J Kp and J Kd premultiplied: two fewer multiplications per side per cycle.
         self._jkp: Array = self.J * self.kp
         self._jkd: Array = self.J * self.kd
-        self.pd_m = PseudoDerivative(gains.g, period)
-        self.pd_s = PseudoDerivative(gains.g, period)
-        self.out_m: OutputStage = make_output(self.mode, gains, calibration, period)
-        self.out_s: OutputStage = make_output(self.mode, gains, calibration, period)
+        # Both arms' filter and output stage as one (2, 6) block, row 0 the master's and row 1 the slave's: in
+        # teleoperation each numpy call serves both arms. pd_m, pd_s, out_m, out_s are the rows' own faces (views
+        # of the same state), which reset() and the slave-only law of eq. (8) use.
+        self._pd = PseudoDerivative(gains.g, period, (2, N_JOINTS))
+        self._out: OutputStage = make_output(self.mode, gains, calibration, period, arms=2)
+        self.pd_m, self.pd_s = self._pd.row(0), self._pd.row(1)
+        self.out_m: OutputStage = self._out.row(0)
+        self.out_s: OutputStage = self._out.row(1)
 
     def reset(
         self,
@@ -152,20 +152,24 @@ class BilateralController:
         tau_s: Array,
     ) -> BilateralOutput:
         """One control period of teleoperation (eq. (2)-(3) and the output stages), from both arms' responses."""
-        th_m, th_s, t_m, t_s = _own(theta_m), _own(theta_s), _own(tau_m), _own(tau_s)
-        dth_m = self._velocity(self.pd_m, th_m, dtheta_m)
-        dth_s = self._velocity(self.pd_s, th_s, dtheta_s)
-        tau_sum = t_m + t_s
+        # (2, 6) blocks, row 0 the master: fresh each cycle, so the rows handed out may be kept
+        th = np.array((theta_m, theta_s), dtype=np.float64)
+        t = np.array((tau_m, tau_s), dtype=np.float64)
+        v = self._pd.step(th)  # runs even when the arm's velocity is used, so switching source is bumpless
+        dth = v.copy() if self.velocity_source == "pseudo" else np.array((dtheta_m, dtheta_s), dtype=np.float64)
+        th_m, th_s, dth_m, dth_s, t_m, t_s = th[0], th[1], dth[0], dth[1], t[0], t[1]
         # the slave's position and velocity terms are the master's negated, exactly (IEEE negation and rounding
         # are symmetric), so eq. (2)-(3) cost one evaluation of them instead of two
         pd_m = self._jkp * (th_s - th_m) + self._jkd * (dth_s - dth_m)
-        f = self.kf * tau_sum
-        tau_ref_m = pd_m - f
-        tau_ref_s = -pd_m - f
-        cmd_m = self.out_m.step(tau_ref_m, th_m, dth_m)
-        cmd_s = self.out_s.step(tau_ref_s, th_s, dth_s)
+        f = self.kf * (t_m + t_s)
+        tau_ref = np.empty((2, N_JOINTS))
+        tau_ref_m, tau_ref_s = tau_ref[0], tau_ref[1]
+        np.subtract(pd_m, f, out=tau_ref_m)
+        np.negative(pd_m, out=tau_ref_s)
+        np.subtract(tau_ref_s, f, out=tau_ref_s)
+        cmd = self._out.step(tau_ref, th, dth)
         return BilateralOutput(
-            tau_ref_m, tau_ref_s, cmd_m, cmd_s, Responses(th_m, dth_m, t_m), Responses(th_s, dth_s, t_s)
+            tau_ref_m, tau_ref_s, cmd[0], cmd[1], Responses(th_m, dth_m, t_m), Responses(th_s, dth_s, t_s)
         )
 
     def step_slave(

@@ -41,7 +41,7 @@ from kinova_bcil.control.filters import Array, LowPass
 class DisturbanceObserver:
     """tau_dis_hat from the torque command and the velocity.
 
-    J: (6,) nominal inertia (kg m^2, Table I); g_dob: cut-off (rad/s); period: T (s).
+    J: (6,) nominal inertia (kg m^2, Table I), or (n, 6) for n arms at once; g_dob: cut-off (rad/s); period: T (s).
     """
 
     def __init__(self, J: npt.ArrayLike, g_dob: float, period: float) -> None:
@@ -63,6 +63,12 @@ class DisturbanceObserver:
         # The filter state is LowPass[...] = tau_dis_hat + J k dtheta.
         self.lpf.reset(np.asarray(tau_dis0, dtype=np.float64) + jgv)
         self.tau_dis_hat[...] = tau_dis0
+
+    def row(self, i: int) -> DisturbanceObserver:
+        """The observer of row i of a stacked (n, 6) one, its state a view of that row (see `filters`)."""
+        r = DisturbanceObserver(self.J[i], self.g, self.lpf.period)  # see LowPass.row
+        r.lpf, r.tau_dis_hat = self.lpf.row(i), self.tau_dis_hat[i]
+        return r
 
     def step(self, tau_cmd_prev: Array, dtheta: Array) -> Array:
         """tau_cmd_prev: command applied over the last period (Nm); dtheta: velocity now (rad/s).

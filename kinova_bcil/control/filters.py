@@ -21,9 +21,10 @@ Why this one:
   origin) cancels the backward difference's half-sample lag. The low-pass alone leads by about omega T / 2
   (0.01 rad at omega = g = 20 rad/s) with a gain error below 1e-4 up to 50 rad/s.
 
-The state has the shape given to the constructor ((6,) for one arm; `reset` with an array of another shape
-changes it); `step` writes into a
-preallocated buffer and returns it, so callers that keep the value across cycles must copy it.
+The state has the shape given to the constructor ((6,) for one arm, (2, 6) for two arms filtered by the same numpy
+calls; `reset` with an array of another shape changes it); `step` writes into a preallocated buffer and returns it,
+so callers that keep the value across cycles must copy it. `row(i)` of a stacked filter is the filter of row i
+alone: its state is a view of that row, so stepping either one advances the same numbers.
 """
 
 from __future__ import annotations
@@ -67,6 +68,14 @@ class LowPass:
             self._tmp = np.zeros(x.shape)
         self.y[...] = x
 
+    def row(self, i: int) -> LowPass:
+        """The filter of row i of a stacked state (see the module's docstring)."""
+        # built through __init__ and its state arrays then swapped for views (copy.copy would work too, but reading
+        # an instance's __dict__ makes CPython drop its fast attribute access, for the original as well)
+        r = LowPass(self.cutoff, self.period, self.y.shape[1:])
+        r.y = self.y[i]
+        return r
+
     def step(self, x: Array) -> Array:
         """One period: feed x, return y (the internal buffer; copy it to keep it)."""
         # y = a y + b x, in place: no allocation at 1 kHz.
@@ -103,6 +112,12 @@ class PseudoDerivative:
             self._tmp = np.zeros(x.shape)
         self.x_prev[...] = x
         self.y[...] = np.asarray(dx0, dtype=np.float64)
+
+    def row(self, i: int) -> PseudoDerivative:
+        """The filter of row i of a stacked state (see the module's docstring)."""
+        r = PseudoDerivative(self.cutoff, self.period, self.y.shape[1:])  # see LowPass.row
+        r.y, r.x_prev = self.y[i], self.x_prev[i]
+        return r
 
     def step(self, x: Array) -> Array:
         """One period: feed x (e.g. theta, rad), return its filtered derivative (the internal buffer)."""

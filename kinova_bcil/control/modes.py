@@ -6,7 +6,9 @@ All three sit behind one face, `OutputStage`:
 - `PositionOutput`: the admittance filter, then theta_cmd = theta_cmd_prev + dtheta_cmd T; cmd in rad.
   The extension to position-controlled arms the paper's conclusion mentions.
 
-Every `step` returns a fresh array the caller may keep (it is what gets sent and recorded).
+Every `step` returns a fresh array the caller may keep (it is what gets sent and recorded). A stage may serve
+several arms at once (`make_output(..., arms=2)`: state and arrays (2, 6), one numpy call for both); `row(i)` is
+then arm i's own stage, its state a view of that row.
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ class OutputStage(Protocol):
 
     def step(self, tau_ref: Array, theta: Array, dtheta: Array) -> Array: ...
 
+    def row(self, i: int) -> OutputStage:
+        """Arm i's stage of a stage serving several arms; its state is a view of row i."""
+        ...
+
 
 class VelocityOutput:
     """dtheta_cmd = tau_ref / (M (s + omega)); the arm's own velocity servo rejects its disturbances."""
@@ -49,6 +55,12 @@ class VelocityOutput:
 
     def step(self, tau_ref: Array, theta: Array, dtheta: Array) -> Array:
         return self.admittance.step(tau_ref).copy()
+
+    def row(self, i: int) -> VelocityOutput:
+        adm = self.admittance
+        r = VelocityOutput(adm.M[i], adm.omega, adm.period)
+        r.admittance = adm.row(i)
+        return r
 
 
 class TorqueOutput:
@@ -73,6 +85,12 @@ class TorqueOutput:
         tau_cmd = tau_ref + tau_dis_hat
         self.tau_cmd_prev[...] = tau_cmd
         return tau_cmd
+
+    def row(self, i: int) -> TorqueOutput:
+        r = TorqueOutput(self.dob.J[i], self.dob.g, self.dob.lpf.period)
+        r.dob = self.dob.row(i)
+        r.tau_cmd_prev = self.tau_cmd_prev[i]
+        return r
 
     @property
     def tau_dis_hat(self) -> Array:
@@ -112,18 +130,31 @@ class PositionOutput:
             np.clip(self.theta_cmd, theta - self.max_lead, theta + self.max_lead, out=self.theta_cmd)
         return self.theta_cmd.copy()
 
+    def row(self, i: int) -> PositionOutput:
+        adm = self.admittance
+        r = PositionOutput(adm.M[i], adm.omega, self.period, self.max_lead)
+        r.admittance = adm.row(i)
+        r.theta_cmd = self.theta_cmd[i]
+        return r
+
     @property
     def dtheta_cmd(self) -> Array:
         """The admittance filter's last velocity command (rad/s)."""
         return self.admittance.y
 
 
-def make_output(mode: Mode, gains: GainsConfig, calibration: CalibrationConfig, period: float) -> OutputStage:
-    """The output stage for `mode` with Table II gains (M, omega, g_DOB) and the calibration's J."""
+def make_output(
+    mode: Mode, gains: GainsConfig, calibration: CalibrationConfig, period: float, arms: int = 1
+) -> OutputStage:
+    """The output stage for `mode` with Table II gains (M, omega, g_DOB) and the calibration's J; with arms > 1,
+    one stage for that many arms with the same gains, its arrays (arms, 6)."""
+    def per_arm(x: Array) -> Array:
+        return x if arms == 1 else np.tile(x, (arms, 1))
+
     if mode == "velocity":
-        return VelocityOutput(gains.arr("M"), gains.omega, period)
+        return VelocityOutput(per_arm(gains.arr("M")), gains.omega, period)
     if mode == "torque":
-        return TorqueOutput(calibration.arr("inertia"), gains.g_dob, period)
+        return TorqueOutput(per_arm(calibration.arr("inertia")), gains.g_dob, period)
     if mode == "position":
-        return PositionOutput(gains.arr("M"), gains.omega, period)
+        return PositionOutput(per_arm(gains.arr("M")), gains.omega, period)
     raise ValueError(f"unknown output mode {mode!r}: expected velocity, torque or position")
