@@ -32,10 +32,8 @@ from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
-# Array factors: numpy multiplies two (6,) arrays in two thirds of the time it takes for an array and a float, and
-# np.count_nonzero answers "any?" in a third of the time of ndarray.any(); both matter in a 1 kHz Python loop.
+# np.count_nonzero answers "any?" in a third of the time of ndarray.any(), which matters in a 1 kHz Python loop.
 _RAD6 = np.full(N_JOINTS, _RAD)
-_DEG6 = np.full(N_JOINTS, _DEG)
 _count = np.count_nonzero
 # Readings beyond these are not physical for a Gen2 and mark a corrupted or faulty sensor.
 _MAX_ABS_ANGLE = 100.0  # rad (joints turn continuously, so only absurd values are refused)
@@ -89,10 +87,7 @@ class KinovaGen2:
         self._neg_vel_limit = -self._vel_limit
         self._neg_tau_limit = -self._tau_limit
         self._reply_timeout = self.loop.reply_timeout
-        # command()'s intermediates: allocating them costs more than the arithmetic on six numbers
-        self._scratch = np.zeros(N_JOINTS)
-        self._wire = np.zeros(N_JOINTS)
-        self._differs = np.zeros(N_JOINTS, dtype=bool)
+        self._vel_limit_l: list[float] = self._vel_limit.tolist()
         self._last_theta: Vec6 | None = None
         self._encoders: dict[P.Command, list[Callable[..., can.Message]]] = {}
         # each joint's JOINT_STATE payload of this cycle (16 bytes, wire layout), decoded all six at once
@@ -175,11 +170,11 @@ class KinovaGen2:
         try:
             if self._enabled:
                 if self._mode is P.Mode.POSITION and self._last_theta is not None:
-                    self._send_cmd(P.Command.POSITION_CMD, self._last_theta * _DEG)
+                    self._send_cmd(P.Command.POSITION_CMD, (self._last_theta * _DEG).tolist())
                 elif self._mode is P.Mode.TORQUE:
-                    self._send_cmd(P.Command.TORQUE_CMD, np.zeros(N_JOINTS))
+                    self._send_cmd(P.Command.TORQUE_CMD, [0.0] * N_JOINTS)
                 else:
-                    self._send_cmd(P.Command.VELOCITY_CMD, np.zeros(N_JOINTS))
+                    self._send_cmd(P.Command.VELOCITY_CMD, [0.0] * N_JOINTS)
             self._set_mode(P.Mode.IDLE, wait=False)
         except Exception:  # the arm's own watchdog brakes it if these frames never arrive
             pass
@@ -323,32 +318,41 @@ class KinovaGen2:
         cmd = np.asarray(cmd, dtype=np.float64)
         if cmd.shape != (N_JOINTS,):
             raise SafetyError(f"{self.name}: command must have shape (6,), got {cmd.shape}")
-        if not math.isfinite(sum(cmd.tolist())):  # a sum is finite exactly when every term is (or 1e308 overflows)
+        values = cmd.tolist()
+        if not math.isfinite(sum(values)):  # a sum is finite exactly when every term is (or 1e308 overflows)
             self.stop()
-            raise SafetyError(f"{self.name}: refused a non-finite command {cmd.tolist()}")
+            raise SafetyError(f"{self.name}: refused a non-finite command {values}")
         if not self._enabled:
             raise SafetyError(f"{self.name}: command before enable()")
         if self._mode is P.Mode.VELOCITY:
-            out = np.minimum(np.maximum(cmd, self._neg_vel_limit, out=self._scratch), self._vel_limit)
+            # The cyclic case, on the six floats: what np.minimum(np.maximum(cmd, -limit), limit) and out * 180/pi
+            # give, without five numpy calls on six numbers.
+            lims = self._vel_limit_l
+            sent = [lim if v > lim else (-lim if v < -lim else v) for v, lim in zip(values, lims, strict=True)]
+            out = np.array(sent)
             if self._near_limit and self._last_theta is not None:
                 # a joint at its margin may move away from the limit, never further into it
                 th = self._last_theta
                 into = ((th <= self._lower) & (out < 0)) | ((th >= self._upper) & (out > 0))
                 if _count(into):
                     out = np.where(into, 0.0, out)
+                    sent = out.tolist()
                     self.stats.limit_blocks += 1
-            wire, command = np.multiply(out, _DEG6, out=self._wire), P.Command.VELOCITY_CMD
-        elif self._mode is P.Mode.POSITION:
-            out = np.clip(cmd, self._lower, self._upper)
-            if self._last_theta is not None:
-                # never ask for a jump the arm could not make at full speed within a few cycles
-                step = self._vel_limit * self.loop.control_period * 5
-                out = np.clip(out, self._last_theta - step, self._last_theta + step)
-            wire, command = out * _DEG, P.Command.POSITION_CMD
+            clamped = sent != values
+            wire, command = [v * _DEG for v in sent], P.Command.VELOCITY_CMD
         else:
-            out = np.minimum(np.maximum(cmd, self._neg_tau_limit), self._tau_limit)
-            wire, command = out, P.Command.TORQUE_CMD
-        if _count(np.not_equal(out, cmd, out=self._differs)):
+            if self._mode is P.Mode.POSITION:
+                out = np.clip(cmd, self._lower, self._upper)
+                if self._last_theta is not None:
+                    # never ask for a jump the arm could not make at full speed within a few cycles
+                    step = self._vel_limit * self.loop.control_period * 5
+                    out = np.clip(out, self._last_theta - step, self._last_theta + step)
+                wire, command = (out * _DEG).tolist(), P.Command.POSITION_CMD
+            else:
+                out = np.minimum(np.maximum(cmd, self._neg_tau_limit), self._tau_limit)
+                wire, command = out.tolist(), P.Command.TORQUE_CMD
+            clamped = bool(_count(out != cmd))
+        if clamped:
             self.stats.clamped += 1
         self._send_cmd(command, wire)
         self.stats.commands += 1
@@ -362,7 +366,7 @@ class KinovaGen2:
     def _send(self, command: P.Command, dst: int, values: tuple[float | int, ...]) -> None:
         self.transport.send_all(P.encode(command, P.HOST, dst, values, fd=self.transport.fd))
 
-    def _send_cmd(self, command: P.Command, wire_values: Vec6) -> None:
+    def _send_cmd(self, command: P.Command, values: list[float]) -> None:
         """The six commands: one group frame on CAN FD (unless transport.group_commands is off), else one frame per
         joint."""
         seq = self._next_seq()
@@ -374,7 +378,6 @@ class KinovaGen2:
             else:
                 encs = [P.fast_encoder(command, P.HOST, P.JOINT_BASE + j, t.fd) for j in range(N_JOINTS)]
             self._encoders[command] = encs
-        values = wire_values.tolist()
         if len(encs) == 1:
             t.send(encs[0](*values, seq))
             return
