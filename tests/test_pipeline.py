@@ -138,3 +138,40 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     rows = [ln for ln in section.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
     assert [int(ln.split("|")[1]) for ln in rows] == [1, 2]  # one row per candidate epoch
     assert "| select |" in text and "select epoch" not in text  # a stage time; the runs are not in the play table
+
+
+def test_demo_operators_spread_the_reach_gap_and_keep_the_other_draws() -> None:
+    from kinova_bcil.tasks.mopping import demo_operators
+
+    plain = demo_operators(6, seed=3)
+    gapped = demo_operators(6, seed=3, clearance=(0.005, 0.04))
+    gaps = [o.posture_clearance for o in gapped]
+    assert all(g is not None and 0.005 <= g <= 0.04 for g in gaps) and len(set(gaps)) == 6
+    for a, b in zip(plain, gapped, strict=True):
+        assert a.model_dump(exclude={"posture_clearance"}) == b.model_dump(exclude={"posture_clearance"})
+    assert gapped == demo_operators(6, seed=3, clearance=(0.005, 0.04))
+
+
+def test_an_operator_stopping_40_mm_short_finds_the_desk_before_the_strokes() -> None:
+    """The widest reach gap of the demo, with the shortest mop: the operator presses down until the pad touches,
+    before the strokes begin (the simulator's pad force is the truth; with a 5 mm gap it touches at 12.8 s, with
+    40 mm at 15.0 s, and the strokes start at 16 s)."""
+    from kinova_bcil.tasks.mopping import build_world
+    from kinova_bcil.tasks.session import run_teleop
+
+    op = OperatorConfig(posture_clearance=0.04)
+    world = build_world(0.46, op)
+    forces: list[tuple[float, float]] = []
+    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+    try:
+        r = run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup,
+                       op.strokes_start, extras=world.extras,
+                       listeners=[lambda s: forces.append((s.t, s.extras.get("pad_force", 0.0)))])
+    finally:
+        world.release()
+    assert r.completed, r.reason
+    t, f = np.asarray(forces).T
+    assert not np.any(f[t < op.approach_time - 2.0] > 0.5), "the pad touched during the reach, 40 mm short"
+    touched = t[f > 0.5]
+    assert touched.size and touched[0] < op.strokes_start, "the desk was not found before the strokes"
+    assert f.max() < 60.0

@@ -50,6 +50,12 @@ class DemoConfig(BaseModel):
     n_demos: int = Field(default=15, ge=2, description="demonstrations to record (1)")
     demo_lengths: tuple[float, float] = Field(default=(0.46, 0.55), description="mop lengths spread over demos (m)")
     operator: OperatorConfig = Field(default_factory=OperatorConfig, description="the simulated demonstrator")
+    posture_clearance: tuple[float, float] | None = Field(
+        default=(0.005, 0.04),
+        description="where each demonstrator ends its reach: the pad this far above the desk, drawn per "
+        "demonstration between the two (m); None: the operator's own posture_clearance. With the gap always 5 mm "
+        "the demonstrations never showed the search for the desk that a short mop needs in play",
+    )
     model: ModelConfig = Field(default_factory=ModelConfig, description="LSTM sizes (paper: 4 x 200)")
     data: DataConfig = Field(
         default_factory=lambda: DataConfig(window=200, stride=200, stateful=True),
@@ -72,8 +78,19 @@ class DemoConfig(BaseModel):
         "neighbouring epochs, alike offline, can mop 10 points apart",
     )
     select_lengths: list[float] = Field(
-        default=[0.46, 0.505, 0.55],
-        description="mop lengths of the selection runs (m): across the range, none of the reported play lengths",
+        default=[0.46, 0.49, 0.505, 0.52, 0.55],
+        description="mop lengths of the selection runs (m): across the range, none of the reported play lengths. "
+        "Three lengths ranked the candidates by luck: one run's pad-on-desk share moves by about 10 points with "
+        "the candidate, so a checkpoint has to do well on many",
+    )
+    select_change: tuple[float, float] | None = Field(
+        default=(0.47, 0.52),
+        description="one more selection run whose mop changes between these lengths (m) at change_time, as the "
+        "reported change does, but between other lengths; None: no such run",
+    )
+    select_contact: float = Field(
+        default=0.9, ge=0, le=1,
+        description="pad-on-desk share a selection run must reach to count as met (the play condition) (1)",
     )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
@@ -103,14 +120,29 @@ class DemoConfig(BaseModel):
         )
 
 
+@dataclass(frozen=True)
+class Candidate:
+    """One checkpoint's selection runs, summed up."""
+
+    epoch: int
+    contact_mean: float  # mean pad-on-desk share of stroke time over the runs
+    met: int  # runs that kept the pad down for select_contact of stroke time without an excess-force event
+    runs: int
+    excess: int  # excess-force events over the runs
+    completed: bool  # every run ran to its end (no stop)
+
+    def rank(self) -> tuple[bool, int, float, int]:
+        """Safe and complete first, then the most runs meeting the condition, the longest contact, the later epoch."""
+        return (self.excess == 0 and self.completed, self.met, self.contact_mean, self.epoch)
+
+
 @dataclass
 class DemoResult:
     out: Path
     stage_times: dict[str, float] = field(default_factory=dict)
     plays: list[tuple[PlayReport, PlayReport]] = field(default_factory=list)
     observations: dict[str, Any] = field(default_factory=dict)
-    # (epoch, mean pad-on-desk share over the selection runs, excess-force events, all runs completed)
-    selection: list[tuple[int, float, int, bool]] = field(default_factory=list)
+    selection: list[Candidate] = field(default_factory=list)
     selected: str = "best.pt"
 
 
@@ -136,7 +168,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     from kinova_bcil.tasks.mopping import demo_operators
 
     lengths = [float(x) for x in np.linspace(cfg.demo_lengths[0], cfg.demo_lengths[1], cfg.n_demos)]
-    operators = demo_operators(cfg.n_demos, cfg.seed, cfg.operator)
+    operators = demo_operators(cfg.n_demos, cfg.seed, cfg.operator, cfg.posture_clearance)
     workers = min(cfg.workers, cfg.n_demos)
     demo_files = [out / (f"demos_{w}.h5" if workers > 1 else "demos.h5") for w in range(workers)]
     for f in [*demo_files, out / "demos.h5"]:
@@ -388,40 +420,52 @@ def _play_runs(files: list[Path | None], runs: list[tuple[Any, ...]], setup: Con
     return [done[i % n][i // n] for i in range(len(runs))]
 
 
+def _selection_runs(cfg: DemoConfig) -> list[tuple[str, float, tuple[float, ...] | None]]:
+    runs: list[tuple[str, float, tuple[float, ...] | None]] = [
+        (f"{1000 * L:.0f} mm", L, None) for L in cfg.select_lengths
+    ]
+    if cfg.select_change is not None:
+        a, b = cfg.select_change
+        runs.append((f"{1000 * a:.0f} -> {1000 * b:.0f} mm", a, (cfg.change_time, b, cfg.change_ramp)))
+    return runs
+
+
 def _select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
             window: tuple[float, float], emit: Emit) -> Path:
-    """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop runs at cfg.select_lengths keep the pad
-    on the desk longest without an excess-force event or a stop (best.pt when there is nothing to choose from).
+    """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop selection runs (cfg.select_lengths
+    and the cfg.select_change run) most often keep the pad on the desk for cfg.select_contact of stroke time, safely
+    (no excess-force event, no stop); the mean share breaks ties. best.pt when there is nothing to choose from.
 
     This is model selection by rollouts (as robomimic does), on mop lengths the report does not play at, so the
     reported runs stay out of the choice."""
     cands = [(e, model_dir / f"epoch_{e:03d}.pt") for e in sorted(set(cfg.select_epochs))]
     cands = [(e, p) for e, p in cands if p.exists()]
-    if len(cands) < 2 or not cfg.select_lengths:
+    plan = _selection_runs(cfg)
+    if len(cands) < 2 or not plan:
         return model_dir / "best.pt"
-    emit(f"      select: epochs {[e for e, _ in cands]} by closed-loop runs at "
-         f"{', '.join(f'{1000 * x:.0f}' for x in cfg.select_lengths)} mm")
+    emit(f"      select: epochs {[e for e, _ in cands]} by closed-loop runs at {', '.join(n for n, _, _ in plan)}")
     t0 = time.perf_counter()
-    runs = [(f"select epoch {e} at {1000 * L:.0f} mm", "policy", L, None, p)
-            for e, p in cands for L in cfg.select_lengths]
+    runs = [(f"select epoch {e} at {name}", "policy", L, change, p) for e, p in cands for name, L, change in plan]
     played = _play_runs([None] * min(cfg.workers, len(runs)), runs, setup, (cfg.seed, duration, window), emit)
-    n = len(cfg.select_lengths)
+    n = len(plan)
     for c, (e, _) in enumerate(cands):
         mine = played[c * n:(c + 1) * n]
-        res.selection.append((
-            e,
-            float(np.mean([p.metrics.contact_share for p in mine])),
-            int(sum(p.metrics.excess_events for p in mine)),
-            all(p.result.completed for p in mine),
+        res.selection.append(Candidate(
+            epoch=e,
+            contact_mean=float(np.mean([p.metrics.contact_share for p in mine])),
+            met=sum(p.metrics.contact_share >= cfg.select_contact and p.metrics.excess_events == 0 for p in mine),
+            runs=n,
+            excess=int(sum(p.metrics.excess_events for p in mine)),
+            completed=all(p.result.completed for p in mine),
         ))
-    # safe and complete first, then the longest contact, then the later epoch
-    best = max(res.selection, key=lambda s: (s[2] == 0 and s[3], s[1], s[0]))
+    best = max(res.selection, key=Candidate.rank)
     chosen = model_dir / "selected.pt"
-    atomic_write_bytes(chosen, (model_dir / f"epoch_{best[0]:03d}.pt").read_bytes())
-    res.selected = f"epoch {best[0]}"
+    atomic_write_bytes(chosen, (model_dir / f"epoch_{best.epoch:03d}.pt").read_bytes())
+    res.selected = f"epoch {best.epoch}"
     res.stage_times["select"] = time.perf_counter() - t0
-    emit(f"      selected epoch {best[0]}: pad on desk {100 * best[1]:.1f}% of stroke time (mean), "
-         f"{best[2]} excess-force events")
+    emit(f"      selected epoch {best.epoch}: {best.met} of {n} runs with the pad on the desk for "
+         f"{100 * cfg.select_contact:.0f}% of stroke time, {100 * best.contact_mean:.1f}% on average, "
+         f"{best.excess} excess-force events")
     return chosen
 
 
@@ -464,13 +508,16 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
     if res.selection:
         val = {int(r["epoch"]): float(r["val_mse"]) for r in tr.history}
         lines += ["## Checkpoint selection", "",
-                  f"Played: **{res.selected}**, chosen among epochs {[s[0] for s in res.selection]} by closed-loop "
-                  f"runs at {', '.join(f'{1000 * x:.0f}' for x in cfg.select_lengths)} mm (none of the lengths "
-                  "reported below): safe and complete first, then the longest pad-on-desk share.", "",
-                  "| epoch | validation MSE | pad on desk, mean of the runs (%) | excess-force events | completed |",
-                  "| --- | --- | --- | --- | --- |"]
-        lines += [f"| {e} | {_fmt(val.get(e, float('nan')), '.4g')} | {100 * c:.1f} | {x} | {'yes' if ok else 'no'} |"
-                  for e, c, x, ok in res.selection]
+                  f"Played: **{res.selected}**, chosen among epochs {[c.epoch for c in res.selection]} by "
+                  f"closed-loop runs at {', '.join(n for n, _, _ in _selection_runs(cfg))} (none of the lengths "
+                  "reported below): safe and complete first, then the most runs with the pad on the desk for "
+                  f"{100 * cfg.select_contact:.0f}% of stroke time, then the longest mean share.", "",
+                  f"| epoch | validation MSE | runs at >= {100 * cfg.select_contact:.0f}% | pad on desk, mean of the "
+                  "runs (%) | excess-force events | completed |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {c.epoch} | {_fmt(val.get(c.epoch, float('nan')), '.4g')} | {c.met} of {c.runs} | "
+                  f"{100 * c.contact_mean:.1f} | {c.excess} | {'yes' if c.completed else 'no'} |"
+                  for c in res.selection]
         lines.append("")
     lines += ["## Autonomous mopping: policy beside the motion-copying baseline", "",
               "| run | pad on desk (% of stroke time) | force mean (N) | force RMS (N) | force peak (N) | "

@@ -130,22 +130,34 @@ def attach_operator(
     return op
 
 
-def demo_operators(n: int, seed: int = 0, base: OperatorConfig | None = None) -> list[OperatorConfig]:
-    """Operator settings for n demonstrations: stroke length, period and pressing force vary with the seed."""
+def demo_operators(
+    n: int,
+    seed: int = 0,
+    base: OperatorConfig | None = None,
+    clearance: tuple[float, float] | None = None,
+) -> list[OperatorConfig]:
+    """Operator settings for n demonstrations: stroke length, period and pressing force vary with the seed.
+
+    clearance (m, lowest and highest): where the operator ends its reach, the pad this far above the desk, drawn
+    per demonstration (None: base.posture_clearance for all). A person does not judge the gap under a mop to the
+    millimetre; stopping short and pressing down until the desk is felt is what the network must learn to do in
+    play, where nothing tells it the mop's length before the pad touches.
+    """
     rng = np.random.default_rng(seed)
+    # a stream of its own, so the other variations stay those drawn without it
+    gap = np.random.default_rng((seed, 1))
     b = base or OperatorConfig()
     out = []
     for i in range(n):
-        out.append(
-            b.model_copy(
-                update={
-                    "stroke_length": float(b.stroke_length * rng.uniform(0.85, 1.15)),
-                    "stroke_period": float(b.stroke_period * rng.uniform(0.9, 1.1)),
-                    "press_force": float(b.press_force * rng.uniform(0.85, 1.15)),
-                    "seed": int(seed * 1000 + i),
-                }
-            )
-        )
+        update: dict[str, float | int] = {
+            "stroke_length": float(b.stroke_length * rng.uniform(0.85, 1.15)),
+            "stroke_period": float(b.stroke_period * rng.uniform(0.9, 1.1)),
+            "press_force": float(b.press_force * rng.uniform(0.85, 1.15)),
+            "seed": int(seed * 1000 + i),
+        }
+        if clearance is not None:
+            update["posture_clearance"] = float(gap.uniform(clearance[0], clearance[1]))
+        out.append(b.model_copy(update=update))
     return out
 
 
