@@ -6,7 +6,9 @@
    of real time, beside the bare physics stepping rate of the same two arms (no transport, no control).
 2. What a lock-step cycle is made of: each part timed on its own in the same run (best of several repeats, so the
    sum comes out below the loop's mean, which also pays for cache misses and the operator's 5 ms tail).
-3. Real-time mode at 1 ms: period error (start lateness) median and p99, overruns per minute.
+3. Real-time mode at 1 ms: period error (start lateness) median and p99, overruns per minute. A run the runner
+   stops (a VM stall past the deadline rule raises SafetyError) is reported with its reason, the cycle it stopped
+   at and the statistics of the cycles before, after the lock-step table.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from kinova_bcil.config import TransportConfig, default_arm, default_loop, paper
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.config import SimConfig
+from kinova_bcil.errors import SafetyError
+from kinova_bcil.runtime.loop import Runner
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_teleop
@@ -92,15 +96,23 @@ def cycle_parts() -> list[tuple[str, float]]:
     return parts
 
 
-def teleop(seconds: float, realtime: bool) -> dict[str, float]:
+def teleop(seconds: float, realtime: bool) -> tuple[dict[str, float], str | None]:
+    """The run's statistics, and None, or why and at which cycle the runner stopped it (then the statistics are
+    those of the cycles before the stop)."""
     setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
     w = build_world(0.50, OperatorConfig())
+    runners: list[Runner] = []
     try:
         r = run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, seconds,
-                       realtime=realtime, extras=w.extras)
+                       realtime=realtime, extras=w.extras, on_runner=runners.append)
+    except SafetyError as e:
+        if not runners:
+            raise
+        done = runners[0].stats  # the runner closes its statistics (wall time, overruns) before it raises
+        return done.summary(setup.loop.control_period), f"stopped after {done.n} cycles: {e}"
     finally:
         w.release()
-    return r.stats
+    return r.stats, None
 
 
 def main() -> None:
@@ -109,9 +121,10 @@ def main() -> None:
     ap.add_argument("--realtime-seconds", type=float, default=20.0, help="wall seconds of real-time teleoperation")
     a = ap.parse_args()
     phys = bare_physics(a.seconds)
-    lock = teleop(a.seconds, realtime=False)
+    lock, lock_stop = teleop(a.seconds, realtime=False)
+    if lock_stop is not None:
+        raise SystemExit(f"lock-step teleoperation {lock_stop}")
     parts = cycle_parts()
-    rt = teleop(a.realtime_seconds, realtime=True)
     print(f"{'measure':<52} {'value':>10}")
     print(f"{'bare physics, two arms (control periods per s)':<52} {phys:10.0f}")
     print(f"{'bare physics as a multiple of real time':<52} {phys / 1000:10.1f}")
@@ -124,11 +137,16 @@ def main() -> None:
     for name, us in parts:
         print(f"  {name:<62} {us:8.1f} us")
     total = sum(us for _, us in parts)
-    print(f"  {'sum of the parts (the rest: runner, cache misses, tails)':<62} {total:8.1f} us")
-    print(f"{'real-time 1 ms: period error median (us)':<52} {rt['period_error_median_us']:10.1f}")
-    print(f"{'real-time 1 ms: period error p99 (us)':<52} {rt['period_error_p99_us']:10.1f}")
-    print(f"{'real-time 1 ms: overruns per minute':<52} {rt['overruns_per_min']:10.1f}")
-    print(f"{'real-time 1 ms: cycle work p99 (us)':<52} {rt['work_p99_us']:10.1f}")
+    print(f"  {'sum of the parts (the rest: runner, cache misses, tails)':<62} {total:8.1f} us", flush=True)
+    rt, rt_stop = teleop(a.realtime_seconds, realtime=True)
+    if rt_stop is not None:
+        print(f"real-time 1 ms: {rt_stop}")
+        print(f"{'real-time 1 ms: cycles before the stop':<52} {rt.get('cycles', 0.0):10.0f}")
+    nan = float("nan")
+    print(f"{'real-time 1 ms: period error median (us)':<52} {rt.get('period_error_median_us', nan):10.1f}")
+    print(f"{'real-time 1 ms: period error p99 (us)':<52} {rt.get('period_error_p99_us', nan):10.1f}")
+    print(f"{'real-time 1 ms: overruns per minute':<52} {rt.get('overruns_per_min', nan):10.1f}")
+    print(f"{'real-time 1 ms: cycle work p99 (us)':<52} {rt.get('work_p99_us', nan):10.1f}")
     print("targets: lock-step >= 10x real time (20x wanted); real-time period error p99 < 100 us")
 
 
