@@ -201,9 +201,8 @@ class KinovaGen2:
         t = self.transport
         self.stats.stale_frames += t.drain()
         t.send(self._state_request(self._next_seq()))
-        rows = self._rows
-        for i in range(N_JOINTS):
-            rows[i] = None
+        rows: list[bytes | bytearray | None] = [None] * N_JOINTS
+        self._rows = rows
         remaining = N_JOINTS
         # A reply carrying NaN or inf is dropped and counted, as if it never came. Checking each frame on arrival
         # costs a decode per frame, so the payloads are kept as bytes and the six are checked at once when they are

@@ -37,6 +37,7 @@ MOP_LENGTH_MIN, MOP_LENGTH_MAX = 0.3, 0.7
 # Speed below which a braking joint counts as stopped and its servo latches the angle (rad/s).
 BRAKE_RELEASE = 1e-4
 _ZEROS: list[float] = [0.0] * N_JOINTS
+_NOT_BRAKING: list[bool] = [False] * N_JOINTS
 _DEG6 = np.full(N_JOINTS, 180.0 / math.pi)
 
 
@@ -246,9 +247,7 @@ class SimArm:
             last[j] = t
             fresh[j] = True
         if self._mode == "velocity":
-            braking = self._braking
-            for j in range(N_JOINTS):
-                braking[j] = False
+            self._braking[:] = _NOT_BRAKING
 
     def step(self) -> None:
         """Advance exactly one control period: hooks, then the servo, then the physics substeps."""
@@ -289,9 +288,12 @@ class SimArm:
         braking = self._braking
         any_braking = True in braking
         torque = mode == "torque"
+        fc, inv_vc, tanh = self._fc_l, self._inv_vc, math.tanh
         u_out = [0.0] * N_JOINTS
+        friction = [0.0] * N_JOINTS
         for j in range(N_JOINTS):
-            e = cmd[j] - dq[j]
+            q = dq[j]
+            e = cmd[j] - q
             u = kv[j] * e + integ[j] + g[j]
             lim = tl[j]
             if u > lim or u < -lim:
@@ -301,7 +303,7 @@ class SimArm:
                     e = 0.0
                 u = lim if u > 0.0 else -lim
             if any_braking and braking[j]:
-                if abs(dq[j]) > BRAKE_RELEASE:
+                if abs(q) > BRAKE_RELEASE:
                     e = 0.0
                 else:
                     braking[j] = False
@@ -312,11 +314,11 @@ class SimArm:
             i = integ[j] + kit[j] * e
             integ[j] = lim if i > lim else (-lim if i < -lim else i)
             u_out[j] = u
+            # smooth Coulomb friction against motion, held over the period like the servo torque
+            friction[j] = -fc[j] * tanh(q * inv_vc)
         self._drive[:] = u_out
         self._ctrl[:] = self._drive
-        # Smooth Coulomb friction against motion, held over the period like the servo torque.
-        inv_vc = self._inv_vc
-        self._qfrc[:] = [-fc * math.tanh(v * inv_vc) for fc, v in zip(self._fc_l, dq, strict=True)]
+        self._qfrc[:] = friction
         if self._has_fext:
             self._apply_external()
         mujoco.mj_step(self.model, d, self._nsub)
