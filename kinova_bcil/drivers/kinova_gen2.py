@@ -35,6 +35,7 @@ _DEG = 180.0 / math.pi
 # np.count_nonzero answers "any?" in a third of the time of ndarray.any(), which matters in a 1 kHz Python loop.
 _RAD6 = np.full(N_JOINTS, _RAD)
 _count = np.count_nonzero
+_STATE_BYTES = P.MESSAGE_BYTES  # a JOINT_STATE reply's CAN FD payload
 # Readings beyond these are not physical for a Gen2 and mark a corrupted or faulty sensor.
 _MAX_ABS_ANGLE = 100.0  # rad (joints turn continuously, so only absurd values are refused)
 _SPEED_FACTOR = 4.0  # x the velocity limit
@@ -102,8 +103,9 @@ class KinovaGen2:
         self._state_request: Callable[..., can.Message] = P.fast_encoder(
             P.Command.STATE_REQUEST, P.HOST, P.BROADCAST, self.transport_cfg.fd
         )
-        # The tables below are laid out as the six payloads decode, (6 joints, 4 fields), so the block needs no
-        # transpose. The physical range of a reading, in wire units (deg, deg/s, Nm, Nm):
+        # The tables below are laid out as the six payloads decode, joint by joint and four fields a joint, flat,
+        # so the block needs neither reshape nor transpose. The physical range of a reading, in wire units (deg,
+        # deg/s, Nm, Nm):
         self._wire_limit = np.vstack(
             [
                 np.full(N_JOINTS, _MAX_ABS_ANGLE * _DEG),
@@ -111,17 +113,17 @@ class KinovaGen2:
                 _TORQUE_FACTOR * self._tau_limit,
                 2 * _TORQUE_FACTOR * self._tau_limit,
             ]
-        ).T.copy()
+        ).T.ravel()
         # read()'s one test, in wire units: an angle within 1 nrad of a joint margin (the slack only ever makes
         # command() check more often), or a speed or torque beyond the range above. It is written "inside", so a
         # NaN fails it too and one comparison also finds a reply that was not yet checked to be finite.
         centre = (self._lower + self._upper) / 2
         half = (self._upper - self._lower) / 2 - 1e-9
-        self._wire_centre = np.zeros((N_JOINTS, 4))
-        self._wire_centre[:, 0] = centre * _DEG
+        self._wire_centre = np.zeros(4 * N_JOINTS)
+        self._wire_centre[0::4] = centre * _DEG
         self._wire_bound = self._wire_limit.copy()
-        self._wire_bound[:, 0] = half * _DEG
-        self._si_scale = np.vstack([_RAD6, _RAD6, np.ones(N_JOINTS), np.ones(N_JOINTS)]).T.copy()
+        self._wire_bound[0::4] = half * _DEG
+        self._si_scale = np.vstack([_RAD6, _RAD6, np.ones(N_JOINTS), np.ones(N_JOINTS)]).T.ravel()
 
     # ----------------------------------------------------------------- life cycle
     @property
@@ -225,10 +227,9 @@ class KinovaGen2:
                             if time.perf_counter() >= deadline:
                                 break
                             continue
+                    data: bytes | bytearray = frame.data
                     j = ids.get(frame.arbitration_id) if frame.is_fd else None
-                    if j is not None and len(frame.data) == P.MESSAGE_BYTES:
-                        data: bytes | bytearray = frame.data
-                    else:
+                    if j is None or len(data) != _STATE_BYTES:
                         m = self._decode_other(frame)
                         if m is None or m.command is not P.Command.JOINT_STATE:
                             continue
@@ -251,7 +252,7 @@ class KinovaGen2:
                         remaining += self._drop_nonfinite()
                         checked = True
                     break
-                b = np.array(self._block_unpack(b"".join(rows))).reshape(N_JOINTS, 4)  # type: ignore[arg-type]
+                b = np.array(self._block_unpack(b"".join(rows)))  # type: ignore[arg-type]
                 inside = _count(np.abs(b - self._wire_centre) <= self._wire_bound)
                 if inside == b.size or checked or math.isfinite(b.sum()):
                     break
@@ -273,10 +274,10 @@ class KinovaGen2:
         self._near_limit = False
         if inside != b.size:
             if _count(np.abs(b) > self._wire_limit):
-                self._refuse_reading(b.T)
+                self._refuse_reading(b.reshape(N_JOINTS, 4).T)
             self._near_limit = True  # the velocity and torque rows share the range's bound, so it was an angle
         si = b * self._si_scale  # deg -> rad, deg/s -> rad/s; Nm stay (x 1.0 is exact)
-        theta, dtheta, tau_raw, tau = si.T
+        theta, dtheta, tau_raw, tau = si[0::4], si[1::4], si[2::4], si[3::4]
         self._last_theta = theta
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau, tau_raw, time.monotonic())
