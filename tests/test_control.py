@@ -187,6 +187,62 @@ def test_make_output_modes() -> None:
         make_output("current", GAINS, CAL, T)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("mode", ["velocity", "torque", "position"])
+def test_a_two_arm_stage_is_two_one_arm_stages_and_its_rows_share_the_state(mode: str) -> None:
+    rng = np.random.default_rng(4)
+    both = make_output(mode, GAINS, CAL, T, arms=2)  # type: ignore[arg-type]
+    one = [make_output(mode, GAINS, CAL, T) for _ in range(2)]  # type: ignore[arg-type]
+    th0, dth0 = rng.normal(size=(2, 6)), rng.normal(size=(2, 6))
+    both.reset(th0, dth0)
+    for i in range(2):
+        one[i].reset(th0[i], dth0[i])
+    for _ in range(50):
+        tau, th, dth = rng.normal(size=(3, 2, 6))
+        out = both.step(tau, th, dth)
+        for i in range(2):
+            np.testing.assert_array_equal(out[i], one[i].step(tau[i], th[i], dth[i]))
+    # a row stepped on its own advances the block's state, exactly as its one-arm twin
+    row = both.row(1)
+    for _ in range(5):
+        tau, th, dth = rng.normal(size=(3, 6))
+        np.testing.assert_array_equal(row.step(tau, th, dth), one[1].step(tau, th, dth))
+    tau, th, dth = rng.normal(size=(3, 2, 6))
+    np.testing.assert_array_equal(both.step(tau, th, dth)[1], one[1].step(tau[1], th[1], dth[1]))
+
+
+def test_filter_rows_are_views_of_the_stacked_state() -> None:
+    pd = PseudoDerivative(20.0, T, (2, 6))
+    lp = LowPass(20.0, T, (2, 6))
+    pd.reset(np.zeros((2, 6)))
+    lp.reset(np.zeros((2, 6)))
+    pd_row, lp_row = pd.row(0), lp.row(0)
+    pd_row.step(np.ones(6))
+    lp_row.step(np.ones(6))
+    np.testing.assert_array_equal(pd.y[0], pd_row.y)
+    np.testing.assert_array_equal(pd.y[1], 0.0)
+    np.testing.assert_array_equal(lp.y[0], lp_row.y)
+    assert pd.y[0, 0] > 0 and lp.y[0, 0] > 0
+
+
+def test_controller_step_and_step_slave_share_the_slaves_state() -> None:
+    # switching from teleoperation to the autonomous law mid-run continues the slave's filters
+    rng = np.random.default_rng(5)
+    a, b = BilateralController(GAINS, CAL, T), BilateralController(GAINS, CAL, T)
+    x = rng.normal(size=(6, 6))
+    a.reset(x[0], x[1], x[3], x[4])
+    b.reset(x[0], x[1], x[3], x[4])
+    for _ in range(20):
+        x = rng.normal(size=(6, 6))
+        a.step(*x)
+        b.step(*x)
+    out_a = a.step_slave(*x)
+    # the same slave step computed from a's own slave filters, built by hand
+    dth_s = b.pd_s.step(np.array(x[3]))
+    tau_ref = b._law(np.array(x[3]), dth_s, x[0], x[1], x[2] + x[5])
+    np.testing.assert_array_equal(out_a.tau_ref_s, tau_ref)
+    np.testing.assert_array_equal(out_a.cmd_s, b.out_s.step(tau_ref, np.array(x[3]), dth_s))
+
+
 # ---------------------------------------------------------------- bilateral law
 
 

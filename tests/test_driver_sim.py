@@ -172,6 +172,65 @@ def test_a_joint_that_does_not_answer_raises_a_typed_error(monkeypatch: pytest.M
     d.close()
 
 
+def _nan_reply(joint: int) -> can.Message:
+    """A JOINT_STATE reply of `joint` whose angle is NaN (P.encode refuses to build one)."""
+    return can.Message(
+        arbitration_id=P.make_id(P.Command.JOINT_STATE, P.JOINT_BASE + joint, P.HOST),
+        is_extended_id=True,
+        is_fd=True,
+        data=P.LAYOUTS[P.Command.JOINT_STATE].struct.pack(float("nan"), 0.0, 0.0, 0.0),
+    )
+
+
+@pytest.mark.parametrize("where", ["before", "after", "only"])
+def test_a_nan_reply_is_dropped_and_counted_whatever_its_place_among_the_six(
+    where: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The six replies are checked together once complete: a NaN reply must still be dropped and counted once, and
+    # its joint's good reply used, whether the bad one comes before it, after it (a joint answering twice), or alone
+    # (then the driver asks that joint once more, and the retry's answer is used).
+    arm = registry.create("t", SimConfig(tool="none"))
+    orig = KinovaSimBus._advance
+
+    def advance_with_a_nan_reply(self: KinovaSimBus) -> None:
+        orig(self)
+        rx = list(self._rx)
+        self._rx.clear()
+        if where == "before":
+            rx.insert(0, _nan_reply(2))
+        elif where == "after":
+            rx.insert(3, _nan_reply(2))  # joint 2's own reply is the third
+        else:
+            rx[2] = _nan_reply(2)
+        self._rx.extend(rx)
+
+    with _driver() as d:
+        d.enable()
+        monkeypatch.setattr(KinovaSimBus, "_advance", advance_with_a_nan_reply)
+        s = d.read()
+        theta = arm.state()[0]
+        np.testing.assert_allclose(s.theta, theta, atol=1e-5)
+        assert np.all(np.isfinite(s.theta))
+        assert d.stats.protocol_errors == 1
+        assert d.stats.retries == (1 if where == "only" else 0)
+
+
+def test_set_velocity_commands_sets_each_joint_as_set_velocity_command_does() -> None:
+    a = registry.create("t", SimConfig(tool="none"))
+    b = registry.create("u", SimConfig(tool="none"))
+    for arm in (a, b):
+        arm.set_mode("velocity")
+    values = (0.1, -9.0, float("nan"), 9.0, -0.0, 0.3)
+    a.set_velocity_commands(values, 0.5)
+    for j, v in enumerate(values):
+        b.set_velocity_command(j, v * 0.5)
+    assert a._cmd == b._cmd and a._fresh == b._fresh and a._last_cmd == b._last_cmd and a._braking == b._braking
+    a.set_velocity_commands(np.array(values))  # any array-like takes the one-joint path
+    for j, v in enumerate(values):
+        b.set_velocity_command(j, v)
+    assert a._cmd == b._cmd
+
+
 def test_unknown_interface_lists_the_available_ones() -> None:
     with pytest.raises(TransportError, match=r"available: .*kinova-sim"):
         KinovaGen2(TransportConfig(interface="no-such-can")).connect()
