@@ -138,6 +138,7 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     rows = [ln for ln in section.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
     assert [int(ln.split("|")[1]) for ln in rows] == [1, 2]  # one row per candidate epoch
     assert "| select |" in text and "select epoch" not in text  # a stage time; the runs are not in the play table
+    assert "clipped: 480 mm " in text  # the per-run count of clipped network inputs
 
 
 def test_demo_operators_spread_the_reach_gap_and_keep_the_other_draws() -> None:

@@ -11,6 +11,7 @@ import contextlib
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -399,14 +400,19 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
                 ep_rec = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
             pr = None
             try:
-                pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
-                              listeners=[ep_rec] if ep_rec is not None else [], label=label, window=window)
+                with warnings.catch_warnings():
+                    # the policy warns once per run when its input leaves the training range; the count goes
+                    # into the run's line and the report instead of a warning per run on the console
+                    warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
+                    pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
+                                  listeners=[ep_rec] if ep_rec is not None else [], label=label, window=window)
             finally:
                 if ep_rec is not None:
                     ep_rec.end(completed=bool(pr and pr.result.completed))
             m = pr.metrics
+            clip = f", input clipped on {pr.clipped} network steps" if policy is not None else ""
             emit(f"      {label}: pad on desk {100 * m.contact_share:.1f}% of stroke time, force mean "
-                 f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events")
+                 f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events{clip}")
             out.append(pr)
     return out
 
@@ -533,6 +539,10 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
         lines += ["", f"Demonstrations for comparison: stroke length "
                   f"{np.nanmean([m.stroke_length for m in demo_m]):.3f} m, frequency "
                   f"{np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz (means)."]
+    steps = round((cfg.play_duration or cfg.operator.duration) / default_loop().network_period)
+    lines += ["", "Network steps whose input lay more than 0.5 (normalised) beyond the training range, and was "
+              "clipped: " + ", ".join(f"{p.label.removeprefix('policy ')} {p.clipped}" for p, _ in res.plays)
+              + f" (of about {steps} per run)."]
     pol_ok = all(p.metrics.contact_share >= 0.9 and p.metrics.excess_events == 0 for p, _ in res.plays)
     base_ok = all(b.metrics.contact_share >= 0.9 and b.metrics.excess_events == 0 for _, b in res.plays)
     lines += ["", f"Policy keeps the pad on the desk >= 90% of stroke time without excess force in every run: "

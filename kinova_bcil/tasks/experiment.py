@@ -76,6 +76,7 @@ class PlayReport:
     metrics: MoppingMetrics
     trace: Trace
     refused: int = 0
+    clipped: int = 0  # network steps whose input lay beyond the training range and was clipped (policy runs)
 
 
 def stroke_window(op: OperatorConfig | None = None) -> tuple[float, float]:
@@ -122,7 +123,8 @@ def play_run(
     m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
     runner = holder.get("runner")
     refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
-    return PlayReport(label, mop_length, change, result, m, tr, refused)
+    clipped = int(getattr(predictor, "out_of_range_count", 0))
+    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped)
 
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:
