@@ -64,13 +64,14 @@ class DemoConfig(BaseModel):
     )
     train: TrainConfig = Field(
         default_factory=lambda: TrainConfig(
-            max_epochs=24, patience=8, precision="bf16", clip_grad=1.0, lr_schedule="cosine", input_noise=0.05
+            max_epochs=24, patience=8, precision="bf16", clip_grad=1.0, lr_schedule="cosine", input_noise=0.1
         ),
         description="training: batches of 100 series; bf16 autocast (float32 weights) to fit the 15 min budget; "
         "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run; "
-        "Gaussian input noise (std 0.05 in normalised units, 2.5% of each channel's range), without which the "
+        "Gaussian input noise (std 0.1 in normalised units, 5% of each channel's range), without which the "
         "network mostly copies its input (master ~ slave) and in play, where that input follows its own last "
-        "output, strokes at a third of the demonstrations' rate",
+        "output, strokes at a third of the demonstrations' rate. On the selection runs (lengths the report does "
+        "not play), epochs 20-24 kept the pad down 90.8% on average with 0.1, 87.0% with 0.05, 75.7% with 0.2",
     )
     select_epochs: list[int] = Field(
         default=[20, 21, 22, 23, 24],
