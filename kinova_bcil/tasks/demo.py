@@ -558,16 +558,14 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
     if o.get("angle_holds") is None:
         lines.append("Not evaluated: the runs are shorter than the stroke window.")
     else:
-        lines += [
+        # each observation's explanation sits under its own item
+        lines.append(
             f"1. Angle responses at 480 and 530 mm are close: largest RMS difference / stroke amplitude over the "
             f"moving joints = {o['angle_ratio']:.3f} (criterion < 0.25): "
             f"**{'holds' if o['angle_holds'] else 'does not hold'}**. "
             f"RMS differences (rad): {np.round(o['angle_rms_diff'], 4).tolist()}; stroke amplitudes (rad): "
-            f"{np.round(o['angle_stroke_amplitude'], 4).tolist()}.",
-            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm: {o['tau1_amp_480']:.3f} Nm vs "
-            f"{o['tau1_amp_530']:.3f} Nm (means {o['tau1_mean_480']:.3f} vs {o['tau1_mean_530']:.3f} Nm): "
-            f"**{'holds' if o['torque_holds'] else 'does not hold'}**.",
-        ]
+            f"{np.round(o['angle_stroke_amplitude'], 4).tolist()}."
+        )
         if not o["angle_holds"]:
             f480 = res.plays[0][0].metrics.stroke_frequency
             f530 = res.plays[1][0].metrics.stroke_frequency
@@ -578,10 +576,15 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
                 "The paper's figures compare shapes by eye; compare the angle figures below, or stroke length and "
                 "frequency in the table above."
             )
+        lines.append(
+            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm: {o['tau1_amp_480']:.3f} Nm vs "
+            f"{o['tau1_amp_530']:.3f} Nm (means {o['tau1_mean_480']:.3f} vs {o['tau1_mean_530']:.3f} Nm): "
+            f"**{'holds' if o['torque_holds'] else 'does not hold'}**."
+        )
         if not o["torque_holds"]:
-            lines.append("   In this world the shorter mop needs the shoulder lowered further, which changes the lever "
-                         "of the pad force on joint 1 as well as its size; the amplitude of the stroke-driving torque "
-                         "then dominates the pressing part. See the torque figures.")
+            lines.append("   Why: in this world the shorter mop needs the shoulder lowered further, which changes the "
+                         "lever of the pad force on joint 1 as well as its size; the amplitude of the stroke-driving "
+                         "torque then dominates the pressing part. See the torque figures.")
     play_work = res.plays[0][0].result.stats
     lines += ["", "## Loop timing", "", "| loop | cycle work median (us) | p99 (us) | x real time |",
               "| --- | --- | --- | --- |",
