@@ -176,3 +176,19 @@ def test_an_operator_stopping_40_mm_short_finds_the_desk_before_the_strokes() ->
     touched = t[f > 0.5]
     assert touched.size and touched[0] < op.strokes_start, "the desk was not found before the strokes"
     assert f.max() < 60.0
+
+
+def test_record_cli_reach_gap_reaches_the_operators_and_refuses_nonsense(tmp_path: Path) -> None:
+    import json
+
+    out = tmp_path / "gap.h5"
+    r = CliRunner().invoke(cli, ["record", "--out", str(out), "--episodes", "2", "--duration", "1",
+                                 "--reach-gap", "0.01:0.03", "--quiet"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "r") as f:
+        gaps = [json.loads(f["episodes"][k].attrs["operator"])["posture_clearance"] for k in sorted(f["episodes"])]
+    assert len(gaps) == 2 and all(0.01 <= g <= 0.03 for g in gaps) and gaps[0] != gaps[1]
+    for bad in ("0.5", "0.03:0.01", "wide"):
+        r = CliRunner().invoke(cli, ["record", "--out", str(tmp_path / "no.h5"), "--reach-gap", bad])
+        assert r.exit_code != 0 and "--reach-gap" in r.output and "Traceback" not in r.output
+        assert not (tmp_path / "no.h5").exists()

@@ -24,6 +24,9 @@ from kinova_bcil.fileio import check_writable
 @click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
 @click.option("--realtime/--lockstep", default=False, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operators")
+@click.option("--reach-gap", default="0.005:0.04", show_default=True,
+              help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
+              "or LO:HI drawn per episode; it then presses down until it feels the desk, as the policy must")
 @click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)")
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
@@ -32,7 +35,7 @@ from kinova_bcil.fileio import check_writable
 @bcil_errors
 def record(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool, out: str, episodes: int,
-           mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int,
+           mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int, reach_gap: str,
            gains_file: str | None, calibration_file: str | None, loop_file: str | None, arm_file: str | None,
            quiet: bool) -> None:
     """Record demonstrations: each episode is a teleoperation run saved in the HDF5 file OUT.
@@ -48,6 +51,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         lengths = parse_lengths(mop_length, episodes)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--mop-length") from None
+    gap = _parse_gap(reach_gap)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     # every check that can fail happens before an arm moves
     try:
@@ -63,7 +67,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     if not is_sim(master_interface, slave_interface):
         _record_real(path, episodes, lengths, duration or 60.0, resume, realtime, setup, master, slave, quiet)
         return
-    plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime)
+    plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap)
 
     def started(i: int, length: float) -> None:
         if not quiet:
@@ -118,3 +122,16 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
                 raise
             ep.end(completed=bool(result and result.completed))
             i += 1
+
+
+def _parse_gap(text: str) -> tuple[float, float]:
+    try:
+        parts = [float(x) for x in text.split(":")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        parts *= 2
+    if len(parts) != 2 or not all(0.0 <= x <= 0.1 for x in parts) or parts[0] > parts[1]:
+        raise click.BadParameter(f"{text!r}: give a gap in metres (0-0.1), or LO:HI with LO <= HI",
+                                 param_hint="--reach-gap")
+    return parts[0], parts[1]

@@ -72,6 +72,7 @@ class RecordPlan:
     realtime: bool = False
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     operators: list[OperatorConfig] | None = None  # one per episode; None: demo_operators(episodes, seed, operator)
+    clearance: tuple[float, float] | None = None  # m: the reach gap drawn per episode (see demo_operators)
 
 
 def episode_attrs(setup: ControlSetup, mop_length: float, operator: dict[str, Any] | str, seed: int,
@@ -102,7 +103,8 @@ def record_simulated(
     on_done: Callable[[EpisodeReport], None] | None = None,
 ) -> list[EpisodeReport]:
     """Record `plan.episodes` demonstrations on the simulator, each with its own operator settings and seed."""
-    ops = plan.operators if plan.operators is not None else demo_operators(plan.episodes, plan.seed, plan.operator)
+    ops = (plan.operators if plan.operators is not None
+           else demo_operators(plan.episodes, plan.seed, plan.operator, plan.clearance))
     if len(ops) != plan.episodes or len(plan.mop_lengths) != plan.episodes:
         raise ValueError("RecordPlan needs one mop length and one operator per episode")
     reports: list[EpisodeReport] = []
