@@ -220,12 +220,7 @@ class SimulatedOperator:
 
     def _pressing_still(self, t: float) -> bool:
         """phase(t) is settle or hold."""
-        c = self.cfg
-        if t < c.approach_time:
-            return False
-        if t < c.strokes_start:
-            return True
-        return int((t - c.strokes_start) // c.stroke_period) >= c.n_strokes
+        return self.phase(t).name in ("settle", "hold")
 
     def _horizontal_target(self, t: float) -> list[float]:
         c = self.cfg
