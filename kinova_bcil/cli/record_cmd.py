@@ -125,13 +125,10 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
 
 
 def _parse_gap(text: str) -> tuple[float, float]:
-    try:
-        parts = [float(x) for x in text.split(":")]
-    except ValueError:
-        parts = []
-    if len(parts) == 1:
-        parts *= 2
-    if len(parts) != 2 or not all(0.0 <= x <= 0.1 for x in parts) or parts[0] > parts[1]:
+    from kinova_bcil.tasks.record import parse_range
+
+    r = parse_range(text)
+    if r is None or not (0.0 <= r[0] <= r[1] <= 0.1):
         raise click.BadParameter(f"{text!r}: give a gap in metres (0-0.1), or LO:HI with LO <= HI",
                                  param_hint="--reach-gap")
-    return parts[0], parts[1]
+    return r

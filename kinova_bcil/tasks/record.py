@@ -33,18 +33,28 @@ def software_version() -> str:
         return "unknown"
 
 
+def parse_range(spec: str) -> tuple[float, float] | None:
+    """'A' -> (A, A); 'LO:HI' -> (LO, HI); None when spec is neither."""
+    try:
+        parts = [float(x) for x in spec.split(":")]
+    except ValueError:
+        return None
+    if len(parts) == 1:
+        return parts[0], parts[0]
+    return (parts[0], parts[1]) if len(parts) == 2 else None
+
+
 def parse_lengths(spec: str, n: int) -> list[float]:
     """'0.48' -> n times 0.48; '0.46:0.55' -> n values spread evenly over the range (m)."""
-    try:
-        if ":" in spec:
-            lo_s, hi_s = spec.split(":", 1)
-            lo, hi = float(lo_s), float(hi_s)
-            if n == 1:
-                return [0.5 * (lo + hi)]
-            return [lo + (hi - lo) * i / (n - 1) for i in range(n)]
-        return [float(spec)] * n
-    except ValueError:
-        raise ValueError(f"mop length '{spec}' is neither a number nor a range LO:HI (m)") from None
+    r = parse_range(spec)
+    if r is None:
+        raise ValueError(f"mop length '{spec}' is neither a number nor a range LO:HI (m)")
+    lo, hi = r
+    if ":" not in spec:
+        return [lo] * n
+    if n == 1:
+        return [0.5 * (lo + hi)]
+    return [lo + (hi - lo) * i / (n - 1) for i in range(n)]
 
 
 @dataclass
