@@ -148,6 +148,11 @@ class DemoResult:
     selected: str = "best.pt"
 
 
+def _meets(p: PlayReport, share: float) -> bool:
+    """The play condition: the pad on the desk for `share` of stroke time, without an excess-force event."""
+    return p.metrics.contact_share >= share and p.metrics.excess_events == 0
+
+
 def _closest(lengths: list[float], target: float) -> int:
     return int(np.argmin([abs(x - target) for x in lengths]))
 
@@ -460,7 +465,7 @@ def _select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSet
         res.selection.append(Candidate(
             epoch=e,
             contact_mean=float(np.mean([p.metrics.contact_share for p in mine])),
-            met=sum(p.metrics.contact_share >= cfg.select_contact and p.metrics.excess_events == 0 for p in mine),
+            met=sum(_meets(p, cfg.select_contact) for p in mine),
             runs=n,
             excess=int(sum(p.metrics.excess_events for p in mine)),
             completed=all(p.result.completed for p in mine),
@@ -544,8 +549,8 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
     lines += ["", "Network steps whose input lay more than 0.5 (normalised) beyond the training range, and was "
               "clipped: " + ", ".join(f"{p.label.removeprefix('policy ')} {p.clipped}" for p, _ in res.plays)
               + f" (of about {steps} per run)."]
-    pol_ok = all(p.metrics.contact_share >= 0.9 and p.metrics.excess_events == 0 for p, _ in res.plays)
-    base_ok = all(b.metrics.contact_share >= 0.9 and b.metrics.excess_events == 0 for _, b in res.plays)
+    pol_ok = all(_meets(p, 0.9) for p, _ in res.plays)
+    base_ok = all(_meets(b, 0.9) for _, b in res.plays)
     lines += ["", f"Policy keeps the pad on the desk >= 90% of stroke time without excess force in every run: "
               f"**{'yes' if pol_ok else 'no'}**. Baseline: **{'yes' if base_ok else 'no'}**."]
     if base_ok:
