@@ -39,7 +39,7 @@ from kinova_bcil.errors import BcilError
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant", show_default=True,
               help="cosine: decay the learning rate to lr/20 over the epochs")
 @click.option("--input-noise", type=float, default=0.0, show_default=True,
-              help="std of Gaussian noise on the normalised training inputs (the demo uses 0.05)")
+              help="std of Gaussian noise on the normalised training inputs (the demo uses 0.1)")
 @click.option("--snapshot", "snapshot_epochs", type=int, multiple=True,
               help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
