@@ -139,6 +139,10 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     assert [int(ln.split("|")[1]) for ln in rows] == [1, 2]  # one row per candidate epoch
     assert "| select |" in text and "select epoch" not in text  # a stage time; the runs are not in the play table
     assert "clipped: 480 mm " in text  # the per-run count of clipped network inputs
+    # theta_m - theta_s of the demonstrations and of each policy run, six joints each
+    err = text.split("theta_m - theta_s, RMS over the stroke phase (mrad):", 1)[1].split("\n\n", 2)[1]
+    rows = [ln for ln in err.splitlines() if ln.startswith(("| demonstrations", "| play "))]
+    assert len(rows) == 4 and all(len(ln.strip("|").split("|")) == 7 for ln in rows)
 
 
 def test_demo_operators_spread_the_reach_gap_and_keep_the_other_draws() -> None:

@@ -178,3 +178,16 @@ def test_bcil_teleop_cli_runs_and_prints_the_summary() -> None:
     assert "work_p99_us" in r.output and "rms tau_m+tau_s Nm" in r.output and "2000 cycles" in r.output
     bad = CliRunner().invoke(cli, ["teleop", "--duration", "1", "--gains", "/no/such.yaml"])
     assert bad.exit_code != 0 and "no such file" in bad.output
+
+
+def test_position_error_rms_is_the_rms_over_the_window_only() -> None:
+    from kinova_bcil.tasks.metrics import position_error_rms
+
+    t = np.arange(0, 20, 0.001)
+    theta_s = np.tile(np.linspace(0, 1, 6), (len(t), 1))
+    amp = np.array([1e-3, 2e-3, 0, 5e-3, 1e-2, 3e-3])
+    # a sine of whole periods inside [5, 15) s, a large offset outside that must not count
+    theta_m = theta_s + np.where(((t >= 5) & (t < 15))[:, None], amp * np.sin(2 * np.pi * 0.5 * t)[:, None], 1.0)
+    rms = position_error_rms(t, theta_m, theta_s, (5.0, 15.0))
+    np.testing.assert_allclose(rms, amp / np.sqrt(2), rtol=1e-3, atol=1e-12)
+    assert np.all(np.isnan(position_error_rms(t, theta_m, theta_s, (30.0, 40.0))))

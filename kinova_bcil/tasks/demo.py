@@ -485,6 +485,35 @@ def _fmt(x: float, spec: str = ".3g") -> str:
     return "n/a" if not math.isfinite(x) else format(x, spec)
 
 
+def _position_error_lines(res: DemoResult, demo_eps: list[Any], window: tuple[float, float],
+                          cal: CalibrationConfig) -> list[str]:
+    """The report's table of theta_m - theta_s RMS over the stroke phase: demonstrations against policy runs."""
+    from kinova_bcil.tasks.metrics import position_error_rms
+
+    demo = [position_error_rms(ep.time, ep.master.theta, ep.slave.theta, window) for ep in demo_eps]
+    pols = [(p.label.removeprefix("policy "), position_error_rms(p.trace.t, p.trace.theta_m, p.trace.theta_s, window))
+            for p, _ in res.plays]
+    if not demo or not np.all(np.isfinite(np.mean(demo, axis=0))):
+        return []
+    d = np.mean(demo, axis=0)
+    out = ["", "Position error between the master (in play: the network's prediction) and the slave, "
+           "theta_m - theta_s, RMS over the stroke phase (mrad):", "",
+           "| | " + " | ".join(f"joint {j}" for j in range(6)) + " |", "| --- " * 7 + "|",
+           "| demonstrations (mean) | " + " | ".join(f"{1e3 * v:.2f}" for v in d) + " |"]
+    out += [f"| play {label} | " + " | ".join(f"{1e3 * v:.2f}" for v in e) + " |" for label, e in pols]
+    worst = max((float(np.nanmax(e / np.maximum(d, 1e-9))) for _, e in pols), default=float("nan"))
+    if worst > 5:
+        g = paper_gains()
+        jkp = cal.inertia[1] * g.kp[1]  # the law's position gain on joint 1 (Nm/rad)
+        out += ["", f"The policy's prediction strays from the slave up to {worst:.0f} times further than the master "
+                "did in the demonstrations. There the coupling holds the two arms together and the force channel "
+                "moves them; in play such an error drives the slave through the position channel instead "
+                f"(J Kp = {jkp:.0f} Nm/rad on joint 1: 10 mrad pushes as hard as {0.01 * jkp / g.kf[1]:.1f} Nm of "
+                "force sum through the force channel), which "
+                "is how a policy run loses the desk."]
+    return out
+
+
 def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationConfig, reports: list[Any], tr: Any,
                   teleop_stats: dict[str, float], figures: list[str], demo_eps: list[Any],
                   window: tuple[float, float]) -> None:
@@ -545,6 +574,7 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
         lines += ["", f"Demonstrations for comparison: stroke length "
                   f"{np.nanmean([m.stroke_length for m in demo_m]):.3f} m, frequency "
                   f"{np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz (means)."]
+    lines += _position_error_lines(res, demo_eps, window, cal)
     steps = round((cfg.play_duration or cfg.operator.duration) / default_loop().network_period)
     lines += ["", "Network steps whose input lay more than 0.5 (normalised) beyond the training range, and was "
               "clipped: " + ", ".join(f"{p.label.removeprefix('policy ')} {p.clipped}" for p, _ in res.plays)

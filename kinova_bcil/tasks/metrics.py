@@ -77,6 +77,20 @@ def mopping_metrics(
     )
 
 
+def position_error_rms(time: Arr, theta_m: Arr, theta_s: Arr, window: tuple[float, float]) -> Arr:
+    """(6,) RMS of theta_m - theta_s (rad) over time in [window[0], window[1]); NaN where the window is empty.
+
+    In play theta_m is the network's predicted master angle. In teleoperation the coupling holds the two arms within
+    about a milliradian and moves them by force; a prediction that strays far from the slave drives it through the
+    position channel instead, and that is the first thing to look at when a policy loses the desk.
+    """
+    sel = (np.asarray(time) >= window[0]) & (np.asarray(time) < window[1])
+    if not sel.any():
+        return np.full(6, np.nan)
+    e = np.asarray(theta_m, dtype=np.float64)[sel] - np.asarray(theta_s, dtype=np.float64)[sel]
+    return np.sqrt(np.mean(e * e, axis=0))
+
+
 class TrackingMonitor:
     """A cheap listener accumulating, per joint, the RMS of theta_m - theta_s and of tau_m + tau_s."""
 
