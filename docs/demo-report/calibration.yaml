@@ -1,6 +1,6 @@
 arm: j2n6s300 (simulated)
 source: bcil identify
-date: '2026-12-14'
+date: '2026-12-15'
 inertia:
 - 0.9390249877854965
 - 1.3200113621659066
