@@ -27,7 +27,7 @@ from kinova_bcil.learning.dataset import (
 from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.normalize import MinMaxNormalizer
 from kinova_bcil.learning.policy import Policy
-from kinova_bcil.learning.trainer import Checkpoint, load_checkpoint, train
+from kinova_bcil.learning.trainer import Checkpoint, channel_rms, evaluate, load_checkpoint, train
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -392,12 +392,14 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
     r = runner.invoke(train_cmd, [*args, "--input-noise", "0.05", "--snapshot", "1"])
     assert r.exit_code == 0, r.output
     assert "best validation MSE" in r.output and (tmp_path / "m" / "best.pt").is_file()
+    assert "validation RMS error of best.pt, joints 0-5: theta " in r.output  # quiet still gives the summary
     assert load_checkpoint(tmp_path / "m" / "epoch_001.pt").epoch == 1
     ck = load_checkpoint(tmp_path / "m")
     assert ck.train_cfg.input_noise == 0.05 and ck.train_cfg.snapshot_epochs == [1]
     assert ck.files == [str(data)] and len(ck.fingerprint) == 64
     r = runner.invoke(train_cmd, [*args[:-1], "--epochs", "3", "--resume"])
     assert r.exit_code == 0, r.output
+    assert r.output.count("validation RMS error of best.pt") == 1  # from the progress lines, not twice
     assert load_checkpoint(tmp_path / "m" / "last.pt").epoch == 3
     r = runner.invoke(export, [str(tmp_path / "m"), "--onnx", str(tmp_path / "m.onnx")])
     assert r.exit_code == 0 and (tmp_path / "m.onnx").is_file()
@@ -453,3 +455,28 @@ def test_stateful_training_runs_whole_series_from_t0(episodes: list[Ep], tmp_pat
     variance = float(np.mean(np.var(p.val.y, axis=0)))
     assert res.best_val < 0.25 * baseline, (res.best_val, baseline)
     assert res.best_val < 0.05 * variance, (res.best_val, variance)
+
+
+# --- per-channel error ---------------------------------------------------------------------------------------------
+def test_channel_rms_is_in_channel_units_and_sums_to_the_mse(episodes: list[Ep], trained: tuple[Path, Any]) -> None:
+    """A model that predicts the middle of every range misses each target by its distance from that middle: the
+    RMS of that, times half the channel's span, is the error in the channel's unit (an analytic truth). For the
+    trained model the mean of the squared normalised errors is evaluate()'s MSE, and TrainResult carries it."""
+    p = prepare(episodes, DCFG)
+    assert p.val is not None
+    cpu = torch.device("cpu")
+
+    def middle(x: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return torch.zeros(x.shape[0], x.shape[1], 18), None
+
+    got = channel_rms(middle, p.val, p.y_norm, 7, cpu)
+    rows = p.val.starts[:, None] + np.arange(p.val.window)[None, :]
+    expected = np.sqrt(np.mean(p.val.y[rows].reshape(-1, 18) ** 2, axis=0)) * (p.y_norm.hi - p.y_norm.lo) / 2
+    np.testing.assert_allclose(got, expected, rtol=1e-9)
+
+    out, res = trained
+    model = load_checkpoint(out).model
+    rms = channel_rms(model, p.val, p.y_norm, 100, cpu)
+    norm = rms * 2 / (p.y_norm.hi - p.y_norm.lo)
+    assert np.mean(norm**2) == pytest.approx(evaluate(model, p.val, 100, cpu), rel=1e-5)
+    assert res.val_rms is not None and np.allclose(res.val_rms, rms, rtol=1e-5)

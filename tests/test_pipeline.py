@@ -139,6 +139,9 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     assert [int(ln.split("|")[1]) for ln in rows] == [1, 2]  # one row per candidate epoch
     assert "| select |" in text and "select epoch" not in text  # a stage time; the runs are not in the play table
     assert "clipped: 480 mm " in text  # the per-run count of clipped network inputs
+    # the validation error per channel in SI units: theta, dtheta and tau rows of six joints
+    assert all(any(ln.startswith(f"| {n} ") and ln.count("|") == 8 for ln in text.splitlines())
+               for n in ("theta (mrad)", "dtheta (mrad/s)", "tau (Nm)"))
     # theta_m - theta_s of the demonstrations and of each policy run, six joints each
     err = text.split("theta_m - theta_s, RMS over the stroke phase (mrad):", 1)[1].split("\n\n", 2)[1]
     rows = [ln for ln in err.splitlines() if ln.startswith(("| demonstrations", "| play "))]

@@ -71,6 +71,7 @@ def train(
     """Train the LSTM policy on the episodes of DATA.h5 files; writes best.pt, last.pt, metrics.csv to --out."""
     from kinova_bcil.config import validate
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
+    from kinova_bcil.learning.trainer import describe_rms
     from kinova_bcil.learning.trainer import train as run
 
     try:
@@ -123,6 +124,8 @@ def train(
         f"{res.epochs_run} epoch(s) run{' (stopped early)' if res.stopped_early else ''}; "
         f"model in {res.out_dir / 'best.pt'}"
     )
+    if res.val_rms is not None and quiet:  # otherwise the progress lines already said it
+        click.echo(describe_rms(res.val_rms))
 
 
 @click.command("export")

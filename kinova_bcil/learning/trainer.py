@@ -194,6 +194,39 @@ def evaluate(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.devi
     return total / max(count, 1)
 
 
+def channel_rms(
+    model: Callable[..., tuple[torch.Tensor, Any]],
+    ws: WindowSet,
+    y_norm: MinMaxNormalizer,
+    batch_size: int,
+    device: torch.device,
+    stateful: bool = False,
+) -> np.ndarray:
+    """(C,) RMS error of the predictions on `ws`, per output channel, in the channel's own unit (rad, rad/s, Nm).
+
+    The mean of the squared normalised errors over the channels is evaluate()'s MSE; this says where the error
+    sits. It matters because the slave's law weighs the channels very differently: an angle error by J Kp (21
+    Nm/rad on joint 1), a torque error by Kf (0.05), so a small MSE can hide an angle error that moves the arm.
+    """
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    sq = np.zeros(ws.y.shape[1])
+    n = 0
+    with torch.inference_mode():
+        if stateful:
+            batches = [ws.series_batch(idx, length)
+                       for idx, length in _series_batches(ws, np.arange(ws.n_series), batch_size)]
+        else:
+            batches = [ws.batch(np.arange(i, min(i + batch_size, len(ws)))) for i in range(0, len(ws), batch_size)]
+        for x, y in batches:
+            pred, _ = model(torch.from_numpy(x).to(device=device, dtype=torch.float32))
+            d = pred.double().cpu().numpy().reshape(-1, y.shape[-1]) - y.reshape(-1, y.shape[-1])
+            sq += np.sum(d * d, axis=0)
+            n += d.shape[0]
+    a, b = y_norm.bounds
+    return np.sqrt(sq / max(n, 1)) * (y_norm.hi - y_norm.lo) / (b - a)
+
+
 @dataclass
 class TrainResult:
     out_dir: Path
@@ -202,6 +235,9 @@ class TrainResult:
     best_epoch: int
     stopped_early: bool
     history: list[dict[str, float]] = field(default_factory=list)
+    # best.pt's RMS error per output channel on the validation episodes, in SI units (channel_rms); None without
+    # validation episodes
+    val_rms: list[float] | None = None
 
 
 Progress = Callable[[str], None]
@@ -393,6 +429,11 @@ def train(
         tb.close()
     if stopped and epoch < tcfg.max_epochs:
         say(f"stopped early: {tcfg.patience} epochs without a better validation MSE")
+    val_rms = None
+    if data.val is not None and best_path.is_file():
+        best = load_checkpoint(best_path).model.to(device)
+        val_rms = channel_rms(best, data.val, data.y_norm, tcfg.batch_size, device, dcfg.stateful).tolist()
+        say(describe_rms(val_rms))
     return TrainResult(
         out_dir=out,
         epochs_run=epoch - start_epoch,
@@ -400,4 +441,14 @@ def train(
         best_epoch=best_epoch,
         stopped_early=stopped and epoch < tcfg.max_epochs,
         history=history,
+        val_rms=val_rms,
     )
+
+
+def describe_rms(rms: Sequence[float]) -> str:
+    """One line of channel_rms's 18 values: theta in mrad, dtheta in mrad/s, tau in Nm, joints 0-5."""
+    r = np.asarray(rms, dtype=np.float64)
+    if r.shape != (18,):
+        return f"validation RMS error per channel: {np.round(r, 4).tolist()}"
+    th, dth, tau = (" ".join(f"{v:.2f}" for v in part) for part in (1e3 * r[:6], 1e3 * r[6:12], r[12:]))
+    return f"validation RMS error of best.pt, joints 0-5: theta {th} mrad; dtheta {dth} mrad/s; tau {tau} Nm"

@@ -546,6 +546,13 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
               f"{tr.epochs_run} epochs, best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
               f"{tr.best_epoch}{', stopped early' if tr.stopped_early else ''}. Metrics per epoch: "
               "`model/metrics.csv`.", ""]
+    if tr.val_rms is not None and len(tr.val_rms) == 18:
+        r = np.asarray(tr.val_rms)
+        lines += ["RMS error of the 20 ms predictions on the validation episodes (best.pt), per channel:", "",
+                  "| | " + " | ".join(f"joint {j}" for j in range(6)) + " |", "| --- " * 7 + "|",
+                  "| theta (mrad) | " + " | ".join(f"{1e3 * v:.2f}" for v in r[:6]) + " |",
+                  "| dtheta (mrad/s) | " + " | ".join(f"{1e3 * v:.2f}" for v in r[6:12]) + " |",
+                  "| tau (Nm) | " + " | ".join(f"{v:.3f}" for v in r[12:]) + " |", ""]
     if res.selection:
         val = {int(r["epoch"]): float(r["val_mse"]) for r in tr.history}
         lines += ["## Checkpoint selection", "",
