@@ -163,32 +163,25 @@ def _noisy(x: np.ndarray, tcfg: TrainConfig, rng: np.random.Generator) -> np.nda
     return x + rng.normal(0.0, tcfg.input_noise, x.shape)
 
 
-def evaluate_series(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.device) -> float:
-    """Mean squared error of whole series, each run from a zero state at t=0: how the policy runs in play."""
-    model.eval()
-    total, count = 0.0, 0
-    with torch.inference_mode():
+def _eval_batches(ws: WindowSet, batch_size: int, stateful: bool) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Evaluation batches of (inputs, targets): whole series from t=0 when stateful (how the policy runs in play),
+    else the windows of `ws` in order, each from a zero state."""
+    if stateful:
         for idx, length in _series_batches(ws, np.arange(ws.n_series), batch_size):
-            x, y = ws.series_batch(idx, length)
-            pred, _ = model(torch.from_numpy(x).to(device=device, dtype=torch.float32))
-            yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
-            total += float(torch.sum((pred - yt) ** 2))
-            count += yt.numel()
-    return total / max(count, 1)
+            yield ws.series_batch(idx, length)
+    else:
+        for i in range(0, len(ws), batch_size):
+            yield ws.batch(np.arange(i, min(i + batch_size, len(ws))))
 
 
 def evaluate(model: BcilLSTM, ws: WindowSet, batch_size: int, device: torch.device, stateful: bool = False) -> float:
-    """Mean squared error over all windows of `ws` (normalised units); each window starts from a zero state."""
-    if stateful:
-        return evaluate_series(model, ws, batch_size, device)
+    """Mean squared error (normalised units) over `ws`: its windows, or with `stateful` its whole series."""
     model.eval()
     total, count = 0.0, 0
     with torch.inference_mode():
-        for i in range(0, len(ws), batch_size):
-            x, y = ws.batch(np.arange(i, min(i + batch_size, len(ws))))
-            xt = torch.from_numpy(x).to(device=device, dtype=torch.float32)
+        for x, y in _eval_batches(ws, batch_size, stateful):
+            pred, _ = model(torch.from_numpy(x).to(device=device, dtype=torch.float32))
             yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
-            pred, _ = model(xt)
             total += float(torch.sum((pred - yt) ** 2))
             count += yt.numel()
     return total / max(count, 1)
@@ -213,12 +206,7 @@ def channel_rms(
     sq = np.zeros(ws.y.shape[1])
     n = 0
     with torch.inference_mode():
-        if stateful:
-            batches = [ws.series_batch(idx, length)
-                       for idx, length in _series_batches(ws, np.arange(ws.n_series), batch_size)]
-        else:
-            batches = [ws.batch(np.arange(i, min(i + batch_size, len(ws)))) for i in range(0, len(ws), batch_size)]
-        for x, y in batches:
+        for x, y in _eval_batches(ws, batch_size, stateful):
             pred, _ = model(torch.from_numpy(x).to(device=device, dtype=torch.float32))
             d = pred.double().cpu().numpy().reshape(-1, y.shape[-1]) - y.reshape(-1, y.shape[-1])
             sq += np.sum(d * d, axis=0)

@@ -485,6 +485,13 @@ def _fmt(x: float, spec: str = ".3g") -> str:
     return "n/a" if not math.isfinite(x) else format(x, spec)
 
 
+def _joint_table(rows: list[tuple[str, Any, str]]) -> list[str]:
+    """A Markdown table with one column per joint: rows of (label, six values, format spec)."""
+    out = ["| | " + " | ".join(f"joint {j}" for j in range(6)) + " |", "| --- " * 7 + "|"]
+    return out + [f"| {label} | " + " | ".join(format(float(v), spec) for v in vals) + " |"
+                  for label, vals, spec in rows]
+
+
 def _position_error_lines(res: DemoResult, demo_eps: list[Any], window: tuple[float, float],
                           cal: CalibrationConfig) -> list[str]:
     """The report's table of theta_m - theta_s RMS over the stroke phase: demonstrations against policy runs."""
@@ -497,10 +504,9 @@ def _position_error_lines(res: DemoResult, demo_eps: list[Any], window: tuple[fl
         return []
     d = np.mean(demo, axis=0)
     out = ["", "Position error between the master (in play: the network's prediction) and the slave, "
-           "theta_m - theta_s, RMS over the stroke phase (mrad):", "",
-           "| | " + " | ".join(f"joint {j}" for j in range(6)) + " |", "| --- " * 7 + "|",
-           "| demonstrations (mean) | " + " | ".join(f"{1e3 * v:.2f}" for v in d) + " |"]
-    out += [f"| play {label} | " + " | ".join(f"{1e3 * v:.2f}" for v in e) + " |" for label, e in pols]
+           "theta_m - theta_s, RMS over the stroke phase (mrad):", ""]
+    out += _joint_table([("demonstrations (mean)", 1e3 * d, ".2f")]
+                        + [(f"play {label}", 1e3 * e, ".2f") for label, e in pols])
     worst = max((float(np.nanmax(e / np.maximum(d, 1e-9))) for _, e in pols), default=float("nan"))
     if worst > 5:
         g = paper_gains()
@@ -548,11 +554,10 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
               "`model/metrics.csv`.", ""]
     if tr.val_rms is not None and len(tr.val_rms) == 18:
         r = np.asarray(tr.val_rms)
-        lines += ["RMS error of the 20 ms predictions on the validation episodes (best.pt), per channel:", "",
-                  "| | " + " | ".join(f"joint {j}" for j in range(6)) + " |", "| --- " * 7 + "|",
-                  "| theta (mrad) | " + " | ".join(f"{1e3 * v:.2f}" for v in r[:6]) + " |",
-                  "| dtheta (mrad/s) | " + " | ".join(f"{1e3 * v:.2f}" for v in r[6:12]) + " |",
-                  "| tau (Nm) | " + " | ".join(f"{v:.3f}" for v in r[12:]) + " |", ""]
+        lines += ["RMS error of the 20 ms predictions on the validation episodes (best.pt), per channel:", ""]
+        lines += _joint_table([("theta (mrad)", 1e3 * r[:6], ".2f"), ("dtheta (mrad/s)", 1e3 * r[6:12], ".2f"),
+                               ("tau (Nm)", r[12:], ".3f")])
+        lines.append("")
     if res.selection:
         val = {int(r["epoch"]): float(r["val_mse"]) for r in tr.history}
         lines += ["## Checkpoint selection", "",
