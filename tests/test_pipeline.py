@@ -199,3 +199,56 @@ def test_record_cli_reach_gap_reaches_the_operators_and_refuses_nonsense(tmp_pat
         r = CliRunner().invoke(cli, ["record", "--out", str(tmp_path / "no.h5"), "--reach-gap", bad])
         assert r.exit_code != 0 and "--reach-gap" in r.output and "Traceback" not in r.output
         assert not (tmp_path / "no.h5").exists()
+
+
+def test_push_slave_is_a_random_force_of_the_asked_size_and_memory() -> None:
+    """The push on the slave (noise injected into the demonstrations) against the analytic Ornstein-Uhlenbeck
+    process: per-axis standard deviation std, autocorrelation exp(-lag / time constant). The truth is the force
+    the simulator applies at the grasp point, read back from the arm after each update."""
+    from kinova_bcil.tasks.mopping import build_world
+
+    world = build_world(0.50, with_master=False, slave_channel="push-slave")
+    try:
+        arm = world.slave
+        world.push_slave(6.0, 1.0, seed=3)
+        hook = arm._hooks[-1]
+        every = 5
+        forces = []
+        for k in range(300_000):  # 300 s of pushing, 300 correlation times, without stepping the physics
+            hook(arm)
+            if k % every == 0:
+                forces.append(arm.external_force)
+        f = np.array(forces)[200:]  # past the start from zero
+    finally:
+        world.release()
+    assert abs(f.std(axis=0).mean() / 6.0 - 1.0) < 0.1
+    lag = round(1.0 / (every * 1e-3))  # one correlation time, in updates
+    acf = np.mean([np.corrcoef(f[:-lag, i], f[lag:, i])[0, 1] for i in range(3)])
+    acf5 = np.mean([np.corrcoef(f[:-5 * lag, i], f[5 * lag:, i])[0, 1] for i in range(3)])
+    assert abs(acf - np.exp(-1.0)) < 0.1 and abs(acf5) < 0.1
+    with pytest.raises(ValueError):
+        world.push_slave(-1.0, 1.0, seed=0)
+
+
+def test_record_cli_slave_push_reaches_the_episode_and_moves_the_slave(tmp_path: Path) -> None:
+    """Recorded with and without the push, from the same operator: the slave's path differs (the push acts), the
+    coupling still holds master and slave together, and each episode says how it was pushed (h5py reads it)."""
+    import json
+
+    runs = {}
+    for push in ("12:0.5", "0"):
+        out = tmp_path / f"push_{push.replace(':', '_')}.h5"
+        r = CliRunner().invoke(cli, ["record", "--out", str(out), "--episodes", "1", "--duration", "3",
+                                     "--slave-push", push, "--quiet"])
+        assert r.exit_code == 0, r.output
+        with h5py.File(out, "r") as f:
+            ep = f["episodes"][sorted(f["episodes"])[0]]
+            runs[push] = (ep.attrs.get("slave_push"), ep["slave"]["theta"][()], ep["master"]["theta"][()])
+    (attr, th_s, th_m), (attr0, th_s0, _) = runs["12:0.5"], runs["0"]
+    assert json.loads(attr) == [12.0, 0.5] and attr0 is None
+    assert np.abs(th_s - th_s0).max() > 1e-3
+    assert np.abs(th_m - th_s).max() < 0.02
+    for bad in ("-1:1", "5", "5:0", "hard"):
+        r = CliRunner().invoke(cli, ["record", "--out", str(tmp_path / "no.h5"), "--slave-push", bad])
+        assert r.exit_code != 0 and "--slave-push" in r.output and "Traceback" not in r.output
+        assert not (tmp_path / "no.h5").exists()

@@ -27,6 +27,10 @@ from kinova_bcil.fileio import check_writable
 @click.option("--reach-gap", default="0.005:0.04", show_default=True,
               help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
               "or LO:HI drawn per episode; it then presses down until it feels the desk, as the policy must")
+@click.option("--slave-push", default="9:1", show_default=True,
+              help="simulator: a random push on the slave's grasp point during each episode, STD:TIME (N per axis, "
+              "correlation time s), or 0 for none. The operator then pulls a slave pushed off its path back, "
+              "which the demonstrations must show for a policy to recover in play")
 @click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)")
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
@@ -36,8 +40,8 @@ from kinova_bcil.fileio import check_writable
 def record(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool, out: str, episodes: int,
            mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int, reach_gap: str,
-           gains_file: str | None, calibration_file: str | None, loop_file: str | None, arm_file: str | None,
-           quiet: bool) -> None:
+           slave_push: str, gains_file: str | None, calibration_file: str | None, loop_file: str | None,
+           arm_file: str | None, quiet: bool) -> None:
     """Record demonstrations: each episode is a teleoperation run saved in the HDF5 file OUT.
 
     On the simulator a simulated operator demonstrates the mopping strokes, varying stroke length, period and
@@ -52,6 +56,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--mop-length") from None
     gap = _parse_gap(reach_gap)
+    push = _parse_push(slave_push)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     # every check that can fail happens before an arm moves
     try:
@@ -67,7 +72,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     if not is_sim(master_interface, slave_interface):
         _record_real(path, episodes, lengths, duration or 60.0, resume, realtime, setup, master, slave, quiet)
         return
-    plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap)
+    plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap, slave_push=push)
 
     def started(i: int, length: float) -> None:
         if not quiet:
@@ -122,6 +127,19 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
                 raise
             ep.end(completed=bool(result and result.completed))
             i += 1
+
+
+def _parse_push(text: str) -> tuple[float, float] | None:
+    try:
+        parts = [float(x) for x in text.split(":")]
+    except ValueError:
+        parts = []
+    if parts == [0.0]:
+        return None
+    if len(parts) != 2 or not (0.0 <= parts[0] <= 50.0 and 0.0 < parts[1] <= 60.0):
+        raise click.BadParameter(f"{text!r}: give STD:TIME, a force 0-50 N and a correlation time 0-60 s, or 0",
+                                 param_hint="--slave-push")
+    return parts[0], parts[1]
 
 
 def _parse_gap(text: str) -> tuple[float, float]:

@@ -57,6 +57,14 @@ class DemoConfig(BaseModel):
         "demonstration between the two (m); None: the operator's own posture_clearance. With the gap always 5 mm "
         "the demonstrations never showed the search for the desk that a short mop needs in play",
     )
+    slave_push: tuple[float, float] | None = Field(
+        default=(9.0, 1.0),
+        description="a random push on the slave's grasp point while each demonstration is recorded: standard "
+        "deviation (N, per axis) and correlation time (s); None: no push. Noise injected into the demonstrations "
+        "(DART): they then show the operator pulling a slave back that was pushed off its path, as a policy's "
+        "slave drifts in play. Without it the policy at 530 mm oscillated through its reach and kept the pad down "
+        "87.8% of stroke time; with 6 N 91.2-95.3% and with 9 N 100% for every candidate epoch (docs/demo.md)",
+    )
     model: ModelConfig = Field(default_factory=ModelConfig, description="LSTM sizes (paper: 4 x 200)")
     data: DataConfig = Field(
         default_factory=lambda: DataConfig(window=200, stride=200, stateful=True),
@@ -186,7 +194,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     t0 = time.perf_counter()
     jobs = [
         ("record", demo_files[w], [lengths[i] for i in range(w, cfg.n_demos, workers)],
-         [operators[i] for i in range(w, cfg.n_demos, workers)], setup, cfg.seed)
+         [operators[i] for i in range(w, cfg.n_demos, workers)], setup, cfg.seed, cfg.slave_push)
         for w in range(workers)
     ]
     per_worker = _run_workers(jobs, emit)
@@ -378,9 +386,9 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
     if kind == "record":
         from kinova_bcil.tasks.record import RecordPlan, record_simulated
 
-        _, path, lengths, operators, setup, seed = job
+        _, path, lengths, operators, setup, seed, push = job
         return record_simulated(
-            RecordPlan(path, len(lengths), lengths, None, seed, False, False, operators=operators),
+            RecordPlan(path, len(lengths), lengths, None, seed, False, False, operators=operators, slave_push=push),
             setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
             on_done=lambda r: emit(
                 f"      {Path(path).name}/{r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, pad on desk "

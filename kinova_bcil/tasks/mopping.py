@@ -70,6 +70,32 @@ class MoppingWorld:
 
         self.slave.add_hook(hook)
 
+    def push_slave(self, std: float, time_constant: float, seed: int, every: int = 5) -> None:
+        """Push the slave's grasp point with a slowly varying random force for the rest of the run: on each axis of
+        the world frame an Ornstein-Uhlenbeck process of standard deviation `std` (N) and correlation time
+        `time_constant` (s), updated every `every` control periods and held in between.
+
+        This is noise injected into the demonstrations (DART, Laskey et al. 2017). Played back, a policy drifts off
+        the demonstrated motion, and a demonstration in which nothing ever pushes the slave off it shows no way
+        back; with the push the operator, holding the master, pulls both arms back through the coupling, and the
+        network learns that correction. In play nothing pushes."""
+        if std < 0 or time_constant <= 0 or every < 1:
+            raise ValueError("push_slave needs std >= 0 (N), time_constant > 0 (s) and every >= 1")
+        rng = np.random.default_rng(seed)
+        f = np.zeros(3)
+        count = [0]
+
+        def hook(arm: SimArm) -> None:
+            count[0] += 1
+            if (count[0] - 1) % every:
+                return
+            dt = every * arm.period
+            # the exact discretisation would be exp(-dt/tc); at dt/tc = 0.005 the first-order step is within 1e-5
+            f[:] = f - f * (dt / time_constant) + std * np.sqrt(2.0 * dt / time_constant) * rng.standard_normal(3)
+            arm.set_external_force(f)
+
+        self.slave.add_hook(hook)
+
     def release(self) -> None:
         registry.release(self.slave_channel)
         if self.master is not None:

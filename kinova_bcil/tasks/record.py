@@ -83,6 +83,12 @@ class RecordPlan:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     operators: list[OperatorConfig] | None = None  # one per episode; None: demo_operators(episodes, seed, operator)
     clearance: tuple[float, float] | None = None  # m: the reach gap drawn per episode (see demo_operators)
+    # (std N, correlation time s) of a random push on the slave during each episode (MoppingWorld.push_slave)
+    slave_push: tuple[float, float] | None = None
+
+
+# the push's random stream: the episode's operator seed, offset so that it is not the operator's own (tremor) stream
+PUSH_SEED_OFFSET = 7
 
 
 def episode_attrs(setup: ControlSetup, mop_length: float, operator: dict[str, Any] | str, seed: int,
@@ -125,11 +131,12 @@ def record_simulated(
             if on_episode:
                 on_episode(first + i, length)
             world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel)
+            attrs = episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration)
+            if plan.slave_push is not None:
+                world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
+                attrs["slave_push"] = list(plan.slave_push)
             monitor = TrackingMonitor()
-            ep = rec.begin_episode(
-                episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration),
-                extras=[*sorted(world.extras()), "stale"],
-            )
+            ep = rec.begin_episode(attrs, extras=[*sorted(world.extras()), "stale"])
             result: RunResult | None = None
             holder: list[Runner] = []
             end_reason = "interrupted"
