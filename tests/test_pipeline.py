@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import h5py
@@ -119,6 +120,10 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
                     "## Autonomous mopping", "## The paper's two observations", "## Loop timing", "## Figures"):
         assert section in text
     assert text.count("| policy ") == 3 and text.count("| baseline ") == 3
+    # one row per demonstration, named by file and episode (each file numbers its own from 0)
+    assert "| demos_0/ep_0000 | 0.460 |" in text and "| demos_1/ep_0000 | 0.550 |" in text
+    with h5py.File(out / "demos_0.h5", "r") as f:
+        assert json.loads(f["episodes/ep_0000"].attrs["slave_push"]) == [9.0, 1.0]  # the demo pushes the slave
     for fig in ("fig_angle_480.png", "fig_torque_530.png"):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cal = load_yaml(out / "calibration.yaml", CalibrationConfig)
@@ -186,8 +191,6 @@ def test_an_operator_stopping_40_mm_short_finds_the_desk_before_the_strokes() ->
 
 
 def test_record_cli_reach_gap_reaches_the_operators_and_refuses_nonsense(tmp_path: Path) -> None:
-    import json
-
     out = tmp_path / "gap.h5"
     r = CliRunner().invoke(cli, ["record", "--out", str(out), "--episodes", "2", "--duration", "1",
                                  "--reach-gap", "0.01:0.03", "--quiet"])
@@ -233,8 +236,6 @@ def test_push_slave_is_a_random_force_of_the_asked_size_and_memory() -> None:
 def test_record_cli_slave_push_reaches_the_episode_and_moves_the_slave(tmp_path: Path) -> None:
     """Recorded with and without the push, from the same operator: the slave's path differs (the push acts), the
     coupling still holds master and slave together, and each episode says how it was pushed (h5py reads it)."""
-    import json
-
     runs = {}
     for push in ("12:0.5", "0"):
         out = tmp_path / f"push_{push.replace(':', '_')}.h5"

@@ -8,6 +8,7 @@ that replays a demonstration made at another length. Every stage's output is a f
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import time
@@ -200,6 +201,9 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     per_worker = _run_workers(jobs, emit)
     # episodes in the order of the demonstrations: worker w recorded demonstrations w, w + workers, ...
     reports = [per_worker[i % workers][i // workers] for i in range(cfg.n_demos)]
+    if workers > 1:  # each file numbers its episodes from 0: name the file too
+        reports = [dataclasses.replace(r, name=f"{demo_files[i % workers].stem}/{r.name}")
+                   for i, r in enumerate(reports)]
     res.stage_times["record"] = time.perf_counter() - t0
     teleop_stats = reports[0].stats
 
