@@ -123,7 +123,7 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     # one row per demonstration, named by file and episode (each file numbers its own from 0)
     assert "| demos_0/ep_0000 | 0.460 |" in text and "| demos_1/ep_0000 | 0.550 |" in text
     with h5py.File(out / "demos_0.h5", "r") as f:
-        assert json.loads(f["episodes/ep_0000"].attrs["slave_push"]) == [9.0, 1.0]  # the demo pushes the slave
+        assert json.loads(f["episodes/ep_0000"].attrs["slave_push"]) == [12.0, 1.0]  # the demo pushes the slave
     for fig in ("fig_angle_480.png", "fig_torque_530.png"):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cal = load_yaml(out / "calibration.yaml", CalibrationConfig)

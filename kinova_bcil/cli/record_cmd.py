@@ -27,7 +27,7 @@ from kinova_bcil.fileio import check_writable
 @click.option("--reach-gap", default="0.005:0.04", show_default=True,
               help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
               "or LO:HI drawn per episode; it then presses down until it feels the desk, as the policy must")
-@click.option("--slave-push", default="9:1", show_default=True,
+@click.option("--slave-push", default="12:1", show_default=True,
               help="simulator: a random push on the slave's grasp point during each episode, STD:TIME (N per axis, "
               "correlation time s), or 0 for none. The operator then pulls a slave pushed off its path back, "
               "which the demonstrations must show for a policy to recover in play")

@@ -59,12 +59,13 @@ class DemoConfig(BaseModel):
         "the demonstrations never showed the search for the desk that a short mop needs in play",
     )
     slave_push: tuple[float, float] | None = Field(
-        default=(9.0, 1.0),
+        default=(12.0, 1.0),
         description="a random push on the slave's grasp point while each demonstration is recorded: standard "
         "deviation (N, per axis) and correlation time (s); None: no push. Noise injected into the demonstrations "
         "(DART): they then show the operator pulling a slave back that was pushed off its path, as a policy's "
         "slave drifts in play. Without it the policy at 530 mm oscillated through its reach and kept the pad down "
-        "87.8% of stroke time; with 6 N 91.2-95.3% and with 9 N 100% for every candidate epoch (docs/demo.md)",
+        "87.8% of stroke time; with 6 N 91.2-95.3%, with 9 and 12 N 100% for every candidate epoch, and at 480 mm "
+        "12 N did best (docs/demo.md)",
     )
     model: ModelConfig = Field(default_factory=ModelConfig, description="LSTM sizes (paper: 4 x 200)")
     data: DataConfig = Field(
