@@ -14,7 +14,7 @@ import can
 import h5py
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from kinova_bcil import config as C
@@ -150,6 +150,9 @@ _H5_TEXT = st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklis
                        st.one_of(st.integers(-5, 10**6), st.floats(allow_nan=True), _H5_TEXT, st.booleans()),
                        max_size=4),
        drop=st.sampled_from(["time", "master/theta", "slave/tau", "extras/f", None]), shape=st.integers(0, 3))
+# valid JSON that is not a list of names (found by this test in CI): one RecordingError line, not a TypeError
+@example(attrs={"json_attrs": "Infinity"}, drop=None, shape=0)
+@example(attrs={"json_attrs": '["gains", 3]'}, drop=None, shape=0)
 def test_reader_on_well_formed_hdf5_with_wrong_contents(attrs: dict[str, Any], drop: str | None, shape: int,
                                                         good_bytes: Good, tmp_path: Path) -> None:
     p = tmp_path / "odd.h5"

@@ -113,6 +113,9 @@ def decode_attrs(raw: h5py.AttributeManager, where: str) -> dict[str, Any]:
         json_keys = json.loads(attrs.get("json_attrs", "[]"))
     except (TypeError, ValueError):
         raise RecordingError(f"{where}: attribute json_attrs is not a JSON list") from None
+    # valid JSON is not enough: "Infinity" or "3" decode to numbers, which name no attributes
+    if not isinstance(json_keys, list) or not all(isinstance(k, str) for k in json_keys):
+        raise RecordingError(f"{where}: attribute json_attrs is not a JSON list of attribute names")
     for key in json_keys:
         if key in attrs:
             try:
