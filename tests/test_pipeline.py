@@ -120,6 +120,10 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
                     "## Autonomous mopping", "## The paper's two observations", "## Loop timing", "## Figures"):
         assert section in text
     assert text.count("| policy ") == 3 and text.count("| baseline ") == 3
+    obs = json.loads((out / "observations.json").read_text())["observations"]
+    assert obs["demo_lengths"] == [0.46, 0.55] and obs["demo_tau1_amp_480"] > 0 and obs["force_mean_530"] >= 0
+    if not obs["torque_holds"]:  # the explanation quotes the run's own numbers
+        assert f"{obs['force_mean_480']:.1f} N at 480 mm" in text and f"{obs['demo_tau1_amp_480']:.2f} against" in text
     # one row per demonstration, named by file and episode (each file numbers its own from 0)
     assert "| demos_0/ep_0000 | 0.460 |" in text and "| demos_1/ep_0000 | 0.550 |" in text
     with h5py.File(out / "demos_0.h5", "r") as f:

@@ -257,7 +257,8 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     # 5. report ------------------------------------------------------------------------------------------------
     emit("[5/5] report")
     t0 = time.perf_counter()
-    res.observations = _observations(res.plays[0][0], res.plays[1][0], window)
+    near = (demo_eps[_closest(lengths, l480)], demo_eps[_closest(lengths, l530)])
+    res.observations = _observations(res.plays[0][0], res.plays[1][0], window, near)
     figures = _figures(out, play_files, pworkers)
     res.stage_times["report"] = time.perf_counter() - t0
     res.stage_times["total"] = time.perf_counter() - t_all
@@ -288,7 +289,11 @@ def _identify(out: Path, cfg: DemoConfig, emit: Emit) -> CalibrationConfig:
     return cal
 
 
-def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float]) -> dict[str, Any]:
+def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float],
+                  demos: tuple[Any, Any] | None = None) -> dict[str, Any]:
+    """The paper's two observations on the policy's runs at 480 and 530 mm, with what explains the torque one:
+    each run's pressing force and stroke rate, and the same torque amplitude in `demos`, the demonstrations
+    nearest the two lengths (recorded episodes), where one operator drove both."""
     a, b = p480.trace, p530.trace
     n = min(a.n, b.n)
     sel = (a.t[:n] >= window[0]) & (a.t[:n] < window[1])
@@ -303,7 +308,18 @@ def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float
     sb = (b.t >= window[0]) & (b.t < window[1])
     amp480 = amplitude(a.tau_s[sa, 1])
     amp530 = amplitude(b.tau_s[sb, 1])
-    return {
+    context: dict[str, Any] = {
+        "force_mean_480": p480.metrics.force_mean, "force_mean_530": p530.metrics.force_mean,
+        "stroke_frequency_480": p480.metrics.stroke_frequency, "stroke_frequency_530": p530.metrics.stroke_frequency,
+    }
+    if demos is not None:
+        amps = []
+        for ep in demos:
+            s = (ep.time >= window[0]) & (ep.time < window[1])
+            amps.append(amplitude(ep.slave.tau[s, 1]) if s.any() else float("nan"))
+        context |= {"demo_lengths": [float(ep.mop_length) for ep in demos],
+                    "demo_tau1_amp_480": amps[0], "demo_tau1_amp_530": amps[1]}
+    return context | {
         "angle_rms_diff": rms_diff.tolist(),
         "angle_stroke_amplitude": stroke_amp.tolist(),
         "angle_ratio": ratio,
@@ -494,6 +510,27 @@ def _select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSet
     return chosen
 
 
+def _torque_why(o: dict[str, Any]) -> str:
+    """Why joint 1's torque amplitude is not larger at 480 mm in play, from the run's own numbers."""
+    text = (
+        "joint 1's torque carries both the push on the pad and the strokes along the desk, and the two policy runs "
+        f"did both differently: pad force {o['force_mean_480']:.1f} N at 480 mm against {o['force_mean_530']:.1f} N "
+        f"at 530 mm (means), strokes at {o['stroke_frequency_480']:.3f} against {o['stroke_frequency_530']:.3f} Hz."
+    )
+    d480, d530 = o.get("demo_tau1_amp_480"), o.get("demo_tau1_amp_530")
+    if d480 is None or d530 is None or not (math.isfinite(d480) and math.isfinite(d530)):
+        return text + " See the torque figures."
+    l480, l530 = (1000 * x for x in o["demo_lengths"])
+    text += (f" In the demonstrations nearest the two lengths ({l480:.0f} and {l530:.0f} mm), where one operator "
+             f"drove both the same way, the amplitude is {d480:.2f} against {d530:.2f} Nm: ")
+    if d480 > d530:
+        return text + ("the observation holds there, and the policy's two runs differ by their own way of pressing "
+                       "and stroking more than the mop's length changes the torque. See the torque figures.")
+    return text + ("it does not hold there either: in this world the length moves joint 1's torque amplitude by less "
+                   "than one demonstration differs from the next (each draws its own stroke length, period and "
+                   "pressing force). See the torque figures.")
+
+
 def _fmt(x: float, spec: str = ".3g") -> str:
     return "n/a" if not math.isfinite(x) else format(x, spec)
 
@@ -642,9 +679,7 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
             f"**{'holds' if o['torque_holds'] else 'does not hold'}**."
         )
         if not o["torque_holds"]:
-            lines.append("   Why: in this world the shorter mop needs the shoulder lowered further, which changes the "
-                         "lever of the pad force on joint 1 as well as its size; the amplitude of the stroke-driving "
-                         "torque then dominates the pressing part. See the torque figures.")
+            lines.append("   Why: " + _torque_why(o))
     play_work = res.plays[0][0].result.stats
     lines += ["", "## Loop timing", "", "| loop | cycle work median (us) | p99 (us) | x real time |",
               "| --- | --- | --- | --- |",
