@@ -130,16 +130,15 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
 
 
 def _parse_push(text: str) -> tuple[float, float] | None:
-    try:
-        parts = [float(x) for x in text.split(":")]
-    except ValueError:
-        parts = []
-    if parts == [0.0]:
+    from kinova_bcil.tasks.record import parse_range
+
+    r = parse_range(text)
+    if r is not None and ":" not in text and r[0] == 0.0:
         return None
-    if len(parts) != 2 or not (0.0 <= parts[0] <= 50.0 and 0.0 < parts[1] <= 60.0):
+    if r is None or ":" not in text or not (0.0 <= r[0] <= 50.0 and 0.0 < r[1] <= 60.0):
         raise click.BadParameter(f"{text!r}: give STD:TIME, a force 0-50 N and a correlation time 0-60 s, or 0",
                                  param_hint="--slave-push")
-    return parts[0], parts[1]
+    return r
 
 
 def _parse_gap(text: str) -> tuple[float, float]:

@@ -304,21 +304,19 @@ def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float
     stroke_amp = np.array([amplitude(a.theta_s[:n][sel][:, j]) for j in range(6)])
     moving = stroke_amp > 0.02
     ratio = float(np.max(rms_diff[moving] / stroke_amp[moving])) if moving.any() else float("nan")
-    sa = (a.t >= window[0]) & (a.t < window[1])
-    sb = (b.t >= window[0]) & (b.t < window[1])
-    amp480 = amplitude(a.tau_s[sa, 1])
-    amp530 = amplitude(b.tau_s[sb, 1])
+    def tau1(t: np.ndarray, tau: np.ndarray) -> np.ndarray:  # joint 1's torque over the stroke phase
+        return tau[(t >= window[0]) & (t < window[1]), 1]
+
+    t480, t530 = tau1(a.t, a.tau_s), tau1(b.t, b.tau_s)
+    amp480, amp530 = amplitude(t480), amplitude(t530)
     context: dict[str, Any] = {
         "force_mean_480": p480.metrics.force_mean, "force_mean_530": p530.metrics.force_mean,
         "stroke_frequency_480": p480.metrics.stroke_frequency, "stroke_frequency_530": p530.metrics.stroke_frequency,
     }
     if demos is not None:
-        amps = []
-        for ep in demos:
-            s = (ep.time >= window[0]) & (ep.time < window[1])
-            amps.append(amplitude(ep.slave.tau[s, 1]) if s.any() else float("nan"))
+        d480, d530 = (amplitude(tau1(ep.time, ep.slave.tau)) for ep in demos)  # nan when outside the window
         context |= {"demo_lengths": [float(ep.mop_length) for ep in demos],
-                    "demo_tau1_amp_480": amps[0], "demo_tau1_amp_530": amps[1]}
+                    "demo_tau1_amp_480": d480, "demo_tau1_amp_530": d530}
     return context | {
         "angle_rms_diff": rms_diff.tolist(),
         "angle_stroke_amplitude": stroke_amp.tolist(),
@@ -326,8 +324,8 @@ def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float
         "angle_holds": bool(ratio < 0.25) if math.isfinite(ratio) else None,
         "tau1_amp_480": amp480,
         "tau1_amp_530": amp530,
-        "tau1_mean_480": float(np.mean(a.tau_s[sa, 1])),
-        "tau1_mean_530": float(np.mean(b.tau_s[sb, 1])),
+        "tau1_mean_480": float(np.mean(t480)),
+        "tau1_mean_530": float(np.mean(t530)),
         "torque_holds": bool(amp480 > amp530),
     }
 

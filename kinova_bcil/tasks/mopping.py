@@ -84,14 +84,15 @@ class MoppingWorld:
         rng = np.random.default_rng(seed)
         f = np.zeros(3)
         count = [0]
+        dt = every * self.slave.period
+        # the exact discretisation would be exp(-dt/tc); at dt/tc = 0.005 the first-order step is within 1e-5
+        decay, kick = dt / time_constant, std * np.sqrt(2.0 * dt / time_constant)
 
         def hook(arm: SimArm) -> None:
             count[0] += 1
             if (count[0] - 1) % every:
                 return
-            dt = every * arm.period
-            # the exact discretisation would be exp(-dt/tc); at dt/tc = 0.005 the first-order step is within 1e-5
-            f[:] = f - f * (dt / time_constant) + std * np.sqrt(2.0 * dt / time_constant) * rng.standard_normal(3)
+            f[:] = f - f * decay + kick * rng.standard_normal(3)
             arm.set_external_force(f)
 
         self.slave.add_hook(hook)
