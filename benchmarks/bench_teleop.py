@@ -1,9 +1,13 @@
 """Teleoperation throughput and real-time pacing, with the bare physics in the same run as the baseline.
 
-    python benchmarks/bench_teleop.py [--seconds S] [--realtime-seconds R]
+    python benchmarks/bench_teleop.py [--seconds S] [--realtime-seconds R] [--repeat N]
 
 1. Lock-step: two simulated arms through the CAN transport with the operator and the mopping world, as a multiple
-   of real time, beside the bare physics stepping rate of the same two arms (no transport, no control).
+   of real time, beside the bare physics of the same run: the run's own calls on the two simulated arms (each
+   period's step, with the operator's hand and the pad's contact, and each command as the bus applied it),
+   recorded once and replayed on a fresh pair of arms, with no transport, driver or control law. The replay ends
+   in the run's final state to the bit, which the bench checks. Each is run N times, interleaved, and the table
+   gives the best and the median: on a shared VM other work only ever slows a run down.
 2. What a lock-step cycle is made of: each part timed on its own in the same run (best of several repeats, so the
    sum comes out below the loop's mean, which also pays for cache misses and the operator's 5 ms tail).
 3. Real-time mode at 1 ms: period error (start lateness) median and p99, overruns per minute. A run the runner
@@ -30,24 +34,59 @@ from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_teleop
 
+Call = tuple[Callable[..., object], tuple[object, ...]]
 
-def bare_physics(seconds: float) -> float:
-    """Control periods per wall second of two arms stepped directly."""
-    a = registry.create("bare-m", SimConfig(tool="none"))
-    b = registry.create("bare-s", SimConfig(tool="mop"))
-    for arm in (a, b):
-        arm.set_mode("velocity")
-    n = round(seconds / a.period)
-    z = np.zeros(6)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        a.set_velocity_commands(z)
-        b.set_velocity_commands(z)
-        a.step()
-        b.step()
-    wall = time.perf_counter() - t0
-    registry.clear()
-    return n / wall
+
+def _world_calls(seconds: float) -> tuple[list[tuple[str, str, tuple[object, ...]]], dict[str, np.ndarray]]:
+    """A lock-step teleoperation run's calls on its two simulated arms, in order (arm, method, arguments), and the
+    arms' final joint angles. Recording costs a little, so this is a run of its own beside the timed one."""
+    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+    w = build_world(0.50, OperatorConfig())
+    calls: list[tuple[str, str, tuple[object, ...]]] = []
+    arms = {"master": w.master, "slave": w.slave}
+    for ch, arm in arms.items():
+        assert arm is not None
+        for name in ("step", "set_mode", "set_velocity_commands", "set_velocity_command"):
+            method = getattr(arm, name)
+
+            def logged(*args: object, _f: Callable[..., object] = method, _ch: str = ch, _n: str = name) -> object:
+                calls.append((_ch, _n, args))
+                return _f(*args)
+
+            setattr(arm, name, logged)
+    try:
+        run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, seconds,
+                   extras=w.extras)
+        final = {ch: np.array(arm.qpos) for ch, arm in arms.items() if arm is not None}
+        watchdog = {ch: arm.watchdog_timeout for ch, arm in arms.items() if arm is not None}
+    finally:
+        w.release()
+    calls[:0] = [(ch, "watchdog", (t,)) for ch, t in watchdog.items()]
+    return calls, final
+
+
+def bare_physics(calls: list[tuple[str, str, tuple[object, ...]]], final: dict[str, np.ndarray]) -> tuple[float, bool]:
+    """Control periods per wall second of the run's own world (physics, servo, operator, contact) replayed from
+    its recorded calls (`_world_calls`), and whether the replay reproduced the run's final state to the bit."""
+    w = build_world(0.50, OperatorConfig())
+    try:
+        arms = {"master": w.master, "slave": w.slave}
+        program: list[Call] = []
+        for ch, name, args in calls:
+            arm = arms[ch]
+            if name == "watchdog":
+                arm.watchdog_timeout = float(args[0])  # type: ignore[arg-type, union-attr]
+            else:
+                program.append((getattr(arm, name), args))
+        steps = sum(1 for ch, name, _ in calls if ch == "master" and name == "step")
+        t0 = time.perf_counter()
+        for fn, args in program:
+            fn(*args)
+        wall = time.perf_counter() - t0
+        same = all(np.array_equal(np.array(arm.qpos), final[ch]) for ch, arm in arms.items() if arm is not None)
+    finally:
+        w.release()
+    return steps / wall, same
 
 
 def _best_us(fn: Callable[[], object], n: int = 2000, repeat: int = 5) -> float:
@@ -119,21 +158,34 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds of lock-step teleoperation")
     ap.add_argument("--realtime-seconds", type=float, default=20.0, help="wall seconds of real-time teleoperation")
+    ap.add_argument("--repeat", type=int, default=3, help="lock-step runs (and replays), interleaved")
     a = ap.parse_args()
-    phys = bare_physics(a.seconds)
-    lock, lock_stop = teleop(a.seconds, realtime=False)
-    if lock_stop is not None:
-        raise SystemExit(f"lock-step teleoperation {lock_stop}")
+    calls, final = _world_calls(a.seconds)
+    phys_runs: list[float] = []
+    lock_runs: list[dict[str, float]] = []
+    for _ in range(max(1, a.repeat)):
+        phys, replayed = bare_physics(calls, final)
+        if not replayed:
+            raise SystemExit("the bare-physics replay did not reproduce the run's final state: it is not the run")
+        lock, lock_stop = teleop(a.seconds, realtime=False)
+        if lock_stop is not None:
+            raise SystemExit(f"lock-step teleoperation {lock_stop}")
+        phys_runs.append(phys / 1000)
+        lock_runs.append(lock)
+    factors = [r["realtime_factor"] for r in lock_runs]
+    lock = lock_runs[int(np.argsort(factors)[len(factors) // 2])]  # the median run
+    phys_best, phys_med = max(phys_runs), float(np.median(phys_runs))
+    lock_best, lock_med = max(factors), float(np.median(factors))
     parts = cycle_parts()
-    print(f"{'measure':<52} {'value':>10}")
-    print(f"{'bare physics, two arms (control periods per s)':<52} {phys:10.0f}")
-    print(f"{'bare physics as a multiple of real time':<52} {phys / 1000:10.1f}")
-    print(f"{'lock-step teleop, two arms (x real time)':<52} {lock['realtime_factor']:10.1f}")
-    print(f"{'lock-step cycle work median (us)':<52} {lock['work_median_us']:10.1f}")
-    print(f"{'lock-step cycle work p99 (us)':<52} {lock['work_p99_us']:10.1f}")
-    print(f"{'ratio bare physics / lock-step teleop':<52} {phys / 1000 / lock['realtime_factor']:10.2f}")
-    per_cycle = 1e6 / (1000 * lock["realtime_factor"])
-    print(f"{'lock-step wall time per cycle, mean (us)':<52} {per_cycle:10.1f}")
+    n = len(factors)
+    print(f"{'measure (x real time: best / median of ' + str(n) + ')':<52} {'best':>8} {'median':>8}")
+    print(f"{'bare physics: the run replayed, two arms':<52} {phys_best:8.1f} {phys_med:8.1f}")
+    print(f"{'lock-step teleop, two arms through the transport':<52} {lock_best:8.1f} {lock_med:8.1f}")
+    print(f"{'ratio bare physics / lock-step teleop':<52} {phys_best / lock_best:8.2f} {phys_med / lock_med:8.2f}")
+    print(f"{'lock-step wall time per cycle, mean (us)':<52} {1e3 / lock_best:8.1f} {1e3 / lock_med:8.1f}")
+    print(f"{'bare physics wall time per cycle (us)':<52} {1e3 / phys_best:8.1f} {1e3 / phys_med:8.1f}")
+    print(f"{'lock-step cycle work median / p99 (us), median run':<52} {lock['work_median_us']:8.1f} "
+          f"{lock['work_p99_us']:8.1f}")
     for name, us in parts:
         print(f"  {name:<62} {us:8.1f} us")
     total = sum(us for _, us in parts)
