@@ -21,72 +21,85 @@ import argparse
 import time
 import timeit
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from kinova_bcil.config import TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
 from kinova_bcil.drivers.sim import registry
+from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import SafetyError
 from kinova_bcil.runtime.loop import Runner
-from kinova_bcil.tasks.mopping import build_world
+from kinova_bcil.tasks.mopping import MoppingWorld, build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_teleop
 
 Call = tuple[Callable[..., object], tuple[object, ...]]
 
 
-def _world_calls(seconds: float) -> tuple[list[tuple[str, str, tuple[object, ...]]], dict[str, np.ndarray]]:
-    """A lock-step teleoperation run's calls on its two simulated arms, in order (arm, method, arguments), and the
-    arms' final joint angles. Recording costs a little, so this is a run of its own beside the timed one."""
-    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+@dataclass
+class WorldCalls:
+    """A lock-step teleoperation run's calls on its two simulated arms, in order (arm, method, arguments), the
+    arms' watchdog timeouts (set through a property by the mode change, so not among the calls) and their final
+    joint angles."""
+
+    calls: list[tuple[str, str, tuple[object, ...]]] = field(default_factory=list)
+    watchdog: dict[str, float] = field(default_factory=dict)
+    final: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+_RECORDED = ("step", "set_mode", "set_velocity_commands", "set_velocity_command")
+
+
+def _world_calls(seconds: float) -> WorldCalls:
+    """The calls of a lock-step run of `teleop`. Recording costs a little, so this is a run of its own beside the
+    timed ones."""
+    rec = WorldCalls()
+    arms: dict[str, SimArm] = {}
+
+    def record(w: MoppingWorld) -> None:
+        assert w.master is not None
+        arms.update(master=w.master, slave=w.slave)
+        for ch, arm in arms.items():
+            for name in _RECORDED:
+                method = getattr(arm, name)
+
+                def logged(*args: object, _f: Callable[..., object] = method, _ch: str = ch, _n: str = name) -> object:
+                    rec.calls.append((_ch, _n, args))
+                    return _f(*args)
+
+                setattr(arm, name, logged)
+
+    _, stop = teleop(seconds, realtime=False, on_world=record)
+    if stop is not None:
+        raise SystemExit(f"lock-step teleoperation {stop}")
+    # the arms outlive the world's release from the registry
+    rec.watchdog = {ch: arm.watchdog_timeout for ch, arm in arms.items()}
+    rec.final = {ch: np.array(arm.qpos) for ch, arm in arms.items()}
+    return rec
+
+
+def bare_physics(rec: WorldCalls) -> tuple[float, bool]:
+    """The run's own world (physics, servo, operator, contact) replayed from its recorded calls, as a multiple of
+    real time, and whether the replay reproduced the run's final state to the bit."""
     w = build_world(0.50, OperatorConfig())
-    calls: list[tuple[str, str, tuple[object, ...]]] = []
-    arms = {"master": w.master, "slave": w.slave}
-    for ch, arm in arms.items():
-        assert arm is not None
-        for name in ("step", "set_mode", "set_velocity_commands", "set_velocity_command"):
-            method = getattr(arm, name)
-
-            def logged(*args: object, _f: Callable[..., object] = method, _ch: str = ch, _n: str = name) -> object:
-                calls.append((_ch, _n, args))
-                return _f(*args)
-
-            setattr(arm, name, logged)
     try:
-        run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, seconds,
-                   extras=w.extras)
-        final = {ch: np.array(arm.qpos) for ch, arm in arms.items() if arm is not None}
-        watchdog = {ch: arm.watchdog_timeout for ch, arm in arms.items() if arm is not None}
-    finally:
-        w.release()
-    calls[:0] = [(ch, "watchdog", (t,)) for ch, t in watchdog.items()]
-    return calls, final
-
-
-def bare_physics(calls: list[tuple[str, str, tuple[object, ...]]], final: dict[str, np.ndarray]) -> tuple[float, bool]:
-    """Control periods per wall second of the run's own world (physics, servo, operator, contact) replayed from
-    its recorded calls (`_world_calls`), and whether the replay reproduced the run's final state to the bit."""
-    w = build_world(0.50, OperatorConfig())
-    try:
+        assert w.master is not None
         arms = {"master": w.master, "slave": w.slave}
-        program: list[Call] = []
-        for ch, name, args in calls:
-            arm = arms[ch]
-            if name == "watchdog":
-                arm.watchdog_timeout = float(args[0])  # type: ignore[arg-type, union-attr]
-            else:
-                program.append((getattr(arm, name), args))
-        steps = sum(1 for ch, name, _ in calls if ch == "master" and name == "step")
+        for ch, arm in arms.items():
+            arm.watchdog_timeout = rec.watchdog[ch]
+        program: list[Call] = [(getattr(arms[ch], name), args) for ch, name, args in rec.calls]
+        periods = sum(1 for ch, name, _ in rec.calls if ch == "master" and name == "step")
         t0 = time.perf_counter()
         for fn, args in program:
             fn(*args)
         wall = time.perf_counter() - t0
-        same = all(np.array_equal(np.array(arm.qpos), final[ch]) for ch, arm in arms.items() if arm is not None)
+        same = all(np.array_equal(np.array(arm.qpos), rec.final[ch]) for ch, arm in arms.items())
     finally:
         w.release()
-    return steps / wall, same
+    return periods * w.slave.period / wall, same
 
 
 def _best_us(fn: Callable[[], object], n: int = 2000, repeat: int = 5) -> float:
@@ -135,11 +148,15 @@ def cycle_parts() -> list[tuple[str, float]]:
     return parts
 
 
-def teleop(seconds: float, realtime: bool) -> tuple[dict[str, float], str | None]:
+def teleop(
+    seconds: float, realtime: bool, on_world: Callable[[MoppingWorld], None] | None = None
+) -> tuple[dict[str, float], str | None]:
     """The run's statistics, and None, or why and at which cycle the runner stopped it (then the statistics are
-    those of the cycles before the stop)."""
+    those of the cycles before the stop). `on_world` sees the world before the run starts."""
     setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
     w = build_world(0.50, OperatorConfig())
+    if on_world is not None:
+        on_world(w)
     runners: list[Runner] = []
     try:
         r = run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, seconds,
@@ -160,17 +177,17 @@ def main() -> None:
     ap.add_argument("--realtime-seconds", type=float, default=20.0, help="wall seconds of real-time teleoperation")
     ap.add_argument("--repeat", type=int, default=3, help="lock-step runs (and replays), interleaved")
     a = ap.parse_args()
-    calls, final = _world_calls(a.seconds)
+    rec = _world_calls(a.seconds)
     phys_runs: list[float] = []
     lock_runs: list[dict[str, float]] = []
     for _ in range(max(1, a.repeat)):
-        phys, replayed = bare_physics(calls, final)
+        phys, replayed = bare_physics(rec)
         if not replayed:
             raise SystemExit("the bare-physics replay did not reproduce the run's final state: it is not the run")
         lock, lock_stop = teleop(a.seconds, realtime=False)
         if lock_stop is not None:
             raise SystemExit(f"lock-step teleoperation {lock_stop}")
-        phys_runs.append(phys / 1000)
+        phys_runs.append(phys)
         lock_runs.append(lock)
     factors = [r["realtime_factor"] for r in lock_runs]
     lock = lock_runs[int(np.argsort(factors)[len(factors) // 2])]  # the median run
