@@ -1,0 +1,71 @@
+"""Demonstrations as a robomimic HDF5 file (its docs/datasets/overview.md layout), written with h5py.
+
+    data/                     attrs: total (frames), env_args (JSON)
+        demo_<i>/             attrs: num_samples, source_file, source_episode, mop_length
+            obs/slave_theta, obs/slave_dtheta, obs/slave_tau, obs/<extra>   (N, 6) or (N, 1)
+            next_obs/...      the same, one frame later (the last frame repeated)
+            actions           (N, 18) the master's theta, dtheta, tau: what the network predicts
+            states            (N, 18) the slave's theta, dtheta, tau
+            rewards, dones    (N,) zeros; dones is 1 on the last frame
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from kinova_bcil.export.lerobot import ExportError, ExportSummary, _sources, episode_frames, task_of
+from kinova_bcil.fileio import atomic_path
+from kinova_bcil.recording.reader import read_episode
+
+
+def export_robomimic(inputs: Sequence[Path], out: Path, fps: int = 1000) -> ExportSummary:
+    """Write every completed episode of `inputs` as one robomimic HDF5 file `out` (which must not exist).
+
+    :param inputs: HDF5 episode files.
+    :param out: the robomimic file; written beside itself, then renamed.
+    :param fps: frames per second (1/s); must divide every episode's rate.
+    :returns: what was written.
+    :raises ExportError: no completed episode, a bad fps, or an existing out.
+    """
+    out = Path(out)
+    if out.exists():
+        raise ExportError(f"{out}: exists; choose another --out")
+    chosen, skipped, extras = _sources(inputs)
+    if not chosen:
+        raise ExportError("no completed episode in " + ", ".join(str(p) for p in inputs))
+    total = 0
+    tasks: list[str] = []
+    with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        for e, (path, name) in enumerate(chosen):
+            ep = read_episode(path, name)
+            fr = episode_frames(ep, fps, extras)
+            n = int(fr["timestamp"].shape[0])
+            g = data.create_group(f"demo_{e}")
+            g.attrs.update({"num_samples": n, "source_file": str(path), "source_episode": name,
+                            "mop_length": ep.mop_length})
+            obs = {"slave_theta": fr["observation.state"][:, :6], "slave_dtheta": fr["observation.state"][:, 6:12],
+                   "slave_tau": fr["observation.state"][:, 12:]}
+            for i, x in enumerate(extras):
+                obs[x] = fr["extras"][:, i : i + 1]
+            for key, v in obs.items():
+                g.create_dataset(f"obs/{key}", data=v)
+                g.create_dataset(f"next_obs/{key}", data=np.concatenate([v[1:], v[-1:]]))
+            g.create_dataset("actions", data=fr["action"])
+            g.create_dataset("states", data=fr["observation.state"])
+            g.create_dataset("rewards", data=np.zeros(n, dtype=np.float32))
+            dones = np.zeros(n, dtype=np.int64)
+            dones[-1] = 1
+            g.create_dataset("dones", data=dones)
+            total += n
+            if task_of(ep) not in tasks:
+                tasks.append(task_of(ep))
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps({"env_name": "kinova-bcil-mopping", "type": 0, "env_kwargs": {
+            "fps": fps, "tasks": tasks, "action": "master theta, dtheta, tau (rad, rad/s, Nm)"}})
+    return ExportSummary(out, len(chosen), total, fps, tasks, 1, skipped)
