@@ -109,3 +109,34 @@ def bcil_errors(f: F) -> F:
             raise click.ClickException(str(e)) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def viz_options(f: F) -> F:
+    """--video FILE, --view, --view-save FILE: a video and a live view of a run (play, record, teleop)."""
+    f = click.option("--view-save", "view_save", type=click.Path(dir_okay=False, path_type=Path),
+                     help="save the live view's stream to this .rrd file (open it later with `rerun FILE.rrd`)")(f)
+    f = click.option("--view", is_flag=True,
+                     help="stream both arms' joints, torques, pad force and poses to a rerun viewer (extra 'view')")(f)
+    f = click.option("--video", type=click.Path(dir_okay=False, path_type=Path),
+                     help="simulator, lock-step: render the slave, mop and desk to this .mp4 (extra 'video') "
+                     "or .gif at 30 fps")(f)
+    return f
+
+
+def live_view(view: bool, view_save: Path | None, period: float) -> Any:
+    """The LiveView listener the options ask for, or None."""
+    if not view and view_save is None:
+        return None
+    from kinova_bcil.tasks.liveview import LiveView
+
+    return LiveView(period, spawn=view, save=view_save)
+
+
+def close_view(lv: Any, saved: Path | None) -> None:
+    """Finish a live view (None: nothing to do) and say what it sent."""
+    if lv is None:
+        return
+    c = lv.close()
+    where = f" to {saved}" if saved else ""
+    dropped = f", {c['dropped']} dropped" if c["dropped"] else ""
+    click.echo(f"live view: {c['sent']} snapshots sent{where}{dropped}", err=True)

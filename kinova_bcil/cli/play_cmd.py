@@ -6,7 +6,15 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.common import (
+    bcil_errors,
+    close_view,
+    live_view,
+    make_transport,
+    table,
+    transport_options,
+    viz_options,
+)
 from kinova_bcil.cli.teleop_cmd import is_sim, print_summary, setup_from
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
@@ -53,16 +61,19 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
+@viz_options
 @bcil_errors
 def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
          replay_file: str | None, episode: int, mop_length: float, change: str | None, duration: float,
          record_file: str | None, backend: str, blend_in: float, realtime: bool, gains_file: str | None,
-         calibration_file: str | None, loop_file: str | None, arm_file: str | None) -> None:
+         calibration_file: str | None, loop_file: str | None, arm_file: str | None, video: Path | None = None,
+         view: bool = False, view_save: Path | None = None) -> None:
     """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline)."""
     from kinova_bcil.tasks.experiment import PLAY_EXTRAS, play_run, replay_arrays
     from kinova_bcil.tasks.record import episode_attrs
+    from kinova_bcil.tasks.video import VideoSpec
 
     if (model is None) == (replay_file is None):
         raise click.UsageError("give a MODEL to play, or --replay DATA.h5 for the motion-copying baseline")
@@ -99,11 +110,16 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
         ep = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
         listeners.append(ep)
     report = None
+    lv = live_view(view, view_save, setup.loop.control_period)
     try:
+        if lv is not None:
+            listeners.append(lv)
         report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
                           realtime=realtime, listeners=listeners, label=label,
-                          simulated=is_sim(slave_interface), blend_in=blend_in)
+                          simulated=is_sim(slave_interface), blend_in=blend_in,
+                          video=VideoSpec(video) if video else None)
     finally:
+        close_view(lv, view_save)
         if ep is not None:
             ep.end(completed=bool(report and report.result.completed))
         if rec is not None:
@@ -117,3 +133,5 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     ]))
     if record_file:
         click.echo(f"recorded the run in {record_file}")
+    if video:
+        click.echo(f"wrote the video to {video}")

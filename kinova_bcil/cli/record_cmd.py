@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.common import (
+    bcil_errors,
+    close_view,
+    live_view,
+    make_transport,
+    table,
+    transport_options,
+    viz_options,
+)
 from kinova_bcil.cli.teleop_cmd import is_sim, setup_from
 from kinova_bcil.errors import BcilError, RecordingError
 from kinova_bcil.fileio import check_writable
@@ -36,12 +45,14 @@ from kinova_bcil.fileio import check_writable
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no per-episode lines")
+@viz_options
 @bcil_errors
 def record(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool, out: str, episodes: int,
            mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int, reach_gap: str,
            slave_push: str, gains_file: str | None, calibration_file: str | None, loop_file: str | None,
-           arm_file: str | None, quiet: bool) -> None:
+           arm_file: str | None, quiet: bool, video: Path | None = None, view: bool = False,
+           view_save: Path | None = None) -> None:
     """Record demonstrations: each episode is a teleoperation run saved in the HDF5 file OUT.
 
     On the simulator a simulated operator demonstrates the mopping strokes, varying stroke length, period and
@@ -74,7 +85,10 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         return
     plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap, slave_push=push)
 
+    current = [0]
+
     def started(i: int, length: float) -> None:
+        current[0] = i
         if not quiet:
             click.echo(f"episode {i}: mop {length * 1000:.0f} mm ...", err=True)
 
@@ -88,10 +102,36 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         if not quiet:
             click.echo(f"  {r.name}: {r.samples} samples, {r.reason}", err=True)
 
-    reports = record_simulated(plan, setup, master, slave, on_episode=started, on_done=done)
+    from kinova_bcil.tasks.video import VideoRecorder, VideoSpec, phase_text, recording_video
+
+    films: list[VideoRecorder] = []  # one video of all episodes, bound to each episode's slave in turn
+
+    def filmed(world: Any) -> None:
+        title = f"episode {current[0]}, mop {world.slave.mop_length * 1000:.0f} mm"
+        if not films:
+            assert video is not None
+            film = stack.enter_context(recording_video(VideoSpec(video), world.slave, phase_text(world.operator.cfg),
+                                                       title, realtime))
+            assert film is not None
+            films.append(film)
+        else:
+            films[0].bind(world.slave, title, phase_text(world.operator.cfg))
+
+    listeners = [lambda s: films[0](s)] if video else []
+    lv = live_view(view, view_save, setup.loop.control_period)
+    if lv is not None:
+        listeners.append(lv)
+    with contextlib.ExitStack() as stack:
+        try:
+            reports = record_simulated(plan, setup, master, slave, listeners, on_episode=started, on_done=done,
+                                       on_world=filmed if video else None)
+        finally:
+            close_view(lv, view_save)
     click.echo(table(["episode", "mop m", "samples", "completed", "contact %", "rms err rad", "x realtime",
                       "max queue", "queue full"], rows))
     click.echo(f"wrote {len(reports)} episode(s) to {path}")
+    if video:
+        click.echo(f"wrote the video to {video}")
 
 
 def _record_real(path: Path, episodes: int, lengths: list[float], duration: float, resume: bool, realtime: bool,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import click
@@ -9,6 +10,8 @@ import numpy as np
 
 from kinova_bcil.cli.common import (
     bcil_errors,
+    close_view,
+    live_view,
     load_arm,
     load_calibration,
     load_gains,
@@ -16,6 +19,7 @@ from kinova_bcil.cli.common import (
     make_transport,
     table,
     transport_options,
+    viz_options,
 )
 from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
@@ -74,12 +78,13 @@ def print_summary(result: RunResult, monitor: TrackingMonitor | None = None) -> 
 @transport_options("slave", default_channel="slave")
 @common_run_options
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operator")
+@viz_options
 @bcil_errors
 def teleop(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
            mop_length: float, duration: float | None, realtime: bool, gains_file: str | None,
            calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool,
-           seed: int) -> None:
+           seed: int, video: Path | None = None, view: bool = False, view_save: Path | None = None) -> None:
     """Four-channel bilateral teleoperation: the slave follows the master, the master feels the slave's contact.
 
     On the simulator (both interfaces kinova-sim) a simulated operator moves the master through the paper's
@@ -87,6 +92,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     """
     from kinova_bcil.tasks.mopping import build_world
     from kinova_bcil.tasks.session import StatusLine, run_teleop
+    from kinova_bcil.tasks.video import VideoSpec, phase_text, recording_video
 
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
@@ -101,12 +107,20 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     listeners: list[Any] = [monitor]
     if not quiet:
         listeners.append(StatusLine(lambda s: click.echo(s, err=True), 2.0, setup.loop.control_period))
+    lv = live_view(view, view_save, setup.loop.control_period)
     try:
-        result = run_teleop(master, slave, setup, duration, realtime, listeners,
-                            extras=world.extras if world else None)
+        if lv is not None:
+            listeners.append(lv)
+        with recording_video(VideoSpec(video) if video else None, world.slave if world else None, phase_text(op),
+                             "teleoperation", realtime) as vid:
+            result = run_teleop(master, slave, setup, duration, realtime, [*listeners, *([vid] if vid else [])],
+                                extras=world.extras if world else None)
     finally:
+        close_view(lv, view_save)
         if world is not None:
             world.release()
     print_summary(result, monitor)
+    if video:
+        click.echo(f"wrote the video to {video}")
     if not np.isfinite(result.stats.get("work_median_us", 0.0)):
         raise click.ClickException("no cycle ran")

@@ -195,6 +195,10 @@ def _staging(out: Path) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
     try:
         yield tmp
+        mask = os.umask(0)
+        os.umask(mask)
+        for d in [tmp, *(p for p in tmp.rglob("*") if p.is_dir())]:
+            os.chmod(d, 0o777 & ~mask)  # mkdtemp's 0700 is for the staging folder only
         if out.exists():
             out.rmdir()  # empty, checked above
         os.replace(tmp, out)

@@ -21,6 +21,7 @@ from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_play
+from kinova_bcil.tasks.video import VideoSpec, phase_text, recording_video
 from kinova_bcil.types import CycleSample
 
 Arr = npt.NDArray[np.float64]
@@ -99,8 +100,10 @@ def play_run(
     window: tuple[float, float] | None = None,
     simulated: bool = True,
     blend_in: float = 1.0,
+    video: VideoSpec | None = None,
 ) -> PlayReport:
-    """One autonomous run on the slave; on the simulator the mopping world is built for it."""
+    """One autonomous run on the slave; on the simulator the mopping world is built for it (and, with `video`,
+    filmed)."""
     tcfg = slave or TransportConfig(channel="slave")
     world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
     if world is not None and change is not None:
@@ -112,10 +115,12 @@ def play_run(
         holder["runner"] = r
 
     try:
-        result = run_play(
-            tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
-            listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep, blend_in=blend_in,
-        )
+        with recording_video(video, world.slave if world else None, phase_text(), label, realtime) as vid:
+            result = run_play(
+                tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
+                listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
+                on_runner=keep, blend_in=blend_in,
+            )
     finally:
         if world is not None:
             world.release()

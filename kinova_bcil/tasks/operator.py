@@ -166,6 +166,18 @@ class Phase:
     stroke: int  # index of the current stroke, -1 outside the strokes
 
 
+def script_phase(c: OperatorConfig, t: float) -> Phase:
+    """Where the operator's script is at loop time t (s); a play run, which has no operator, is timed the same."""
+    if t < c.approach_time:
+        return Phase("approach", -1)
+    if t < c.strokes_start:
+        return Phase("settle", -1)
+    i = int((t - c.strokes_start) // c.stroke_period)
+    if i < c.n_strokes:
+        return Phase("stroke", i)
+    return Phase("hold", -1)
+
+
 class SimulatedOperator:
     """The hand's wrench on the master, cycle by cycle."""
 
@@ -208,15 +220,7 @@ class SimulatedOperator:
         self._B: list[float] = self.B.tolist()
 
     def phase(self, t: float) -> Phase:
-        c = self.cfg
-        if t < c.approach_time:
-            return Phase("approach", -1)
-        if t < c.strokes_start:
-            return Phase("settle", -1)
-        i = int((t - c.strokes_start) // c.stroke_period)
-        if i < c.n_strokes:
-            return Phase("stroke", i)
-        return Phase("hold", -1)
+        return script_phase(self.cfg, t)
 
     def _pressing_still(self, t: float) -> bool:
         """phase(t) is settle or hold."""

@@ -21,7 +21,7 @@ from kinova_bcil.config import TransportConfig
 from kinova_bcil.recording.writer import RecordingFile
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
-from kinova_bcil.tasks.mopping import build_world, demo_operators
+from kinova_bcil.tasks.mopping import MoppingWorld, build_world, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_teleop
 
@@ -117,8 +117,10 @@ def record_simulated(
     listeners: Sequence[Listener] = (),
     on_episode: Callable[[int, float], None] | None = None,
     on_done: Callable[[EpisodeReport], None] | None = None,
+    on_world: Callable[[MoppingWorld], None] | None = None,
 ) -> list[EpisodeReport]:
-    """Record `plan.episodes` demonstrations on the simulator, each with its own operator settings and seed."""
+    """Record `plan.episodes` demonstrations on the simulator, each with its own operator settings and seed;
+    `on_world` sees each episode's world before its run (a video binds to its slave)."""
     ops = (plan.operators if plan.operators is not None
            else demo_operators(plan.episodes, plan.seed, plan.operator, plan.clearance))
     if len(ops) != plan.episodes or len(plan.mop_lengths) != plan.episodes:
@@ -135,6 +137,12 @@ def record_simulated(
             if plan.slave_push is not None:
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
                 attrs["slave_push"] = list(plan.slave_push)
+            if on_world:
+                try:
+                    on_world(world)
+                except BaseException:
+                    world.release()
+                    raise
             monitor = TrackingMonitor()
             ep = rec.begin_episode(attrs, extras=[*sorted(world.extras()), "stale"])
             result: RunResult | None = None

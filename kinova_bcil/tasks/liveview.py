@@ -1,0 +1,132 @@
+"""A live view of a run in rerun: both arms' joints and torques, the pad force and the arms' poses.
+
+`LiveView` is a listener that costs the control loop one copy of a few (6,) arrays every `every` cycles: the copy
+goes into a bounded buffer and a thread of its own turns batches of them into rerun columns (`send_columns`), sent
+to a spawned viewer (`--view`) or saved to an .rrd file (`--view-save`) for `rerun FILE.rrd` later. A full buffer
+drops the oldest snapshot and counts it, never blocks the loop. benchmarks/bench_view.py measures the cycle's cost.
+
+Works the same with real arms: it sees only the loop's samples; the poses come from the arm's DH kinematics.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kinova_bcil.drivers.sim.model import forward_kinematics
+from kinova_bcil.errors import BcilError
+from kinova_bcil.types import CycleSample
+
+ARMS = ("master", "slave")
+FIELDS = ("theta", "dtheta", "tau")
+UNITS = {"theta": "rad", "dtheta": "rad/s", "tau": "Nm"}
+POSE_EVERY = 5  # snapshots per pose drawn: the joint chain needs fewer updates than the plots
+BATCH = 64  # snapshots per send_columns call
+
+
+class ViewError(BcilError):
+    """The live view cannot be started."""
+
+
+def _rerun() -> Any:
+    try:
+        import rerun as rr
+    except ImportError:
+        raise ViewError("the live view needs rerun: pip install 'kinova-bcil[view]'") from None
+    return rr
+
+
+class LiveView:
+    """Streams a run's samples to rerun, off the control loop's thread.
+
+    :param period: the control period (s).
+    :param rate: snapshots per second of loop time (1/s); at most 1 / period.
+    :param spawn: start a rerun viewer and stream to it.
+    :param save: write the stream to this .rrd file instead (or as well).
+    :param capacity: snapshots the buffer holds before the oldest is dropped.
+    :raises ViewError: rerun not installed, or neither spawn nor save asked for.
+    """
+
+    def __init__(self, period: float, rate: float = 100.0, spawn: bool = False, save: Path | None = None,
+                 capacity: int = 20_000, app_id: str = "kinova-bcil") -> None:
+        if not spawn and save is None:
+            raise ViewError("the live view needs a viewer (--view) or a file (--view-save FILE.rrd)")
+        rr = _rerun()
+        self._rr = rr
+        self.every = max(1, round(1.0 / (rate * period)))
+        self._buf: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=capacity)
+        self.dropped = 0
+        self.sent = 0
+        self._wake = threading.Event()
+        self._done = threading.Event()
+        self._error: BaseException | None = None
+        self.rec = rr.RecordingStream(app_id)
+        try:
+            if save is not None:
+                self.rec.save(Path(save))
+            if spawn:
+                self.rec.spawn(connect=True)
+        except Exception as e:
+            raise ViewError(f"the live view could not start: {str(e).splitlines()[0] if str(e) else e}") from None
+        self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
+        self._thread.start()
+
+    def __call__(self, s: CycleSample) -> None:
+        if s.k % self.every:
+            return
+        m, sl = s.master.state, s.slave.state
+        if len(self._buf) == self._buf.maxlen:
+            self.dropped += 1
+        # np.array copies: the loop may reuse its arrays in the next cycle
+        self._buf.append((s.t, np.array(m.theta), np.array(m.dtheta), np.array(m.tau), np.array(sl.theta),
+                          np.array(sl.dtheta), np.array(sl.tau), s.extras.get("pad_force", np.nan)))
+        if len(self._buf) >= BATCH:
+            self._wake.set()
+
+    def _run(self) -> None:
+        try:
+            while not self._done.is_set():
+                self._wake.wait(0.1)
+                self._wake.clear()
+                self._drain()
+            self._drain()
+        except BaseException as e:  # reported by close()
+            self._error = e
+
+    def _drain(self) -> None:
+        rr, rec = self._rr, self.rec
+        while self._buf:
+            batch = [self._buf.popleft() for _ in range(min(BATCH, len(self._buf)))]
+            cols = list(zip(*batch, strict=True))
+            t = np.asarray(cols[0], dtype=np.float64)
+            times = [rr.TimeColumn("loop", duration=t)]
+            for a, arm in enumerate(ARMS):
+                for f, fld in enumerate(FIELDS):
+                    values = np.stack(cols[1 + 3 * a + f])
+                    rec.send_columns(f"{arm}/{fld}", indexes=times,
+                                     columns=rr.Scalars.columns(scalars=values).partition([6] * len(t)))
+            rec.send_columns("slave/pad_force", indexes=times,
+                             columns=rr.Scalars.columns(scalars=np.asarray(cols[7], dtype=np.float64)))
+            for i in range(0, len(batch), POSE_EVERY):
+                rec.set_time("loop", duration=float(t[i]))
+                for a, arm in enumerate(ARMS):
+                    chain = np.array([T[:3, 3] for T in forward_kinematics(batch[i][1 + 3 * a])])
+                    rec.log(f"pose/{arm}", rr.LineStrips3D([chain], colors=[(80, 160, 255) if a else (255, 160, 60)]))
+            self.sent += len(batch)
+
+    def close(self) -> dict[str, int]:
+        """Send what is buffered and close the stream; returns counts (sent, dropped). Raises ViewError when the
+        sending thread failed."""
+        self._done.set()
+        self._wake.set()
+        self._thread.join()
+        self.rec.flush()
+        self.rec.disconnect()
+        if self._error is not None:
+            raise ViewError(f"the live view failed: {type(self._error).__name__}: {self._error}")
+        return {"sent": self.sent, "dropped": self.dropped}
+
