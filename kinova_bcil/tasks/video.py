@@ -17,6 +17,7 @@ import contextlib
 import importlib
 import os
 import queue
+import sys
 import tempfile
 import threading
 from collections.abc import Callable, Iterator
@@ -35,6 +36,8 @@ from kinova_bcil.types import CycleSample
 U8 = npt.NDArray[np.uint8]
 FORCE_FULL_SCALE = 30.0  # N: the force bar's length at full width
 GL_BACKENDS = ("egl", "osmesa")
+# the desk's near corner in front, the arm's base at the back: the strokes run across the frame (m, deg)
+CAMERA: dict[str, Any] = {"lookat": (0.32, -0.05, 0.1), "distance": 2.0, "azimuth": 215.0, "elevation": -22.0}
 GL_PACKAGES = {"egl": "libegl1 (EGL)", "osmesa": "libosmesa6 (OSMesa)"}
 
 
@@ -50,17 +53,24 @@ def gl_context(width: int, height: int) -> tuple[str, Any]:
     wanted = os.environ.get("MUJOCO_GL", "").lower().strip()
     order = (wanted,) if wanted in GL_BACKENDS else GL_BACKENDS
     tried = []
-    for name in order:
-        try:
-            ctx = importlib.import_module(f"mujoco.{name}").GLContext(width, height)
-            ctx.make_current()
-            return name, ctx
-        except Exception as e:  # each backend fails in its own way (ImportError, OSError, RuntimeError, GLError)
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            tried.append(f"{name}: {first[:80]}")
+    # a backend whose library is missing fails inside GLContext.__init__, and that half-built object's __del__
+    # then raises too: Python would print it as an "Exception ignored" traceback, so such reports are muted here
+    hook, sys.unraisablehook = sys.unraisablehook, lambda _u: None
+    try:
+        for name in order:
+            try:
+                ctx = importlib.import_module(f"mujoco.{name}").GLContext(width, height)
+                ctx.make_current()
+                return name, ctx
+            except Exception as e:  # each backend fails in its own way (ImportError, OSError, GLError, ...)
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                tried.append(f"{name}: {first[:100]}")
+    finally:
+        sys.unraisablehook = hook
     need = " or ".join(GL_PACKAGES[n] for n in order)
+    apt = " ".join(GL_PACKAGES[n].split()[0] for n in order)
     raise VideoError(f"no offscreen OpenGL for the video ({'; '.join(tried)}): install {need}, "
-                     "e.g. apt-get install libegl1")
+                     f"e.g. apt-get install {apt}")
 
 
 def gl_available() -> str | None:
@@ -96,11 +106,10 @@ class SceneRenderer:
         self._opt = mujoco.MjvOption()
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        # the desk's near corner in front, the arm's base at the back left: the strokes run across the frame
-        self._cam.lookat[:] = (0.32, -0.05, 0.1)
-        self._cam.distance = 2.0
-        self._cam.azimuth = 215.0
-        self._cam.elevation = -22.0
+        self._cam.lookat[:] = CAMERA["lookat"]
+        self._cam.distance = CAMERA["distance"]
+        self._cam.azimuth = CAMERA["azimuth"]
+        self._cam.elevation = CAMERA["elevation"]
         # the model has no light of its own: a brighter headlight (visual only; mj_step never reads model.vis)
         model.vis.headlight.ambient[:] = (0.35, 0.35, 0.35)
         model.vis.headlight.diffuse[:] = (0.75, 0.75, 0.75)
