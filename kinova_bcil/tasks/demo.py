@@ -438,7 +438,8 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
                     # into the run's line and the report instead of a warning per run on the console
                     warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
                     pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
-                                  listeners=[ep_rec] if ep_rec is not None else [], label=label, window=window)
+                                  listeners=[ep_rec] if ep_rec is not None else [], label=label, window=window,
+                                  video=_clip(path, label, window, change, duration))
             finally:
                 if ep_rec is not None:
                     ep_rec.end(completed=bool(pr and pr.result.completed))
@@ -448,6 +449,26 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
                  f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events{clip}")
             out.append(pr)
     return out
+
+
+CLIP_FPS, CLIP_SIZE, CLIP_SECONDS = 10.0, (320, 240), 10.0  # one stroke of the paper's operator
+
+
+def _clip(play_file: Path | None, label: str, window: tuple[float, float], change: tuple[float, ...] | None,
+          duration: float) -> Any:
+    """The report's clip of a play run (None for selection runs, or where no offscreen OpenGL exists): a GIF of
+    up to CLIP_SECONDS of the stroke phase from its start, or from the length change of a change run."""
+    from kinova_bcil.tasks.video import VideoSpec, gl_available
+
+    if play_file is None or gl_available() is None:
+        return None
+    start = change[0] if change else window[0]
+    end = min(start + CLIP_SECONDS, window[1], duration)
+    if end <= start:
+        return None
+    slug = label.split(" (")[0].replace(" -> ", " to ").replace(" ", "_")
+    return VideoSpec(Path(play_file).parent / f"clip_{slug}.gif", CLIP_FPS, CLIP_SIZE, (start, end),
+                     title=label.split(" (")[0])
 
 
 def _play_runs(files: list[Path | None], runs: list[tuple[Any, ...]], setup: ControlSetup,
@@ -687,6 +708,10 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
               f"{play_work.get('work_p99_us', float('nan')):.0f} | {play_work.get('realtime_factor', 0):.1f} |",
               "", "## Figures", ""]
     lines += [f"![{f}]({f})" for f in figures]
+    clips = [p for pair in res.plays for p in pair if p.video is not None]
+    lines += ["", "## Clips", ""]
+    lines += [f"- {p.label}: ![{p.video.name}]({p.video.name})" for p in clips if p.video is not None] or [
+        "No clips: this machine has no offscreen OpenGL (EGL or OSMesa; scripts/setup.sh names the package)."]
     lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`, `play*.h5`, "
               "`observations.json`.", ""]
     atomic_write_text(out / "report.md", "\n".join(lines))

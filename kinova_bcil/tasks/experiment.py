@@ -21,7 +21,7 @@ from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_play
-from kinova_bcil.tasks.video import VideoSpec, phase_text, recording_video
+from kinova_bcil.tasks.video import VideoSpec, recording_video, window_phase
 from kinova_bcil.types import CycleSample
 
 Arr = npt.NDArray[np.float64]
@@ -78,6 +78,7 @@ class PlayReport:
     trace: Trace
     refused: int = 0
     clipped: int = 0  # network steps whose input lay beyond the training range and was clipped (policy runs)
+    video: Path | None = None  # the run's video, when one was asked for
 
 
 def stroke_window(op: OperatorConfig | None = None) -> tuple[float, float]:
@@ -115,7 +116,8 @@ def play_run(
         holder["runner"] = r
 
     try:
-        with recording_video(video, world.slave if world else None, phase_text(), label, realtime) as vid:
+        phase = window_phase(window or stroke_window())
+        with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
             result = run_play(
                 tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
                 listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
@@ -129,7 +131,7 @@ def play_run(
     runner = holder.get("runner")
     refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
     clipped = int(getattr(predictor, "out_of_range_count", 0))
-    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped)
+    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped, video.path if video else None)
 
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:

@@ -244,6 +244,11 @@ def phase_text(cfg: OperatorConfig | None = None) -> PhaseFn:
     return text
 
 
+def window_phase(window: tuple[float, float]) -> PhaseFn:
+    """The phase of a play run, which follows no script: before, in and after the stroke window (s)."""
+    return lambda t: "reach" if t < window[0] else ("strokes" if t < window[1] else "hold")
+
+
 class VideoRecorder:
     """A listener that renders the simulated slave every 1/fps s of loop time into `path` (.mp4 or .gif).
 
@@ -315,17 +320,19 @@ class VideoRecorder:
 
 
 class VideoSpec:
-    """What a command asked for: the file, frame rate and size; `recorder(arm)` starts the recording."""
+    """What a command asked for: the file, frame rate and size, the loop-time window to film (None: all) and a
+    title; `recorder(arm)` starts the recording."""
 
     def __init__(self, path: Path | str, fps: float = 30.0, size: tuple[int, int] = (640, 480),
-                 window: tuple[float, float] | None = None) -> None:
+                 window: tuple[float, float] | None = None, title: str | None = None) -> None:
         self.path = Path(path)
         self.fps = fps
         self.size = size
         self.window = window
+        self.title = title  # overrides the run's own title
 
     def recorder(self, arm: SimArm, phase: PhaseFn | None = None, title: str = "") -> VideoRecorder:
-        return VideoRecorder(arm, self.path, self.fps, self.size, phase, title, self.window)
+        return VideoRecorder(arm, self.path, self.fps, self.size, phase, self.title or title, self.window)
 
 
 @contextlib.contextmanager
