@@ -4,15 +4,19 @@
 
 Teleoperation of the mopping world at 1 ms, (1) lock-step, where the loop runs flat out and any work the view's
 thread does competes with it for the GIL and the two cores, and (2) paced to the wall clock, the mode real arms
-run in, where what matters is the period error and the overruns. Each condition runs N times, interleaved with the
-baseline; the table gives medians and the ratio to the baseline of the same run. The live view saves to an .rrd
-file in a temporary folder (a spawned viewer costs the loop the same: the stream is sent from the view's thread).
+run in, where what matters is the period error and the overruns. The listener's own call is timed on the loop's
+thread in the lock-step runs (GIL waits on the view's thread included): the cost the view adds to a cycle, which a
+loaded machine's preemptions do not blur the way they blur a whole cycle's p99. Each condition runs N times,
+interleaved with the baseline; the table gives medians and the ratio to the baseline of the same run. The live
+view saves to an .rrd file in a temporary folder (a spawned viewer costs the loop the same: the view's thread
+sends the stream either way).
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,9 +41,16 @@ def _run(seconds: float, realtime: bool, make: Make | None, folder: Path) -> tup
     extra = make(w, folder) if make else None
     note = ""
     runners: list[Runner] = []
+    calls: list[float] = []
+
+    def timed(sample: Any) -> None:  # the listener's own cost on the loop's thread, GIL waits included
+        t0 = time.perf_counter()
+        extra(sample)
+        calls.append(time.perf_counter() - t0)
+
     try:
         stats = run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, seconds,
-                           realtime=realtime, listeners=[extra] if extra else [], extras=w.extras,
+                           realtime=realtime, listeners=[timed] if extra else [], extras=w.extras,
                            on_runner=runners.append).stats
     except SafetyError as e:
         if not runners:
@@ -52,6 +63,9 @@ def _run(seconds: float, realtime: bool, make: Make | None, folder: Path) -> tup
         if extra is not None:
             out = extra.close()
             note += f" dropped {out['dropped']}" if isinstance(out, dict) and out["dropped"] else ""
+    if calls:
+        stats = {**stats, "call_median_us": float(np.median(calls)) * 1e6,
+                 "call_p99_us": float(np.percentile(calls, 99)) * 1e6}
     return stats, note
 
 
@@ -88,6 +102,8 @@ def main() -> None:
                 d.setdefault("lock_p99", []).append(lock["work_p99_us"])
                 d.setdefault("lock_median", []).append(lock["work_median_us"])
                 d.setdefault("lock_rtf", []).append(lock["realtime_factor"])
+                d.setdefault("call_p50", []).append(lock.get("call_median_us", 0.0))
+                d.setdefault("call_p99", []).append(lock.get("call_p99_us", 0.0))
                 if rt:
                     real, note = _run(a.realtime_seconds, True, make, Path(tmp))
                     if note:
@@ -103,14 +119,16 @@ def main() -> None:
     base = conditions[0][0]
     n = max(1, a.repeat)
     print(f"teleoperation at 1 ms, medians of {n} interleaved runs; ratio = condition / baseline")
-    head = (f"{'condition':<42} {'lock work p50 us':>16} {'lock work p99 us':>16} {'ratio':>6} {'x realtime':>10} "
+    head = (f"{'condition':<42} {'its call p50/p99 us':>19} {'lock work p50 us':>16} {'lock work p99 us':>16} "
+            f"{'ratio':>6} {'x realtime':>10} "
             f"{'rt work p99 us':>14} {'ratio':>6} {'rt period err p99 us':>20} {'overruns/min':>12}")
     print(head)
     print("-" * len(head))
     for name, _, _ in conditions:
         r1 = med(name, "lock_p99") / med(base, "lock_p99")
         r2 = med(name, "rt_p99") / med(base, "rt_p99")
-        print(f"{name:<42} {med(name, 'lock_median'):16.1f} {med(name, 'lock_p99'):16.1f} {r1:6.2f} "
+        calls = f"{med(name, 'call_p50'):.1f} / {med(name, 'call_p99'):.1f}"
+        print(f"{name:<42} {calls:>19} {med(name, 'lock_median'):16.1f} {med(name, 'lock_p99'):16.1f} {r1:6.2f} "
               f"{med(name, 'lock_rtf'):10.2f} {med(name, 'rt_p99'):14.1f} {r2:6.2f} "
               f"{med(name, 'rt_err_p99'):20.1f} {med(name, 'rt_overruns'):12.1f}  {notes.get(name, '')}")
     if not gl_available():
