@@ -13,6 +13,7 @@ QUICK = {
     "bench_recording.py": ["--quick"],
     "bench_learning.py": ["--quick"],
     "bench_identify.py": [],
+    "bench_view.py": ["--seconds", "3", "--realtime-seconds", "3", "--repeat", "1"],
 }
 
 
