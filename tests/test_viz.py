@@ -191,3 +191,15 @@ def test_missing_rerun_is_one_clean_line(tmp_path: Path) -> None:
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert p.returncode == 1 and p.stderr.strip() == "Error: the live view needs rerun: pip install 'kinova-bcil[view]'"
+
+
+def test_view_without_a_display_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("rerun")
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux's")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    r = CliRunner().invoke(cli, ["teleop", "--duration", "0.1", "--quiet", "--view"])
+    assert r.exit_code == 1 and r.output.strip().splitlines() == [
+        "Error: no display for the rerun viewer here (DISPLAY is not set): use --view-save FILE.rrd and open it "
+        "with `rerun FILE.rrd` where there is one"]

@@ -136,7 +136,13 @@ def close_view(lv: Any, saved: Path | None) -> None:
     """Finish a live view (None: nothing to do) and say what it sent."""
     if lv is None:
         return
-    c = lv.close()
+    from kinova_bcil.tasks.liveview import ViewError
+
+    try:
+        c = lv.close()
+    except ViewError as e:  # the run itself is done and recorded: the view's loss is reported, not fatal
+        click.echo(f"live view: {e}", err=True)
+        return
     where = f" to {saved}" if saved else ""
     dropped = f", {c['dropped']} dropped" if c["dropped"] else ""
     click.echo(f"live view: {c['sent']} snapshots sent{where}{dropped}", err=True)

@@ -216,7 +216,7 @@ def _stats_json(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, 
     return {key: {name: s[name].tolist() for name in STAT_NAMES} for key, s in stats.items()}
 
 
-def _sources(inputs: Sequence[Path]) -> tuple[list[tuple[Path, str]], int, list[str]]:
+def completed_episodes(inputs: Sequence[Path]) -> tuple[list[tuple[Path, str]], int, list[str]]:
     """The completed episodes of every input as (file, name), the count of incomplete ones left out, and the
     extras present in every one of those episodes (sorted; the runner's `stale` flag left out)."""
     chosen: list[tuple[Path, str]] = []
@@ -253,7 +253,7 @@ def export_lerobot(inputs: Sequence[Path], out: Path, fps: int = 1000,
     import pyarrow.parquet as pq
 
     out = Path(out)
-    chosen, skipped, extras = _sources(inputs)
+    chosen, skipped, extras = completed_episodes(inputs)
     if not chosen:
         raise ExportError("no completed episode in " + ", ".join(str(p) for p in inputs))
     features = feature_spec(extras)

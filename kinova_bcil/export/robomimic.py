@@ -18,7 +18,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from kinova_bcil.export.lerobot import ExportError, ExportSummary, _sources, episode_frames, task_of
+from kinova_bcil.export.lerobot import ExportError, ExportSummary, completed_episodes, episode_frames, task_of
 from kinova_bcil.fileio import atomic_path
 from kinova_bcil.recording.reader import read_episode
 
@@ -35,7 +35,7 @@ def export_robomimic(inputs: Sequence[Path], out: Path, fps: int = 1000) -> Expo
     out = Path(out)
     if out.exists():
         raise ExportError(f"{out}: exists; choose another --out")
-    chosen, skipped, extras = _sources(inputs)
+    chosen, skipped, extras = completed_episodes(inputs)
     if not chosen:
         raise ExportError("no completed episode in " + ", ".join(str(p) for p in inputs))
     total = 0

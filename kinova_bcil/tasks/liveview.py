@@ -11,6 +11,8 @@ Works the same with real arms: it sees only the loop's samples; the poses come f
 from __future__ import annotations
 
 import collections
+import os
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -56,6 +58,11 @@ class LiveView:
         if not spawn and save is None:
             raise ViewError("the live view needs a viewer (--view) or a file (--view-save FILE.rrd)")
         rr = _rerun()
+        if spawn and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                               or os.environ.get("WAYLAND_DISPLAY")):
+            # the viewer is a desktop program: started here it would die at once and the stream would wait on it
+            raise ViewError("no display for the rerun viewer here (DISPLAY is not set): use --view-save FILE.rrd "
+                            "and open it with `rerun FILE.rrd` where there is one")
         self._rr = rr
         self.every = max(1, round(1.0 / (rate * period)))
         self._buf: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=capacity)
@@ -124,8 +131,11 @@ class LiveView:
         self._done.set()
         self._wake.set()
         self._thread.join()
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        except Exception as e:  # a viewer closed (or never opened) mid-run: the stream has nowhere to go
+            self._error = self._error or e
         if self._error is not None:
             raise ViewError(f"the live view failed: {type(self._error).__name__}: {self._error}")
         return {"sent": self.sent, "dropped": self.dropped}
