@@ -209,3 +209,22 @@ def test_robomimic_round_trip(tmp_path: Path, demos: list[Path]) -> None:
             assert g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0 and g.attrs["num_samples"] == len(idx)
     r = CliRunner().invoke(cli, ["export-dataset", str(demos[0]), "--format", "robomimic", "--out", str(out)])
     assert r.exit_code != 0 and "exists" in r.output
+
+
+def test_a_third_party_lerobot_reader_loads_the_export(tmp_path: Path, demos: list[Path]) -> None:
+    """rerun's LeRobot v2/v3 reader (its own Rust implementation of the format) finds every episode and reads
+    back exactly the HDF5's values."""
+    experimental = pytest.importorskip("rerun.experimental")
+    out = _export(tmp_path, *map(str, demos), "--fps", "50")
+    reader = experimental.LeRobotReader(out)
+    assert reader.version == "v3" and list(reader.episodes()) == [0, 1, 2]
+    ep = [e for p in demos for e in read_episodes(p)][1]
+    want = np.concatenate([ep.slave.theta, ep.slave.dtheta, ep.slave.tau], axis=1)[::20].astype(np.float32)
+    rows: dict[int, list[float]] = {}
+    for chunk in reader.stream(1):
+        if chunk.entity_path == "/observation.state":
+            b = chunk.to_record_batch().to_pydict()
+            if "frame_index" in b:
+                rows.update(zip(b["frame_index"], b["Scalars:scalars"], strict=True))
+    assert sorted(rows) == list(range(len(want)))
+    np.testing.assert_array_equal(np.array([rows[i] for i in sorted(rows)], dtype=np.float32), want)
