@@ -125,6 +125,12 @@ def test_video_refusals_are_one_line(tmp_path: Path) -> None:
         assert r.exit_code != 0, extra
         assert words in r.output and len(r.output.strip().splitlines()) == 1, r.output
     assert not list(tmp_path.rglob("*.gif")) and not list(tmp_path.glob(".x*"))
+    # refused before anything is written: no recording file is begun for a video that cannot be made
+    r = run(cli, ["record", "--out", str(tmp_path / "r.h5"), "--duration", "0.1", "--video", str(tmp_path / "x.avi")])
+    assert r.exit_code != 0 and ".mp4 or .gif" in r.output and not (tmp_path / "r.h5").exists()
+    r = run(cli, ["play", "--replay", str(demo), "--duration", "0.1", "--record", str(tmp_path / "p.h5"), "--realtime",
+                  "--video", str(tmp_path / "x.gif")])
+    assert r.exit_code != 0 and "lock-step" in r.output and not (tmp_path / "p.h5").exists()
 
 
 def test_no_offscreen_gl_is_one_line(tmp_path: Path) -> None:

@@ -73,12 +73,13 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     played open loop through the same controller (the motion-copying baseline)."""
     from kinova_bcil.tasks.experiment import PLAY_EXTRAS, play_run, replay_arrays
     from kinova_bcil.tasks.record import episode_attrs
-    from kinova_bcil.tasks.video import VideoSpec
+    from kinova_bcil.tasks.video import checked_spec
 
     if (model is None) == (replay_file is None):
         raise click.UsageError("give a MODEL to play, or --replay DATA.h5 for the motion-copying baseline")
     ch = parse_change(change)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    spec = checked_spec(video, realtime, is_sim(slave_interface))
     if record_file:
         try:
             check_writable(Path(record_file))
@@ -117,7 +118,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
         report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
                           realtime=realtime, listeners=listeners, label=label,
                           simulated=is_sim(slave_interface), blend_in=blend_in,
-                          video=VideoSpec(video) if video else None)
+                          video=spec)
     finally:
         close_view(lv, view_save)
         if ep is not None:

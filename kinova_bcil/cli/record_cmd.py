@@ -69,6 +69,9 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     gap = _parse_gap(reach_gap)
     push = _parse_push(slave_push)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    from kinova_bcil.tasks.video import VideoRecorder, checked_spec, phase_text, recording_video
+
+    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     # every check that can fail happens before an arm moves
     try:
         check_writable(path)
@@ -102,29 +105,26 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         if not quiet:
             click.echo(f"  {r.name}: {r.samples} samples, {r.reason}", err=True)
 
-    from kinova_bcil.tasks.video import VideoRecorder, VideoSpec, phase_text, recording_video
-
     films: list[VideoRecorder] = []  # one video of all episodes, bound to each episode's slave in turn
 
     def filmed(world: Any) -> None:
         title = f"episode {current[0]}, mop {world.slave.mop_length * 1000:.0f} mm"
         if not films:
-            assert video is not None
-            film = stack.enter_context(recording_video(VideoSpec(video), world.slave, phase_text(world.operator.cfg),
-                                                       title, realtime))
+            film = stack.enter_context(recording_video(spec, world.slave, phase_text(world.operator.cfg), title,
+                                                       realtime))
             assert film is not None
             films.append(film)
         else:
             films[0].bind(world.slave, title, phase_text(world.operator.cfg))
 
-    listeners = [lambda s: films[0](s)] if video else []
+    listeners = [lambda s: films[0](s)] if spec else []
     lv = live_view(view, view_save, setup.loop.control_period)
     if lv is not None:
         listeners.append(lv)
     with contextlib.ExitStack() as stack:
         try:
             reports = record_simulated(plan, setup, master, slave, listeners, on_episode=started, on_done=done,
-                                       on_world=filmed if video else None)
+                                       on_world=filmed if spec else None)
         finally:
             close_view(lv, view_save)
     click.echo(table(["episode", "mop m", "samples", "completed", "contact %", "rms err rad", "x realtime",

@@ -92,9 +92,10 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     """
     from kinova_bcil.tasks.mopping import build_world
     from kinova_bcil.tasks.session import StatusLine, run_teleop
-    from kinova_bcil.tasks.video import VideoSpec, phase_text, recording_video
+    from kinova_bcil.tasks.video import checked_spec, phase_text, recording_video
 
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
     world = None
@@ -111,7 +112,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     try:
         if lv is not None:
             listeners.append(lv)
-        with recording_video(VideoSpec(video) if video else None, world.slave if world else None, phase_text(op),
+        with recording_video(spec, world.slave if world else None, phase_text(op),
                              "teleoperation", realtime) as vid:
             result = run_teleop(master, slave, setup, duration, realtime, [*listeners, *([vid] if vid else [])],
                                 extras=world.extras if world else None)

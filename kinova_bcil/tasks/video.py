@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import importlib.util
 import os
 import queue
 import sys
@@ -144,6 +145,22 @@ def _umask() -> int:
     return mask
 
 
+def check_target(path: Path) -> Path:
+    """The folder a video goes to, after checking the suffix (.mp4 or .gif), the folder and the MP4 encoder.
+
+    :raises VideoError: one line saying what to change.
+    """
+    suffix = path.suffix.lower()
+    if suffix not in (".mp4", ".gif"):
+        raise VideoError(f"{path}: give a .mp4 or .gif file for the video")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise VideoError(f"{path}: folder {parent} does not exist or is not writable")
+    if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
+        raise VideoError("an MP4 video needs imageio-ffmpeg: pip install 'kinova-bcil[video]' (or write a .gif)")
+    return parent
+
+
 class FrameWriter:
     """Writes frames to an MP4 (ffmpeg from imageio-ffmpeg) or a GIF (Pillow) on a thread of its own, into a
     temporary file renamed onto the target by `close()`; `abort()` removes it."""
@@ -152,19 +169,12 @@ class FrameWriter:
         self.path = Path(path)
         self.fps = fps
         self.size = size  # (width, height)
+        parent = check_target(self.path)
         suffix = self.path.suffix.lower()
-        if suffix not in (".mp4", ".gif"):
-            raise VideoError(f"{path}: give a .mp4 or .gif file for the video")
         if suffix == ".mp4":
-            try:
-                import imageio_ffmpeg
-            except ImportError:
-                raise VideoError("an MP4 video needs imageio-ffmpeg: pip install 'kinova-bcil[video]' "
-                                 "(or write a .gif)") from None
+            import imageio_ffmpeg
+
             self._ffmpeg: Any = imageio_ffmpeg
-        parent = self.path.parent if str(self.path.parent) else Path(".")
-        if not parent.is_dir() or not os.access(parent, os.W_OK):
-            raise VideoError(f"{path}: folder {parent} does not exist or is not writable")
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=f".tmp{suffix}", dir=parent)
         os.close(fd)
         self._tmp = Path(tmp)
@@ -333,6 +343,25 @@ class VideoSpec:
 
     def recorder(self, arm: SimArm, phase: PhaseFn | None = None, title: str = "") -> VideoRecorder:
         return VideoRecorder(arm, self.path, self.fps, self.size, phase, self.title or title, self.window)
+
+
+def checked_spec(path: Path | str | None, realtime: bool, simulated: bool) -> VideoSpec | None:
+    """The VideoSpec a command's --video asks for, checked before anything runs or is written (None: no video).
+
+    :raises VideoError: one line: not the simulator, --realtime, a bad suffix or folder, no MP4 encoder, or no
+        offscreen OpenGL here.
+    """
+    if path is None:
+        return None
+    p = Path(path)
+    if not simulated:
+        raise VideoError("--video renders the simulated world: it needs kinova-sim arms")
+    if realtime:
+        raise VideoError("--video renders in the loop's thread, so only in lock-step runs: drop --realtime")
+    check_target(p)
+    if gl_available() is None:
+        gl_context(16, 16)  # raises the one line that names the missing system package
+    return VideoSpec(p)
 
 
 @contextlib.contextmanager
