@@ -21,6 +21,7 @@ from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_play
+from kinova_bcil.tasks.video import VideoSpec, recording_video, window_phase
 from kinova_bcil.types import CycleSample
 
 Arr = npt.NDArray[np.float64]
@@ -77,6 +78,7 @@ class PlayReport:
     trace: Trace
     refused: int = 0
     clipped: int = 0  # network steps whose input lay beyond the training range and was clipped (policy runs)
+    video: Path | None = None  # the run's video, when one was asked for
 
 
 def stroke_window(op: OperatorConfig | None = None) -> tuple[float, float]:
@@ -99,8 +101,10 @@ def play_run(
     window: tuple[float, float] | None = None,
     simulated: bool = True,
     blend_in: float = 1.0,
+    video: VideoSpec | None = None,
 ) -> PlayReport:
-    """One autonomous run on the slave; on the simulator the mopping world is built for it."""
+    """One autonomous run on the slave; on the simulator the mopping world is built for it (and, with `video`,
+    filmed)."""
     tcfg = slave or TransportConfig(channel="slave")
     world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
     if world is not None and change is not None:
@@ -112,10 +116,13 @@ def play_run(
         holder["runner"] = r
 
     try:
-        result = run_play(
-            tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
-            listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep, blend_in=blend_in,
-        )
+        phase = window_phase(window or stroke_window())
+        with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
+            result = run_play(
+                tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
+                listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
+                on_runner=keep, blend_in=blend_in,
+            )
     finally:
         if world is not None:
             world.release()
@@ -124,7 +131,7 @@ def play_run(
     runner = holder.get("runner")
     refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
     clipped = int(getattr(predictor, "out_of_range_count", 0))
-    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped)
+    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped, video.path if video else None)
 
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:
