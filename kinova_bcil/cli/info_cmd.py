@@ -8,7 +8,6 @@ import click
 
 from kinova_bcil.cli.common import bcil_errors, load_arm, make_transport, table, transport_options
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
-from kinova_bcil.drivers.protocol import StatusFlag
 
 _DEG = 180.0 / math.pi
 
@@ -28,14 +27,14 @@ def info(interface: str, channel: str, bitrate: int, fd: bool, arm_file: str | N
                    f"({'CAN FD' if fd else 'classic CAN'}, {bitrate} bit/s): {len(status)} joints answered")
         rows = []
         for j in range(6):
-            flags = int(status[j].values[0])
             lo, hi = arm_cfg.joint_lower[j], arm_cfg.joint_upper[j]
             rng = "continuous" if hi - lo > 100 else f"{lo * _DEG:.0f}..{hi * _DEG:.0f}"
             rows.append([
                 j, f"{state.theta[j] * _DEG:.2f}", f"{state.dtheta[j] * _DEG:.3f}", f"{state.tau_raw[j]:.3f}",
                 f"{state.tau[j]:.3f}", rng, f"{arm_cfg.velocity_limit[j] * _DEG:.0f}", f"{arm_cfg.torque_limit[j]:.0f}",
-                "velocity" if flags & StatusFlag.VELOCITY_MODE else "idle",
+                f"{status[j].values[0]:.2f}",
             ])
         click.echo(table(
-            ["joint", "theta deg", "dtheta deg/s", "tau Nm", "tau_gf Nm", "range deg", "vmax deg/s", "tmax Nm", "mode"],
+            ["joint", "theta deg", "dtheta deg/s", "tau Nm", "tau_gf Nm", "range deg", "vmax deg/s", "tmax Nm",
+             "current A"],
             rows))

@@ -86,9 +86,10 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     mopping strokes while the slave holds a mop over a desk.
     """
     from kinova_bcil.tasks.mopping import build_world
-    from kinova_bcil.tasks.session import StatusLine, run_teleop
+    from kinova_bcil.tasks.session import StatusLine, host_gravity, run_teleop
 
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    setup.gravity = host_gravity(slave_channel, mop_length, master_channel)
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
     world = None

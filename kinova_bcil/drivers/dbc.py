@@ -2,47 +2,39 @@
 
 Generated from `protocol.LAYOUTS`, so the file cannot drift from the code: `python -m kinova_bcil.drivers.dbc`
 prints it, and a test compares it with the copy shipped in `data/kinova_gen2.dbc`. It describes the CAN FD form
-(one 16-byte frame a message, 32 bytes for a group command); classic-CAN captures split the 16-byte messages in
-two frames (see protocol.py).
+(one 16-byte frame a message); classic-CAN captures split each message in two frames (see protocol.py).
 """
 
 from __future__ import annotations
 
 from kinova_bcil.drivers import protocol as P
 
-_NODE = {P.HOST: "HOST", P.BROADCAST: "ALL", **{a: f"J{a - P.JOINT_BASE}" for a in P.JOINTS}}
+_NODE = {P.HOST: "HOST", **{a: f"J{a - P.JOINT_BASE}" for a in P.JOINTS}}
 
-# (command, sender side): which (src, dst) pairs occur on the bus
-_FROM_HOST = {
-    P.Command.SET_MODE: [P.BROADCAST, *P.JOINTS],
-    P.Command.VELOCITY_CMD: list(P.JOINTS),
-    P.Command.POSITION_CMD: list(P.JOINTS),
-    P.Command.TORQUE_CMD: list(P.JOINTS),
-    P.Command.GROUP_VELOCITY_CMD: [P.BROADCAST],
-    P.Command.GROUP_POSITION_CMD: [P.BROADCAST],
-    P.Command.GROUP_TORQUE_CMD: [P.BROADCAST],
-    P.Command.STATE_REQUEST: [P.BROADCAST],
-    P.Command.STATUS_REQUEST: list(P.JOINTS),
-    P.Command.HEARTBEAT: [P.BROADCAST],
-}
-_FROM_JOINT = [P.Command.MODE_REPLY, P.Command.JOINT_STATE, P.Command.STATUS, P.Command.ERROR, P.Command.HEARTBEAT]
+# the messages a joint sends; every other one goes from the host to each joint
+_FROM_JOINT = frozenset(
+    (
+        P.Command.POSITION, P.Command.POSITION_CURRENT, P.Command.ALL_VALUES_1, P.Command.ALL_VALUES_2,
+        P.Command.ALL_VALUES_3, P.Command.REPORT_ERROR, P.Command.NACK, P.Command.ACK, P.Command.TORQUE_VALIDATION,
+        P.Command.SWITCH_MODE_REPLY,
+    )
+)
 
 
 def frames() -> list[tuple[P.Command, int, int]]:
-    out = [(c, P.HOST, d) for c, dsts in _FROM_HOST.items() for d in dsts]
-    out += [(c, j, P.HOST) for c in _FROM_JOINT for j in P.JOINTS]
-    return out
+    """(command, src, dst) of every message that occurs on the bus."""
+    return [(c, j, P.HOST) if c in _FROM_JOINT else (c, P.HOST, j) for c in P.Command for j in P.JOINTS]
 
 
 def dbc_text() -> str:
     lines = [
-        'VERSION "kinova-bcil gen2 1"',
+        'VERSION "kinova-bcil gen2 rs485 2"',
         "",
         "NS_ :",
         "",
         "BS_:",
         "",
-        "BU_: HOST ALL " + " ".join(f"J{i}" for i in range(P.N_JOINTS)),
+        "BU_: HOST " + " ".join(f"J{i}" for i in range(P.N_JOINTS)),
         "",
     ]
     valtypes: list[str] = []
@@ -52,7 +44,7 @@ def dbc_text() -> str:
         can_id = P.make_id(command, src, dst)
         dbc_id = can_id | 0x80000000
         name = f"{command.name}_{_NODE[src]}_{_NODE[dst]}"
-        lines.append(f"BO_ {dbc_id} {name}: {P.FD_BYTES[command]} {_NODE[src]}")
+        lines.append(f"BO_ {dbc_id} {name}: {P.MESSAGE_BYTES} {_NODE[src]}")
         for i, f in enumerate(lay.fields):
             sign = "-" if f.fmt == "f" else "+"
             rng = "[-3.4E+038|3.4E+038]" if f.fmt == "f" else "[0|4294967295]"

@@ -1,29 +1,28 @@
-"""The Gen2 actuator message set, carried as CAN frames.
+"""The Gen2 actuators' RS-485 message set, carried as CAN frames.
 
-A Gen2 actuator message is {int16 command, uint8 source, uint8 destination, 16 data bytes}. On CAN the three
-header fields go in a 29-bit extended identifier and the data in the payload:
+A Gen2 actuator message is {int16 command, uint8 source, uint8 destination, 16 data bytes} (four float32 or uint32
+words). The codes and payloads are the real actuators' (research/kinova-gen2-sdk.md names the public sources: the
+command codes from Kinova's comm-layer header as kinova-ros ships it, the payloads from abr_jaco2 and
+drake-jaco-driver). On CAN the three header fields go in a 29-bit extended identifier and the data in the payload:
 
     bit 28      part: 0 for the first (or only) frame, 1 for the second half of a split message
     bits 16-27  command (12 bits)
     bits 8-15   source address
     bits 0-7    destination address
 
-With CAN FD a message is one frame of 16 data bytes. On classic CAN (8 bytes a frame) a message whose layout needs
-more than 8 bytes is split into two frames, part 0 and part 1, that `Reassembler` joins again.
+With CAN FD a message is one frame of 16 data bytes; on classic CAN (8 bytes a frame) it is split into two frames,
+part 0 and part 1, that `Reassembler` joins again. `rs485_fields` and `rs485_frame` are the one mapping between a
+CAN FD frame and an RS485_Message's four fields, for a bus that passes frames to Kinova's SDK.
 
-Group commands (CAN FD only) carry all six joints' commands in one broadcast frame of 32 data bytes: six float32
-values, joint 0 first, and the sequence number. Each joint takes its own value, exactly as if it had received its
-own command message. They exist because the cyclic command is the bulk of the host's traffic: one frame instead
-of six per period means five fewer arbitrations on the bus and five fewer frames for the host to build and send
-(a Gen2 actuator message is 16 bytes, which is why the classic and per-joint forms stay: classic CAN would need
-four frames for a group, no better than six single ones, and a single joint can still be commanded alone).
+What the host uses: get position (0x01, answered by 0x02), the position command with all values (0x14: f[0] = f[1]
+= target angle; f[2] the torque command in torque mode), answered by 0x15 (current, position, speed, torque with
+gravity in it), 0x16 and 0x17; the control-mode switch (0x203, answered by 0x204); the error report (0x30) and clear
+fault (0x33). The messages that write an actuator's configuration (limits, gains, filters, the torque sensor's zero
+and gain) are known by name so a capture decodes, and `encode` refuses them: nothing in this project sends one.
 
-Wire units are the Gen2's own (degrees, degrees per second, Nm); the driver converts to SI at its interface.
-Addresses: host 0x00, joints 0x10-0x15, broadcast 0xFF. The command numbers are this project's mapping of the Gen2
-actuator commands; `data/kinova_gen2.dbc` publishes the same layout for standard CAN tools.
-
-Decoding checks the identifier, the length and (for float fields) that every value is finite, and raises
-`ProtocolError` naming what was wrong: a frame that fails is never used.
+Wire units are the actuators' own (degrees, degrees per second, Nm, A); the driver converts to SI at its interface.
+Addresses: host 0x00, joints 0x10-0x15. Decoding checks the identifier, the length and (for float fields) that every
+value is finite, and raises `ProtocolError` naming what was wrong: a frame that fails is never used.
 """
 
 from __future__ import annotations
@@ -43,7 +42,6 @@ HOST = 0x00
 JOINT_BASE = 0x10
 N_JOINTS = 6
 JOINTS = tuple(range(JOINT_BASE, JOINT_BASE + N_JOINTS))
-BROADCAST = 0xFF
 MESSAGE_BYTES = 16
 CLASSIC_BYTES = 8
 
@@ -53,35 +51,73 @@ _CMD_MASK = 0xFFF
 
 
 class Command(IntEnum):
-    HEARTBEAT = 0x001  # either way: liveness; a joint answers a host heartbeat with its own
-    SET_MODE = 0x010  # host -> joint: enter velocity mode or leave it (idle: brake and hold)
-    MODE_REPLY = 0x011  # joint -> host: mode now in force
-    VELOCITY_CMD = 0x020  # host -> joint: joint velocity command
-    POSITION_CMD = 0x021  # host -> joint: joint position command (position-controlled arms)
-    TORQUE_CMD = 0x022  # host -> joint: joint torque command (torque-controlled arms, the original method)
-    GROUP_VELOCITY_CMD = 0x023  # host -> all joints (broadcast, CAN FD): the six velocity commands in one frame
-    GROUP_POSITION_CMD = 0x024  # host -> all joints (broadcast, CAN FD): the six position commands
-    GROUP_TORQUE_CMD = 0x025  # host -> all joints (broadcast, CAN FD): the six torque commands
-    STATE_REQUEST = 0x030  # host -> joints (broadcast): cyclic state request; the simulator steps one period
-    JOINT_STATE = 0x031  # joint -> host: position, velocity, torque, gravity-free torque
-    STATUS_REQUEST = 0x040  # host -> joint
-    STATUS = 0x041  # joint -> host: status flags, error code, temperature, current
-    ERROR = 0x042  # joint -> host, unsolicited: an error the joint raised
+    GET_POSITION = 0x001  # host -> joint: request the joint's values (the actuator does not move)
+    POSITION = 0x002  # joint -> host: current, position, speed, torque
+    START_SERVO = 0x003  # host -> joint: start the actuator's position loop
+    STOP_SERVO = 0x004  # host -> joint: stop it
+    FEEDTHROUGH = 0x009  # host -> joint: bypass the PID (needs the gains written to zero first)
+    POSITION_CMD = 0x010  # host -> joint: position command (answered by 0x11)
+    POSITION_CURRENT = 0x011  # joint -> host: position and current
+    POSITION_CMD_ALL = 0x014  # host -> joint: position command answered by 0x15, 0x16 and 0x17; torque in f[2]
+    ALL_VALUES_1 = 0x015  # joint -> host: current, position, speed, torque (gravity in it)
+    ALL_VALUES_2 = 0x016  # joint -> host: temperature x 100 in the high half of u[3] (and accelerations)
+    ALL_VALUES_3 = 0x017  # joint -> host: further values, not used here
+    JOINT_LIMITS = 0x021  # host -> joint, configuration write: the joint's maximum and minimum position
+    KP_GAIN = 0x024  # configuration write: the position loop's Kp
+    KI_KD_GAIN = 0x025  # configuration write: Ki and Kd
+    PROGRAM_JOINT_ZERO = 0x026  # configuration write: the actual position becomes zero
+    REPORT_ERROR = 0x030  # joint -> host: an error the actuator raised, its type in u[1]
+    CLEAR_ERROR = 0x033  # host -> joint: clear the fault flag
+    NACK = 0x03E  # joint -> host: a message refused
+    ACK = 0x03F  # joint -> host: a message accepted
+    PID_FILTERS = 0x040  # configuration write: the PID's filters
+    TORQUE_SENSOR_ZERO = 0x041  # configuration write: the torque sensor's zero
+    TORQUE_SENSOR_GAIN = 0x042  # configuration write: the torque sensor's gain
+    CONFIG_43 = 0x043  # configuration writes (encoder, advanced PID): 0x43-0x45
+    CONFIG_44 = 0x044
+    CONFIG_45 = 0x045
+    POSITION_TORQUE_CMD = 0x200  # host -> joint: position and torque command with fewer replies
+    TORQUE_VALIDATION_REQUEST = 0x201  # host -> joint: torque validation
+    TORQUE_VALIDATION = 0x202  # joint -> host: its answer
+    SWITCH_MODE = 0x203  # host -> joint: u[0] 0 position, 1 torque
+    SWITCH_MODE_REPLY = 0x204  # joint -> host: u[0] 1 position accepted, 257 torque accepted
+
+
+# Messages that change what an actuator is (limits, gains, filters, the sensor's zero and gain, its zero position,
+# its PID bypassed): decoded so a capture reads, never encoded.
+CONFIG_WRITES = frozenset(
+    (
+        Command.FEEDTHROUGH, Command.JOINT_LIMITS, Command.KP_GAIN, Command.KI_KD_GAIN, Command.PROGRAM_JOINT_ZERO,
+        Command.PID_FILTERS, Command.TORQUE_SENSOR_ZERO, Command.TORQUE_SENSOR_GAIN, Command.CONFIG_43,
+        Command.CONFIG_44, Command.CONFIG_45,
+    )
+)
 
 
 class Mode(IntEnum):
-    IDLE = 0
-    VELOCITY = 1
-    POSITION = 2
-    TORQUE = 3
+    """u[0] of SWITCH_MODE."""
+
+    POSITION = 0
+    TORQUE = 1
 
 
-class StatusFlag(IntEnum):
-    VELOCITY_MODE = 1 << 0
-    WATCHDOG_TRIPPED = 1 << 1
-    TORQUE_SATURATED = 1 << 2
-    AT_LIMIT = 1 << 3
-    ERROR = 1 << 4
+# u[0] of SWITCH_MODE_REPLY when the switch was accepted
+MODE_ACCEPTED = {Mode.POSITION: 1, Mode.TORQUE: 257}
+
+
+class ErrorType(IntEnum):
+    """u[1] of REPORT_ERROR."""
+
+    NONE = 0
+    TEMPERATURE = 1
+    TEMPERATURE_2 = 2
+    VELOCITY = 3
+    POSITION_LIMIT = 4
+    ABSOLUTE_POSITION = 5
+    RELATIVE_POSITION = 6
+    COMMAND = 7
+    CURRENT = 8
+    TORQUE = 9
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,50 +146,60 @@ def _u(name: str, unit: str = "") -> Field:
     return Field(name, unit, "I")
 
 
-LAYOUTS: dict[Command, Layout] = {
-    Command.HEARTBEAT: Layout(
-        Command.HEARTBEAT, (_u("counter"), _u("status_flags"), _f("uptime", "s")), "liveness"
-    ),
-    Command.SET_MODE: Layout(
-        Command.SET_MODE, (_u("mode"), _u("watchdog_ms", "ms")), "idle (0), velocity (1), position (2), torque (3)"
-    ),
-    Command.MODE_REPLY: Layout(Command.MODE_REPLY, (_u("mode"), _u("status_flags")), "mode now in force"),
-    Command.VELOCITY_CMD: Layout(
-        Command.VELOCITY_CMD, (_f("velocity", "deg/s"), _u("seq")), "joint velocity command"
-    ),
-    Command.POSITION_CMD: Layout(
-        Command.POSITION_CMD, (_f("position", "deg"), _u("seq")), "joint position command"
-    ),
-    Command.TORQUE_CMD: Layout(Command.TORQUE_CMD, (_f("torque", "Nm"), _u("seq")), "joint torque command"),
-    Command.GROUP_VELOCITY_CMD: Layout(
-        Command.GROUP_VELOCITY_CMD,
-        (*(_f(f"velocity_{j}", "deg/s") for j in range(N_JOINTS)), _u("seq")),
-        "the six joints' velocity commands, joint 0 first",
-    ),
-    Command.GROUP_POSITION_CMD: Layout(
-        Command.GROUP_POSITION_CMD,
-        (*(_f(f"position_{j}", "deg") for j in range(N_JOINTS)), _u("seq")),
-        "the six joints' position commands, joint 0 first",
-    ),
-    Command.GROUP_TORQUE_CMD: Layout(
-        Command.GROUP_TORQUE_CMD,
-        (*(_f(f"torque_{j}", "Nm") for j in range(N_JOINTS)), _u("seq")),
-        "the six joints' torque commands, joint 0 first",
-    ),
-    Command.STATE_REQUEST: Layout(Command.STATE_REQUEST, (_u("seq"),), "cyclic state request"),
-    Command.JOINT_STATE: Layout(
-        Command.JOINT_STATE,
-        (_f("position", "deg"), _f("velocity", "deg/s"), _f("torque", "Nm"), _f("torque_gf", "Nm")),
-        "joint state reply: torque includes gravity, torque_gf is gravity-free",
-    ),
-    Command.STATUS_REQUEST: Layout(Command.STATUS_REQUEST, (_u("seq"),), "status request"),
-    Command.STATUS: Layout(
-        Command.STATUS,
-        (_u("status_flags"), _u("error_code"), _f("temperature", "degC"), _f("current", "A")),
-        "status reply",
-    ),
-    Command.ERROR: Layout(Command.ERROR, (_u("error_code"), _u("detail")), "error raised by a joint"),
-}
+def _words(prefix: str = "u") -> tuple[Field, ...]:
+    return tuple(_u(f"{prefix}{i}") for i in range(4))
+
+
+def _values() -> tuple[Field, ...]:
+    return (_f("current", "A"), _f("position", "deg"), _f("speed", "deg/s"), _f("torque", "Nm"))
+
+
+def _lay(command: Command, fields: tuple[Field, ...], comment: str) -> tuple[Command, Layout]:
+    return command, Layout(command, fields, comment)
+
+
+# Every message is 16 bytes; words whose meaning the sources do not give are carried as raw uint32.
+LAYOUTS: dict[Command, Layout] = dict(
+    (
+        _lay(Command.GET_POSITION, _words(), "request the joint's values"),
+        _lay(Command.POSITION, _values(), "the joint's values: torque with gravity in it"),
+        _lay(Command.START_SERVO, _words(), "start the position loop"),
+        _lay(Command.STOP_SERVO, _words(), "stop the position loop"),
+        _lay(Command.FEEDTHROUGH, (_f("low", "1"), _f("high", "1"), _u("u2"), _u("u3")), "bypass the PID"),
+        _lay(Command.POSITION_CMD, (_f("position", "deg"), _f("position_copy", "deg"), _u("u2"), _u("u3")),
+             "position command; both angles equal"),
+        _lay(Command.POSITION_CURRENT, (_f("current", "A"), _f("position", "deg"), _u("u2"), _u("u3")),
+             "reply to a position command"),
+        _lay(Command.POSITION_CMD_ALL,
+             (_f("position", "deg"), _f("position_copy", "deg"), _f("torque", "Nm"), _u("torque_config")),
+             "position command answered with all values; both angles equal; torque used in torque mode"),
+        _lay(Command.ALL_VALUES_1, _values(), "first reply to 0x14: torque with gravity in it"),
+        _lay(Command.ALL_VALUES_2, _words(), "second reply to 0x14: temperature x 100 in u3 >> 16"),
+        _lay(Command.ALL_VALUES_3, _words(), "third reply to 0x14"),
+        _lay(Command.JOINT_LIMITS, (_f("maximum", "deg"), _f("minimum", "deg"), _u("u2"), _u("u3")),
+             "configuration write: joint limits"),
+        _lay(Command.KP_GAIN, (_f("kp", "1"), _f("kp_copy", "1"), _u("u2"), _u("u3")), "configuration write: Kp"),
+        _lay(Command.KI_KD_GAIN, (_f("ki", "1"), _f("kd", "1"), _u("u2"), _u("u3")), "configuration write: Ki, Kd"),
+        _lay(Command.PROGRAM_JOINT_ZERO, _words(), "configuration write: the actual position is zero"),
+        _lay(Command.REPORT_ERROR, (_u("u0"), _u("error_type"), _u("u2"), _u("u3")), "error raised by a joint"),
+        _lay(Command.CLEAR_ERROR, _words(), "clear the fault flag"),
+        _lay(Command.NACK, _words(), "message refused"),
+        _lay(Command.ACK, _words(), "message accepted"),
+        _lay(Command.PID_FILTERS, _words(), "configuration write: PID filters"),
+        _lay(Command.TORQUE_SENSOR_ZERO, _words(), "configuration write: torque sensor zero"),
+        _lay(Command.TORQUE_SENSOR_GAIN, _words(), "configuration write: torque sensor gain"),
+        _lay(Command.CONFIG_43, _words(), "configuration write"),
+        _lay(Command.CONFIG_44, _words(), "configuration write"),
+        _lay(Command.CONFIG_45, _words(), "configuration write"),
+        _lay(Command.POSITION_TORQUE_CMD, (_f("position", "deg"), _u("u1"), _f("torque", "Nm"), _u("torque_config")),
+             "position and torque command"),
+        _lay(Command.TORQUE_VALIDATION_REQUEST, _words(), "torque validation"),
+        _lay(Command.TORQUE_VALIDATION, _words(), "torque validation answer"),
+        _lay(Command.SWITCH_MODE, (_u("mode"), _u("u1"), _u("u2"), _u("u3")), "0 position, 1 torque"),
+        _lay(Command.SWITCH_MODE_REPLY, (_u("accepted"), _u("u1"), _u("u2"), _u("u3")),
+             "1 position accepted, 257 torque accepted"),
+    )
+)
 
 _STRUCTS: dict[Command, struct.Struct] = {
     c: struct.Struct("<" + "".join(f.fmt for f in lay.fields)) for c, lay in LAYOUTS.items()
@@ -161,19 +207,7 @@ _STRUCTS: dict[Command, struct.Struct] = {
 _FLOAT_IDX: dict[Command, tuple[int, ...]] = {
     c: tuple(i for i, f in enumerate(lay.fields) if f.fmt == "f") for c, lay in LAYOUTS.items()
 }
-# The group command of each single-joint command, and the reverse.
-GROUP_OF: dict[Command, Command] = {
-    Command.VELOCITY_CMD: Command.GROUP_VELOCITY_CMD,
-    Command.POSITION_CMD: Command.GROUP_POSITION_CMD,
-    Command.TORQUE_CMD: Command.GROUP_TORQUE_CMD,
-}
-SINGLE_OF: dict[Command, Command] = {g: c for c, g in GROUP_OF.items()}
-GROUP_COMMANDS = frozenset(GROUP_OF.values())
-GROUP_BYTES = 32  # the CAN FD length that holds a group command's 28 bytes
-# Data bytes of each message's CAN FD frame: the Gen2 message's 16 (shorter layouts zero-padded), 32 for a group.
-FD_BYTES: dict[Command, int] = {c: GROUP_BYTES if c in GROUP_COMMANDS else MESSAGE_BYTES for c in Command}
-_FD_PAD: dict[Command, bytes] = {c: bytes(FD_BYTES[c] - s.size) for c, s in _STRUCTS.items()}
-_VALID_ADDRESSES = frozenset((HOST, BROADCAST, *JOINTS))
+_VALID_ADDRESSES = frozenset((HOST, *JOINTS))
 _COMMAND_BY_VALUE = {int(c): c for c in Command}
 
 
@@ -206,65 +240,86 @@ def split_id(arbitration_id: int) -> tuple[int, int, int, int]:
     )
 
 
+def rs485_fields(msg: can.Message) -> tuple[int, int, int, bytes]:
+    """The RS485_Message of one CAN FD frame: (command, source, destination, the 16 data bytes).
+
+    :param msg: a frame of this layout (extended identifier, part 0, 16 data bytes)
+    :returns: the four fields of the RS-485 message, unchecked beyond the frame's shape
+    :raises ProtocolError: a frame that is not one whole Gen2 message
+    """
+    aid = msg.arbitration_id
+    if not msg.is_extended_id or aid >> 28 or len(msg.data) != MESSAGE_BYTES:
+        raise ProtocolError(f"frame 0x{aid:X}: not one whole Gen2 message (extended id, part 0, 16 bytes)")
+    return (aid >> _CMD_SHIFT) & _CMD_MASK, (aid >> 8) & 0xFF, aid & 0xFF, bytes(msg.data)
+
+
+def rs485_frame(command: int, src: int, dst: int, data: bytes, timestamp: float = 0.0) -> can.Message:
+    """The CAN FD frame of one RS485_Message (the inverse of `rs485_fields`).
+
+    :param command: the message's command code (12 bits)
+    :param src: source address; :param dst: destination address
+    :param data: its 16 data bytes
+    :param timestamp: the frame's timestamp (s)
+    :raises ProtocolError: data not 16 bytes, or a field out of range
+    """
+    if len(data) != MESSAGE_BYTES or not 0 <= command <= _CMD_MASK or not 0 <= src <= 0xFF or not 0 <= dst <= 0xFF:
+        raise ProtocolError(f"RS-485 message 0x{command:X} {src:#x}->{dst:#x}: not a 12-bit code, 8-bit addresses "
+                            f"and 16 data bytes")
+    return can.Message(timestamp=timestamp, arbitration_id=make_id(command, src, dst), is_extended_id=True,
+                       is_fd=True, bitrate_switch=True, data=data)
+
+
 def joint_address(index: int) -> int:
     if not 0 <= index < N_JOINTS:
         raise ValueError(f"joint index {index} outside 0..{N_JOINTS - 1}")
     return JOINT_BASE + index
 
 
-def encode(command: Command, src: int, dst: int, values: tuple[float | int, ...], fd: bool = True) -> list[can.Message]:
-    """Frames carrying one message: one on CAN FD, one or two on classic CAN."""
-    s = _STRUCTS[command]
+def pack(command: Command, values: tuple[float | int, ...]) -> bytes:
+    """The 16 data bytes of a message; ProtocolError on a value that does not fit or a non-finite float."""
     try:
-        payload = s.pack(*values)
+        payload = _STRUCTS[command].pack(*values)
     except struct.error as e:
         raise ProtocolError(f"{command.name}: cannot encode {values!r}: {e}") from None
     if not math.isfinite(sum(values)):
         bad = next(i for i in _FLOAT_IDX[command] if not math.isfinite(values[i]))
         raise ProtocolError(f"{command.name}: field {LAYOUTS[command].fields[bad].name} is not finite")
+    return payload
+
+
+def encode(command: Command, src: int, dst: int, values: tuple[float | int, ...], fd: bool = True) -> list[can.Message]:
+    """Frames carrying one message: one on CAN FD, two on classic CAN. A configuration write is refused."""
+    if command in CONFIG_WRITES:
+        raise ProtocolError(f"{command.name} (0x{int(command):02X}) writes an actuator's configuration: never sent")
+    payload = pack(command, values)
     if fd:
-        return [
-            can.Message(
-                arbitration_id=make_id(command, src, dst),
-                is_extended_id=True,
-                is_fd=True,
-                bitrate_switch=True,
-                data=payload + _FD_PAD[command],
-            )
-        ]
-    if command in GROUP_COMMANDS:
-        raise ProtocolError(f"{command.name}: a group command needs CAN FD; send one command per joint on classic CAN")
-    if len(payload) <= CLASSIC_BYTES:
-        return [can.Message(arbitration_id=make_id(command, src, dst), is_extended_id=True, data=payload)]
+        return [rs485_frame(command, src, dst, payload)]
     return [
         can.Message(arbitration_id=make_id(command, src, dst, 0), is_extended_id=True, data=payload[:CLASSIC_BYTES]),
         can.Message(arbitration_id=make_id(command, src, dst, 1), is_extended_id=True, data=payload[CLASSIC_BYTES:]),
     ]
 
 
-def fast_encoder(command: Command, src: int, dst: int, fd: bool = True) -> Callable[..., can.Message]:
-    """A function values -> one frame for a fixed (command, src, dst): the hot path of the cyclic messages.
+def fast_encoder(command: Command, src: int, dst: int) -> Callable[..., can.Message]:
+    """A function values -> one CAN FD frame for a fixed (command, src, dst): the hot path of the cyclic messages.
 
-    It skips the generic path's look-ups; values must be finite (the caller has checked them) and the layout must
-    fit one frame (always on FD; on classic CAN only layouts of at most 8 bytes)."""
+    It skips the generic path's look-ups; values must be finite (the caller has checked them)."""
+    if command in CONFIG_WRITES:
+        raise ProtocolError(f"{command.name} writes an actuator's configuration: never sent")
     s = _STRUCTS[command]
-    if not fd and s.size > CLASSIC_BYTES:
-        raise ValueError(f"{command.name} needs two classic frames; use encode()")
     arb = make_id(command, src, dst)
-    pad = _FD_PAD[command] if fd else b""
-    pack = s.pack
+    pack_ = s.pack
     msg = can.Message
     if not _SLOTS_KNOWN:
         def enc_kw(*values: float | int) -> can.Message:
-            return msg(arbitration_id=arb, is_extended_id=True, is_fd=fd, bitrate_switch=fd, data=pack(*values) + pad)
+            return msg(arbitration_id=arb, is_extended_id=True, is_fd=True, bitrate_switch=True, data=pack_(*values))
 
         return enc_kw
     new = msg.__new__
-    dlc = s.size + len(pad)
 
     def enc(*values: float | int) -> can.Message:
         # every slot of can.Message set directly: the keyword constructor costs three times as much, and this
-        # runs for each of the 13 frames an arm exchanges per period
+        # runs for each of the frames an arm exchanges per period
         m = new(msg)
         m.timestamp = 0.0
         m.arbitration_id = arb
@@ -272,11 +327,11 @@ def fast_encoder(command: Command, src: int, dst: int, fd: bool = True) -> Calla
         m.is_remote_frame = False
         m.is_error_frame = False
         m.channel = None
-        m.dlc = dlc
-        m.data = bytearray(pack(*values) + pad)
-        m.is_fd = fd
+        m.dlc = MESSAGE_BYTES
+        m.data = bytearray(pack_(*values))
+        m.is_fd = True
         m.is_rx = True
-        m.bitrate_switch = fd
+        m.bitrate_switch = True
         m.error_state_indicator = False
         return m
 
@@ -312,9 +367,9 @@ def _check_header(arbitration_id: int, is_extended: bool) -> tuple[Command, int,
 
 def decode_payload(command: Command, src: int, dst: int, payload: bytes) -> Gen2Message:
     s = _STRUCTS[command]
-    if len(payload) < s.size:
+    if len(payload) != s.size:
         raise ProtocolError(f"{command.name} from 0x{src:02X}: {len(payload)} data bytes, needs {s.size}")
-    values = s.unpack_from(payload)
+    values = s.unpack(payload)
     # a sum of float32 values cannot overflow a double, so it is finite exactly when every value is
     if not math.isfinite(sum(values)):
         bad = next(i for i in _FLOAT_IDX[command] if not math.isfinite(values[i]))
@@ -323,27 +378,19 @@ def decode_payload(command: Command, src: int, dst: int, payload: bytes) -> Gen2
 
 
 def decode(msg: can.Message) -> Gen2Message:
-    """Decode one self-contained frame (CAN FD, or a classic message that fits 8 bytes)."""
+    """Decode one self-contained (CAN FD) frame."""
     if msg.is_error_frame or msg.is_remote_frame:
         raise ProtocolError("error or remote frame")
     command, src, dst, part = _check_header(msg.arbitration_id, msg.is_extended_id)
     if part:
         raise ProtocolError(f"{command.name} from 0x{src:02X}: second half of a split message without its first")
-    data = bytes(msg.data)
-    s = _STRUCTS[command]
-    if msg.is_fd and len(data) != FD_BYTES[command]:
-        raise ProtocolError(
-            f"{command.name} from 0x{src:02X}: FD frame of {len(data)} bytes, expected {FD_BYTES[command]}"
-        )
-    if not msg.is_fd and command in GROUP_COMMANDS:
-        raise ProtocolError(f"{command.name} from 0x{src:02X}: a group command comes only on CAN FD")
-    if not msg.is_fd and s.size > CLASSIC_BYTES:
-        raise ProtocolError(f"{command.name} from 0x{src:02X}: needs two classic frames, got one")
-    return decode_payload(command, src, dst, data)
+    if not msg.is_fd:
+        raise ProtocolError(f"{command.name} from 0x{src:02X}: a classic frame holds half a message")
+    return decode_payload(command, src, dst, bytes(msg.data))
 
 
 class Reassembler:
-    """Joins the two halves of split classic-CAN messages; passes FD and short messages straight through."""
+    """Joins the two halves of split classic-CAN messages; passes FD frames straight through."""
 
     def __init__(self) -> None:
         self._first: dict[tuple[int, int, int], bytes] = {}
@@ -354,18 +401,11 @@ class Reassembler:
         if msg.is_fd or msg.is_error_frame or msg.is_remote_frame:
             return decode(msg)
         command, src, dst, part = _check_header(msg.arbitration_id, msg.is_extended_id)
-        if command in GROUP_COMMANDS:
-            raise ProtocolError(f"{command.name} from 0x{src:02X}: a group command comes only on CAN FD")
-        s = _STRUCTS[command]
-        if s.size <= CLASSIC_BYTES:
-            if part:
-                raise ProtocolError(f"{command.name} from 0x{src:02X}: has no second part")
-            return decode_payload(command, src, dst, bytes(msg.data))
         key = (command, src, dst)
         data = bytes(msg.data)
+        if len(data) != CLASSIC_BYTES:
+            raise ProtocolError(f"{command.name} from 0x{src:02X}: half of {len(data)} bytes, expected 8")
         if part == 0:
-            if len(data) != CLASSIC_BYTES:
-                raise ProtocolError(f"{command.name} from 0x{src:02X}: first half of {len(data)} bytes, expected 8")
             if key in self._first:
                 self.orphans += 1
             self._first[key] = data

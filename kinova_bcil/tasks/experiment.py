@@ -7,7 +7,7 @@ trace of what matters for the metrics and the figures, and can record the run in
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ from kinova_bcil.tasks.cycles import Predictor
 from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, run_play
+from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_play
 from kinova_bcil.types import CycleSample
 
 Arr = npt.NDArray[np.float64]
@@ -112,8 +112,9 @@ def play_run(
         holder["runner"] = r
 
     try:
+        play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
         result = run_play(
-            tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
+            tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
             listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep, blend_in=blend_in,
         )
     finally:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -23,7 +23,7 @@ from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.mopping import build_world, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, run_teleop
+from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
 
 
 def software_version() -> str:
@@ -131,6 +131,7 @@ def record_simulated(
             if on_episode:
                 on_episode(first + i, length)
             world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel)
+            ep_setup = replace(setup, gravity=host_gravity(slave.channel, length, master.channel))
             attrs = episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration)
             if plan.slave_push is not None:
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
@@ -141,7 +142,7 @@ def record_simulated(
             holder: list[Runner] = []
             end_reason = "interrupted"
             try:
-                result = run_teleop(master, slave, setup, duration, plan.realtime, [ep, monitor, *listeners],
+                result = run_teleop(master, slave, ep_setup, duration, plan.realtime, [ep, monitor, *listeners],
                                     extras=world.extras, on_runner=holder.append)
                 end_reason = result.reason
             except BaseException as exc:

@@ -9,13 +9,14 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from kinova_bcil.config import ArmConfig, CalibrationConfig, GainsConfig, LoopConfig, TransportConfig
 from kinova_bcil.control.bilateral import BilateralController
-from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+from kinova_bcil.drivers.gravity import ArmGravity
+from kinova_bcil.drivers.kinova_gen2 import GravityModel, KinovaGen2
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, Predictor, TeleopCycle
 from kinova_bcil.types import CycleSample
@@ -27,6 +28,8 @@ class ControlSetup:
     calibration: CalibrationConfig
     loop: LoopConfig
     arm: ArmConfig
+    # the host's gravity model of each arm with its tool, by channel (default: the bare arm); see host_gravity
+    gravity: dict[str, GravityModel] = field(default_factory=dict)
 
     def controller(self) -> BilateralController:
         return BilateralController(self.gains, self.calibration, self.loop.control_period)
@@ -38,7 +41,7 @@ def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Ite
     arms: list[KinovaGen2] = []
     try:
         for t in transports:
-            a = KinovaGen2(t, setup.arm, setup.loop)
+            a = KinovaGen2(t, setup.arm, setup.loop, gravity=setup.gravity.get(t.channel))
             arms.append(a)
             a.connect()
         for a in arms:
@@ -47,6 +50,15 @@ def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Ite
     finally:
         for a in arms:
             a.close()
+
+
+def host_gravity(slave_channel: str, mop_length: float, master_channel: str | None = None) -> dict[str, GravityModel]:
+    """The gravity models the host subtracts from the actuators' torque: the slave holds a mop of `mop_length` (m),
+    the master's hand is bare. For ControlSetup.gravity."""
+    out: dict[str, GravityModel] = {slave_channel: ArmGravity("mop", mop_length)}
+    if master_channel is not None:
+        out[master_channel] = ArmGravity("none")
+    return out
 
 
 class StatusLine:

@@ -29,8 +29,6 @@ from kinova_bcil.types import N_JOINTS, Vec6
 Vec3 = npt.NDArray[np.float64]
 Mode = Literal["idle", "velocity", "position", "torque"]
 _MODES = ("idle", "velocity", "position", "torque")
-# Gain of the position servo of position mode, theta error to velocity command (1/s).
-POSITION_GAIN = 40.0
 Hook = Callable[["SimArm"], Any]
 
 MOP_LENGTH_MIN, MOP_LENGTH_MAX = 0.3, 0.7
@@ -57,6 +55,12 @@ class SimArm:
         self._nsub = c.substeps
         self._kv = c.servo_bandwidth * np.asarray(c.joint_inertia, dtype=np.float64)
         self._ki = c.servo_integral * self._kv
+        # The actuators' position loop (position mode): PID on the angle error, with the target's rate as the
+        # derivative's reference. Kp = servo_integral Kv and Kd = Kv make it the velocity servo above fed with the
+        # target's rate: the same response wherever neither saturates (docs/safety.md, "simulated actuators").
+        self._kp_pos = c.servo_integral * self._kv
+        self._ki_pos = c.position_integral * self._kp_pos
+        self._torque_revert = c.torque_revert
         self._tlim = c.arm.arr("torque_limit")
         self._vlim = c.arm.arr("velocity_limit")
         self._vlim_l: list[float] = self._vlim.tolist()
@@ -104,6 +108,11 @@ class SimArm:
         # times a period, a list item costs a fifth of a numpy element, and step() runs the servo on floats.
         self._cmd: list[float] = [0.0] * N_JOINTS
         self._pos_cmd: list[float] = [0.0] * N_JOINTS
+        self._pos_prev: list[float] = [0.0] * N_JOINTS  # the target at the last step, for the derivative's reference
+        self._pos_integral: list[float] = [0.0] * N_JOINTS
+        self._kp_pos_l: list[float] = self._kp_pos.tolist()
+        self._ki_pos_t: list[float] = (self._ki_pos * self.period).tolist()
+        self.torque_reverts = 0  # times torque mode fell back to holding position after its commands stopped
         self._tau_cmd: list[float] = [0.0] * N_JOINTS
         self._last_cmd: list[float] = [0.0] * N_JOINTS
         self._fresh: list[bool] = [False] * N_JOINTS
@@ -139,10 +148,16 @@ class SimArm:
         self._cmd = [0.0] * N_JOINTS
         self._fresh = [False] * N_JOINTS
         self._braking = [False] * N_JOINTS
+        self._hold_here()
         mujoco.mj_forward(self.model, d)
         self._update_gravity()
         self._drive[:] = self._ff * self._g
         self._read_sensor()
+
+    @property
+    def step_count(self) -> int:
+        """Control periods advanced since the start."""
+        return self._k
 
     @property
     def time(self) -> float:
@@ -154,17 +169,28 @@ class SimArm:
         return self._mode
 
     def set_mode(self, mode: str) -> None:
-        """idle: the brake, the servo holds zero velocity; velocity: the servo follows velocity commands;
-        position: a position loop (gain POSITION_GAIN) feeds the velocity servo; torque: the drive applies the
-        commanded torque directly (a torque-controlled arm, for the original method)."""
+        """idle: the brake, the servo holds zero velocity; velocity: the servo follows velocity commands (a
+        simulator facility: a Gen2 actuator has no velocity command); position: the actuators' PID position loop
+        toward each joint's target, held when commands stop (the bus's mode, as on a real Gen2); torque: the drive
+        applies the commanded torque, and falls back to holding its position `torque_revert` s after the last
+        torque command."""
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
         if mode != self._mode:
             self._cmd = [0.0] * N_JOINTS
             self._fresh = [False] * N_JOINTS
+            if mode in ("position", "torque"):
+                self._hold_here()
+                self._last_cmd = [self._k * self.period] * N_JOINTS
             if mode == "idle":
                 self._brake(np.ones(N_JOINTS, dtype=bool))
         self._mode = mode  # type: ignore[assignment]
+
+    def _hold_here(self) -> None:
+        """Position targets at the present angles: what an actuator does when its position loop takes over."""
+        self._pos_cmd = self._qpos.tolist()
+        self._pos_prev = list(self._pos_cmd)
+        self._pos_integral = [0.0] * N_JOINTS
 
     def _brake(self, joints: npt.NDArray[np.bool_]) -> None:
         # Braking re-anchors the servo where the joint stops, as a position-based actuator latches its angle on
@@ -200,7 +226,7 @@ class SimArm:
             self._braking[joint] = False
 
     def set_position_command(self, joint: int, theta_cmd: float) -> None:
-        """Position command for one joint (rad), used in position mode; feeds the watchdog."""
+        """Position target for one joint (rad), used in position mode; a NaN holds the present angle."""
         if not 0 <= joint < N_JOINTS:
             raise IndexError(f"joint {joint} out of range 0..5")
         v = float(theta_cmd)
@@ -254,7 +280,6 @@ class SimArm:
         if self._hooks:
             for fn in tuple(self._hooks):
                 fn(self)
-        d = self.data
         t = self._k * self.period
         dq = self._qvel.tolist()
         mode = self._mode
@@ -262,9 +287,17 @@ class SimArm:
         # The servo runs on plain floats, joint by joint: on (6,) arrays each numpy call costs about as much as
         # the whole arithmetic of one joint, and this is a large part of a lock-step cycle.
         cmd: list[float]
+        if mode == "torque" and t - min(self._last_cmd) > self._torque_revert:
+            # the actuators leave torque mode when its commands stop, and hold where they are
+            self.torque_reverts += 1
+            self._mode = mode = "position"
+            self._hold_here()
+        if mode == "position":
+            self._position_loop()
+            return
         if mode != "idle":
             last = self._last_cmd
-            if t - min(last) > self._timeout:  # some joint's command may have gone stale
+            if mode == "velocity" and t - min(last) > self._timeout:  # some joint's command may have gone stale
                 stale = [f and (t - lc) > self._timeout for f, lc in zip(fresh, last, strict=True)]
                 if any(stale):
                     st = np.array(stale)
@@ -273,15 +306,13 @@ class SimArm:
                     self._brake(st)
             if mode == "velocity":
                 cmd = self._cmd if all(fresh) else [c if f else 0.0 for c, f in zip(self._cmd, fresh, strict=True)]
-            elif mode == "position":
-                cmd = []
-                for pc, q, vl, f in zip(self._pos_cmd, self._qpos.tolist(), self._vlim_l, fresh, strict=True):
-                    v = POSITION_GAIN * (pc - q)
-                    cmd.append((vl if v > vl else (-vl if v < -vl else v)) if f else 0.0)
             else:
                 cmd = _ZEROS
         else:
             cmd = _ZEROS
+        if mode == "position":
+            self._position_loop()
+            return
         g = self._g.tolist() if self._ff else _ZEROS
         integ = self._integral
         kv, kit, tl = self._kv_l, self._ki_t, self._tlim_l
@@ -316,12 +347,45 @@ class SimArm:
             u_out[j] = u
             # smooth Coulomb friction against motion, held over the period like the servo torque
             friction[j] = -fc[j] * tanh(q * inv_vc)
+        self._apply(u_out, friction)
+
+    def _position_loop(self) -> None:
+        """One period of the six actuators' PID position loops (plain floats, as the velocity servo), then the
+        physics. u = Kd (d target/dt - dtheta) + Kp e + Ki integral(e) + gravity feedforward, saturated at the
+        torque limit; the integral does not wind further into a saturation."""
+        q_l, dq = self._qpos.tolist(), self._qvel.tolist()
+        g = self._g.tolist() if self._ff else _ZEROS
+        pcs, prev, integ = self._pos_cmd, self._pos_prev, self._pos_integral
+        kp, kd, kit, tl = self._kp_pos_l, self._kv_l, self._ki_pos_t, self._tlim_l
+        inv_t = 1.0 / self.period
+        fc, inv_vc, tanh = self._fc_l, self._inv_vc, math.tanh
+        u_out = [0.0] * N_JOINTS
+        friction = [0.0] * N_JOINTS
+        for j in range(N_JOINTS):
+            pc = pcs[j]
+            e = pc - q_l[j]
+            v = dq[j]
+            u = kd[j] * ((pc - prev[j]) * inv_t - v) + kp[j] * e + integ[j] + g[j]
+            prev[j] = pc
+            lim = tl[j]
+            if u > lim or u < -lim:
+                self.saturations[j] += 1
+                if (e > 0.0) == (u > 0.0):
+                    e = 0.0
+                u = lim if u > 0.0 else -lim
+            integ[j] += kit[j] * e
+            u_out[j] = u
+            friction[j] = -fc[j] * tanh(v * inv_vc)
+        self._apply(u_out, friction)
+
+    def _apply(self, u_out: list[float], friction: list[float]) -> None:
+        """Hold the drive torques and friction over the period and advance the physics by it."""
         self._drive[:] = u_out
         self._ctrl[:] = self._drive
         self._qfrc[:] = friction
         if self._has_fext:
             self._apply_external()
-        mujoco.mj_step(self.model, d, self._nsub)
+        mujoco.mj_step(self.model, self.data, self._nsub)
         self._k += 1
         self._update_gravity()
         self._read_sensor()

@@ -42,6 +42,15 @@ class SimConfig(Model):
     servo_integral: float = Field(
         default=20.0, ge=0, description="corner of the servo's integral action: Ki_i = servo_integral * Kv_i (rad/s)"
     )
+    position_integral: float = Field(
+        default=0.0, ge=0, le=50.0,
+        description="corner of the actuators' position-loop integral: Ki_i = position_integral * Kp_i (rad/s); 0 "
+        "matches the velocity servo's response (the gravity feedforward holds the static load)",
+    )
+    torque_revert: float = Field(
+        default=0.2, gt=0, le=1.0, description="torque mode falls back to holding position this long after the "
+        "last torque command (s), as Gen2 actuators do over RS-485",
+    )
     gravity_feedforward: bool = Field(default=True, description="servo adds the model's gravity torque (on/off)")
     viscous: Six = Field(default=[0.2, 0.2, 0.2, 0.05, 0.05, 0.05], description="viscous joint friction (Nm s/rad)")
     coulomb: Six = Field(default=[0.2, 0.2, 0.2, 0.05, 0.05, 0.05], description="Coulomb joint friction (Nm)")

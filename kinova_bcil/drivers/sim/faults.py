@@ -9,21 +9,21 @@ The bus then routes every frame through a `FaultInjector` (`bus.faults`; also `i
 never see the bus object). Without the keyword the bus keeps its plain fast path: no per-frame cost.
 
 What can be injected (times are simulated time, s; random faults start at `start`):
-- drop_rate: each cyclic frame (state request, velocity/position/torque command, single or group, joint state reply)
-  is lost with this probability. A lost state request still lets the world run its period (time passes on the real
-  arm), but no joint answers it; a lost command leaves that joint (all six, for a group command) on its previous
-  command; a lost reply never arrives.
+- drop_rate: each cyclic frame (a position command 0x14, a joint's ALL_VALUES_1 reply) is lost with this
+  probability. A lost command leaves that joint on its previous target, and the world
+  waits (lock-step) until every joint has its command of the period; a lost reply never arrives.
 - delay_rate, delay_cycles: a joint state reply is held back a uniform whole number of cycles in [lo, hi] and then
-  queued behind the replies of the cycle it arrives in (the Gen2 reply has no sequence number, see docs/safety.md).
-- corrupt_rate, corrupt_mode: a joint state reply has a float field set to NaN ("nan") or one random bit of its
+  queued behind the replies of the cycle it arrives in (a Gen2 reply has no sequence number, see docs/safety.md).
+- corrupt_rate, corrupt_mode: a joint's state reply has a float field set to NaN ("nan") or one random bit of its
   16 data bytes flipped ("flip", which may or may not be detectable).
-- spike_rate, spike: a joint state reply's torque fields get `spike` Nm added (one sample).
+- spike_rate, spike: a joint's state reply's torque gets `spike` Nm added (one sample).
 - stuck: a joint's torque reading freezes (at its value when the window opens, or at `value`).
 - silent: a joint transmits nothing (no reply of any kind) for a window; it still hears commands.
 - error_passive: an error frame is queued every cycle of a window (frames still get through).
 - bus_off: every send raises can.CanOperationError for a window, then the bus recovers.
+- errors: a joint raises an actuator error: one REPORT_ERROR (0x30) of the window's type, at its first period.
 
-Connection and mode frames (status, set mode) are subject only to `silent` and `bus_off`: the random faults model
+Connection and mode frames (get position at connect, switch mode) are subject only to `silent` and `bus_off`: the random faults model
 the cyclic traffic, and a connect that fails on one lost frame would say nothing about the loop.
 
 Every injected fault is counted in `FaultCounts` (ground truth for the tests), and for drops the injector also
@@ -45,10 +45,9 @@ from pydantic import Field, field_validator
 from kinova_bcil.config import Model
 from kinova_bcil.drivers import protocol as P
 
-_STATE = P.LAYOUTS[P.Command.JOINT_STATE].struct
-_CYCLIC_TX = frozenset(
-    (P.Command.STATE_REQUEST, P.Command.VELOCITY_CMD, P.Command.POSITION_CMD, P.Command.TORQUE_CMD, *P.GROUP_COMMANDS)
-)
+_STATE = P.LAYOUTS[P.Command.ALL_VALUES_1].struct  # current, position, speed, torque
+_CYCLIC_TX = frozenset((P.Command.POSITION_CMD_ALL,))
+_STATE_REPLIES = frozenset((P.Command.ALL_VALUES_1,))
 
 
 class Window(Model):
@@ -63,6 +62,11 @@ class Window(Model):
 
 class JointWindow(Window):
     joint: int = Field(ge=0, le=P.N_JOINTS - 1, description="joint index 0..5")
+
+
+class ErrorWindow(JointWindow):
+    error_type: int = Field(default=int(P.ErrorType.TORQUE), ge=1, le=9,
+                            description="REPORT_ERROR type the joint raises (protocol.ErrorType)")
 
 
 class StuckWindow(JointWindow):
@@ -91,6 +95,9 @@ class FaultConfig(Model):
     silent: list[JointWindow] = Field(default_factory=list, description="joints that stop answering")
     error_passive: list[Window] = Field(default_factory=list, description="windows with an error frame a cycle")
     bus_off: list[Window] = Field(default_factory=list, description="windows in which every send fails")
+    errors: list[ErrorWindow] = Field(
+        default_factory=list, description="actuator errors: the joint sends REPORT_ERROR (0x30) once a window"
+    )
 
     @field_validator("delay_cycles")
     @classmethod
@@ -138,6 +145,7 @@ class FaultInjector:
         self._stuck_at: dict[int, float] = {}
         self._delivered = [True] * P.N_JOINTS
         self._cycle = -1
+        self._raised: set[int] = set()  # error windows already reported
 
     # ------------------------------------------------------------------ windows
     @staticmethod
@@ -157,18 +165,21 @@ class FaultInjector:
         return rate > 0.0 and t >= self.cfg.start and self._rng.random() < rate
 
     # ------------------------------------------------------------------ host -> joints
-    def drop_host_frame(self, command: int, broadcast: bool, t: float) -> bool:
-        """True when a host frame is lost on the way to the joints."""
+    def drop_host_frame(self, command: int, t: float) -> bool:
+        """True when a host frame is lost on the way to the joints (only the cyclic command ever is)."""
         if command not in _CYCLIC_TX or not self._p(self.cfg.drop_rate, t):
             return False
-        if command == P.Command.STATE_REQUEST:
-            if broadcast:
-                self.counts.dropped_requests += 1
-            else:
-                self.counts.dropped_retries += 1
-        else:
-            self.counts.dropped_commands += 1
+        self.counts.dropped_commands += 1
         return True
+
+    def errors_due(self, t: float) -> list[tuple[int, int]]:
+        """(joint, error type) of each error window that opens by `t` and was not reported yet."""
+        out = []
+        for i, w in enumerate(self.cfg.errors):
+            if i not in self._raised and w.covers(t):
+                self._raised.add(i)
+                out.append((w.joint, w.error_type))
+        return out
 
     def begin_cycle(self, cycle: int) -> None:
         """A broadcast state request (delivered or not) starts a new cycle: close the books of the last one."""
@@ -200,7 +211,7 @@ class FaultInjector:
             self.counts.silenced_frames += 1
             return None
         cmd = (frame.arbitration_id >> 16) & 0xFFF
-        if cmd != P.Command.JOINT_STATE or not frame.is_fd:
+        if cmd not in _STATE_REPLIES or not frame.is_fd:
             return frame
         cfg = self.cfg
         if self._p(cfg.drop_rate, t):
@@ -235,24 +246,24 @@ class FaultInjector:
         return len(self._held)
 
     def _torque_faults(self, frame: can.Message, j: int, t: float) -> can.Message:
-        th, dth, tr, tg = _STATE.unpack_from(frame.data)
+        cur, th, dth, tr = _STATE.unpack_from(frame.data)
         changed = False
         w = next((w for w in self.cfg.stuck if w.joint == j and w.covers(t)), None)
         if w is not None:
             if j not in self._stuck_at:
-                self._stuck_at[j] = tg if w.value is None else w.value
-            tg = tr = self._stuck_at[j]
+                self._stuck_at[j] = tr if w.value is None else w.value
+            tr = self._stuck_at[j]
             self.counts.stuck_replies += 1
             changed = True
         else:
             self._stuck_at.pop(j, None)
         if self._p(self.cfg.spike_rate, t):
-            tr, tg = tr + self.cfg.spike, tg + self.cfg.spike
+            tr += self.cfg.spike
             self.counts.spiked_replies += 1
             changed = True
         if not changed:
             return frame
-        return _with_data(frame, _STATE.pack(th, dth, tr, tg) + bytes(P.MESSAGE_BYTES - _STATE.size))
+        return _with_data(frame, _STATE.pack(cur, th, dth, tr))
 
     def _corrupt(self, frame: can.Message) -> tuple[can.Message, bool]:
         data = bytearray(frame.data)

@@ -13,6 +13,7 @@ from kinova_bcil.drivers.sim.config import SimConfig
 
 _lock = threading.Lock()
 _worlds: dict[str, SimArm] = {}
+_claims: dict[str, object] = {}  # channel -> the bus connected to it
 
 
 def create(channel: str, cfg: SimConfig | None = None) -> SimArm:
@@ -38,6 +39,22 @@ def get_or_create(channel: str, cfg: SimConfig | None = None) -> SimArm:
         return arm
 
 
+def claim(channel: str, owner: object) -> None:
+    """Mark `channel` as connected by `owner`; ValueError when another connection holds it (one arm, one host)."""
+    with _lock:
+        held = _claims.get(channel)
+        if held is not None and held is not owner:
+            raise ValueError(f"simulated arm '{channel}' is already connected; one connection per arm")
+        _claims[channel] = owner
+
+
+def unclaim(channel: str, owner: object) -> None:
+    """End `owner`'s connection to `channel` (no-op if it does not hold it)."""
+    with _lock:
+        if _claims.get(channel) is owner:
+            del _claims[channel]
+
+
 def release(channel: str) -> None:
     with _lock:
         _worlds.pop(channel, None)
@@ -46,6 +63,7 @@ def release(channel: str) -> None:
 def clear() -> None:
     with _lock:
         _worlds.clear()
+        _claims.clear()
 
 
 def channels() -> list[str]:
