@@ -18,27 +18,59 @@ from kinova_bcil.errors import ProtocolError
 
 f32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
 u32 = st.integers(0, 2**32 - 1)
-addresses = st.sampled_from([P.HOST, P.BROADCAST, *P.JOINTS])
+addresses = st.sampled_from([P.HOST, *P.JOINTS])
+
+
+def _values(cmd: P.Command) -> st.SearchStrategy[tuple[float | int, ...]]:
+    return st.tuples(*(f32 if f.fmt == "f" else u32 for f in P.LAYOUTS[cmd].fields))
 
 
 @st.composite
 def messages(draw: st.DrawFn) -> tuple[P.Command, int, int, tuple[float | int, ...]]:
     cmd = draw(st.sampled_from(list(P.Command)))
-    vals = tuple(draw(f32 if f.fmt == "f" else u32) for f in P.LAYOUTS[cmd].fields)
-    return cmd, draw(addresses), draw(addresses), vals
+    return cmd, draw(addresses), draw(addresses), draw(_values(cmd))
 
 
-@given(messages(), st.booleans())
-@settings(max_examples=400, deadline=None)
-def test_encode_then_decode_is_identity(m: tuple[P.Command, int, int, tuple[float | int, ...]], fd: bool) -> None:
-    cmd, src, dst, vals = m
-    if cmd in P.GROUP_COMMANDS and not fd:
-        with pytest.raises(ProtocolError, match="needs CAN FD"):
+def _frames(cmd: P.Command, src: int, dst: int, vals: tuple[float | int, ...], fd: bool) -> list[can.Message]:
+    """The frames of a message, built for configuration writes too (encode refuses those) from its packed bytes."""
+    if cmd not in P.CONFIG_WRITES:
+        return P.encode(cmd, src, dst, vals, fd=fd)
+    data = P.pack(cmd, vals)
+    if fd:
+        return [P.rs485_frame(cmd, src, dst, data)]
+    return [can.Message(arbitration_id=P.make_id(cmd, src, dst, p), data=data[8 * p:8 * p + 8]) for p in (0, 1)]
+
+
+def test_codes_are_the_gen2_actuators() -> None:
+    # research/kinova-gen2-sdk.md: the comm-layer header's codes
+    assert {c.name: int(c) for c in P.Command if c in (
+        P.Command.GET_POSITION, P.Command.POSITION, P.Command.POSITION_CMD_ALL, P.Command.ALL_VALUES_1,
+        P.Command.ALL_VALUES_2, P.Command.ALL_VALUES_3, P.Command.REPORT_ERROR, P.Command.CLEAR_ERROR,
+        P.Command.NACK, P.Command.ACK, P.Command.SWITCH_MODE, P.Command.SWITCH_MODE_REPLY)} == {
+        "GET_POSITION": 0x01, "POSITION": 0x02, "POSITION_CMD_ALL": 0x14, "ALL_VALUES_1": 0x15,
+        "ALL_VALUES_2": 0x16, "ALL_VALUES_3": 0x17, "REPORT_ERROR": 0x30, "CLEAR_ERROR": 0x33, "NACK": 0x3E,
+        "ACK": 0x3F, "SWITCH_MODE": 0x203, "SWITCH_MODE_REPLY": 0x204}
+    assert {int(c) for c in P.CONFIG_WRITES} >= {0x21, 0x24, 0x25, 0x40, 0x41, 0x42}
+    assert P.MODE_ACCEPTED == {P.Mode.POSITION: 1, P.Mode.TORQUE: 257}
+    assert all(lay.struct.size == P.MESSAGE_BYTES for lay in P.LAYOUTS.values())
+    assert set(P.LAYOUTS) == set(P.Command)
+
+
+@pytest.mark.parametrize("cmd", list(P.Command), ids=lambda c: c.name)
+@given(data=st.data(), fd=st.booleans())
+@settings(max_examples=15, deadline=None)
+def test_every_code_round_trips_and_config_writes_are_refused(cmd: P.Command, data: st.DataObject,
+                                                              fd: bool) -> None:
+    src, dst = data.draw(addresses), data.draw(addresses)
+    vals = data.draw(_values(cmd))
+    if cmd in P.CONFIG_WRITES:
+        with pytest.raises(ProtocolError, match="writes an actuator's configuration"):
             P.encode(cmd, src, dst, vals, fd=fd)
-        return
-    frames = P.encode(cmd, src, dst, vals, fd=fd)
-    assert all(len(f.data) <= (P.FD_BYTES[cmd] if fd else 8) for f in frames)
-    assert not fd or len(frames[0].data) == (32 if cmd in P.GROUP_COMMANDS else 16)
+        with pytest.raises(ProtocolError, match="configuration"):
+            P.fast_encoder(cmd, src, dst)
+    frames = _frames(cmd, src, dst, vals, fd)
+    assert len(frames) == (1 if fd else 2)
+    assert all(len(f.data) == (16 if fd else 8) for f in frames)
     r = P.Reassembler()
     out = [r.feed(f) for f in frames]
     msg = out[-1]
@@ -46,6 +78,19 @@ def test_encode_then_decode_is_identity(m: tuple[P.Command, int, int, tuple[floa
     assert msg is not None
     assert (msg.command, msg.src, msg.dst) == (cmd, src, dst)
     assert msg.values == vals  # float32 inputs survive exactly
+    if fd:
+        assert P.rs485_fields(frames[0]) == (int(cmd), src, dst, P.pack(cmd, vals))
+
+
+def test_rs485_mapping_is_the_sdk_message_and_back() -> None:
+    data = struct.pack("<fffI", 10.5, 10.5, 0.0, 0)
+    f = P.rs485_frame(0x14, P.HOST, 0x13, data)
+    assert (f.arbitration_id, f.is_extended_id, f.is_fd, bytes(f.data)) == (0x00140013, True, True, data)
+    assert P.rs485_fields(f) == (0x14, 0x00, 0x13, data)
+    with pytest.raises(ProtocolError, match="16 data bytes"):
+        P.rs485_frame(0x14, 0, 0x13, data[:8])
+    with pytest.raises(ProtocolError, match="not one whole"):
+        P.rs485_fields(can.Message(arbitration_id=P.make_id(0x14, 0, 0x13, 1), data=data, is_fd=True))
 
 
 @given(st.integers(0, 2**32 - 1), st.binary(max_size=64), st.booleans(), st.booleans())
@@ -70,56 +115,38 @@ def test_random_frames_only_raise_protocol_error(arb: int, data: bytes, ext: boo
 
 
 def test_decode_refuses_each_fault_with_a_reason() -> None:
-    [ok] = P.encode(P.Command.JOINT_STATE, 0x10, P.HOST, (1.0, 2.0, 3.0, 4.0))
+    [ok] = P.encode(P.Command.ALL_VALUES_1, 0x10, P.HOST, (1.0, 2.0, 3.0, 4.0))
     with pytest.raises(ProtocolError, match="unknown command"):
         P.decode(can.Message(arbitration_id=P.make_id(0x7FF, 0x10, 0), data=ok.data, is_fd=True))
     with pytest.raises(ProtocolError, match="standard identifier"):
         P.decode(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"12345678"))
-    with pytest.raises(ProtocolError, match="expected 16"):
+    with pytest.raises(ProtocolError, match="needs 16"):
         P.decode(can.Message(arbitration_id=ok.arbitration_id, data=bytes(ok.data[:12]), is_fd=True))
-    nan = struct.pack("<ffff", 1.0, float("nan"), 0.0, 0.0)
-    with pytest.raises(ProtocolError, match="velocity is not finite"):
+    nan = struct.pack("<ffff", 1.0, 2.0, float("nan"), 0.0)
+    with pytest.raises(ProtocolError, match="speed is not finite"):
         P.decode(can.Message(arbitration_id=ok.arbitration_id, data=nan, is_fd=True))
     with pytest.raises(ProtocolError, match="unknown address"):
-        P.decode(can.Message(arbitration_id=P.make_id(P.Command.JOINT_STATE, 0x33, 0), data=ok.data, is_fd=True))
+        P.decode(can.Message(arbitration_id=P.make_id(P.Command.ALL_VALUES_1, 0x33, 0), data=ok.data, is_fd=True))
     with pytest.raises(ProtocolError, match="not finite"):
-        P.encode(P.Command.VELOCITY_CMD, P.HOST, 0x10, (float("inf"), 1))
-
-
-def test_group_command_is_one_fd_frame_and_refused_on_classic_can() -> None:
-    vals = (1.5, -2.0, 3.25, 0.0, -0.5, 7.0, 42)
-    [f] = P.encode(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST, vals)
-    assert f.is_fd and len(f.data) == 32
-    assert struct.unpack_from("<6fI", bytes(f.data)) == vals  # joint 0 first, then the sequence number
-    assert P.decode(f).values == vals
-    fast = P.fast_encoder(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST)(*vals)
-    assert fast.equals(f, timestamp_delta=None)
-    with pytest.raises(ProtocolError, match="expected 32"):
-        P.decode(can.Message(arbitration_id=f.arbitration_id, data=bytes(f.data[:16]), is_fd=True))
-    classic = can.Message(arbitration_id=f.arbitration_id, data=bytes(f.data[:8]))
-    with pytest.raises(ProtocolError, match="only on CAN FD"):
-        P.Reassembler().feed(classic)
-    with pytest.raises(ValueError, match="two classic frames"):
-        P.fast_encoder(P.Command.GROUP_VELOCITY_CMD, P.HOST, P.BROADCAST, fd=False)
+        P.encode(P.Command.POSITION_CMD_ALL, P.HOST, 0x10, (float("inf"), 0.0, 0.0, 0))
+    with pytest.raises(ProtocolError, match="classic frame holds half"):
+        P.decode(can.Message(arbitration_id=ok.arbitration_id, data=bytes(ok.data[:8])))
 
 
 def test_fast_encoder_builds_the_same_frame_as_encode() -> None:
     for cmd, src, dst, vals in [
-        (P.Command.VELOCITY_CMD, P.HOST, 0x12, (-12.5, 7)),
-        (P.Command.STATE_REQUEST, P.HOST, P.BROADCAST, (99,)),
-        (P.Command.JOINT_STATE, 0x15, P.HOST, (1.0, 2.0, 3.0, 4.0)),
+        (P.Command.POSITION_CMD_ALL, P.HOST, 0x12, (-12.5, -12.5, 0.25, 0)),
+        (P.Command.GET_POSITION, P.HOST, 0x10, (0, 0, 0, 0)),
+        (P.Command.ALL_VALUES_1, 0x15, P.HOST, (1.0, 2.0, 3.0, 4.0)),
     ]:
-        for fd in (True, False):
-            if not fd and P.LAYOUTS[cmd].struct.size > 8:
-                continue
-            [ref] = P.encode(cmd, src, dst, vals, fd=fd)
-            got = P.fast_encoder(cmd, src, dst, fd)(*vals)
-            assert got.equals(ref, timestamp_delta=None), (got, ref)
-            assert (got.dlc, got.is_rx, got.channel, got.error_state_indicator) == (ref.dlc, ref.is_rx, None, False)
+        [ref] = P.encode(cmd, src, dst, vals)
+        got = P.fast_encoder(cmd, src, dst)(*vals)
+        assert got.equals(ref, timestamp_delta=None), (got, ref)
+        assert (got.dlc, got.channel, got.error_state_indicator) == (ref.dlc, None, False)
 
 
 def test_classic_split_needs_both_halves() -> None:
-    first, second = P.encode(P.Command.JOINT_STATE, 0x11, P.HOST, (1.0, 2.0, 3.0, 4.0), fd=False)
+    first, second = P.encode(P.Command.ALL_VALUES_1, 0x11, P.HOST, (1.0, 2.0, 3.0, 4.0), fd=False)
     r = P.Reassembler()
     with pytest.raises(ProtocolError, match="second half without its first"):
         r.feed(second)
@@ -140,7 +167,7 @@ def test_cantools_reads_what_we_encode(m: tuple[P.Command, int, int, tuple[float
     if (cmd, src, dst) not in known:
         return
     db = _db()
-    [frame] = P.encode(cmd, src, dst, vals, fd=True)
+    [frame] = _frames(cmd, src, dst, vals, fd=True)
     decoded = db.decode_message(frame.arbitration_id, bytes(frame.data))
     for f, v in zip(P.LAYOUTS[cmd].fields, vals, strict=True):
         assert decoded[f.name] == pytest.approx(v, rel=0, abs=0)
