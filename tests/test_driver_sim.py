@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from kinova_bcil.cli.main import cli
 from kinova_bcil.config import DATA_DIR, TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
 from kinova_bcil.drivers import protocol as P
-from kinova_bcil.drivers.kinova_gen2 import LEAD, KinovaGen2
+from kinova_bcil.drivers.kinova_gen2 import LEAD, STOP_TIME, KinovaGen2
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.bus import KinovaSimBus
 from kinova_bcil.drivers.sim.config import SimConfig
@@ -89,8 +89,8 @@ def test_velocity_step_through_the_driver_settles_and_the_arm_holds_on_exit() ->
             s = d.read()
             d.command(cmd)
         assert abs(s.dtheta[0] - 0.3) < 0.015
-    # leaving the context set every target at the measured angle: the actuators hold there
-    np.testing.assert_allclose(arm._pos_cmd, s.theta, atol=1e-6)
+    # leaving the context set every target where the arm comes to rest: the actuators hold there
+    np.testing.assert_allclose(arm._pos_cmd, s.theta + s.dtheta * STOP_TIME, atol=1e-6)
     assert arm.mode == "position"
 
 
@@ -206,8 +206,8 @@ def test_ctrl_c_inside_the_session_stops_the_arm() -> None:
             s = d.read()
             d.command(np.full(6, 0.2))
         raise KeyboardInterrupt
-    # the stop set every target at the last measured angle
-    np.testing.assert_allclose(arm._pos_cmd, s.theta, atol=1e-6)
+    # the stop set every target where the arm comes to rest, from the last reading
+    np.testing.assert_allclose(arm._pos_cmd, s.theta + s.dtheta * STOP_TIME, atol=1e-6)
 
 
 def test_a_joint_that_does_not_answer_raises_a_typed_error() -> None:

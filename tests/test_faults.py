@@ -4,7 +4,6 @@ recorder and the tasks. The simulator's own fault counts are the ground truth (d
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,7 @@ import pytest
 
 from kinova_bcil.config import LoopConfig, TransportConfig, default_arm, paper_calibration, paper_gains
 from kinova_bcil.drivers import protocol as P
-from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+from kinova_bcil.drivers.kinova_gen2 import LEAD, KinovaGen2
 from kinova_bcil.drivers.sim import faults as F
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.arm import SimArm
@@ -32,9 +31,8 @@ T = 0.001
 # In lock-step the simulator answers within the send, so any wait for a reply is dead time: a short reply timeout
 # keeps a run with thousands of retries fast without changing what is detected.
 LOOP = LoopConfig(reply_timeout=2e-4)
-VEL_LIMIT_DEG = np.asarray(default_arm().velocity_limit) * 180.0 / math.pi
-_CMD = P.LAYOUTS[P.Command.VELOCITY_CMD].struct
-_GROUP = P.LAYOUTS[P.Command.GROUP_VELOCITY_CMD].struct
+LEAD_DEG = math.degrees(LEAD)
+_CMD = P.LAYOUTS[P.Command.POSITION_CMD_ALL].struct
 
 
 @pytest.fixture(autouse=True)
@@ -45,36 +43,30 @@ def _no_injectors() -> Iterator[None]:
 
 
 class FrameCheck:
-    """A bus capture that checks every velocity command on the fly and keeps only counts (a 60 s run sends a
-    million frames): each must decode finite and within the joint's speed limit."""
+    """A bus capture that checks every position command on the fly and keeps only counts (a 60 s run sends a
+    million frames): each target must be finite and never jump by more than the velocity target's lead."""
 
     def __init__(self) -> None:
         self.commands = 0
         self.bad: list[str] = []
-        self.stops: list[float] = []  # sim times of SET_MODE idle frames
-        self.zero_cmd_times: list[float] = []
+        self.last: list[float | None] = [None] * 6
+        self.last_cmd_time = -1.0  # sim time of the last command (the stop's hold, after a run)
+        self.errors: list[tuple[int, int]] = []  # (joint, type) of every REPORT_ERROR a joint sent
 
     def append(self, msg: can.Message) -> None:
         cmd, src, dst, _ = P.split_id(msg.arbitration_id)
-        if src != P.HOST:
+        if cmd == P.Command.REPORT_ERROR and src != P.HOST:
+            self.errors.append((src - P.JOINT_BASE, int(P.decode(msg).values[1])))
+        if src != P.HOST or cmd != P.Command.POSITION_CMD_ALL:
             return
-        if cmd == P.Command.VELOCITY_CMD:
-            self._check(dst - P.JOINT_BASE, _CMD.unpack_from(bytes(msg.data))[0], msg.timestamp)
-        elif cmd == P.Command.GROUP_VELOCITY_CMD:  # CAN FD: the six joints' commands in one frame
-            for j, v in enumerate(_GROUP.unpack_from(bytes(msg.data))[:6]):
-                self._check(j, v, msg.timestamp)
-        elif cmd == P.Command.SET_MODE:
-            mode = struct.unpack_from("<I", bytes(msg.data))[0]
-            if mode == P.Mode.IDLE:
-                self.stops.append(msg.timestamp)
-
-
-    def _check(self, j: int, v: float, t: float) -> None:
+        j = dst - P.JOINT_BASE
+        pos, copy, _tq, _ = _CMD.unpack_from(bytes(msg.data))
         self.commands += 1
-        if not math.isfinite(v) or abs(v) > VEL_LIMIT_DEG[j] * (1 + 1e-6):
-            self.bad.append(f"joint {j}: {v} deg/s at t={t}")
-        if v == 0.0 and j == 0:
-            self.zero_cmd_times.append(t)
+        self.last_cmd_time = msg.timestamp
+        prev = self.last[j]
+        if not math.isfinite(pos) or pos != copy or (prev is not None and abs(pos - prev) > LEAD_DEG * 1.0001):
+            self.bad.append(f"joint {j}: target {pos} deg after {prev} at t={msg.timestamp}")
+        self.last[j] = pos
 
 
 def _setup(loop: LoopConfig = LOOP) -> ControlSetup:
@@ -105,8 +97,8 @@ class Grab:
 
 
 def _settle(arms: dict[str, SimArm], seconds: float) -> None:
-    """The world after the host stopped stepping it: the arms run on by themselves (brake or watchdog). The
-    simulated operator lets go of the master: a hand that keeps pushing would move any braked arm."""
+    """The world after the host stopped stepping it: the arms run on by themselves (the actuators hold their last
+    target). The simulated operator lets go of the master: a hand that keeps pushing would move any held arm."""
     for a in arms.values():
         for h in list(a._hooks):
             a.remove_hook(h)
@@ -117,6 +109,12 @@ def _settle(arms: dict[str, SimArm], seconds: float) -> None:
 
 
 REST = 0.01  # rad/s (0.6 deg/s): "at rest" in docs/safety.md
+
+
+def _held(arm: SimArm) -> bool:
+    """The stop reached the arm: its actuators hold position targets where it comes to rest (speed x STOP_TIME
+    from its angle at the stop, 21 mrad at the fastest)."""
+    return arm.mode == "position" and float(np.max(np.abs(np.asarray(arm._pos_cmd) - arm.qpos))) < 0.025
 
 
 def _at_rest(arm: SimArm) -> bool:
@@ -139,16 +137,13 @@ def test_one_percent_drops_on_both_arms_for_60_s() -> None:
     is_.finish()
     gm, gs = im.counts, is_.counts
     f = r.faults
-    # every first request that came back incomplete was retried, once
-    assert f["arm0.retries"] == gm.first_incomplete and f["arm1.retries"] == gs.first_incomplete
-    # a cycle is lost on an arm exactly when a joint's reply and its retry were both lost
-    assert f["arm0.timeouts"] == len(gm.incomplete_cycles) and f["arm1.timeouts"] == len(gs.incomplete_cycles)
-    # the runner held exactly the cycles lost on either arm, and never for long
-    assert r.missed == f["missed_cycles"] == len(set(gm.incomplete_cycles) | set(gs.incomplete_cycles))
-    assert f["max_consecutive_missed"] <= LOOP.max_missed_cycles
-    # lost command frames: the joint keeps its last command (1 ms old), nothing to detect or count on the host
-    # (CAN FD: one group command frame a cycle, so 1% of 60000 frames; each lost one held all six joints)
-    assert gm.dropped_commands > 450 and gs.dropped_commands > 450
+    # a lost command or reply costs a GET_POSITION retry in its cycle, never a cycle: nothing was ridden through
+    for i, g in ((0, gm), (1, gs)):
+        lost = g.dropped_commands + g.dropped_replies
+        assert 0.9 * lost <= f[f"arm{i}.retries"] <= lost  # two losses in one cycle share a retry
+        assert f[f"arm{i}.timeouts"] == 0
+    assert r.missed == f["missed_cycles"] == 0
+    assert gm.dropped_commands > 6 * 450 and gs.dropped_commands > 6 * 450  # 1% of 6 x 60000 frames
     assert f["arm0.protocol_errors"] == f["arm1.protocol_errors"] == 0
     assert not cm.bad and not cs.bad and cm.commands > 6 * 59000
     print(f"\n60 s at 1% drops: master {gm.as_dict()}\nslave {gs.as_dict()}\nrunner/driver {f}")
@@ -162,10 +157,7 @@ def test_nan_frames_are_counted_and_never_reach_the_state() -> None:
     with d:
         d.enable()
         for _ in range(2000):
-            try:
-                s = d.read()
-            except ReplyTimeout:  # a joint's reply and its retry both corrupted: a missed cycle, counted
-                continue
+            s = d.read()  # a corrupted reply's joint is asked again with GET_POSITION, which is never corrupted
             assert np.all(np.isfinite(s.theta)) and np.all(np.isfinite(s.tau)) and np.all(np.isfinite(s.dtheta))
             d.command(0.05 * np.ones(6))
     inj = F.injector("t")
@@ -174,7 +166,7 @@ def test_nan_frames_are_counted_and_never_reach_the_state() -> None:
     # every NaN frame was counted and dropped (the retry answered), none was used
     assert d.stats.protocol_errors == inj.counts.corrupted_replies
     assert d.stats.retries == inj.counts.first_incomplete and not chk.bad
-    assert d.stats.timeouts == len(inj.counts.incomplete_cycles)
+    assert d.stats.timeouts == 0
 
 
 def test_a_torque_spike_is_refused_counted_and_ridden_through() -> None:
@@ -203,24 +195,34 @@ def test_silent_joint_stops_both_arms_in_time_and_the_recorder_has_everything(tm
             listeners=[grab],
         )
     bound = LOOP.max_missed_cycles * T
-    assert cm.stops and cs.stops
     for chk in (cm, cs):
-        # the stop (zero velocity, then idle) reached each arm within 10 ms of the bound
-        assert chk.stops[0] - t_silent <= bound + 0.010 + 1e-9
-        assert any(abs(t - chk.stops[0]) < 1e-9 for t in chk.zero_cmd_times)
+        # the stop (every target at the measured angle) reached each arm within 10 ms of the bound
+        assert 0 < chk.last_cmd_time - t_silent <= bound + 0.010 + 1e-9
         assert not chk.bad
-    assert grab.arms["master"].mode == "idle" and grab.arms["slave"].mode == "idle"
+    assert _held(grab.arms["master"]) and _held(grab.arms["slave"])
     _settle(grab.arms, 0.1)
     assert all(_at_rest(a) for a in grab.arms.values()), {k: a.qvel for k, a in grab.arms.items()}
-    # the recorder flushed every cycle up to the stop: the stop was sent at world time (k_stop + 2) T
-    k_stop = round(cs.stops[0] / T) - 2
+    # the recorder flushed every cycle up to the stop, which reached the arm at world time n T
     (info,) = list_episodes(out)
-    assert not info.completed and info.n_samples == k_stop == grab.n
+    assert not info.completed and info.n_samples == grab.n == round(cs.last_cmd_time / T)
     (ep,) = read_episodes(out, include_incomplete=True)
     stale = ep.extras["stale"]
     assert np.all(stale[-LOOP.max_missed_cycles:] == 1.0) and np.all(stale[: -LOOP.max_missed_cycles] == 0.0)
     assert ep.attrs["faults"]["arm1.timeouts"] == LOOP.max_missed_cycles + 1
     assert "did not answer" in ep.attrs["end_reason"]
+
+
+# ----------------------------------------------------------------------------------------- an actuator's error
+def test_an_actuators_error_report_reaches_the_runner_and_stops_both_arms() -> None:
+    world = build_world(0.48, SHORT_OP)
+    cm, cs = FrameCheck(), FrameCheck()
+    err = {"errors": [{"joint": 2, "start": 0.5, "duration": 1.0, "error_type": int(P.ErrorType.CURRENT)}]}
+    with pytest.raises(SafetyError, match=r"joint 2 reported error 8 \(CURRENT\)"):
+        run_teleop(_tc("master", cm), _tc("slave", cs, err), _setup(), 2.0)
+    # the REPORT_ERROR frame (0x30, type in u[1]) crossed the bus as a real actuator sends it, once
+    assert cs.errors == [(2, 8)] and not cm.errors
+    assert world.master is not None and _held(world.master) and _held(world.slave)
+    assert 0.5 <= cs.last_cmd_time <= 0.5 + 0.003 and not cm.bad and not cs.bad
 
 
 # ------------------------------------------------------------------------------------------------------ bus-off
@@ -233,17 +235,16 @@ def test_bus_off_during_recording_stops_safely_and_marks_the_episode_incomplete(
             RecordPlan(out, 1, [0.48], 2.0, 0, False, False, SHORT_OP), _setup(),
             _tc("master", cm), _tc("slave", cs, {"bus_off": [{"start": 1.0, "duration": 0.5}]}), listeners=[grab],
         )
-    assert grab.arms["master"].mode == "idle"  # the reachable arm got its stop at once
-    _settle(grab.arms, 0.1)  # the unreachable one: its own watchdog brakes it after 50 ms
-    assert grab.arms["slave"].watchdog_trips > 0
+    assert _held(grab.arms["master"])  # the reachable arm got its stop at once
+    _settle(grab.arms, 0.1)  # the unreachable one holds its last target, at most the lead from where it was
     assert all(_at_rest(a) for a in grab.arms.values())
     (info,) = list_episodes(out)
     assert not info.completed and 990 <= info.n_samples <= 1001
     (ep,) = read_episodes(out, include_incomplete=True)
     inj = F.injector("slave")
     assert inj is not None
-    # the failed state request, then stop()'s zero-velocity and idle frames (best effort, refused too)
-    assert ep.attrs["faults"]["arm1.tx_errors"] == inj.counts.bus_off_sends == 3
+    # the failed command, then stop()'s hold (best effort, refused at its first frame too)
+    assert ep.attrs["faults"]["arm1.tx_errors"] == inj.counts.bus_off_sends == 2
     assert "bus-off" in ep.attrs["end_reason"]
     assert not cm.bad and not cs.bad
 
@@ -284,7 +285,7 @@ def test_ctrl_c_in_teleop_and_play_leaves_the_arms_at_rest() -> None:
     with pytest.raises(KeyboardInterrupt):
         run_teleop(_tc("master", cm), _tc("slave", cs), _setup(), 2.0, listeners=[CtrlC(900)])
     arms = {"master": world.master, "slave": world.slave}
-    assert all(a is not None and a.mode == "idle" for a in arms.values())
+    assert all(a is not None and _held(a) for a in arms.values())
     _settle(arms, 0.1)  # type: ignore[arg-type]
     assert all(_at_rest(a) for a in arms.values() if a is not None)
     world.release()
@@ -294,7 +295,7 @@ def test_ctrl_c_in_teleop_and_play_leaves_the_arms_at_rest() -> None:
     with pytest.raises(KeyboardInterrupt):
         run_play(_tc("slave", cs), _setup(), 1.5, replay=(th, np.gradient(th, T, axis=0), np.zeros((n, 6))),
                  listeners=[CtrlC(700)])
-    assert world.slave.mode == "idle"
+    assert _held(world.slave)
     _settle({"slave": world.slave}, 0.1)
     assert _at_rest(world.slave) and not cm.bad and not cs.bad
 
@@ -316,7 +317,7 @@ def test_ctrl_c_while_recording_keeps_earlier_episodes_and_leaves_no_half_file(t
         record_simulated(RecordPlan(out, 2, [0.48, 0.5], 1.5, 0, False, False, SHORT_OP), _setup(),
                          TransportConfig(channel="master"), TransportConfig(channel="slave"),
                          listeners=[grab, second_episode_ctrl_c], on_episode=new_ep)
-    assert all(a.mode == "idle" for a in grab.arms.values())
+    assert all(_held(a) for a in grab.arms.values())
     _settle(grab.arms, 0.1)
     assert all(_at_rest(a) for a in grab.arms.values())
     infos = list_episodes(out)
@@ -341,7 +342,7 @@ def test_ctrl_c_in_identify_leaves_the_arm_at_rest() -> None:
     with pytest.raises(KeyboardInterrupt):
         run_excitation(TransportConfig(channel="id"), [0, 1], ExcitationSpec(duration=3.0), loop=LOOP,
                        progress=progress)
-    assert arm.mode == "idle" and seen["n"] >= 4
+    assert _held(arm) and seen["n"] >= 4
     _settle({"id": arm}, 0.1)
     assert _at_rest(arm)
 

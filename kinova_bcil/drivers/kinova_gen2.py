@@ -47,6 +47,10 @@ _MAX_CURRENT = 100.0  # A
 # How far the velocity-mode target may lead the measured angle: above the tracking error of the actuators' loop
 # under the largest load they hold (the torque limit over Kp: 3.7 deg on the wrist), a few degrees of drift at most.
 LEAD = 5.0 * _RAD
+# stop() holds each joint where it comes to rest: the measured angle plus its speed times this, the time constant of
+# the actuators' critically damped position loop (the simulated one's 1/sqrt(Kp/J) = 1/40 s), so the arm
+# decelerates without the overshoot of a target at the angle itself.
+STOP_TIME = 1.0 / 40.0
 GravityModel = Callable[[Vec6], Vec6]
 
 
@@ -108,6 +112,7 @@ class KinovaGen2:
         self._upper = self.arm.arr("joint_upper") - self.arm.joint_margin
         self._near_limit = False  # the last reading had a joint at its margin: command() runs the exact check
         self._last_theta: Vec6 | None = None
+        self._last_dtheta: Vec6 = np.zeros(N_JOINTS)
         self._target: Vec6 | None = None  # the position target (rad) the actuators hold
         self._awaiting = False  # a 0x14 was sent: its replies are this cycle's reading
         self._cmd_enc = [P.fast_encoder(P.Command.POSITION_CMD_ALL, P.HOST, a) for a in P.JOINTS]
@@ -165,6 +170,7 @@ class KinovaGen2:
             self.stats.timeouts += 1
             raise ReplyTimeout(f"{self.name}: no answer from joint(s) {', '.join(map(str, missing))}")
         self._last_theta = np.array([float(g.values[1]) * _RAD for g in got if g is not None])
+        self._last_dtheta = np.array([float(g.values[2]) * _RAD for g in got if g is not None])
         return [g for g in got if g is not None]
 
     def enable(self, mode: str = "velocity") -> None:
@@ -178,7 +184,8 @@ class KinovaGen2:
         self._enabled = True
 
     def stop(self) -> None:
-        """Hold where the arm is: the target at the measured angle (torque mode: back to position control first).
+        """Hold where the arm comes to rest: the target at the measured angle plus speed x STOP_TIME (torque mode:
+        back to position control first).
         Best effort: never raises, so it is safe in every exit path; without these frames the actuators hold their
         last target, at most `lead` from the arm (torque mode reverts to holding by itself)."""
         if self._t is None:
@@ -187,7 +194,7 @@ class KinovaGen2:
             if self._enabled and self._last_theta is not None:
                 if self._mode == "torque":
                     self._switch(P.Mode.POSITION, wait=False)
-                self._target = self._last_theta.copy()
+                self._target = self._last_theta + self._last_dtheta * STOP_TIME
                 self._send_targets(self._target, None)
         except Exception:
             pass
@@ -233,6 +240,7 @@ class KinovaGen2:
         tau_raw = wire[3]
         self._near_limit = bool(_count((theta <= self._lower) | (theta >= self._upper)))
         self._last_theta = theta
+        self._last_dtheta = dtheta
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau_raw - self.gravity(theta), tau_raw, time.monotonic())
 

@@ -7,7 +7,8 @@ answers the real actuators' RS-485 messages (protocol.py) as the six joints woul
 - POSITION_CMD_ALL (0x14): the joint takes the target (position mode) or the torque (torque mode); when every
   joint of the arm has its command of the period, the world advances one control period and each joint answers
   with ALL_VALUES_1, _2 and _3 (0x15-0x17) carrying the state at that instant (lock-step: deterministic and as fast
-  as the host can go). ALL_VALUES_1's torque is the sensor's reading, gravity in it, as a real actuator's is.
+  as the host can go); a joint's second command before that means one of the period was lost: the period passes
+  then, unanswered, the joint that missed it on its old target. ALL_VALUES_1's torque is the sensor's reading, gravity in it, as a real actuator's is.
 - GET_POSITION (0x01): POSITION (0x02) with the present values; the world does not advance.
 - SWITCH_MODE (0x203): position (0) or torque (1), answered by SWITCH_MODE_REPLY (0x204: 1 or 257).
 - CLEAR_ERROR (0x33): answered by ACK. A configuration write, or any message the simulator does not model: NACK.
@@ -76,6 +77,7 @@ class KinovaSimBus(can.BusABC):
         self._ready = threading.Event()
         self._reasm = P.Reassembler()
         self.protocol_errors = 0
+        self.lost_periods = 0  # periods that passed without every joint's command (a command frame was lost)
         self.error_flags = [0] * P.N_JOINTS  # each joint's raised error type, until CLEAR_ERROR
         spec = kwargs.get("faults")
         self.faults: F.FaultInjector | None = F.make(spec, self.channel_name) if spec is not None else None
@@ -89,7 +91,8 @@ class KinovaSimBus(can.BusABC):
         out = self._answer(msg) if self.faults is None else self._filtered(msg)
         if out:
             if cap is not None:
-                cap.extend(self._stamped(f, is_rx=True) for f in out)
+                for f in out:  # copies: the constant replies are one frame each, reused
+                    cap.append(self._stamped(f, is_rx=True))
             self._rx.extend(out)
             if not self._ready.is_set():  # set() takes a lock and notifies: most periods nobody is waiting
                 self._ready.set()
@@ -158,14 +161,21 @@ class KinovaSimBus(can.BusABC):
 
     def _command(self, j: int, pos_deg: float, torque: float) -> list[can.Message]:
         arm = self.arm
+        have = self._have
+        if have[j]:
+            # a second command of one joint before the period was complete: the host has moved on and a command
+            # of the last period was lost. That period passes now, the joint that missed it on its old target;
+            # its answers are the ones the lost frame cost.
+            self._have = have = [False] * P.N_JOINTS
+            self._missing = P.N_JOINTS
+            self.lost_periods += 1
+            arm.step()
         if arm.mode == "torque":
             arm.set_torque_command(j, torque)
         else:
             arm.set_position_command(j, pos_deg * _RAD)
-        have = self._have
-        if not have[j]:
-            have[j] = True
-            self._missing -= 1
+        have[j] = True
+        self._missing -= 1
         if self._missing:
             return []
         self._have = [False] * P.N_JOINTS
