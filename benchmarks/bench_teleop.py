@@ -34,7 +34,7 @@ from kinova_bcil.errors import SafetyError
 from kinova_bcil.runtime.loop import Runner
 from kinova_bcil.tasks.mopping import MoppingWorld, build_world
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, run_teleop
+from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
 
 Call = tuple[Callable[..., object], tuple[object, ...]]
 
@@ -50,7 +50,7 @@ class WorldCalls:
     final: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-_RECORDED = ("step", "set_mode", "set_velocity_commands", "set_velocity_command")
+_RECORDED = ("step", "set_mode", "set_position_command", "set_torque_command")
 
 
 def _world_calls(seconds: float) -> WorldCalls:
@@ -113,16 +113,13 @@ def cycle_parts() -> list[tuple[str, float]]:
     try:
         for arm in (w.master, w.slave):
             assert arm is not None
-            arm.set_mode("velocity")
-            arm.watchdog_timeout = 1e9
-            for j in range(6):
-                arm.set_velocity_command(j, 0.0)
+            arm.set_mode("position")  # the actuators' loops, holding
         m, s = w.master, w.slave
         assert m is not None
         hooks = list(m._hooks)
         m._hooks.clear()
-        parts.append(("physics + servo, master (MuJoCo 2 substeps, gravity)", _best_us(m.step)))
-        parts.append(("physics + servo, slave (mop, desk)", _best_us(s.step)))
+        parts.append(("physics + position loops, master (MuJoCo 2 substeps, gravity)", _best_us(m.step)))
+        parts.append(("physics + position loops, slave (mop, desk)", _best_us(s.step)))
         op_hook = hooks[0]
         parts.append(("simulated operator, per period (updates every 5 ms)", _best_us(lambda: op_hook(m), 5000)))
         m._hooks.extend(hooks)
@@ -136,9 +133,14 @@ def cycle_parts() -> list[tuple[str, float]]:
     with drv:
         drv.enable()
         drv.read()
-        read_us = _best_us(drv.read)
-        parts.append(("driver read, transport only (request, 6 replies), x2 arms", 2 * read_us))
-        parts.append(("driver command (limits, 1 group frame), x2 arms", 2 * _best_us(lambda: drv.command(z))))
+
+        def command_read() -> None:
+            drv.command(z)
+            drv.read()
+
+        parts.append(("driver command + read, transport only (6 x 0x14, 18 replies), x2 arms",
+                      2 * _best_us(command_read)))
+        parts.append(("  of which the host's gravity model, x2 arms", 2 * _best_us(lambda: drv.gravity(z))))
     registry.release(name)
     setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
     c = setup.controller()
@@ -153,7 +155,8 @@ def teleop(
 ) -> tuple[dict[str, float], str | None]:
     """The run's statistics, and None, or why and at which cycle the runner stopped it (then the statistics are
     those of the cycles before the stop). `on_world` sees the world before the run starts."""
-    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm(),
+                         host_gravity("slave", 0.50, "master"))
     w = build_world(0.50, OperatorConfig())
     if on_world is not None:
         on_world(w)
@@ -205,7 +208,7 @@ def main() -> None:
           f"{lock['work_p99_us']:8.1f}")
     for name, us in parts:
         print(f"  {name:<62} {us:8.1f} us")
-    total = sum(us for _, us in parts)
+    total = sum(us for name, us in parts if not name.startswith("  "))
     print(f"  {'sum of the parts (the rest: runner, cache misses, tails)':<62} {total:8.1f} us", flush=True)
     rt, rt_stop = teleop(a.realtime_seconds, realtime=True)
     if rt_stop is not None:

@@ -291,3 +291,33 @@ def test_registry() -> None:
     assert registry.get("slave") is None
     registry.clear()
     assert registry.get("master") is None
+
+
+def test_an_actuators_step_response_is_its_pid_loops_analytic_response() -> None:
+    # The wrist's last joint, friction-free apart from its viscous term: J th'' + D th' = Kp (r - th) + Kd (r' - th'),
+    # so th / r = (Kd s + Kp) / (J s^2 + (Kd + D) s + Kp), with J the mass matrix's diagonal (independent of the
+    # gains, which come from the configured inertia). A step small enough not to saturate the derivative's kick.
+    cfg = SimConfig(tool="none", coulomb=[0.0] * 6)
+    arm = SimArm(cfg)
+    arm.set_mode("position")
+    j, step = 5, 0.0008
+    J = arm.mass_matrix()[j, j]
+    kd = cfg.servo_bandwidth * cfg.joint_inertia[j]
+    kp = cfg.servo_integral * kd
+    D = cfg.viscous[j]
+    th0 = arm.qpos[j]
+    arm.set_position_command(j, th0 + step)
+    t, got = [], []
+    for _ in range(300):
+        arm.step()
+        t.append(arm.time)
+        got.append(arm.qpos[j] - th0)
+    a, b, c = (kd + D) / J, kp / J, kd / J
+    p1, p2 = np.roots([1.0, a, b]).astype(complex)
+    tt = np.asarray(t)
+    # partial fractions of (c s + b) / (s (s - p1) (s - p2))
+    y = 1 + (c * p1 + b) / (p1 * (p1 - p2)) * np.exp(p1 * tt) + (c * p2 + b) / (p2 * (p2 - p1)) * np.exp(p2 * tt)
+    expected = step * y.real
+    assert np.abs(np.asarray(got) - expected).max() < 0.03 * step  # zero-order hold and coupling: under 3%
+    assert arm.saturations[j] == 0
+    assert abs(got[-1] - step) < 0.01 * step
