@@ -19,7 +19,7 @@ from kinova_bcil.drivers.sim import faults as F
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
-from kinova_bcil.errors import ReplyTimeout, SafetyError, TransportError
+from kinova_bcil.errors import SafetyError, TransportError
 from kinova_bcil.recording.reader import list_episodes, read_episodes
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig

@@ -104,7 +104,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
         listeners.append(StatusLine(lambda s: click.echo(s, err=True), 2.0, setup.loop.control_period))
     try:
         result = run_teleop(master, slave, setup, duration, realtime, listeners,
-                            extras=world.extras if world else None)
+                            extras=world.pad_force if world else None)
     finally:
         if world is not None:
             world.release()

@@ -10,12 +10,12 @@ counted). Position mode sends the target itself; torque mode switches the actuat
 the torque in 0x14's torque field. The torque the actuators report has gravity in it; the host removes it with its
 own model (`drivers/gravity.py`).
 
-Safety at this layer (docs/safety.md is the contract): a NaN or inf command is refused (SafetyError), commands
-are clamped to the speed, torque and joint limits, a joint at its margin may not be driven further into it, the
-velocity-mode target never leads the arm by more than `lead` (so a host that goes silent leaves the arm at most
-that far from where it was: the actuators hold their last target and the arm comes to rest there), a reply that
-does not come in time is asked for once more (GET_POSITION to that joint) and, still missing, raises ReplyTimeout, a reading outside the
-physical range is refused (ReadingRefused), and an actuator's REPORT_ERROR raises ActuatorError.
+Safety at this layer (docs/safety.md is the contract): a NaN or inf command is refused (SafetyError), commands are
+clamped to the speed, torque and joint limits, a joint at its margin may not be driven further into it, the
+velocity-mode target never leads the arm by more than `lead` (so a host that goes silent leaves the arm at most that
+far from where it was: the actuators hold their last target and the arm comes to rest there), a reply that does not
+come in time is asked for once more (GET_POSITION to that joint) and, still missing, raises ReplyTimeout, a reading
+outside the physical range is refused (ReadingRefused), and an actuator's REPORT_ERROR raises ActuatorError.
 """
 
 from __future__ import annotations
@@ -284,7 +284,7 @@ class KinovaGen2:
             if rows[j] is not None:
                 self.stats.stale_frames += 1  # a late reply of an earlier cycle: the first of this one stands
                 continue
-            rows[j] = data  # type: ignore[assignment]
+            rows[j] = data
             remaining -= 1
         return rows
 

@@ -92,29 +92,57 @@ def position_error_rms(time: Arr, theta_m: Arr, theta_s: Arr, window: tuple[floa
 
 
 class TrackingMonitor:
-    """A cheap listener accumulating, per joint, the RMS of theta_m - theta_s and of tau_m + tau_s."""
+    """A cheap listener accumulating, per joint, the RMS of theta_m - theta_s and of tau_m + tau_s.
+
+    Each call only copies the four (6,) vectors into a block; the block is reduced every `_BLOCK` cycles (and when a
+    result is asked for): eight numpy calls on six numbers each cycle cost more than the law itself."""
+
+    _BLOCK = 1024
 
     def __init__(self) -> None:
         self.n = 0
         self.err2 = np.zeros(6)
         self.fsum2 = np.zeros(6)
-        self.err_max = np.zeros(6)
+        self._err_max = np.zeros(6)
         self.contact = 0
+        self._buf = np.empty((self._BLOCK, 4, 6))
+        self._i = 0
 
     def __call__(self, s: object) -> None:
         m = s.master.state  # type: ignore[attr-defined]
         sl = s.slave.state  # type: ignore[attr-defined]
-        e = m.theta - sl.theta
-        f = m.tau + sl.tau
-        self.err2 += e * e
-        self.fsum2 += f * f
-        np.maximum(self.err_max, np.abs(e), out=self.err_max)
+        row = self._buf[self._i]
+        row[0] = m.theta
+        row[1] = sl.theta
+        row[2] = m.tau
+        row[3] = sl.tau
+        self._i += 1
+        if self._i == self._BLOCK:
+            self._flush()
         if s.extras.get("pad_force", 0.0) > CONTACT_FORCE:  # type: ignore[attr-defined]
             self.contact += 1
         self.n += 1
 
+    def _flush(self) -> None:
+        b = self._buf[: self._i]
+        e = b[:, 0] - b[:, 1]
+        f = b[:, 2] + b[:, 3]
+        self.err2 += (e * e).sum(axis=0)
+        self.fsum2 += (f * f).sum(axis=0)
+        if self._i:
+            np.maximum(self._err_max, np.abs(e).max(axis=0), out=self._err_max)
+        self._i = 0
+
+    @property
+    def err_max(self) -> Arr:
+        """Largest |theta_m - theta_s| per joint so far (rad)."""
+        self._flush()
+        return self._err_max
+
     def rms_error(self) -> Arr:
+        self._flush()
         return np.sqrt(self.err2 / max(self.n, 1))
 
     def rms_force_sum(self) -> Arr:
+        self._flush()
         return np.sqrt(self.fsum2 / max(self.n, 1))

@@ -46,6 +46,11 @@ class MoppingWorld:
             out["hand_fx"], out["hand_fy"], out["hand_fz"] = float(hf[0]), float(hf[1]), float(hf[2])
         return out
 
+    def pad_force(self) -> dict[str, float]:
+        """Only the desk's normal force on the pad (N): what a live run's monitor and status line use, without the
+        rest of extras()'s signals (a fifth of a lock-step cycle)."""
+        return {"pad_force": float(self.slave.contact_force()[2])}
+
     def schedule_length_change(self, t: float, length: float, ramp: float = 3.0) -> None:
         """Change the mop's length from loop time t (s) to `length` (m) over `ramp` seconds, as in the paper's last
         experiment. The handle telescopes in 10 ms steps: an instant 5 cm jump would put the pad inside the desk,

@@ -4,11 +4,12 @@ Behind the bus sits a `SimArm` (MuJoCo physics, the actuators' position loops, t
 name in the process-wide registry, or created from the keyword arguments that name SimConfig fields. The bus
 answers the real actuators' RS-485 messages (protocol.py) as the six joints would:
 
-- POSITION_CMD_ALL (0x14): the joint takes the target (position mode) or the torque (torque mode); when every
-  joint of the arm has its command of the period, the world advances one control period and each joint answers
-  with ALL_VALUES_1, _2 and _3 (0x15-0x17) carrying the state at that instant (lock-step: deterministic and as fast
-  as the host can go); a joint's second command before that means one of the period was lost: the period passes
-  then, unanswered, the joint that missed it on its old target. ALL_VALUES_1's torque is the sensor's reading, gravity in it, as a real actuator's is.
+- POSITION_CMD_ALL (0x14): the joint takes the target (position mode) or the torque (torque mode); when every joint
+  of the arm has its command of the period, the world advances one control period and each joint answers with
+  ALL_VALUES_1, _2 and _3 (0x15-0x17) carrying the state at that instant (lock-step: deterministic and as fast as
+  the host can go); a joint's second command before that means one of the period was lost: the period passes then,
+  unanswered, the joint that missed it on its old target. ALL_VALUES_1's torque is the sensor's reading, gravity in
+  it, as a real actuator's is.
 - GET_POSITION (0x01): POSITION (0x02) with the present values; the world does not advance.
 - SWITCH_MODE (0x203): position (0) or torque (1), answered by SWITCH_MODE_REPLY (0x204: 1 or 257).
 - CLEAR_ERROR (0x33): answered by ACK. A configuration write, or any message the simulator does not model: NACK.

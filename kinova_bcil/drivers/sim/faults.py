@@ -23,8 +23,8 @@ What can be injected (times are simulated time, s; random faults start at `start
 - bus_off: every send raises can.CanOperationError for a window, then the bus recovers.
 - errors: a joint raises an actuator error: one REPORT_ERROR (0x30) of the window's type, at its first period.
 
-Connection and mode frames (get position at connect, switch mode) are subject only to `silent` and `bus_off`: the random faults model
-the cyclic traffic, and a connect that fails on one lost frame would say nothing about the loop.
+Connection and mode frames (get position at connect, switch mode) are subject only to `silent` and `bus_off`: the
+random faults model the cyclic traffic, and a connect that fails on one lost frame would say nothing about the loop.
 
 Every injected fault is counted in `FaultCounts` (ground truth for the tests), and for drops the injector also
 keeps, per cycle, whether the arm delivered a complete, valid set of six replies (`incomplete_cycles`).
@@ -109,9 +109,7 @@ class FaultConfig(Model):
 
 @dataclass(slots=True)
 class FaultCounts:
-    dropped_requests: int = 0  # broadcast state requests lost (no joint answered that cycle's first request)
-    dropped_retries: int = 0  # targeted state requests lost
-    dropped_commands: int = 0  # command frames lost (the joint kept its previous command)
+    dropped_commands: int = 0  # 0x14 frames lost (the joint kept its previous target)
     dropped_replies: int = 0
     delayed_replies: int = 0
     corrupted_replies: int = 0
@@ -120,7 +118,7 @@ class FaultCounts:
     silenced_frames: int = 0
     error_frames: int = 0
     bus_off_sends: int = 0  # sends refused while bus-off
-    cycles: int = 0  # broadcast state requests seen (delivered or not)
+    cycles: int = 0  # control periods the world advanced with replies (every joint had its command)
     first_incomplete: int = 0  # cycles whose first request did not bring six valid replies
     incomplete_cycles: list[int] = field(default_factory=list)  # cycle indices without six valid replies at all
 
