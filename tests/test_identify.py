@@ -80,14 +80,14 @@ def test_unsafe_plan_refused_before_the_arm_moves() -> None:
     with pytest.raises(SafetyError, match=r"joint 0: .*speed limit"):
         run_excitation(TransportConfig(interface="kinova-sim", channel=CH), [0, 1],
                        ExcitationSpec.model_validate({"speed_fraction": 1.2}))
-    assert arm.mode == "idle"
+    assert arm.step_count == 0  # no period passed: not one command reached the actuators
     assert np.max(np.abs(arm.qpos - q0)) < 1e-9
     assert np.max(np.abs(arm.qvel)) < 1e-9
 
 
 def test_silent_arm_gives_one_line_and_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     registry.create(CH, SimConfig(tool="none"))
-    monkeypatch.setattr(KinovaSimBus, "_reply", lambda self, *a, **k: None)
+    monkeypatch.setattr(KinovaSimBus, "_answer", lambda self, msg: [])  # the actuators never answer
     with pytest.raises(ReplyTimeout):
         run_excitation(TransportConfig(interface="kinova-sim", channel=CH), [0], SPEC)
     out = tmp_path / "cal.yaml"
