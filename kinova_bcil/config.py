@@ -183,10 +183,6 @@ class TransportConfig(Model):
     bitrate: int = Field(1_000_000, gt=0, description="nominal bitrate (bit/s)")
     fd: bool = Field(True, description="CAN FD frames (16-byte messages in one frame); off splits them in two")
     data_bitrate: int = Field(5_000_000, gt=0, description="CAN FD data-phase bitrate (bit/s)")
-    group_commands: bool = Field(
-        True, description="on CAN FD, the six joints' commands in one group frame a cycle; false: one frame per "
-        "joint, for actuators that do not know the group commands (classic CAN always sends one per joint)"
-    )
     kwargs: dict[str, Any] = Field(default_factory=dict, description="extra keyword arguments for the interface")
 
 
