@@ -236,12 +236,13 @@ def test_a_nan_reply_is_dropped_and_counted_whatever_its_place_among_the_six(
 
     def replies_with_a_nan(self: KinovaSimBus) -> list[can.Message]:
         rx = orig(self)
+        own = next(i for i, f in enumerate(rx) if f.arbitration_id == _nan_reply(2).arbitration_id)
         if where == "before":
             rx.insert(0, _nan_reply(2))
         elif where == "after":
-            rx.insert(9, _nan_reply(2))  # joint 2's own three replies are the seventh to ninth
+            rx.insert(own + 1, _nan_reply(2))  # right behind joint 2's own reply
         else:
-            rx[6] = _nan_reply(2)
+            rx[own] = _nan_reply(2)
         return rx
 
     with _driver() as d:

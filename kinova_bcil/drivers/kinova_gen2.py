@@ -39,6 +39,7 @@ from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _count = np.count_nonzero
+_ZEROS = [0.0] * N_JOINTS
 # Readings beyond these are not physical for a Gen2 and mark a corrupted or faulty sensor.
 _MAX_ABS_ANGLE = 100.0  # rad (joints turn continuously, so only absurd values are refused)
 _SPEED_FACTOR = 4.0  # x the velocity limit
@@ -52,6 +53,8 @@ LEAD = 5.0 * _RAD
 # decelerates without the overshoot of a target at the angle itself.
 STOP_TIME = 1.0 / 40.0
 GravityModel = Callable[[Vec6], Vec6]
+_RECEIVED = (P.Command.POSITION, P.Command.ALL_VALUES_1, P.Command.REPORT_ERROR, P.Command.NACK, P.Command.ACK,
+             P.Command.SWITCH_MODE_REPLY)
 
 
 class ReadingRefused(SafetyError):
@@ -110,10 +113,12 @@ class KinovaGen2:
         self._tau_limit = self.arm.arr("torque_limit")
         self._lower = self.arm.arr("joint_lower") + self.arm.joint_margin
         self._upper = self.arm.arr("joint_upper") - self.arm.joint_margin
+        self._lower_l: list[float] = self._lower.tolist()
+        self._upper_l: list[float] = self._upper.tolist()
         self._near_limit = False  # the last reading had a joint at its margin: command() runs the exact check
         self._last_theta: Vec6 | None = None
         self._last_dtheta: Vec6 = np.zeros(N_JOINTS)
-        self._target: Vec6 | None = None  # the position target (rad) the actuators hold
+        self._target_l: list[float] | None = None  # the position targets (rad) the actuators hold
         self._awaiting = False  # a 0x14 was sent: its replies are this cycle's reading
         self._cmd_enc = [P.fast_encoder(P.Command.POSITION_CMD_ALL, P.HOST, a) for a in P.JOINTS]
         self._values = P.LAYOUTS[P.Command.ALL_VALUES_1].struct.unpack  # POSITION has the same four values
@@ -156,6 +161,10 @@ class KinovaGen2:
         if self._t is None:
             self._t = Transport(self.transport_cfg)
             self._tstats = self._t.stats
+            # only what the host uses, addressed to it: ALL_VALUES_2 and _3 (two of each joint's three answers to
+            # every command) never reach the driver on a bus that filters
+            self._t.set_filters([{"can_id": P.make_id(c, 0, P.HOST), "can_mask": (0xFFF << 16) | 0xFF,
+                                  "extended": True} for c in _RECEIVED])
         self._t.drain()
         self.status()
 
@@ -180,7 +189,7 @@ class KinovaGen2:
             raise SafetyError(f"{self.name}: unknown command mode '{mode}'")
         self._switch(P.Mode.TORQUE if mode == "torque" else P.Mode.POSITION)
         self._mode = mode
-        self._target = None if self._last_theta is None else self._last_theta.copy()
+        self._target_l = None if self._last_theta is None else self._last_theta.tolist()
         self._enabled = True
 
     def stop(self) -> None:
@@ -194,8 +203,8 @@ class KinovaGen2:
             if self._enabled and self._last_theta is not None:
                 if self._mode == "torque":
                     self._switch(P.Mode.POSITION, wait=False)
-                self._target = self._last_theta + self._last_dtheta * STOP_TIME
-                self._send_targets(self._target, None)
+                self._target_l = (self._last_theta + self._last_dtheta * STOP_TIME).tolist()
+                self._send_targets(self._target_l, None)
         except Exception:
             pass
         self._enabled = False
@@ -326,21 +335,21 @@ class KinovaGen2:
         theta = self._last_theta
         if theta is None:
             raise SafetyError(f"{self.name}: command before a reading")
-        if self._mode == "torque":
+        if self._mode == "velocity":
+            out, clamped = self._velocity_target(values, theta)
+            self._send_targets(self._target_l, None)  # type: ignore[arg-type]
+        elif self._mode == "position":
+            out = np.clip(cmd, self._lower, self._upper)
+            # never ask for a jump the arm could not make at full speed within a few cycles
+            step = self._vel_limit * self._period * 5
+            out = np.clip(out, theta - step, theta + step)
+            self._target_l = out.tolist()
+            clamped = bool(_count(out != cmd))
+            self._send_targets(self._target_l, None)
+        else:
             out = np.minimum(np.maximum(cmd, -self._tau_limit), self._tau_limit)
             clamped = bool(_count(out != cmd))
-            self._send_targets(theta, out)
-        else:
-            if self._mode == "velocity":
-                out, clamped = self._velocity_target(values, theta)
-            else:
-                out = np.clip(cmd, self._lower, self._upper)
-                # never ask for a jump the arm could not make at full speed within a few cycles
-                step = self._vel_limit * self._period * 5
-                out = np.clip(out, theta - step, theta + step)
-                self._target = out
-                clamped = bool(_count(out != cmd))
-            self._send_targets(self._target, None)  # type: ignore[arg-type]
+            self._send_targets(theta.tolist(), out.tolist())
         if clamped:
             self.stats.clamped += 1
         self.stats.commands += 1
@@ -349,35 +358,44 @@ class KinovaGen2:
     def _velocity_target(self, values: list[float], theta: Vec6) -> tuple[Vec6, bool]:
         """Velocity mode: clamp to the speed limits, keep a joint at its margin from going further, move the
         target by v T within `lead` of the measured angle. Returns the target's rate and whether anything was
-        clamped."""
+        clamped. On plain floats: a dozen numpy calls on six numbers cost more than the arithmetic."""
         lims = self._vel_limit_l
         sent = [lim if v > lim else (-lim if v < -lim else v) for v, lim in zip(values, lims, strict=True)]
         clamped = sent != values
-        v = np.array(sent)
+        th = theta.tolist()
         if self._near_limit:
             # a joint at its margin may move away from the limit, never further into it
-            into = ((theta <= self._lower) & (v < 0)) | ((theta >= self._upper) & (v > 0))
-            if _count(into):
-                v = np.where(into, 0.0, v)
+            lo_m, hi_m = self._lower_l, self._upper_l
+            into = [(t <= lo and v < 0) or (t >= hi and v > 0)
+                    for t, v, lo, hi in zip(th, sent, lo_m, hi_m, strict=True)]
+            if True in into:
+                sent = [0.0 if x else v for v, x in zip(sent, into, strict=True)]
                 self.stats.limit_blocks += 1
-        old = self._target if self._target is not None else theta
-        target = old + v * self._period
-        lo, hi = theta - self.lead, theta + self.lead
-        if _count((target < lo) | (target > hi)):
-            target = np.minimum(np.maximum(target, lo), hi)
-            v = (target - old) / self._period  # what the arm is really told
+        old = self._target_l if self._target_l is not None else th
+        T, lead = self._period, self.lead
+        target = []
+        held = False
+        for o, v, t in zip(old, sent, th, strict=True):
+            x = o + v * T
+            if x > t + lead:
+                x, held = t + lead, True
+            elif x < t - lead:
+                x, held = t - lead, True
+            target.append(x)
+        if held:
+            sent = [(x - o) / T for x, o in zip(target, old, strict=True)]  # what the arm is really told
             self.stats.lead_clamps += 1
-        self._target = target
-        return v, clamped
+        self._target_l = target
+        return np.array(sent), clamped
 
     # ----------------------------------------------------------------- internals
     def _send(self, command: P.Command, dst: int, values: tuple[float | int, ...]) -> None:
         self.transport.send_all(P.encode(command, P.HOST, dst, values, fd=self.transport.fd))
 
-    def _send_targets(self, target: Vec6, torque: Vec6 | None) -> None:
+    def _send_targets(self, target: list[float], torque: list[float] | None) -> None:
         """The six POSITION_CMD_ALL messages: the target (deg) in both angle fields, the torque (Nm) in torque mode."""
-        deg = (target * _DEG).tolist()
-        tq = torque.tolist() if torque is not None else [0.0] * N_JOINTS
+        deg = [x * _DEG for x in target]
+        tq = torque if torque is not None else _ZEROS
         t = self.transport
         if t.fd:
             send = t.send

@@ -73,6 +73,10 @@ class Transport:
             raise TransportError(f"{self.cfg.interface}/{self.cfg.channel}: send failed: {e}") from None
         self.stats.tx_frames += 1
 
+    def set_filters(self, filters: list[dict[str, Any]] | None) -> None:
+        """The bus's acceptance filters (python-can's form); interfaces that can apply them in hardware do."""
+        self.bus.set_filters(filters)
+
     def send_all(self, msgs: list[can.Message], timeout: float | None = 0.01) -> None:
         for m in msgs:
             self.send(m, timeout)

@@ -186,9 +186,15 @@ class SimArm:
                 self._brake(np.ones(N_JOINTS, dtype=bool))
         self._mode = mode  # type: ignore[assignment]
 
+    @property
+    def position_targets(self) -> list[float]:
+        """The six actuators' position targets (rad), the list their loops read each period: the bus writes a
+        checked, finite target into it directly."""
+        return self._pos_cmd
+
     def _hold_here(self) -> None:
         """Position targets at the present angles: what an actuator does when its position loop takes over."""
-        self._pos_cmd = self._qpos.tolist()
+        self._pos_cmd[:] = self._qpos.tolist()  # in place: the bus holds the list
         self._pos_prev = list(self._pos_cmd)
         self._pos_integral = [0.0] * N_JOINTS
 

@@ -71,6 +71,7 @@ class KinovaSimBus(can.BusABC):
         temp_word = (round(TEMPERATURE * 100) & 0xFFFF) << 16
         self._const2 = [P.fast_encoder(P.Command.ALL_VALUES_2, a, P.HOST)(0, 0, 0, temp_word) for a in P.JOINTS]
         self._const3 = [P.fast_encoder(P.Command.ALL_VALUES_3, a, P.HOST)(0, 0, 0, 0) for a in P.JOINTS]
+        self._targets = arm.position_targets
         self._cmd_ids = {P.make_id(P.Command.POSITION_CMD_ALL, P.HOST, a): a - P.JOINT_BASE for a in P.JOINTS}
         self._have = [False] * P.N_JOINTS  # which joints have their command of this period
         self._missing = P.N_JOINTS
@@ -80,6 +81,8 @@ class KinovaSimBus(can.BusABC):
         self.protocol_errors = 0
         self.lost_periods = 0  # periods that passed without every joint's command (a command frame was lost)
         self.error_flags = [0] * P.N_JOINTS  # each joint's raised error type, until CLEAR_ERROR
+        self._accept: frozenset[int] | None = None  # ids the host's filters let through (None: no filters)
+        self._extra_ok = True  # the host takes ALL_VALUES_2 and _3
         spec = kwargs.get("faults")
         self.faults: F.FaultInjector | None = F.make(spec, self.channel_name) if spec is not None else None
         super().__init__(channel=channel, can_filters=can_filters)
@@ -94,14 +97,17 @@ class KinovaSimBus(can.BusABC):
             if cap is not None:
                 for f in out:  # copies: the constant replies are one frame each, reused
                     cap.append(self._stamped(f, is_rx=True))
+            acc = self._accept
+            if acc is not None:  # the host's acceptance filters, applied as a CAN controller applies them
+                out = [f for f in out if f.arbitration_id in acc or f.is_error_frame]
             self._rx.extend(out)
             if not self._ready.is_set():  # set() takes a lock and notifies: most periods nobody is waiting
                 self._ready.set()
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        # Fast path when a reply is waiting and no filter is set: BusABC.recv would add its logging call and
-        # filter test to every frame.
-        if not self._filters:
+        # Fast path when a reply is waiting (the filters were applied when it was queued): BusABC.recv would add
+        # its logging call and filter test to every frame.
+        if not self._filters or self._accept is not None:
             if self._rx:
                 return self._rx.popleft()
             if timeout == 0:
@@ -119,6 +125,22 @@ class KinovaSimBus(can.BusABC):
             return self._rx.popleft(), False
         except IndexError:
             return None, False
+
+    def _apply_filters(self, filters: Any) -> None:
+        """Acceptance filters as a CAN controller has them: frames that match none are never queued."""
+        if not filters:
+            self._accept, self._extra_ok = None, True
+            return
+        ids = {P.make_id(c, a, d, part) for c in P.Command for a in (P.HOST, *P.JOINTS) for d in (P.HOST, *P.JOINTS)
+               for part in (0, 1)}
+        probe = can.Message(is_extended_id=True)
+        acc = set()
+        for i in ids:
+            probe.arbitration_id = i
+            if self._matches_filters(probe):
+                acc.add(i)
+        self._accept = frozenset(acc)
+        self._extra_ok = self._const2[0].arbitration_id in acc or self._const3[0].arbitration_id in acc
 
     def shutdown(self) -> None:
         if self._claimed:
@@ -174,7 +196,7 @@ class KinovaSimBus(can.BusABC):
         if arm.mode == "torque":
             arm.set_torque_command(j, torque)
         else:
-            arm.set_position_command(j, pos_deg * _RAD)
+            self._targets[j] = pos_deg * _RAD  # finite: _answer checked it
         have[j] = True
         self._missing -= 1
         if self._missing:
@@ -196,6 +218,12 @@ class KinovaSimBus(can.BusABC):
             return out
         now = self.arm.time
         out = []
+        if not self._extra_ok and self.capture is None:  # filtered out anyway: not even built
+            for j, enc in enumerate(self._reply_enc):
+                frame = enc(0.0, th[j], dth[j], tr[j])
+                frame.timestamp = now
+                out.append(frame)
+            return out
         c2, c3 = self._const2, self._const3
         for j, enc in enumerate(self._reply_enc):
             frame = enc(0.0, th[j], dth[j], tr[j])
