@@ -50,7 +50,7 @@ class WorldCalls:
     final: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-_RECORDED = ("step", "set_mode", "set_position_command", "set_torque_command")
+_RECORDED = ("set_mode", "set_position_command", "set_torque_command")
 
 
 def _world_calls(seconds: float) -> WorldCalls:
@@ -71,6 +71,14 @@ def _world_calls(seconds: float) -> WorldCalls:
                     return _f(*args)
 
                 setattr(arm, name, logged)
+            step = arm.step
+
+            def logged_step(_f: Callable[[], None] = step, _ch: str = ch, _arm: SimArm = arm) -> None:
+                # the bus writes each 0x14's target straight into the actuators' list: the step carries them
+                rec.calls.append((_ch, "step", (list(_arm.position_targets),)))
+                _f()
+
+            arm.step = logged_step  # type: ignore[method-assign]
 
     _, stop = teleop(seconds, realtime=False, on_world=record)
     if stop is not None:
@@ -90,7 +98,18 @@ def bare_physics(rec: WorldCalls) -> tuple[float, bool]:
         arms = {"master": w.master, "slave": w.slave}
         for ch, arm in arms.items():
             arm.watchdog_timeout = rec.watchdog[ch]
-        program: list[Call] = [(getattr(arms[ch], name), args) for ch, name, args in rec.calls]
+        def stepper(arm: SimArm) -> Callable[[list[float]], None]:
+            targets, step = arm.position_targets, arm.step
+
+            def set_and_step(t: list[float]) -> None:
+                targets[:] = t
+                step()
+
+            return set_and_step
+
+        steppers = {ch: stepper(arm) for ch, arm in arms.items()}
+        program: list[Call] = [(steppers[ch] if name == "step" else getattr(arms[ch], name), args)
+                               for ch, name, args in rec.calls]
         periods = sum(1 for ch, name, _ in rec.calls if ch == "master" and name == "step")
         t0 = time.perf_counter()
         for fn, args in program:

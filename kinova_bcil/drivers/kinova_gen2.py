@@ -398,9 +398,7 @@ class KinovaGen2:
         tq = torque if torque is not None else _ZEROS
         t = self.transport
         if t.fd:
-            send = t.send
-            for enc, p, q in zip(self._cmd_enc, deg, tq, strict=True):
-                send(enc(p, p, q, 0))
+            t.send_all([enc(p, p, q, 0) for enc, p, q in zip(self._cmd_enc, deg, tq, strict=True)])
         else:
             for j in range(N_JOINTS):
                 self._send(P.Command.POSITION_CMD_ALL, P.JOINT_BASE + j, (deg[j], deg[j], tq[j], 0))

@@ -78,8 +78,18 @@ class Transport:
         self.bus.set_filters(filters)
 
     def send_all(self, msgs: list[can.Message], timeout: float | None = 0.01) -> None:
-        for m in msgs:
-            self.send(m, timeout)
+        """Send each frame in order; TransportError at the first that fails (the ones before it are sent)."""
+        send = self.bus.send
+        sent = 0
+        try:
+            for m in msgs:
+                send(m, timeout)
+                sent += 1
+        except (can.CanError, OSError) as e:
+            self.stats.tx_errors += 1
+            raise TransportError(f"{self.cfg.interface}/{self.cfg.channel}: send failed: {e}") from None
+        finally:
+            self.stats.tx_frames += sent
 
     def recv(self, timeout: float) -> can.Message | None:
         """The next frame, or None when none came within `timeout` (s). Error frames are counted, not returned."""

@@ -43,6 +43,7 @@ _CMD_STRUCT = P.LAYOUTS[P.Command.POSITION_CMD_ALL].struct
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface", "faults"}
 TEMPERATURE = 35.0  # what the simulated actuators report (degC)
 _MODE_NAMES = {P.Mode.POSITION: "position", P.Mode.TORQUE: "torque"}
+_NOTHING: list[can.Message] = []  # shared, never appended to: an answer of no frames
 
 
 class KinovaSimBus(can.BusABC):
@@ -158,6 +159,13 @@ class KinovaSimBus(can.BusABC):
             if pos - pos != 0.0 or torque - torque != 0.0:  # NaN or inf: a real actuator ignores the frame
                 self.protocol_errors += 1
                 return []
+            have = self._have
+            if not have[j] and self._missing > 1 and self.arm._mode == "position":
+                # the five commands of a period that only set a target (the sixth steps the world)
+                self._targets[j] = pos * _RAD
+                have[j] = True
+                self._missing -= 1
+                return _NOTHING
             return self._command(j, pos, torque)
         try:
             m = P.decode(msg) if msg.is_fd else self._reasm.feed(msg)
@@ -193,7 +201,7 @@ class KinovaSimBus(can.BusABC):
             self._missing = P.N_JOINTS
             self.lost_periods += 1
             arm.step()
-        if arm.mode == "torque":
+        if arm._mode == "torque":  # the attribute, not the property: this runs six times a period
             arm.set_torque_command(j, torque)
         else:
             self._targets[j] = pos_deg * _RAD  # finite: _answer checked it
