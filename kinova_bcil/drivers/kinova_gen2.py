@@ -28,6 +28,7 @@ from types import TracebackType
 
 import can
 import numpy as np
+from can.typechecking import CanFilter
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
 from kinova_bcil.drivers import protocol as P
@@ -139,6 +140,13 @@ class KinovaGen2:
                 _TORQUE_FACTOR * self._tau_limit,
             ]
         )
+        # read()'s one test: the range above, with the angle row narrowed to the joint margins (less 1 nrad, so the
+        # slack only ever makes command() check more often)
+        self._wire_centre = np.zeros((4, N_JOINTS))
+        self._wire_centre[1] = (self._lower + self._upper) / 2 * _DEG
+        self._wire_bound = self._wire_limit.copy()
+        self._wire_bound[1] = ((self._upper - self._lower) / 2 - 1e-9) * _DEG
+        self._si_scale = np.array([[1.0], [_RAD], [_RAD], [1.0]])
 
     # ----------------------------------------------------------------- life cycle
     @property
@@ -163,8 +171,8 @@ class KinovaGen2:
             self._tstats = self._t.stats
             # only what the host uses, addressed to it: ALL_VALUES_2 and _3 (two of each joint's three answers to
             # every command) never reach the driver on a bus that filters
-            self._t.set_filters([{"can_id": P.make_id(c, 0, P.HOST), "can_mask": (0xFFF << 16) | 0xFF,
-                                  "extended": True} for c in _RECEIVED])
+            self._t.set_filters([CanFilter(can_id=P.make_id(c, 0, P.HOST), can_mask=(0xFFF << 16) | 0xFF,
+                                           extended=True) for c in _RECEIVED])
         self._t.drain()
         self.status()
 
@@ -242,12 +250,15 @@ class KinovaGen2:
                 self.stats.timeouts += 1
                 raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
         wire = np.array(rows).T  # (4, 6): current, angle, speed, torque
-        if _count(np.abs(wire) > self._wire_limit[:, :]):
-            self._refuse_reading(wire)
-        theta = wire[1] * _RAD
-        dtheta = wire[2] * _RAD
-        tau_raw = wire[3]
-        self._near_limit = bool(_count((theta <= self._lower) | (theta >= self._upper)))
+        # one test for the two rare cases: a value out of its physical range, or an angle within 1 nrad of a
+        # joint margin (written "inside", so it holds for neither)
+        self._near_limit = False
+        if _count(np.abs(wire - self._wire_centre) <= self._wire_bound) != 4 * N_JOINTS:
+            if _count(np.abs(wire) > self._wire_limit):
+                self._refuse_reading(wire)
+            self._near_limit = True  # the other rows share the range's bound: it was an angle
+        si = wire * self._si_scale  # deg -> rad, deg/s -> rad/s; A and Nm stay (x 1.0 is exact)
+        theta, dtheta, tau_raw = si[1], si[2], si[3]
         self._last_theta = theta
         self._last_dtheta = dtheta
         self.stats.cycles += 1

@@ -7,12 +7,14 @@ registered as the python-can interface `kinova-sim`. Nothing here knows which on
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from types import TracebackType
 from typing import Any
 
 import can
+from can.typechecking import CanFilter
 
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.errors import TransportError
@@ -73,7 +75,7 @@ class Transport:
             raise TransportError(f"{self.cfg.interface}/{self.cfg.channel}: send failed: {e}") from None
         self.stats.tx_frames += 1
 
-    def set_filters(self, filters: list[dict[str, Any]] | None) -> None:
+    def set_filters(self, filters: Sequence[CanFilter] | None) -> None:
         """The bus's acceptance filters (python-can's form); interfaces that can apply them in hardware do."""
         self.bus.set_filters(filters)
 

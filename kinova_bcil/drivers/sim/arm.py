@@ -420,6 +420,11 @@ class SimArm:
             (self._tau_raw - self._g).tolist(),
         )
 
+    def wire_values(self) -> tuple[list[float], list[float], list[float]]:
+        """What a Gen2 actuator reports of its state, in its own units: theta (deg), dtheta (deg/s), the torque
+        sensor's reading (Nm, gravity in it)."""
+        return (self._qpos * _DEG6).tolist(), (self._qvel * _DEG6).tolist(), self._tau_raw.tolist()
+
     def _update_gravity(self) -> None:
         g = self._gdata
         self._gqpos[:] = self._all_qpos

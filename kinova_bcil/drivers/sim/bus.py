@@ -84,6 +84,8 @@ class KinovaSimBus(can.BusABC):
         self.error_flags = [0] * P.N_JOINTS  # each joint's raised error type, until CLEAR_ERROR
         self._accept: frozenset[int] | None = None  # ids the host's filters let through (None: no filters)
         self._extra_ok = True  # the host takes ALL_VALUES_2 and _3
+        self._reply_ok = True  # ... and ALL_VALUES_1
+        self._prefiltered: list[can.Message] | None = None  # the last reply list built already filtered
         spec = kwargs.get("faults")
         self.faults: F.FaultInjector | None = F.make(spec, self.channel_name) if spec is not None else None
         super().__init__(channel=channel, can_filters=can_filters)
@@ -99,7 +101,8 @@ class KinovaSimBus(can.BusABC):
                 for f in out:  # copies: the constant replies are one frame each, reused
                     cap.append(self._stamped(f, is_rx=True))
             acc = self._accept
-            if acc is not None:  # the host's acceptance filters, applied as a CAN controller applies them
+            if acc is not None and out is not self._prefiltered:
+                # the host's acceptance filters, applied as a CAN controller applies them
                 out = [f for f in out if f.arbitration_id in acc or f.is_error_frame]
             self._rx.extend(out)
             if not self._ready.is_set():  # set() takes a lock and notifies: most periods nobody is waiting
@@ -130,7 +133,7 @@ class KinovaSimBus(can.BusABC):
     def _apply_filters(self, filters: Any) -> None:
         """Acceptance filters as a CAN controller has them: frames that match none are never queued."""
         if not filters:
-            self._accept, self._extra_ok = None, True
+            self._accept, self._extra_ok, self._reply_ok = None, True, True
             return
         ids = {P.make_id(c, a, d, part) for c in P.Command for a in (P.HOST, *P.JOINTS) for d in (P.HOST, *P.JOINTS)
                for part in (0, 1)}
@@ -142,6 +145,7 @@ class KinovaSimBus(can.BusABC):
                 acc.add(i)
         self._accept = frozenset(acc)
         self._extra_ok = self._const2[0].arbitration_id in acc or self._const3[0].arbitration_id in acc
+        self._reply_ok = all(P.make_id(P.Command.ALL_VALUES_1, a, P.HOST) in acc for a in P.JOINTS)
 
     def shutdown(self) -> None:
         if self._claimed:
@@ -216,7 +220,7 @@ class KinovaSimBus(can.BusABC):
 
     def _replies(self) -> list[can.Message]:
         """Every joint's three answers to its 0x14, with the state of this instant."""
-        th, dth, tr, _ = self.arm.wire_readings()
+        th, dth, tr = self.arm.wire_values()
         if not self.fd:
             out: list[can.Message] = []
             for j in range(P.N_JOINTS):
@@ -231,6 +235,8 @@ class KinovaSimBus(can.BusABC):
                 frame = enc(0.0, th[j], dth[j], tr[j])
                 frame.timestamp = now
                 out.append(frame)
+            if self._reply_ok:
+                self._prefiltered = out  # what the filters let through already: send() need not test it again
             return out
         c2, c3 = self._const2, self._const3
         for j, enc in enumerate(self._reply_enc):
