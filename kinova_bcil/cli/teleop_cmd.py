@@ -91,10 +91,11 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     mopping strokes while the slave holds a mop over a desk.
     """
     from kinova_bcil.tasks.mopping import build_world
-    from kinova_bcil.tasks.session import StatusLine, run_teleop
+    from kinova_bcil.tasks.session import StatusLine, host_gravity, run_teleop
     from kinova_bcil.tasks.video import checked_spec, phase_text, recording_video
 
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    setup.gravity = host_gravity(slave_channel, mop_length, master_channel)
     spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
@@ -115,7 +116,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
         with recording_video(spec, world.slave if world else None, phase_text(op),
                              "teleoperation", realtime) as vid:
             result = run_teleop(master, slave, setup, duration, realtime, [*listeners, *([vid] if vid else [])],
-                                extras=world.extras if world else None)
+                                extras=world.pad_force if world else None)
     finally:
         close_view(lv, view_save)
         if world is not None:

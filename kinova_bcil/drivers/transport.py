@@ -7,12 +7,14 @@ registered as the python-can interface `kinova-sim`. Nothing here knows which on
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from types import TracebackType
 from typing import Any
 
 import can
+from can.typechecking import CanFilter
 
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.errors import TransportError
@@ -73,9 +75,23 @@ class Transport:
             raise TransportError(f"{self.cfg.interface}/{self.cfg.channel}: send failed: {e}") from None
         self.stats.tx_frames += 1
 
+    def set_filters(self, filters: Sequence[CanFilter] | None) -> None:
+        """The bus's acceptance filters (python-can's form); interfaces that can apply them in hardware do."""
+        self.bus.set_filters(filters)
+
     def send_all(self, msgs: list[can.Message], timeout: float | None = 0.01) -> None:
-        for m in msgs:
-            self.send(m, timeout)
+        """Send each frame in order; TransportError at the first that fails (the ones before it are sent)."""
+        send = self.bus.send
+        sent = 0
+        try:
+            for m in msgs:
+                send(m, timeout)
+                sent += 1
+        except (can.CanError, OSError) as e:
+            self.stats.tx_errors += 1
+            raise TransportError(f"{self.cfg.interface}/{self.cfg.channel}: send failed: {e}") from None
+        finally:
+            self.stats.tx_frames += sent
 
     def recv(self, timeout: float) -> can.Message | None:
         """The next frame, or None when none came within `timeout` (s). Error frames are counted, not returned."""
