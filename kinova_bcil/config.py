@@ -7,8 +7,9 @@ description carries its unit. `load_yaml` refuses a bad file with one line namin
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import numpy as np
 import yaml
@@ -25,6 +26,8 @@ DEG = math.pi / 180.0
 def _six(v: Any) -> list[float]:
     if isinstance(v, np.ndarray):
         v = v.tolist()
+    if isinstance(v, bool) or (isinstance(v, list | tuple) and any(isinstance(x, bool) for x in v)):
+        raise ValueError("true/false is not a number")
     if isinstance(v, int | float):
         v = [float(v)] * N_JOINTS
     if not isinstance(v, list | tuple) or len(v) != N_JOINTS:
@@ -39,12 +42,42 @@ def _six(v: Any) -> list[float]:
 
 
 Six = Annotated[list[float], BeforeValidator(_six)]
+# a fit statistic: +inf is meaningful there (a joint not identified has an infinite standard error)
+SixStat = Annotated[list[Annotated[float, Field(allow_inf_nan=True)]], BeforeValidator(_six)]
 
 
-def _positive(name: str, v: list[float]) -> list[float]:
-    if any(x <= 0 or math.isinf(x) for x in v):
-        raise ValueError(f"{name} must be positive and finite on every joint")
+def _positive(name: str, v: list[float], ceiling: float | Sequence[float] = math.inf) -> list[float]:
+    """Every value in (0, ceiling]; the ceiling per joint or one for all (the unit is the field's)."""
+    top = [float(ceiling)] * len(v) if isinstance(ceiling, int | float) else list(ceiling)
+    for x, c in zip(v, top, strict=True):
+        if not 0 < x <= c:
+            raise ValueError(f"{name} must be positive and at most {c:g} on every joint, got {x:g}")
     return v
+
+
+def _within(name: str, v: list[float], lo: float, hi: float) -> list[float]:
+    """Every value in [lo, hi]."""
+    for x in v:
+        if not lo <= x <= hi:
+            raise ValueError(f"{name} must lie within {lo:g}..{hi:g} on every joint, got {x:g}")
+    return v
+
+
+# Ceilings of the safety-relevant fields: no config goes past them (docs/safety.md, "Bounds of the configs").
+DEG_S = DEG  # rad/s per deg/s
+VELOCITY_CEILING = [36 * DEG_S] * 3 + [48 * DEG_S] * 3  # rad/s: the Gen2's published joint speeds
+TORQUE_CEILING = [40.0, 80.0, 40.0, 20.0, 20.0, 20.0]  # Nm: the Gen2's public torque figures (the defaults)
+JOINT_MARGIN_CEILING = 0.2  # rad (11.5 deg)
+KP_CEILING = 2500.0  # 1/s^2: a natural frequency of 50 rad/s, far below the 1 kHz loop's
+KD_CEILING = 100.0  # 1/s
+KF_CEILING = 2.0  # 1: force feedback beyond twice the reaction force drives the master against the operator
+M_RANGE = (1e-3, 10.0)  # kg m^2: virtual mass of the admittance filter
+CUTOFF_CEILING = 500.0  # rad/s: omega, g, g_dob; 0.16 of the 1 kHz loop's Nyquist
+INERTIA_CEILING = 50.0  # kg m^2
+FRICTION_CEILING = 50.0  # Nm s/rad (viscous), Nm (Coulomb)
+REPLY_TIMEOUT_CEILING = 0.02  # s
+MAX_MISSED_CEILING = 10  # cycles
+STOP_LATENCY_CEILING = 0.1  # s: (max_missed_cycles + 1) * (control_period + 2 reply_timeout), a silent arm's stop
 
 
 def periods_ratio(network_period: float, control_period: float) -> int:
@@ -57,8 +90,20 @@ def periods_ratio(network_period: float, control_period: float) -> int:
     return round(ratio)
 
 
+def _admits_bool(annotation: Any) -> bool:
+    return annotation is bool or any(_admits_bool(a) for a in get_args(annotation))
+
+
 class Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    # no NaN or infinity in any float field; a true/false only where the field is a switch
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_as_number(cls, v: Any, info: Any) -> Any:
+        if isinstance(v, bool) and info.field_name and not _admits_bool(cls.model_fields[info.field_name].annotation):
+            raise ValueError("true/false is not a number")
+        return v
 
     def arr(self, name: str) -> Vec6:
         """A field of six values as a float64 (6,) array."""
@@ -77,7 +122,9 @@ class ArmConfig(Model):
         [1e9, 313 * DEG, 341 * DEG, 1e9, 1e9, 1e9],
         description="upper joint limit per joint (rad); 1e9 marks a joint that turns continuously",
     )
-    joint_margin: float = Field(2 * DEG, description="distance kept from a joint limit (rad)", ge=0)
+    joint_margin: float = Field(
+        2 * DEG, description="distance kept from a joint limit (rad)", ge=0, le=JOINT_MARGIN_CEILING
+    )
     velocity_limit: Six = Field(
         [36 * DEG] * 3 + [48 * DEG] * 3, description="joint speed limit (rad/s)"
     )
@@ -87,10 +134,20 @@ class ArmConfig(Model):
         description="starting pose (rad), Kinova joint convention",
     )
 
-    @field_validator("velocity_limit", "torque_limit")
+    @field_validator("velocity_limit")
     @classmethod
-    def _pos(cls, v: list[float], info: Any) -> list[float]:
-        return _positive(info.field_name, v)
+    def _vel(cls, v: list[float]) -> list[float]:
+        return _positive("velocity_limit", v, VELOCITY_CEILING)
+
+    @field_validator("torque_limit")
+    @classmethod
+    def _torque(cls, v: list[float]) -> list[float]:
+        return _positive("torque_limit", v, TORQUE_CEILING)
+
+    @field_validator("joint_lower", "joint_upper", "home")
+    @classmethod
+    def _angles(cls, v: list[float], info: Any) -> list[float]:
+        return _within(info.field_name, v, -1e9, 1e9)
 
     @model_validator(mode="after")
     def _order(self) -> ArmConfig:
@@ -114,17 +171,34 @@ class CalibrationConfig(Model):
     )
     viscous: Six = Field([0.0] * 6, description="viscous friction D_i (Nm s/rad)")
     coulomb: Six = Field([0.0] * 6, description="Coulomb friction Fc_i (Nm)")
-    inertia_stderr: Six | None = Field(None, description="standard error of J_i (kg m^2)")
-    viscous_stderr: Six | None = Field(None, description="standard error of D_i (Nm s/rad)")
-    coulomb_stderr: Six | None = Field(None, description="standard error of Fc_i (Nm)")
+    inertia_stderr: SixStat | None = Field(None, description="standard error of J_i (kg m^2)")
+    viscous_stderr: SixStat | None = Field(None, description="standard error of D_i (Nm s/rad)")
+    coulomb_stderr: SixStat | None = Field(None, description="standard error of Fc_i (Nm)")
     r2: Six | None = Field(None, description="coefficient of determination of each joint's fit (1)")
-    residual_rms: Six | None = Field(None, description="RMS of each joint's fit residual (Nm)")
+    residual_rms: SixStat | None = Field(None, description="RMS of each joint's fit residual (Nm)")
     excitation: dict[str, Any] | None = Field(None, description="the excitation used (amplitudes, frequencies, s)")
 
     @field_validator("inertia")
     @classmethod
     def _pos(cls, v: list[float]) -> list[float]:
-        return _positive("inertia", v)
+        return _positive("inertia", v, INERTIA_CEILING)
+
+    @field_validator("viscous", "coulomb")
+    @classmethod
+    def _friction(cls, v: list[float], info: Any) -> list[float]:
+        return _within(info.field_name, v, 0.0, FRICTION_CEILING)
+
+    @field_validator("inertia_stderr", "viscous_stderr", "coulomb_stderr", "residual_rms")
+    @classmethod
+    def _stat(cls, v: list[float] | None, info: Any) -> list[float] | None:
+        if v is not None and any(x < 0 for x in v):
+            raise ValueError(f"{info.field_name} must be non-negative on every joint")
+        return v
+
+    @field_validator("r2")
+    @classmethod
+    def _r2(cls, v: list[float] | None) -> list[float] | None:
+        return v if v is None else _within("r2", v, -math.inf, 1.0)
 
 
 class GainsConfig(Model):
@@ -134,9 +208,11 @@ class GainsConfig(Model):
     kd: Six = Field([6, 8, 8, 4, 6, 8], description="velocity feedback gain K_d (1/s)")
     kf: Six = Field([0.13, 0.05, 0.05, 0.10, 0.2, 0.2], description="force feedback gain K_f (1)")
     M: Six = Field([0.2, 0.5, 0.5, 0.3, 0.1, 0.1], description="virtual mass M of the admittance filter (kg m^2)")
-    omega: float = Field(30.0, gt=0, description="cut-off of the admittance filter, D = omega M (rad/s)")
-    g: float = Field(20.0, gt=0, description="cut-off of the pseudo-derivative (rad/s)")
-    g_dob: float = Field(10.0, gt=0, description="cut-off of the disturbance observer (rad/s)")
+    omega: float = Field(
+        30.0, gt=0, le=CUTOFF_CEILING, description="cut-off of the admittance filter, D = omega M (rad/s)"
+    )
+    g: float = Field(20.0, gt=0, le=CUTOFF_CEILING, description="cut-off of the pseudo-derivative (rad/s)")
+    g_dob: float = Field(10.0, gt=0, le=CUTOFF_CEILING, description="cut-off of the disturbance observer (rad/s)")
     mode: Literal["velocity", "torque", "position"] = Field(
         "velocity", description="what the arms take: velocity (this paper), torque (the original method), position"
     )
@@ -144,14 +220,17 @@ class GainsConfig(Model):
     @field_validator("kf")
     @classmethod
     def _kf(cls, v: list[float]) -> list[float]:
-        if any(x < 0 or math.isinf(x) for x in v):
-            raise ValueError("kf must be non-negative and finite")
-        return v
+        return _within("kf", v, 0.0, KF_CEILING)
 
-    @field_validator("kp", "kd", "M")
+    @field_validator("kp", "kd")
     @classmethod
     def _pos(cls, v: list[float], info: Any) -> list[float]:
-        return _positive(info.field_name, v)
+        return _positive(info.field_name, v, KP_CEILING if info.field_name == "kp" else KD_CEILING)
+
+    @field_validator("M")
+    @classmethod
+    def _mass(cls, v: list[float]) -> list[float]:
+        return _within("M", v, *M_RANGE)
 
 
 class LoopConfig(Model):
@@ -159,15 +238,28 @@ class LoopConfig(Model):
 
     control_period: float = Field(0.001, gt=0, le=0.1, description="control period (s)")
     network_period: float = Field(0.02, gt=0, le=1.0, description="network update period (s)")
-    reply_timeout: float = Field(0.005, gt=0, description="longest wait for a joint's reply (s)")
+    reply_timeout: float = Field(
+        0.005, gt=0, le=REPLY_TIMEOUT_CEILING, description="longest wait for a joint's reply (s)"
+    )
     max_missed_cycles: int = Field(
-        3, ge=0, description="consecutive cycles without a fresh state ridden through before both arms stop (1)"
+        3, ge=0, le=MAX_MISSED_CEILING,
+        description="consecutive cycles without a fresh state ridden through before both arms stop (1)",
     )
 
     @model_validator(mode="after")
     def _multiple(self) -> LoopConfig:
         periods_ratio(self.network_period, self.control_period)
+        if self.stop_latency > STOP_LATENCY_CEILING + 1e-12:
+            raise ValueError(
+                f"a silent arm would be stopped only after (max_missed_cycles + 1) x (control_period + 2 "
+                f"reply_timeout) = {self.stop_latency * 1e3:.0f} ms; at most {STOP_LATENCY_CEILING * 1e3:.0f} ms"
+            )
         return self
+
+    @property
+    def stop_latency(self) -> float:
+        """Worst case from a joint falling silent to the stop (s): each missed cycle waits twice for its reply."""
+        return (self.max_missed_cycles + 1) * (self.control_period + 2 * self.reply_timeout)
 
     @property
     def decimation(self) -> int:
@@ -180,9 +272,9 @@ class TransportConfig(Model):
 
     interface: str = Field("kinova-sim", description="python-can interface name (socketcan, pcan, kinova-sim, ...)")
     channel: str = Field("slave", description="interface channel (can0, PCAN_USBBUS1, or the simulated arm's name)")
-    bitrate: int = Field(1_000_000, gt=0, description="nominal bitrate (bit/s)")
+    bitrate: int = Field(1_000_000, gt=0, le=10_000_000, description="nominal bitrate (bit/s)")
     fd: bool = Field(True, description="CAN FD frames (16-byte messages in one frame); off splits them in two")
-    data_bitrate: int = Field(5_000_000, gt=0, description="CAN FD data-phase bitrate (bit/s)")
+    data_bitrate: int = Field(5_000_000, gt=0, le=20_000_000, description="CAN FD data-phase bitrate (bit/s)")
     group_commands: bool = Field(
         True, description="on CAN FD, the six joints' commands in one group frame a cycle; false: one frame per "
         "joint, for actuators that do not know the group commands (classic CAN always sends one per joint)"
@@ -193,13 +285,19 @@ class TransportConfig(Model):
 M_ = TypeVar("M_", bound=BaseModel)
 
 
-def _format_error(path: Path | str, err: ValidationError) -> str:
+def describe_validation(err: ValidationError) -> str:
+    """One line for a pydantic error: "field 'loc': what is wrong", without pydantic's links or input echo."""
     first = err.errors()[0]
     # one line whatever the input: a field name or a value from the file may itself hold line breaks
     loc = " ".join(".".join(str(x) for x in first["loc"]).split()) or "(top level)"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
     msg = " ".join(str(first["msg"]).split())
-    return f"{path}: field '{loc}': {msg}{more}"
+    msg = msg.removeprefix("Value error, ")
+    return f"field '{loc}': {msg}{more}"
+
+
+def _format_error(path: Path | str, err: ValidationError) -> str:
+    return f"{path}: {describe_validation(err)}"
 
 
 def validate(model: type[M_], data: Any, source: str = "<config>") -> M_:
