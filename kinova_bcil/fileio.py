@@ -46,3 +46,16 @@ def check_writable(target: Path) -> None:
         raise OSError(f"{target}: folder {parent} is not writable")
     if target.exists() and not os.access(target, os.W_OK):
         raise OSError(f"{target}: file is not writable")
+
+
+def prepare_folder(folder: Path) -> None:
+    """Create `folder` (with parents) and prove a file can be written in it; OSError with a clear message if not.
+
+    A real write, not os.access: access() says yes to root on a folder a read-only mount or a quota still refuses."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise OSError(f"{folder}: cannot write in this folder ({e.strerror or e})") from None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -49,8 +50,8 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
     def deco(f: F) -> F:
         f = click.option(f"--{p}fd/--{p}no-fd", f"{k}fd", default=True, show_default=True,
                          help="CAN FD frames (off: classic CAN, messages split in two frames)")(f)
-        f = click.option(f"--{p}bitrate", f"{k}bitrate", type=int, default=1_000_000, show_default=True,
-                         help="nominal bitrate (bit/s)")(f)
+        f = click.option(f"--{p}bitrate", f"{k}bitrate", type=click.IntRange(1, 10_000_000), default=1_000_000,
+                         show_default=True, help="nominal bitrate (bit/s)")(f)
         f = click.option(f"--{p}channel", f"{k}channel", default=default_channel, show_default=True,
                          help="interface channel (can0, PCAN_USBBUS1, or the simulated arm's name)")(f)
         f = click.option(f"--{p}interface", f"{k}interface", default="kinova-sim", show_default=True,
@@ -58,6 +59,76 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
         return f
 
     return deco
+
+
+# The simulated mop's handle range (m), drivers.sim.config.SimConfig.mop_length; a real mop is recorded the same way.
+MOP_LENGTH_RANGE = (0.3, 0.7)
+LONGEST_RUN = 3600.0  # s: the longest teleop, record or play run one command takes
+
+
+def check_number(value: float, option: str, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
+    """`value` if finite and within [lo, hi] ((lo, hi] with lo_open), else click.BadParameter naming the option."""
+    ok = math.isfinite(value) and (lo < value if lo_open else lo <= value) and value <= hi
+    if not ok:
+        lo_text = f"above {lo:g}" if lo_open else f"at least {lo:g}"
+        raise click.BadParameter(f"{value!r} {unit}: give a number {lo_text} and at most {hi:g} {unit}",
+                                 param_hint=option)
+    return value
+
+
+def check_mop_length(value: float, option: str = "--mop-length") -> float:
+    return check_number(value, option, *MOP_LENGTH_RANGE, "m")
+
+
+def check_duration(value: float | None, option: str = "--duration") -> float | None:
+    """A run length (s): finite, positive, at most LONGEST_RUN; None (the default script) passes."""
+    return None if value is None else check_number(value, option, 0.0, LONGEST_RUN, "s", lo_open=True)
+
+
+def check_two_arms(master: TransportConfig, slave: TransportConfig) -> None:
+    """Refuse one arm (interface and channel) given for both roles: the master would be its own slave."""
+    if master.interface == slave.interface and master.channel == slave.channel:
+        raise click.UsageError(
+            f"--master-channel and --slave-channel both name {master.interface}/{master.channel}: "
+            "one arm cannot be master and slave; give each role its own arm"
+        )
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread so that every `finally` that stops an arm runs, as for Ctrl-C."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def stop_arms_on_signals(f: F) -> F:
+    """For commands that move an arm: SIGTERM and SIGHUP end the run as Ctrl-C does (arms stopped, files closed),
+    then one line and exit code 128 + the signal's number."""
+
+    @functools.wraps(f)
+    def wrapper(*a: Any, **kw: Any) -> Any:
+        def handler(signum: int, frame: Any) -> None:
+            for s in wanted:  # a second signal must not cut short the stop this one starts
+                signal.signal(s, signal.SIG_IGN)
+            raise Terminated(signum)
+
+        wanted = [s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None]
+        try:
+            old = {s: signal.signal(s, handler) for s in wanted}
+        except ValueError:  # not the main thread (a test runner's worker): keep the default handlers
+            old = {}
+        try:
+            return f(*a, **kw)
+        except Terminated as e:
+            name = signal.Signals(e.signum).name
+            click.echo(f"{name}: arms stopped, files closed", err=True)
+            sys.exit(128 + e.signum)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def make_transport(interface: str, channel: str, bitrate: int, fd: bool) -> TransportConfig:

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors
+from kinova_bcil.cli.common import bcil_errors, stop_arms_on_signals
+from kinova_bcil.errors import ConfigError
 
 
 @click.command("demo")
@@ -14,19 +15,37 @@ from kinova_bcil.cli.common import bcil_errors
               help="report folder (its demo files are replaced)")
 @click.option("--quick", is_flag=True, help="a small version (seconds, tiny model) for tests and a first look")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--epochs", type=int, default=None, help="override the number of training epochs")
-@click.option("--demos", "n_demos", type=int, default=None, help="override the number of demonstrations")
+@click.option("--epochs", type=click.IntRange(1, 100_000), default=None,
+              help="override the number of training epochs (selection candidates past it are dropped)")
+@click.option("--demos", "n_demos", type=click.IntRange(2, 1000), default=None,
+              help="override the number of demonstrations (at least 2: one is held out for validation)")
 @bcil_errors
+@stop_arms_on_signals
 def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | None) -> None:
     """The paper's experiment end to end on the simulated pair of arms, with a Markdown report and figures."""
+    from pydantic import ValidationError
+
+    from kinova_bcil.config import describe_validation
+    from kinova_bcil.fileio import prepare_folder
     from kinova_bcil.tasks.demo import DemoConfig, run_demo
 
     cfg = DemoConfig.quick() if quick else DemoConfig()
-    cfg = cfg.model_copy(update={"seed": seed})
+    data = cfg.model_dump()
+    data["seed"] = seed
     if epochs is not None:
-        cfg = cfg.model_copy(update={"train": cfg.train.model_copy(update={"max_epochs": epochs})})
+        data["train"]["max_epochs"] = epochs
+        # candidate checkpoints past the last epoch would never be written: choose among those that will be
+        data["select_epochs"] = [e for e in data["select_epochs"] if e <= epochs]
     if n_demos is not None:
-        cfg = cfg.model_copy(update={"n_demos": n_demos})
+        data["n_demos"] = n_demos
+    try:  # validated again: model_copy(update=...) would take any value unchecked
+        cfg = DemoConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(f"demo: {describe_validation(e)}") from None
+    try:  # before anything runs: a report that cannot be written is not started
+        prepare_folder(Path(out))
+    except OSError as e:
+        raise ConfigError(f"--out: {e}") from None
     res = run_demo(Path(out), cfg, emit=lambda s: click.echo(s, err=True))
     click.echo(f"report: {res.out / 'report.md'}")
     for k, v in res.stage_times.items():

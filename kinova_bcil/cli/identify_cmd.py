@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import click
+from pydantic import ValidationError
 
 from kinova_bcil.cli.common import (
+    Terminated,
     bcil_errors,
+    check_number,
     load_arm,
     load_calibration,
     load_loop,
     make_transport,
+    stop_arms_on_signals,
     table,
     transport_options,
 )
@@ -20,6 +25,7 @@ from kinova_bcil.errors import BcilError, ConfigError
 from kinova_bcil.types import N_JOINTS
 
 DEFAULT_NOISE = 0.05  # Nm: simulated torque-sensor noise, on unless asked otherwise
+MAX_NOISE = 10.0  # Nm: beyond this the simulated sensor says nothing about the joint
 
 
 def parse_joints(text: str) -> list[int]:
@@ -56,6 +62,7 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @bcil_errors
+@stop_arms_on_signals
 def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, duration: float,
              speed_fraction: float, out_file: str, seed: int, noise: float, cutoff: float, realtime: bool,
              calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool) -> None:
@@ -67,7 +74,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     """
     from kinova_bcil.calibration.excitation import ExcitationSpec
     from kinova_bcil.calibration.session import identify_run, run_excitation, to_calibration
-    from kinova_bcil.config import save_yaml
+    from kinova_bcil.config import describe_validation, save_yaml
     from kinova_bcil.fileio import check_writable
 
     out = Path(out_file)
@@ -81,8 +88,12 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     nominal = load_calibration(calibration_file)
     try:
         spec = ExcitationSpec.model_validate({"duration": duration, "speed_fraction": speed_fraction})
-    except Exception as e:  # pydantic's message names the field
-        raise ConfigError(f"excitation: {str(e).splitlines()[-1].strip()}") from None
+    except ValidationError as e:
+        option = "--" + str(e.errors()[0]["loc"][0]).replace("_", "-")
+        raise ConfigError(f"{option}: {describe_validation(e).split(': ', 1)[1]}") from None
+    # the filter's cut-off below the Nyquist frequency of the loop: checked now, not after the arm has moved
+    check_number(cutoff, "--cutoff", 0.0, math.pi / loop.control_period, "rad/s", lo_open=True)
+    check_number(noise, "--noise", 0.0, MAX_NOISE, "Nm")
     transport = make_transport(interface, channel, bitrate, fd)
     extras: dict[str, Any] = {"interface": interface, "channel": channel, "realtime": realtime, "cutoff_rad_s": cutoff}
     world = None
@@ -90,8 +101,6 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
         from kinova_bcil.drivers.sim import registry
         from kinova_bcil.drivers.sim.config import SimConfig
 
-        if noise < 0:
-            raise ConfigError("--noise must be non-negative (Nm)")
         world = registry.get(channel)
         if world is None:  # a test or a task may have built the world already; otherwise the bare arm
             world = registry.create(channel, SimConfig(arm=arm, tool="none", sensor_noise=[noise] * N_JOINTS,
@@ -111,6 +120,8 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
 
     try:
         session = run_excitation(transport, ids, spec, arm, loop, realtime, progress)
+    except Terminated:
+        raise
     except KeyboardInterrupt:
         click.echo("\ninterrupted: arm stopped, nothing written", err=True)
         raise SystemExit(130) from None
@@ -118,7 +129,10 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
         raise click.ClickException(f"{e} (arm stopped, nothing written)") from None
     fits = identify_run(session, cutoff)
     cal = to_calibration(session, fits, nominal, arm.name, extras)
-    save_yaml(cal, out)
+    try:
+        save_yaml(cal, out)
+    except OSError as e:  # a full disk, a folder gone read-only during the run
+        raise click.ClickException(f"cannot write the calibration {out}: {e.strerror or e} (arm stopped)") from None
     rows = []
     for f in fits:
         i = f.joint

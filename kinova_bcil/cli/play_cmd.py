@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.common import (
+    LONGEST_RUN,
+    bcil_errors,
+    check_duration,
+    check_mop_length,
+    check_number,
+    make_transport,
+    stop_arms_on_signals,
+    table,
+    transport_options,
+)
 from kinova_bcil.cli.teleop_cmd import is_sim, print_summary, setup_from
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
@@ -26,9 +37,9 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
         raise click.BadParameter(
             f"'{spec}' is not T:L (time s, length m), e.g. 30:0.53", param_hint="--change-length"
         ) from None
-    if t < 0 or ramp < 0 or not 0.3 <= length <= 0.7:
+    if not all(math.isfinite(x) for x in parts) or t < 0 or ramp < 0 or not 0.3 <= length <= 0.7:
         raise click.BadParameter(
-            f"'{spec}': T and RAMP must be >= 0 s and L within 0.3..0.7 m", param_hint="--change-length"
+            f"'{spec}': T and RAMP must be finite and >= 0 s, L within 0.3..0.7 m", param_hint="--change-length"
         )
     return t, length, ramp
 
@@ -38,7 +49,7 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @transport_options("slave", default_channel="slave")
 @click.option("--replay", "replay_file", type=click.Path(exists=True, dir_okay=False),
               help="motion-copying baseline: replay the master response of an episode of this HDF5 file")
-@click.option("--episode", type=int, default=0, show_default=True, help="episode to replay with --replay")
+@click.option("--episode", type=click.IntRange(0), default=0, show_default=True, help="episode to replay with --replay")
 @click.option("--mop-length", type=float, default=0.48, show_default=True, help="simulated mop length (m)")
 @click.option("--change-length", "change", default=None,
               help="T:L[:RAMP], extend/shorten the mop to L m from t = T s over RAMP s (default 3)")
@@ -54,6 +65,7 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @bcil_errors
+@stop_arms_on_signals
 def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
          replay_file: str | None, episode: int, mop_length: float, change: str | None, duration: float,
          record_file: str | None, backend: str, blend_in: float, realtime: bool, gains_file: str | None,
@@ -67,6 +79,9 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     if (model is None) == (replay_file is None):
         raise click.UsageError("give a MODEL to play, or --replay DATA.h5 for the motion-copying baseline")
     ch = parse_change(change)
+    check_mop_length(mop_length)
+    check_duration(duration)
+    check_number(blend_in, "--blend-in", 0.0, LONGEST_RUN, "s")
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     if record_file:
         try:
@@ -95,6 +110,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
 
         rec = RecordingFile(record_file, resume=True)
         attrs = episode_attrs(setup, mop_length, label, -1, duration)
+        attrs["kind"] = "play"  # not a demonstration: training leaves it out unless asked (learning.dataset)
         attrs["notes"] = f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else "")
         ep = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
         listeners.append(ep)

@@ -7,7 +7,17 @@ from typing import Any
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.common import (
+    Terminated,
+    bcil_errors,
+    check_duration,
+    check_mop_length,
+    check_two_arms,
+    make_transport,
+    stop_arms_on_signals,
+    table,
+    transport_options,
+)
 from kinova_bcil.cli.teleop_cmd import is_sim, setup_from
 from kinova_bcil.errors import BcilError, RecordingError
 from kinova_bcil.fileio import check_writable
@@ -37,6 +47,7 @@ from kinova_bcil.fileio import check_writable
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no per-episode lines")
 @bcil_errors
+@stop_arms_on_signals
 def record(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool, out: str, episodes: int,
            mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int, reach_gap: str,
@@ -55,6 +66,9 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         lengths = parse_lengths(mop_length, episodes)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--mop-length") from None
+    for x in {min(lengths), max(lengths)}:
+        check_mop_length(x)
+    check_duration(duration)
     gap = _parse_gap(reach_gap)
     push = _parse_push(slave_push)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
@@ -69,6 +83,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         file_attrs(path)  # refuses a file of another format or an unknown version
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
+    check_two_arms(master, slave)
     if not is_sim(master_interface, slave_interface):
         _record_real(path, episodes, lengths, duration or 60.0, resume, realtime, setup, master, slave, quiet)
         return
@@ -120,6 +135,9 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
             try:
                 result = run_teleop(master, slave, setup, duration, True,
                                     [ep, StatusLine(lambda s: click.echo(s, err=True))])
+            except Terminated:
+                ep.end(completed=False)
+                raise
             except KeyboardInterrupt:
                 click.echo("episode ended early", err=True)
             except BcilError:

@@ -9,11 +9,15 @@ import numpy as np
 
 from kinova_bcil.cli.common import (
     bcil_errors,
+    check_duration,
+    check_mop_length,
+    check_two_arms,
     load_arm,
     load_calibration,
     load_gains,
     load_loop,
     make_transport,
+    stop_arms_on_signals,
     table,
     transport_options,
 )
@@ -75,6 +79,7 @@ def print_summary(result: RunResult, monitor: TrackingMonitor | None = None) -> 
 @common_run_options
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operator")
 @bcil_errors
+@stop_arms_on_signals
 def teleop(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
            mop_length: float, duration: float | None, realtime: bool, gains_file: str | None,
@@ -88,9 +93,12 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     from kinova_bcil.tasks.mopping import build_world
     from kinova_bcil.tasks.session import StatusLine, run_teleop
 
+    check_mop_length(mop_length)
+    check_duration(duration)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
+    check_two_arms(master, slave)
     world = None
     op = OperatorConfig(seed=seed)
     if is_sim(master_interface, slave_interface):

@@ -44,6 +44,7 @@ from kinova_bcil.errors import BcilError
               help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
 @click.option("--quiet", is_flag=True, help="print only the summary")
+@click.option("--include-play", is_flag=True, help="also learn from recorded `bcil play` runs (left out by default)")
 def train(
     data: tuple[Path, ...],
     out_dir: Path,
@@ -67,6 +68,7 @@ def train(
     snapshot_epochs: tuple[int, ...],
     resume: bool,
     quiet: bool,
+    include_play: bool,
 ) -> None:
     """Train the LSTM policy on the episodes of DATA.h5 files; writes best.pt, last.pt, metrics.csv to --out."""
     from kinova_bcil.config import validate
@@ -105,7 +107,7 @@ def train(
             },
             "options",
         )
-        episodes = load_episodes(list(data))
+        episodes = load_episodes(list(data), include_play=include_play)
         res = run(
             episodes,
             out_dir,

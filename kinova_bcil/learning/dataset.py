@@ -14,6 +14,7 @@ Everything here is arrays in, arrays out; `load_episodes` is the only function t
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -238,16 +239,27 @@ def fingerprint(paths: Sequence[Path | str]) -> str:
     return h.hexdigest()
 
 
-def load_episodes(paths: Sequence[Path | str]) -> list[EpisodeLike]:
-    """Read every episode of the given HDF5 files through recording.reader; any failure is one LearningError line."""
+def load_episodes(paths: Sequence[Path | str], include_play: bool = False) -> list[EpisodeLike]:
+    """Read every episode of the given HDF5 files through recording.reader; any failure is one LearningError line.
+
+    A file given twice, or an episode found twice (the same samples in two files), is refused: it would sit in
+    training and validation at once. Runs of `bcil play` (episode attribute kind = play) are left out unless
+    `include_play`: they are the policy's own motion, not demonstrations."""
     try:
         from kinova_bcil.recording.reader import read_episodes
     except ImportError as e:
         raise LearningError(f"the episode reader is not available: {e}") from None
     out: list[EpisodeLike] = []
+    seen_files: dict[tuple[int, int], Path | str] = {}
+    seen_eps: dict[str, str] = {}
+    skipped = 0
     for p in paths:
         if not Path(p).is_file():
             raise LearningError(f"{p}: no such file")
+        st = os.stat(p)
+        if (st.st_dev, st.st_ino) in seen_files:
+            raise LearningError(f"{p}: given twice (also as {seen_files[(st.st_dev, st.st_ino)]}); give each file once")
+        seen_files[(st.st_dev, st.st_ino)] = p
         try:
             eps = read_episodes(p)
         except LearningError:
@@ -256,11 +268,20 @@ def load_episodes(paths: Sequence[Path | str]) -> list[EpisodeLike]:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise LearningError(f"{p}: cannot read episodes: {msg}") from None
         for ep in eps:
+            if (getattr(ep, "attrs", None) or {}).get("kind") == "play" and not include_play:
+                skipped += 1
+                continue
             try:
                 episode_features(ep)  # fail now, naming the file, when a field is missing or malformed
             except LearningError as e:
                 raise LearningError(f"{p}: {e}") from None
-        out += eps
+            key = hashlib.sha256(np.ascontiguousarray(ep.master.theta).tobytes()).hexdigest()
+            where = f"{p}:{getattr(ep, 'name', '?')}"
+            if key in seen_eps:
+                raise LearningError(f"{where} holds the same samples as {seen_eps[key]}; give each episode once")
+            seen_eps[key] = where
+            out.append(ep)
     if not out:
-        raise LearningError(f"no episodes in {', '.join(str(p) for p in paths)}")
+        left = f" ({skipped} play run(s) left out; --include-play takes them)" if skipped else ""
+        raise LearningError(f"no episodes in {', '.join(str(p) for p in paths)}{left}")
     return out

@@ -66,6 +66,10 @@ EPISODE_ATTRS: Final = {
     "completed": ("bool", "True only after end(completed=True) with no sample lost"),
     "dropped_samples": ("1", "samples lost because the writer could not keep up (0 in a good episode)"),
     "notes": ("text", "free-form notes"),
+    "kind": ("text", "demonstration (teleoperation, the default) or play (an autonomous run of bcil play): "
+             "training reads demonstrations only unless asked"),
+    "write_error": ("text", "why the writer stopped early (e.g. the disk is full); the episode then ends at its "
+                    "last block written in full and is incomplete; absent when none"),
     "json_attrs": ("JSON", "list of the attribute names whose values are JSON text"),
 }
 REQUIRED_EPISODE_ATTRS: Final = ("control_period", "n_samples", "completed")

@@ -165,7 +165,7 @@ class _FileSink:
         self.fsync = fsync
         exists = os.path.exists(path)
         if exists and not resume:
-            raise RecordingError(f"{path}: file exists; pass resume=True to append episodes to it")
+            raise RecordingError(f"{path}: file exists; pass --resume to append episodes to it")
         if exists:
             try:
                 self.f = h5py.File(path, "r+")
@@ -418,7 +418,7 @@ class RecordingFile:
                 f"need at least {min_free_bytes / 2**20:.0f} MiB"
             )
         if self.path.exists() and not resume:
-            raise RecordingError(f"{self.path}: file exists; pass resume=True to append episodes to it")
+            raise RecordingError(f"{self.path}: file exists; pass --resume to append episodes to it")
         self.writer: WriterKind = writer
         self.block_rows = block_rows
         self.max_extras = max_extras
@@ -537,6 +537,7 @@ class RecordingFile:
             "loop": {},
             "cmd_unit": "rad/s",
             "notes": "",
+            "kind": "demonstration",
             **attrs,
         }
         try:

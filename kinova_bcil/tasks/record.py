@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
@@ -50,6 +51,10 @@ def parse_lengths(spec: str, n: int) -> list[float]:
     if r is None:
         raise ValueError(f"mop length '{spec}' is neither a number nor a range LO:HI (m)")
     lo, hi = r
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"mop length '{spec}': give finite lengths (m)")
+    if lo > hi:
+        raise ValueError(f"mop length '{spec}': LO must not exceed HI")
     if ":" not in spec:
         return [lo] * n
     if n == 1:
