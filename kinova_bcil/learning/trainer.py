@@ -90,6 +90,9 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
         blob = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:
         first = (str(e).splitlines() or [type(e).__name__])[0]
+        if "weights only" in str(e).lower() or "weights_only" in str(e):
+            # never relay torch's advice to load with weights_only=False: that runs whatever code the file holds
+            first = "it holds Python objects beyond tensors and plain data, which are never loaded"
         raise LearningError(f"{p}: not a readable checkpoint ({first})") from None
     if not isinstance(blob, dict) or blob.get("schema") != SCHEMA:
         got = blob.get("schema") if isinstance(blob, dict) else type(blob).__name__

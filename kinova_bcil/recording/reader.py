@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -78,14 +79,20 @@ def open_episode_file(path: str | os.PathLike[str]) -> Iterator[h5py.File]:
         raise RecordingError(f"{p}: no such file")
     if os.path.isdir(p):
         raise RecordingError(f"{p}: is a folder, not an episode file")
+    if not stat.S_ISREG(os.stat(p).st_mode):  # a FIFO or a device would block the open, or read without end
+        raise RecordingError(f"{p}: not a regular file")
     try:
         f = h5py.File(p, "r")
     except OSError as exc:
         text = str(exc)
-        if "lock" in text.lower():
+        # HDF5's own words for a file another process holds ("unable to lock file"); "sblock" or "block" in a
+        # truncated file's message is not a lock
+        if "unable to lock file" in text.lower():
             raise RecordingError(f"{p}: file is open for writing by another process") from None
         if not h5py.is_hdf5(p):
             raise RecordingError(f"{p}: not an HDF5 file") from None
+        if "truncated" in text.lower() or "eof" in text.lower():
+            raise RecordingError(f"{p}: the file is truncated (cut short on disk); it cannot be read") from None
         first = text.strip().splitlines()[0] if text.strip() else "unreadable"
         raise RecordingError(f"{p}: cannot open ({first})") from None
     try:
@@ -126,7 +133,11 @@ def decode_attrs(raw: h5py.AttributeManager, where: str) -> dict[str, Any]:
 
 
 def _episode_names(f: h5py.File) -> list[str]:
-    names = [n for n in f[schema.EPISODES_GROUP] if schema.episode_index(n) >= 0]
+    root = f[schema.EPISODES_GROUP]
+    for n in root:
+        if not isinstance(root.get(n, getlink=True), h5py.HardLink):
+            raise RecordingError(f"{f.filename}: /{schema.EPISODES_GROUP}/{n} is a link, not an episode; refused")
+    names = [n for n in root if schema.episode_index(n) >= 0]
     return sorted(names, key=schema.episode_index)
 
 
@@ -161,7 +172,7 @@ def _info(path: str, g: h5py.Group) -> EpisodeInfo:
 def list_episodes(path: str | os.PathLike[str]) -> list[EpisodeInfo]:
     """Summaries of every episode in the file (complete or not), in recording order."""
     p = os.fspath(path)
-    with open_episode_file(p) as f:
+    with open_episode_file(p) as f, _damage(p):
         root = f[schema.EPISODES_GROUP]
         return [_info(p, root[name]) for name in _episode_names(f)]
 
@@ -172,7 +183,27 @@ def file_attrs(path: str | os.PathLike[str]) -> dict[str, Any]:
         return {key: _plain(f.attrs[key]) for key in f.attrs}
 
 
+def _own_storage(where: str, g: h5py.Group, name: str) -> None:
+    """Refuse a link to another file, and a dataset whose data lives in other files (external storage, a virtual
+    dataset): an episode file must not make the reader read any other file of the machine as joint angles."""
+    parent = g
+    for part in name.split("/"):
+        link = parent.get(part, getlink=True)
+        if isinstance(link, h5py.ExternalLink):
+            raise RecordingError(f"{where}: {name} is a link to another file ({link.filename}); refused")
+        if isinstance(link, h5py.SoftLink):
+            raise RecordingError(f"{where}: {name} is a soft link; an episode file holds its own data")
+        if link is None:
+            return
+        parent = parent[part]
+    if isinstance(parent, h5py.Dataset) and (
+        parent.external is not None or parent.is_virtual
+    ):
+        raise RecordingError(f"{where}: dataset {name} keeps its data in other files; refused")
+
+
 def _dataset(where: str, g: h5py.Group, name: str, n: int, width: int) -> Any:
+    _own_storage(where, g, name)
     if name not in g or not isinstance(g[name], h5py.Dataset):
         raise RecordingError(f"{where} has no dataset {name}")
     ds = g[name]
@@ -190,6 +221,14 @@ def _read(path: str, g: h5py.Group) -> EpisodeData:
     n = info.n_samples
     time = np.asarray(_dataset(where, g, "time", n, 0), dtype=np.float64)
     k = np.asarray(_dataset(where, g, "k", n, 0), dtype=np.int64) if "k" in g else np.arange(n, dtype=np.int64)
+    # rows a failed write left unwritten (zeros, or old bytes) break the cycle count: read only up to the first
+    # row that does not follow its predecessor, and call such an episode incomplete
+    good = _written_rows(time, k)
+    if good < n:
+        info.attrs["unwritten_rows"] = n - good
+        info.completed = False
+        n = good
+        time, k = time[:n], k[:n]
     arms: list[ArmTrace] = []
     for arm in schema.ARMS:
         fields = {
@@ -197,6 +236,16 @@ def _read(path: str, g: h5py.Group) -> EpisodeData:
             for fld in schema.ARM_FIELDS
         }
         arms.append(ArmTrace(**fields))
+    # a chunk never written reads as HDF5's fill value, 0: a row in which both arms sit at exactly 0 rad on every
+    # joint, after rows that did not, is such a hole (a real arm never reads twelve exact zeros)
+    zero = np.all(arms[0].theta == 0.0, axis=1) & np.all(arms[1].theta == 0.0, axis=1)
+    if n and not zero[0] and zero.any():
+        cut = int(np.argmax(zero))
+        info.attrs["unwritten_rows"] = int(info.attrs.get("unwritten_rows", 0)) + n - cut
+        info.completed = False
+        n = cut
+        time, k = time[:n], k[:n]
+        arms = [ArmTrace(**{f: getattr(a, f)[:n] for f in schema.ARM_FIELDS}) for a in arms]
     extras: dict[str, F64] = {}
     if schema.EXTRAS_GROUP in g:
         eg = g[schema.EXTRAS_GROUP]
@@ -215,10 +264,34 @@ def _read(path: str, g: h5py.Group) -> EpisodeData:
     )
 
 
+def _written_rows(time: F64, k: npt.NDArray[np.int64]) -> int:
+    """Length of the prefix whose cycle index counts up by one per row and whose time is finite and increasing."""
+    if time.size == 0:
+        return 0
+    bad = (np.diff(k) != 1) | ~(np.diff(time) > 0)
+    first_bad = int(np.argmax(bad)) + 1 if bad.any() else time.size
+    finite = np.isfinite(time)
+    if not finite.all():
+        first_bad = min(first_bad, int(np.argmin(finite)))
+    return first_bad
+
+
+@contextmanager
+def _damage(p: str) -> Iterator[None]:
+    """HDF5's errors inside a damaged file (an object past the end of a file cut by a full disk) as one line."""
+    try:
+        yield
+    except RecordingError:
+        raise
+    except (KeyError, OSError, RuntimeError, ValueError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0].strip("'\"")
+        raise RecordingError(f"{p}: the file is damaged and cannot be read ({first})") from None
+
+
 def read_episodes(path: str | os.PathLike[str], include_incomplete: bool = False) -> list[EpisodeData]:
     """Every completed episode of the file (and the incomplete ones too when asked), in recording order."""
     p = os.fspath(path)
-    with open_episode_file(p) as f:
+    with open_episode_file(p) as f, _damage(p):
         root = f[schema.EPISODES_GROUP]
         out = []
         for name in _episode_names(f):
@@ -231,7 +304,7 @@ def read_episode(path: str | os.PathLike[str], episode: int | str) -> EpisodeDat
     """One episode by index (0 is ep_0000) or by name, complete or not."""
     p = os.fspath(path)
     name = schema.episode_name(episode) if isinstance(episode, int) else episode
-    with open_episode_file(p) as f:
+    with open_episode_file(p) as f, _damage(p):
         root = f[schema.EPISODES_GROUP]
         if name not in root:
             have = _episode_names(f)

@@ -28,6 +28,7 @@ import atexit
 import collections
 import contextlib
 import datetime as _dt
+import errno
 import json
 import math
 import multiprocessing as mp
@@ -63,6 +64,8 @@ _N_ARM_COLS = len(schema.ARMS) * len(schema.ARM_FIELDS) * N_JOINTS  # 72
 _COL_EXTRAS = _COL_ARMS + _N_ARM_COLS
 
 _REPLY_TIMEOUT = 60.0  # s: longest wait for the writer to open a file or drain an episode (a slow disk)
+# bytes of free disk below which the writer ends the episode: enough for the file's metadata to be finished cleanly
+DISK_RESERVE = 64 * 2**20
 _POLL = 0.5  # s: how often an idle writer process checks its parent is alive
 # s: how often the writer thread / relay thread looks for new blocks. Polling, because waking a thread blocked on a
 # queue costs the 1 kHz control thread 40-50 us per hand-off (a futex wake-up and the GIL; measured here), while a
@@ -102,6 +105,7 @@ class _EpisodeSink:
     def __init__(self, group: h5py.Group, cmd_unit: str) -> None:
         self.group = group
         self.n = 0
+        self.n_flushed = 0  # rows of the last block whose flush succeeded: all the disk is known to hold
         self.t_first = math.nan
         self.t_last = math.nan
         self.extras: dict[str, h5py.Dataset] = {}
@@ -163,6 +167,7 @@ class _FileSink:
     def __init__(self, path: str, resume: bool, fsync: bool, notes: str) -> None:
         self.path = path
         self.fsync = fsync
+        self.folder = os.path.dirname(os.path.abspath(path))
         exists = os.path.exists(path)
         if exists and not resume:
             raise RecordingError(f"{path}: file exists; pass --resume to append episodes to it")
@@ -206,8 +211,39 @@ class _FileSink:
         self.flush()
 
     def block(self, name: str, data: F64, extras_names: Sequence[str]) -> None:
-        self.episodes[name].append(data, extras_names)
+        ep = self.episodes[name]
+        # HDF5 cannot survive a write that meets a full disk (its metadata ends up pointing past the end of the
+        # file), so the episode stops while there is room to finish the file cleanly
+        free = shutil.disk_usage(self.folder).free
+        if free < DISK_RESERVE:
+            raise DiskNearlyFull(
+                f"only {free / 2**20:.1f} MiB left on the disk (reserve {DISK_RESERVE / 2**20:.0f} MiB): recording "
+                f"stopped after {ep.n_flushed} samples, the last block written in full"
+            )
+        ep.append(data, extras_names)
         self.flush()
+        ep.n_flushed = ep.n
+
+    def fail(self, name: str, reason: str, attrs: dict[str, Any] | None = None,
+             json_keys: Sequence[str] = ()) -> None:
+        """After a failed write (a full disk): cut the episode back to its last block flushed in full, mark it
+        incomplete with the reason. Best effort: the attributes may not reach a disk that is full."""
+        ep = self.episodes.get(name)
+        if ep is None:
+            return
+        g = ep.group
+        with contextlib.suppress(Exception):
+            ep.n = ep.n_flushed
+            g.attrs["n_samples"] = ep.n_flushed
+            g.attrs["completed"] = False
+            g.attrs["write_error"] = reason
+            g.attrs["duration"] = ep.duration() if ep.n_flushed else 0.0
+            for key, value in (attrs or {}).items():
+                g.attrs[key] = value
+            old = json.loads(str(g.attrs.get("json_attrs", "[]")))
+            g.attrs["json_attrs"] = schema.json_dumps_list(sorted(set(old) | set(json_keys)))
+        with contextlib.suppress(Exception):
+            self.flush()
 
     def end(
         self, name: str, completed: bool, dropped: int, attrs: dict[str, Any] | None = None,
@@ -227,10 +263,29 @@ class _FileSink:
         self.flush()
 
     def close(self) -> None:
-        # Open episodes stay completed=False: their end() never came.
+        # Open episodes stay completed=False: their end() never came. A failing close (a full disk) was reported
+        # already, through the failed write before it.
         with contextlib.suppress(Exception):
             self.flush()
-        self.f.close()
+        with contextlib.suppress(Exception):
+            self.f.close()
+
+
+class DiskNearlyFull(OSError):
+    """Free space fell below DISK_RESERVE while recording."""
+
+
+def _reason(exc: BaseException) -> str:
+    """What went wrong, in words: h5py hides errno behind long messages, a full disk must still say so."""
+    text = str(exc)
+    if isinstance(exc, DiskNearlyFull):
+        return text
+    errno_ = getattr(exc, "errno", None)
+    if errno_ == errno.ENOSPC or "no space left" in text.lower() or "errno = 28" in text.lower():
+        return "No space left on device: the disk is full"
+    if errno_ == errno.EDQUOT or "quota" in text.lower():
+        return "Disk quota exceeded"
+    return _first_line(exc)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -327,12 +382,17 @@ def _serve(
                 elif kind == "end":
                     if error is None:
                         sink.end(*msg[1:])
+                    else:
+                        sink.fail(msg[1], error, *msg[4:6])  # the end attributes (faults, end_reason) too
+                        sink.episodes.pop(msg[1], None)
                     outbox.put(("ok", None) if error is None else ("error", error))
                     error = None
                 elif kind == "close":
                     break
-            except Exception as exc:  # e.g. disk full: remember, report at the episode's end()
-                error = f"{path}: writing {msg[1] if len(msg) > 1 else ''} failed ({_first_line(exc)})"
+            except Exception as exc:  # e.g. disk full: cut the episode back now, report at its end()
+                error = f"{path}: writing {msg[1] if len(msg) > 1 else ''} failed ({_reason(exc)})"
+                if kind == "block":
+                    sink.fail(msg[1], error)
     finally:
         sink.close()
         outbox.put(("closed", error))
@@ -417,7 +477,8 @@ class RecordingFile:
                 f"{self.path}: only {free / 2**20:.0f} MiB free on the disk, "
                 f"need at least {min_free_bytes / 2**20:.0f} MiB"
             )
-        if self.path.exists() and not resume:
+        existed = self.path.exists()
+        if existed and not resume:
             raise RecordingError(f"{self.path}: file exists; pass --resume to append episodes to it")
         self.writer: WriterKind = writer
         self.block_rows = block_rows
@@ -476,6 +537,7 @@ class RecordingFile:
             raise RecordingError(str(reply[1]))
         self._next_index = (max(reply[1]) + 1) if reply[1] else 0
         self._n_existing = len(reply[1])
+        self._created = not existed  # removed again at close when nothing was recorded into it
         atexit.register(self.close)
 
     @property
@@ -581,6 +643,11 @@ class RecordingFile:
         with contextlib.suppress(Exception):
             self._send(("close",))
         self._join()
+        if self._created and self.counters[1] == 0:
+            # a file this run created and never wrote a sample into (a run that failed before its first block):
+            # removed, so that the rerun is not refused with "file exists"
+            with contextlib.suppress(OSError):
+                self.path.unlink()
 
     def _join(self) -> None:
         if self._relay is not None:

@@ -101,6 +101,10 @@ class Runner:
             fc = getattr(a, "fault_counts", None)
             if callable(fc):
                 out.update({f"arm{i}.{k}": int(v) for k, v in fc().items()})
+        for listener in self.listeners:  # a guard listener's own counts (tasks.session.ForceGuard)
+            fc = getattr(listener, "fault_counts", None)
+            if callable(fc):
+                out.update({k: int(v) for k, v in fc().items()})
         return out
 
     def run(self, duration: float | None = None, max_cycles: int | None = None) -> RunResult:

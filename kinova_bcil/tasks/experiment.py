@@ -136,7 +136,40 @@ def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]
     if not 0 <= episode < len(eps):
         raise RecordingError(f"{path}: no episode {episode} (the file has {len(eps)})")
     ep = eps[episode]
+    check_motion(str(path), ep.name, ep.master.theta, ep.control_period, ep.attrs.get("arm"))
     return ep.master.theta, ep.master.dtheta, ep.master.tau, float(ep.mop_length)
+
+
+# a recorded step may exceed the speed limit by this factor (a stale cycle's catch-up, measurement noise), no more
+REPLAY_STEP_FACTOR = 2.0
+
+
+def check_motion(path: str, name: str, theta: Arr, period: float, arm: Any) -> None:
+    """Refuse a recorded motion with a step no arm could make: a jump faster than REPLAY_STEP_FACTOR times the
+    speed limit (rows a failed write left as zeros, an edited file), or a non-finite angle. RecordingError."""
+    from kinova_bcil.config import ArmConfig, default_arm
+    from kinova_bcil.errors import RecordingError
+
+    try:
+        limits = ArmConfig.model_validate(arm).arr("velocity_limit") if isinstance(arm, dict) else None
+    except Exception:  # an old or foreign file's arm record: the defaults bound it
+        limits = None
+    vmax = limits if limits is not None else default_arm().arr("velocity_limit")
+    if theta.size == 0:
+        raise RecordingError(f"{path}: episode {name} holds no samples to replay")
+    if not np.isfinite(theta).all():
+        raise RecordingError(f"{path}: episode {name} holds non-finite joint angles; refused for replay")
+    if theta.shape[0] < 2:
+        return
+    speed = np.abs(np.diff(theta, axis=0)) / period
+    over = speed > REPLAY_STEP_FACTOR * vmax
+    if over.any():
+        i, j = np.argwhere(over)[0]
+        raise RecordingError(
+            f"{path}: episode {name} jumps by {abs(theta[i + 1, j] - theta[i, j]):.3f} rad on joint {j} in one "
+            f"sample (row {i + 1}), {speed[i, j]:.1f} rad/s against a {vmax[j]:.2f} rad/s limit: no demonstration "
+            "moves like that; refused for replay"
+        )
 
 
 def amplitude(x: Arr) -> float:

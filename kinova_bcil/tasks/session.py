@@ -7,6 +7,7 @@ nothing of the simulator. A simulated world, if any, is built beforehand by `tas
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -16,8 +17,10 @@ import numpy as np
 from kinova_bcil.config import ArmConfig, CalibrationConfig, GainsConfig, LoopConfig, TransportConfig
 from kinova_bcil.control.bilateral import BilateralController
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+from kinova_bcil.errors import SafetyError
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, Predictor, TeleopCycle
+from kinova_bcil.tasks.metrics import SAFE_FORCE
 from kinova_bcil.types import CycleSample
 
 
@@ -73,6 +76,46 @@ class StatusLine:
         )
 
 
+# N: above SAFE_FORCE (tasks.metrics, 60 N) every excursion is warned of and counted; above STOP_FORCE the run stops
+STOP_FORCE = 2.0 * SAFE_FORCE
+
+
+class ForceGuard:
+    """A listener on the pad's normal force (the world's `pad_force` extra, N), the same in teleop, record and play.
+
+    Above SAFE_FORCE: one warning line per excursion (`emit`) and counts (`fault_counts`: excess_force_events,
+    excess_force_samples, excess_force_peak_N, in the run's faults and a recorded episode's). Above STOP_FORCE:
+    SafetyError, which stops every arm. Without a `pad_force` signal (real arms carry no pad sensor) it does nothing.
+    """
+
+    def __init__(self, emit: Callable[[str], None] | None = None) -> None:
+        self.emit = emit or (lambda text: print(text, file=sys.stderr))
+        self.events = 0
+        self.samples = 0
+        self.peak = 0.0
+        self._above = False
+
+    def __call__(self, s: CycleSample) -> None:
+        f = s.extras.get("pad_force")
+        if f is None:
+            return
+        if f > STOP_FORCE:
+            raise SafetyError(f"pad force {f:.0f} N at t={s.t:.3f} s, above the stop force {STOP_FORCE:.0f} N: "
+                              "stopping all arms")
+        if f > SAFE_FORCE:
+            self.samples += 1
+            self.peak = max(self.peak, f)
+            if not self._above:
+                self.events += 1
+                self.emit(f"warning: t={s.t:.2f} s: pad force {f:.0f} N above the safe {SAFE_FORCE:.0f} N "
+                          f"(the run stops at {STOP_FORCE:.0f} N)")
+        self._above = f > SAFE_FORCE
+
+    def fault_counts(self) -> dict[str, int]:
+        return {"excess_force_events": self.events, "excess_force_samples": self.samples,
+                "excess_force_peak_N": round(self.peak)}
+
+
 def run_teleop(
     master: TransportConfig,
     slave: TransportConfig,
@@ -85,7 +128,7 @@ def run_teleop(
 ) -> RunResult:
     with open_arms([master, slave], setup) as arms:
         cycle = TeleopCycle(setup.controller(), extras)
-        runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=listeners)
+        runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=[ForceGuard(), *listeners])
         if on_runner:
             on_runner(runner)
         return runner.run(duration)
@@ -115,7 +158,7 @@ def run_play(
             setup.controller(), setup.loop.decimation, predictor=predictor, replay=replay, limits=limits, extras=extras,
             blend_in=blend_in,
         )
-        runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=listeners)
+        runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=[ForceGuard(), *listeners])
         if on_runner:
             on_runner(runner)
         return runner.run(duration)
@@ -126,5 +169,8 @@ def format_faults(faults: dict[str, int]) -> str:
 
     Names are the runner's (missed_cycles, refused_cycles, max_consecutive_missed) and each arm's driver counters
     prefixed arm0 / arm1 (master, slave in teleoperation); docs/safety.md says what each one means."""
-    shown = [f"{k}={v}" for k, v in sorted(faults.items()) if v and k not in ("arm0.clamped", "arm1.clamped")]
+    quiet = ("arm0.clamped", "arm1.clamped", "excess_force_peak_N")
+    shown = [f"{k}={v}" for k, v in sorted(faults.items()) if v and k not in quiet]
+    if faults.get("excess_force_events"):
+        shown.append(f"excess_force_peak_N={faults['excess_force_peak_N']}")
     return "faults: " + (", ".join(shown) if shown else "none")
