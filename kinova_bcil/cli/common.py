@@ -64,6 +64,7 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
 # The simulated mop's handle range (m), drivers.sim.config.SimConfig.mop_length; a real mop is recorded the same way.
 MOP_LENGTH_RANGE = (0.3, 0.7)
 LONGEST_RUN = 3600.0  # s: the longest teleop, record or play run one command takes
+SHORTEST_RUN = 0.01  # s: ten 1 ms cycles; below it a run (an episode) would hold no sample
 
 
 def check_number(value: float, option: str, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
@@ -81,8 +82,8 @@ def check_mop_length(value: float, option: str = "--mop-length") -> float:
 
 
 def check_duration(value: float | None, option: str = "--duration") -> float | None:
-    """A run length (s): finite, positive, at most LONGEST_RUN; None (the default script) passes."""
-    return None if value is None else check_number(value, option, 0.0, LONGEST_RUN, "s", lo_open=True)
+    """A run length (s): finite, SHORTEST_RUN to LONGEST_RUN; None (the default script) passes."""
+    return None if value is None else check_number(value, option, SHORTEST_RUN, LONGEST_RUN, "s")
 
 
 def check_two_arms(master: TransportConfig, slave: TransportConfig) -> None:
