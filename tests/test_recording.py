@@ -246,7 +246,7 @@ def test_unwritable_path_and_existing_file(tmp_path: Path) -> None:
     record(path, make_data(10), writer="thread")
     with pytest.raises(RecordingError) as e:
         RecordingFile(path, writer="thread")
-    _one_line(e, "resume=True")
+    _one_line(e, "--resume")
     with pytest.raises(RecordingError) as e:
         RecordingFile(tmp_path / "big.h5", min_free_bytes=2**62)
     _one_line(e, "free")

@@ -305,10 +305,9 @@ def test_force_above_the_stop_force_stops_the_run(tmp_path: Path) -> None:
 
     from kinova_bcil.cli.teleop_cmd import setup_from
     from kinova_bcil.config import TransportConfig
+    from kinova_bcil.errors import SafetyError
     from kinova_bcil.tasks.operator import OperatorConfig
     from kinova_bcil.tasks.record import RecordPlan, record_simulated
-
-    from kinova_bcil.errors import SafetyError
     from kinova_bcil.tasks.session import STOP_FORCE, ForceGuard
 
     said: list[str] = []

@@ -538,6 +538,7 @@ class RecordingFile:
         self._next_index = (max(reply[1]) + 1) if reply[1] else 0
         self._n_existing = len(reply[1])
         self._created = not existed  # removed again at close when nothing was recorded into it
+        self._rows_seen = 0  # samples handed to this file's episodes, written or not
         atexit.register(self.close)
 
     @property
@@ -643,9 +644,9 @@ class RecordingFile:
         with contextlib.suppress(Exception):
             self._send(("close",))
         self._join()
-        if self._created and self.counters[1] == 0:
-            # a file this run created and never wrote a sample into (a run that failed before its first block):
-            # removed, so that the rerun is not refused with "file exists"
+        if self._created and self._rows_seen == 0:
+            # a file this run created whose episodes never received a sample (a run that failed before its
+            # first cycle): removed, so that the rerun is not refused with "file exists"
             with contextlib.suppress(OSError):
                 self.path.unlink()
 
@@ -777,6 +778,7 @@ class EpisodeRecorder:
             return self.stats()
         self.ended = True
         owner = self._owner
+        owner._rows_seen += self.samples_recorded
         if self._buf is not None and self._i > 0:
             tail = self._buf[: self._i].copy()
             # The tail is not time-critical: wait as long as needed rather than drop it.
