@@ -315,6 +315,8 @@ def validate(model: type[M_], data: Any, source: str = "<config>") -> M_:
 def load_yaml(path: Path | str, model: type[M_]) -> M_:
     """Load and validate a YAML file; every failure is a ConfigError naming the file."""
     p = Path(path)
+    if p.exists() and not p.is_file():  # a folder, or a FIFO whose read would wait for a writer forever
+        raise ConfigError(f"{p}: not a regular file")
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:

@@ -4,13 +4,14 @@
 
 Each case runs the CLI in-process through click's CliRunner, as a user's command line (in a scratch folder), and
 is expected to fail. Outcomes: "clean" (non-zero exit, the last line an "Error: ..." line, no traceback),
-"traceback" (an exception escaped the command), "accepted" (exit code 0: a bad input taken as good). Prints the
+"traceback" (an exception escaped the command), "hang" (no answer within HANG_AFTER), "accepted" (exit code 0: a bad input taken as good). Prints the
 cases that were not clean and the three counts; the exit code is 1 when any case was not clean.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -37,6 +38,7 @@ CAL = ["coulomb_inf", "viscous_neg", "inertia_zero", "extra", "list"]
 ARM = ["vel_huge", "margin", "torque_bool", "extra"]
 LOOP = ["missed", "missed_bool", "reply_inf", "reply_2", "period", "multiple", "latency", "extra"]
 
+HANG_AFTER = 60  # s: a case still running then counts as hung
 NUMBERS = ["nan", "inf", "-inf", "-1", "0", "abc", "1e309"]
 
 
@@ -123,8 +125,25 @@ def make_files(d: Path) -> None:
     torch.save({"schema": argparse.Namespace(a=1)}, d / "bad.pt")
 
 
+class Hang(Exception):
+    pass
+
+
+def _alarm(signum: int, frame: object) -> None:
+    raise Hang
+
+
 def classify(args: list[str]) -> tuple[str, str]:
-    r = CliRunner().invoke(cli, args)
+    signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(HANG_AFTER)
+    try:
+        r = CliRunner().invoke(cli, args)
+    except Hang:
+        return "hang", f"no answer after {HANG_AFTER} s"
+    finally:
+        signal.alarm(0)
+    if isinstance(r.exception, Hang):
+        return "hang", f"no answer after {HANG_AFTER} s"
     out = r.output.strip()
     if r.exception is not None and not isinstance(r.exception, SystemExit):
         return "traceback", f"{type(r.exception).__name__}: {r.exception}"
@@ -139,7 +158,7 @@ def main() -> int:
     if "--list" in sys.argv:
         print("\n".join(" ".join(c) for c in all_cases))
         return 0
-    counts = {"clean": 0, "traceback": 0, "accepted": 0, "unclear": 0}
+    counts = {"clean": 0, "traceback": 0, "accepted": 0, "unclear": 0, "hang": 0}
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         old = Path.cwd()
@@ -154,7 +173,7 @@ def main() -> int:
         finally:
             os.chdir(old)
     print(f"{len(all_cases)} bad inputs: {counts['clean']} clean one-line errors, {counts['traceback']} tracebacks, "
-          f"{counts['accepted']} wrongly accepted, {counts['unclear']} failed without a clear line")
+          f"{counts['accepted']} wrongly accepted, {counts['unclear']} failed without a clear line, {counts['hang']} hung")
     return 0 if counts["clean"] == len(all_cases) else 1
 
 

@@ -381,6 +381,24 @@ def test_reader_refuses_external_links_and_storage(demo_file: Path, tmp_path: Pa
         p = _copy_with(demo_file, tmp_path, edit)
         one_line_error(*run("inspect", str(p)), needle)
         one_line_error(*run("play", "--replay", str(p)), needle)
+        one_line_error(*run("record", "--out", str(p), "--resume", "--duration", "0.1"), needle)
+        one_line_error(*run("play", "--replay", str(demo_file), "--duration", "0.1", "--record", str(p)), needle)
+
+
+def test_play_record_into_a_file_that_is_not_hdf5_is_refused_at_once(demo_file: Path, tmp_path: Path) -> None:
+    text = tmp_path / "t.h5"
+    text.write_text("not hdf5\n")
+    t0 = time.perf_counter()
+    one_line_error(*run("play", "--replay", str(demo_file), "--duration", "0.1", "--record", str(text)),
+                   "not an HDF5 file")
+    assert time.perf_counter() - t0 < 20  # waited out the writer's 60 s reply timeout before
+
+
+def test_a_fifo_as_a_config_is_refused(tmp_path: Path) -> None:
+    fifo = tmp_path / "g.yaml"
+    os.mkfifo(fifo)
+    r = bcil("teleop", "--gains", str(fifo), "--duration", "0.1", cwd=tmp_path, timeout=30)  # hung before
+    assert r.returncode == 1 and "not a regular file" in r.stderr
 
 
 def test_wording_names_the_option_and_never_weights_only_false(demo_file: Path, tmp_path: Path) -> None:

@@ -88,6 +88,10 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
             check_writable(Path(record_file))
         except OSError as e:
             raise RecordingError(str(e)) from None
+        if Path(record_file).exists():
+            from kinova_bcil.recording.reader import verify_file
+
+            verify_file(record_file)  # before the arm moves: a file that cannot take the run is refused now
     predictor = None
     replay = None
     label = ""

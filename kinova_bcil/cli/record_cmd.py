@@ -58,7 +58,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     On the simulator a simulated operator demonstrates the mopping strokes, varying stroke length, period and
     pressing force by seed. With real arms the command prompts between episodes.
     """
-    from kinova_bcil.recording.reader import file_attrs
+    from kinova_bcil.recording.reader import verify_file
     from kinova_bcil.tasks.record import RecordPlan, parse_lengths, record_simulated
 
     path = Path(out)
@@ -80,7 +80,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     if path.exists():
         if not resume:
             raise RecordingError(f"{path}: file exists; pass --resume to append episodes, or choose another --out")
-        file_attrs(path)  # refuses a file of another format or an unknown version
+        verify_file(path)  # refuses a file of another format, an unknown version, links into other files
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
     check_two_arms(master, slave)

@@ -288,6 +288,22 @@ def _damage(p: str) -> Iterator[None]:
         raise RecordingError(f"{p}: the file is damaged and cannot be read ({first})") from None
 
 
+def verify_file(path: str | os.PathLike[str]) -> None:
+    """Check a file about to be appended to, without reading its samples: every episode's attributes, and no link
+    or dataset that reaches into another file. RecordingError naming the first problem."""
+    p = os.fspath(path)
+    with open_episode_file(p) as f, _damage(p):
+        root = f[schema.EPISODES_GROUP]
+        for name in _episode_names(f):
+            g = root[name]
+            where = f"{p}: episode {name}"
+            _info(p, g)
+            names: list[str] = []
+            g.visit_links(names.append)  # links too, unlike visit()
+            for sub in names:
+                _own_storage(where, g, sub)
+
+
 def read_episodes(path: str | os.PathLike[str], include_incomplete: bool = False) -> list[EpisodeData]:
     """Every completed episode of the file (and the incomplete ones too when asked), in recording order."""
     p = os.fspath(path)

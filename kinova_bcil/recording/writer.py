@@ -533,6 +533,7 @@ class RecordingFile:
             self._worker.start()
         reply = self._reply("open the file")
         if reply[0] != "ok":
+            self._dq.append(("close",))  # the relay thread's cue to end; without it _join waits out its timeout
             self._join()
             raise RecordingError(str(reply[1]))
         self._next_index = (max(reply[1]) + 1) if reply[1] else 0
