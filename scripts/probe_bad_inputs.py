@@ -4,8 +4,8 @@
 
 Each case runs the CLI in-process through click's CliRunner, as a user's command line (in a scratch folder), and
 is expected to fail. Outcomes: "clean" (non-zero exit, the last line an "Error: ..." line, no traceback),
-"traceback" (an exception escaped the command), "hang" (no answer within HANG_AFTER), "accepted" (exit code 0: a bad input taken as good). Prints the
-cases that were not clean and the three counts; the exit code is 1 when any case was not clean.
+"traceback" (an exception escaped the command), "hang" (no answer within HANG_AFTER), "accepted" (exit code 0: a
+bad input taken as good). Prints the cases that were not clean and the counts; exit code 1 when any was not clean.
 """
 
 from __future__ import annotations
@@ -173,7 +173,8 @@ def main() -> int:
         finally:
             os.chdir(old)
     print(f"{len(all_cases)} bad inputs: {counts['clean']} clean one-line errors, {counts['traceback']} tracebacks, "
-          f"{counts['accepted']} wrongly accepted, {counts['unclear']} failed without a clear line, {counts['hang']} hung")
+          f"{counts['accepted']} wrongly accepted, {counts['unclear']} failed without a clear line, "
+          f"{counts['hang']} hung")
     return 0 if counts["clean"] == len(all_cases) else 1
 
 
