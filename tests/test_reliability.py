@@ -133,16 +133,21 @@ def test_replay_refuses_a_jump_no_demonstration_could_contain(demo_file: Path, t
 # --- 2, 8. bounds of the configs ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize(("option", "text", "field"), [
-    ("--gains", "kp: 1.0e308", "kp"), ("--gains", "kf: 1.0e6", "kf"),
-    ("--gains", "kp: [true, true, true, true, true, true]", "kp"),
-    ("--gains", "omega: .inf", "omega"), ("--gains", "g: .inf", "'g'"),
-    ("--gains", f"g_dob: {CUTOFF_CEILING * 2}", "g_dob"), ("--gains", f"kp: {KP_CEILING * 2}", "kp"),
-    ("--calibration", "coulomb: .inf", "coulomb"), ("--calibration", "viscous: -100", "viscous"),
-    ("--arm", "velocity_limit: 100", "velocity_limit"), ("--arm", "joint_margin: 1.0e9", "joint_margin"),
-    ("--loop", "max_missed_cycles: 1000000000", "max_missed_cycles"),
-    ("--loop", f"max_missed_cycles: {MAX_MISSED_CEILING + 1}", "max_missed_cycles"),
-    ("--loop", "max_missed_cycles: true", "max_missed_cycles"),
-    ("--loop", "reply_timeout: .inf", "reply_timeout"), ("--loop", "reply_timeout: 2.0", "reply_timeout"),
+    ("--gains", "kp: [1.0e308, 16, 16, 4, 9, 16]", "field 'kp'"),
+    ("--gains", "kf: [1.0e6, 0.05, 0.05, 0.1, 0.2, 0.2]", "field 'kf'"),
+    ("--gains", "kp: [true, true, true, true, true, true]", "field 'kp'"),
+    ("--gains", "omega: .inf", "field 'omega'"), ("--gains", "g: .inf", "field 'g'"),
+    ("--gains", f"g_dob: {CUTOFF_CEILING * 2}", "field 'g_dob'"),
+    ("--gains", f"kp: [{KP_CEILING * 2}, 16, 16, 4, 9, 16]", "field 'kp'"),
+    ("--calibration", "coulomb: [.inf, 0, 0, 0, 0, 0]", "field 'coulomb"),
+    ("--calibration", "viscous: [-100, 0, 0, 0, 0, 0]", "field 'viscous'"),
+    ("--arm", "velocity_limit: [100, 0.6, 0.6, 0.8, 0.8, 0.8]", "field 'velocity_limit'"),
+    ("--arm", "joint_margin: 1.0e9", "field 'joint_margin'"),
+    ("--loop", "max_missed_cycles: 1000000000", "field 'max_missed_cycles'"),
+    ("--loop", f"max_missed_cycles: {MAX_MISSED_CEILING + 1}", "field 'max_missed_cycles'"),
+    ("--loop", "max_missed_cycles: true", "field 'max_missed_cycles'"),
+    ("--loop", "reply_timeout: .inf", "field 'reply_timeout'"),
+    ("--loop", "reply_timeout: 2.0", "field 'reply_timeout'"),
     ("--loop", f"reply_timeout: {REPLY_TIMEOUT_CEILING}\nmax_missed_cycles: {MAX_MISSED_CEILING}", "ms"),
 ])
 def test_a_config_cannot_switch_a_safety_bound_off(tmp_path: Path, option: str, text: str, field: str) -> None:
@@ -175,15 +180,15 @@ BAD_RUN_OPTIONS = [
 ]
 
 
-@pytest.mark.parametrize(("option", "value"), BAD_RUN_OPTIONS)
-@pytest.mark.parametrize("cmd", ["teleop", "record", "play"])
+@pytest.mark.parametrize(("cmd", "option", "value"), [
+    (cmd, o, v) for cmd in ("teleop", "record", "play") for o, v in BAD_RUN_OPTIONS
+    if not (cmd == "play" and o == "--master-bitrate")  # play drives the slave only
+])
 def test_bad_run_options_are_one_line(tmp_path: Path, cmd: str, option: str, value: str) -> None:
     args = [cmd, option, value]
     if cmd == "record":
         args += ["--out", str(tmp_path / "r.h5")]
     if cmd == "play":
-        if option == "--master-bitrate":
-            return  # play drives the slave only
         args += ["--replay", str(ROOT / "pyproject.toml")]
     one_line_error(*run(*args), option)
     assert not (tmp_path / "r.h5").exists()
@@ -237,7 +242,9 @@ def test_identify_on_a_full_disk_is_one_line(tmp_path: Path, monkeypatch: pytest
 @pytest.mark.parametrize("args", [["--demos", "0"], ["--demos", "-1"], ["--epochs", "0"],
                                   ["--out", "/proc/no/such"]])
 def test_demo_refuses_before_running(args: list[str]) -> None:
-    one_line_error(*run("demo", "--quick", *args))
+    code, out = run("demo", "--quick", *args)
+    one_line_error(code, out)
+    assert "[1/5]" not in out  # refused before the first stage, not at the play stage
 
 
 def test_a_failed_record_leaves_no_empty_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
