@@ -270,10 +270,12 @@ def test_sigterm_stops_the_arms_and_closes_the_file(tmp_path: Path, sig: signal.
                          env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        if out.exists():
+        try:  # the writer may be creating the file right now: its first bytes not written yet
             with h5py.File(out, "r", locking=False) as f:
                 if "episodes/ep_0000" in f and f["episodes/ep_0000"].attrs["n_samples"] > 0:
                     break
+        except (OSError, KeyError):
+            pass
         time.sleep(0.2)
     p.send_signal(sig)
     _, err = p.communicate(timeout=60)
