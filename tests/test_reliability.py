@@ -268,6 +268,19 @@ def test_sigterm_stops_the_arms_and_closes_the_file(tmp_path: Path, sig: signal.
     out = tmp_path / "r.h5"
     p = subprocess.Popen([*BCIL, "record", "--out", str(out), "--duration", "600", "--quiet"], cwd=tmp_path,
                          env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _terminate_when_recording(p, out, sig)
+    finally:
+        if p.poll() is None:  # a failed check must not leave a 600 s recording behind
+            p.kill()
+            p.wait()
+    with h5py.File(out, "r") as f:
+        g = f["episodes/ep_0000"]
+        assert g.attrs["n_samples"] > 0 and not g.attrs["completed"]
+        assert "Terminated" in str(g.attrs["end_reason"])
+
+
+def _terminate_when_recording(p: subprocess.Popen[str], out: Path, sig: signal.Signals) -> None:
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:  # the writer may be creating the file right now: its first bytes not written yet
@@ -281,10 +294,6 @@ def test_sigterm_stops_the_arms_and_closes_the_file(tmp_path: Path, sig: signal.
     _, err = p.communicate(timeout=60)
     assert p.returncode == 128 + sig, err
     assert f"{sig.name}: arms stopped" in err and "Traceback" not in err
-    with h5py.File(out, "r") as f:
-        g = f["episodes/ep_0000"]
-        assert g.attrs["n_samples"] > 0 and not g.attrs["completed"]
-        assert "Terminated" in str(g.attrs["end_reason"])
 
 
 # --- 6. force above the safe force --------------------------------------------------------------------------
