@@ -10,6 +10,9 @@ import numpy as np
 
 from kinova_bcil.cli.common import (
     bcil_errors,
+    check_duration,
+    check_mop_length,
+    check_two_arms,
     close_view,
     live_view,
     load_arm,
@@ -17,6 +20,7 @@ from kinova_bcil.cli.common import (
     load_gains,
     load_loop,
     make_transport,
+    stop_arms_on_signals,
     table,
     transport_options,
     viz_options,
@@ -80,6 +84,7 @@ def print_summary(result: RunResult, monitor: TrackingMonitor | None = None) -> 
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operator")
 @viz_options
 @bcil_errors
+@stop_arms_on_signals
 def teleop(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
            mop_length: float, duration: float | None, realtime: bool, gains_file: str | None,
@@ -94,11 +99,14 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     from kinova_bcil.tasks.session import StatusLine, host_gravity, run_teleop
     from kinova_bcil.tasks.video import checked_spec, phase_text, recording_video
 
+    check_mop_length(mop_length)
+    check_duration(duration)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     setup.gravity = host_gravity(slave_channel, mop_length, master_channel)
     spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
+    check_two_arms(master, slave)
     world = None
     op = OperatorConfig(seed=seed)
     if is_sim(master_interface, slave_interface):
