@@ -4,11 +4,19 @@ contact_share: the share of the stroke window in which the desk pushes on the pa
 normal force mean / RMS / peak over the window; excess-force events: separate stretches above `safe_force`;
 stroke length: the peak-to-peak travel of the pad along the stroke axis; stroke frequency: from the strongest
 component of the pad's travel (a zero-padded FFT, so the estimate is not locked to 1/window).
+
+Strokes one by one (`stroke_metrics`): the pad's travel along the stroke axis is cut at its turning points, found
+with hysteresis (a reversal counts only once the pad has come back `hysteresis` metres from its extreme, so jitter
+is not a stroke). A stroke is one back-and-forth, from a low turning point over a high one to the next low one (the
+demonstrations start each stroke at rest, the low end); it belongs to the window when its middle does. Each stroke
+has a length (its peak-to-peak travel), a period and a share of its time with the pad on the desk. `PlayCondition`
+is the task's pass mark on those figures against the demonstrations'.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -16,6 +24,9 @@ import numpy.typing as npt
 Arr = npt.NDArray[np.float64]
 CONTACT_FORCE = 0.5  # N: above this the pad is said to touch the desk
 SAFE_FORCE = 60.0  # N: a normal force above this is an excess-force event
+HYSTERESIS = 0.02  # m: a reversal of the pad's travel shorter than this is jitter, not a turn (strokes are 0.1-0.3 m)
+SMOOTH = 0.2  # s: the travel is smoothed over this before its turns are found
+BAND = 5e-4  # m: within this of a low turn the pad is at rest there (a stroke leaves it and arrives at it)
 
 
 @dataclass(slots=True)
@@ -118,3 +129,231 @@ class TrackingMonitor:
 
     def rms_force_sum(self) -> Arr:
         return np.sqrt(self.fsum2 / max(self.n, 1))
+
+
+def turning_points(s: Arr, hysteresis: float, time: Arr | None = None, end_hold: float = 0.5) -> list[tuple[int, int]]:
+    """Turning points of `s` with hysteresis: (index, +1 for a high / -1 for a low), in time order.
+
+    A turn is confirmed once `s` has come back `hysteresis` from its extreme. The first extreme before the first
+    confirmed move, and the last one if the motion ended there rather than being cut off (it lies `end_hold`
+    seconds of `time` before the end, or `s` moved less than half the hysteresis over the last `end_hold`), count
+    too. Without `time` the last extreme never counts.
+
+    :param s: (N,) the signal (m)
+    :param hysteresis: the smallest reversal that counts (m), > 0
+    :param time: (N,) sample times (s), for the end rule
+    :param end_hold: how long the signal must rest at its last extreme for it to count (s)
+    :returns: the turning points
+    :raises ValueError: when hysteresis is not positive
+    """
+    if not hysteresis > 0:
+        raise ValueError(f"hysteresis must be > 0, got {hysteresis}")
+    x = np.asarray(s, dtype=np.float64)
+    n = x.size
+    turns: list[tuple[int, int]] = []
+    if n == 0:
+        return turns
+    hi = lo = 0
+    d = 0  # direction of the current leg: +1 rising, -1 falling, 0 not yet known
+    ext = 0
+    xs = x.tolist()  # a Python loop over floats is several times faster than over numpy scalars
+    for i in range(1, n):
+        v = xs[i]
+        if d == 0:
+            if v > xs[hi]:
+                hi = i
+            if v < xs[lo]:
+                lo = i
+            if xs[hi] - xs[lo] >= hysteresis:
+                if hi > lo:
+                    turns.append((lo, -1))
+                    d, ext = 1, hi
+                else:
+                    turns.append((hi, 1))
+                    d, ext = -1, lo
+        elif d > 0:
+            if v > xs[ext]:
+                ext = i
+            elif xs[ext] - v >= hysteresis:
+                turns.append((ext, 1))
+                d, ext = -1, i
+        else:
+            if v < xs[ext]:
+                ext = i
+            elif v - xs[ext] >= hysteresis:
+                turns.append((ext, -1))
+                d, ext = 1, i
+    if d != 0 and time is not None:
+        tail = x[np.asarray(time) >= time[-1] - end_hold]
+        if float(time[-1] - time[ext]) >= end_hold or float(np.ptp(tail)) < 0.5 * hysteresis:
+            turns.append((ext, d))
+    return turns
+
+
+@dataclass(slots=True)
+class Stroke:
+    """One back-and-forth of the pad: low turn -> high turn -> low turn."""
+
+    start: float  # s
+    end: float  # s
+    length: float  # peak-to-peak travel along the stroke axis (m)
+    contact_share: float  # share of the stroke's time with the pad on the desk (1)
+
+    @property
+    def period(self) -> float:
+        return self.end - self.start
+
+
+@dataclass(slots=True)
+class StrokeMetrics:
+    """The strokes whose middle lies in the window, and their figures (NaN where there is no stroke)."""
+
+    strokes: list[Stroke] = field(default_factory=list)
+    first_contact: float = float("nan")  # s: when the pad first touched the desk in the run
+
+    @property
+    def count(self) -> int:
+        return len(self.strokes)
+
+    @property
+    def period_mean(self) -> float:
+        return float(np.mean([k.period for k in self.strokes])) if self.strokes else float("nan")
+
+    @property
+    def length_mean(self) -> float:
+        return float(np.mean([k.length for k in self.strokes])) if self.strokes else float("nan")
+
+    @property
+    def contact_share(self) -> float:
+        """Share of the strokes' time (all of them together) with the pad on the desk; NaN without a stroke."""
+        if not self.strokes:
+            return float("nan")
+        total = sum(k.period for k in self.strokes)
+        return float(sum(k.contact_share * k.period for k in self.strokes) / total) if total > 0 else float("nan")
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "strokes": self.count,
+            "stroke_period_mean": self.period_mean,
+            "stroke_length_mean": self.length_mean,
+            "stroke_contact_share": self.contact_share,
+            "first_contact": self.first_contact,
+            "stroke_periods": [k.period for k in self.strokes],
+            "stroke_lengths": [k.length for k in self.strokes],
+            "stroke_contact_shares": [k.contact_share for k in self.strokes],
+            "stroke_starts": [k.start for k in self.strokes],
+        }
+
+
+def _smoothed(x: Arr, n: int) -> Arr:
+    """Centred moving average over n samples (fewer at the ends)."""
+    if n <= 1:
+        return x
+    k = np.ones(n)
+    return np.convolve(x, k, mode="same") / np.convolve(np.ones_like(x), k, mode="same")
+
+
+def travel(time: Arr, pad_xy: Arr, axis: tuple[float, float] = (1.0, 0.0), smooth: float = SMOOTH) -> Arr:
+    """(N,) the pad's travel along the stroke axis (m), smoothed over `smooth` seconds."""
+    a = np.asarray(axis, dtype=np.float64)
+    raw = np.asarray(pad_xy, dtype=np.float64) @ (a / np.linalg.norm(a))
+    dt = float(np.median(np.diff(time))) if len(time) > 1 else 1.0
+    return _smoothed(raw, max(1, round(smooth / dt)))
+
+
+def stroke_segments(time: Arr, pad_xy: Arr, window: tuple[float, float], axis: tuple[float, float] = (1.0, 0.0),
+                    hysteresis: float = HYSTERESIS, smooth: float = SMOOTH, band: float = BAND
+                    ) -> list[tuple[int, int, int]]:
+    """(start, high turn, end) sample indices of each stroke whose middle lies in [window[0], window[1]).
+
+    Turning points are taken over the whole run, on the travel smoothed over `smooth` seconds, so a stroke that
+    begins just before the window counts whole. Where the pad rests at a low end (before the first stroke, between
+    strokes, after the last), the stroke starts when it leaves the rest and ends when it arrives: the last and
+    first samples within `band` (m) of the low. A pure sinusoid of 0.24 m and 10 s so reads 0.3 s short.
+    """
+    t = np.asarray(time, dtype=np.float64)
+    s = travel(t, pad_xy, axis, smooth)
+    turns = turning_points(s, hysteresis, t)
+    out = []
+    for k in range(len(turns) - 2):
+        (i0, k0), (i1, _), (i2, _) = turns[k], turns[k + 1], turns[k + 2]
+        if k0 != -1:
+            continue  # a stroke starts at a low turn; kinds alternate, so the next two are high, then low
+        start = i0 + int(np.flatnonzero(s[i0:i1 + 1] <= s[i0] + band)[-1])
+        end = i1 + int(np.flatnonzero(s[i1:i2 + 1] <= s[i2] + band)[0])
+        if window[0] <= 0.5 * (t[start] + t[end]) < window[1]:
+            out.append((start, i1, end))
+    return out
+
+
+def stroke_metrics(time: Arr, pad_force: Arr, pad_xy: Arr, window: tuple[float, float],
+                   axis: tuple[float, float] = (1.0, 0.0), hysteresis: float = HYSTERESIS,
+                   contact_force: float = CONTACT_FORCE) -> StrokeMetrics:
+    """The strokes of a run (whole-run signals: time s, the desk's normal force on the pad N, pad x, y m)."""
+    t = np.asarray(time, dtype=np.float64)
+    f = np.asarray(pad_force, dtype=np.float64)
+    s = travel(t, pad_xy, axis)
+    touching = f > contact_force
+    strokes = []
+    for i0, _, i2 in stroke_segments(t, pad_xy, window, axis, hysteresis):
+        seg = slice(i0, i2)
+        strokes.append(Stroke(float(t[i0]), float(t[i2]), float(np.ptp(s[i0:i2 + 1])),
+                              float(np.mean(touching[seg]))))
+    first = float(t[np.argmax(touching)]) if touching.any() else float("nan")
+    return StrokeMetrics(strokes, first)
+
+
+@dataclass(frozen=True, slots=True)
+class PlayCondition:
+    """The task's pass mark: enough complete strokes at the demonstrations' tempo and length, pad down, no excess."""
+
+    min_strokes: int = 4
+    tolerance: float = 0.25  # relative: mean stroke period and length within this of the demonstrations'
+    contact: float = 0.9  # share of stroke time with the pad on the desk
+
+    def failures(self, strokes: StrokeMetrics, excess_events: int, reference: tuple[float, float]) -> list[str]:
+        """What a run misses, in words; [] when it meets the condition.
+
+        :param reference: the demonstrations' mean stroke period (s) and length (m)
+        """
+        period, length = reference
+        out = []
+        if strokes.count < self.min_strokes:
+            out.append(f"{strokes.count} of {self.min_strokes} strokes")
+        if not abs(strokes.period_mean - period) <= self.tolerance * period:  # NaN fails
+            out.append(f"stroke period {strokes.period_mean:.2f} s against {period:.2f} s")
+        if not abs(strokes.length_mean - length) <= self.tolerance * length:
+            out.append(f"stroke length {strokes.length_mean:.3f} m against {length:.3f} m")
+        if not strokes.contact_share >= self.contact:
+            out.append(f"pad on desk {100 * strokes.contact_share:.1f}% of stroke time")
+        if excess_events:
+            out.append(f"{excess_events} excess-force event(s)")
+        return out
+
+
+def reference_strokes(runs: Sequence[StrokeMetrics]) -> tuple[float, float]:
+    """The demonstrations' mean stroke period (s) and length (m), over every stroke of every run."""
+    periods = [k.period for r in runs for k in r.strokes]
+    lengths = [k.length for r in runs for k in r.strokes]
+    if not periods:
+        return float("nan"), float("nan")
+    return float(np.mean(periods)), float(np.mean(lengths))
+
+
+def phase_resample(signal: Arr, segments: Sequence[tuple[int, int, int]], n: int = 100) -> Arr:
+    """Each stroke of `signal` resampled onto a common phase axis: (strokes, n, ...) at phases k / n, k = 0..n-1.
+
+    Phase 0 is the stroke's low start, 0.5 its high turn, 1 its end: each half is stretched on its own, so the
+    far turn lines up even when the out and back legs took different times.
+    """
+    x = np.asarray(signal, dtype=np.float64)
+    phase = np.arange(n) / n
+    out = np.zeros((len(segments), n, *x.shape[1:]))
+    for k, (i0, i1, i2) in enumerate(segments):
+        idx = np.arange(i0, i2 + 1, dtype=np.float64)
+        # sample index -> phase: 0 at i0, 0.5 at i1, 1 at i2, linear in between
+        ph = np.interp(idx, [i0, i1, i2], [0.0, 0.5, 1.0])
+        flat = x[i0:i2 + 1].reshape(i2 + 1 - i0, -1)
+        out[k] = np.stack([np.interp(phase, ph, flat[:, c]) for c in range(flat.shape[1])], axis=1).reshape(
+            n, *x.shape[1:])
+    return out
