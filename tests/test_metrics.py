@@ -41,10 +41,9 @@ def test_four_strokes_with_jitter_give_their_count_periods_and_lengths() -> None
     force = np.full_like(t, 15.0)
     m = stroke_metrics(t, force, xy, window)
     assert m.count == 4
-    # smoothing and the rest band make a raised cosine read a few tenths of a second short, no more
-    got = [k.period for k in m.strokes]
-    assert np.allclose(got, periods, atol=0.5) and all(g < p for g, p in zip(got, periods, strict=True))
-    assert np.allclose([k.start for k in m.strokes], starts, atol=0.3)
+    # a raised-cosine stroke's period and start exactly (to a few samples), however long the rest before it
+    assert np.allclose([k.period for k in m.strokes], periods, atol=0.01)
+    assert np.allclose([k.start for k in m.strokes], starts, atol=0.01)
     assert np.allclose([k.length for k in m.strokes], lengths, atol=0.002)  # jitter is smoothed out
     assert m.contact_share == pytest.approx(1.0) and m.first_contact == 0.0
 
@@ -58,7 +57,7 @@ def test_jitter_alone_and_a_pad_at_rest_make_no_stroke() -> None:
     t2, xy2, _ = strokes_signal([10.0] * 4, [0.24] * 4)
     xy2[:, 0] += 0.009 * np.sin(2 * np.pi * 8.0 * t2)
     m = stroke_metrics(t2, np.ones_like(t2), xy2, (5.0, 45.0))
-    assert m.count == 4 and np.allclose([k.period for k in m.strokes], 10.0, atol=0.4)
+    assert m.count == 4 and np.allclose([k.period for k in m.strokes], 10.0, atol=0.05)
 
 
 def test_turning_points_of_a_clean_triangle_wave_are_exact() -> None:
@@ -84,7 +83,7 @@ def test_strokes_count_in_the_window_by_their_middle_and_contact_is_per_stroke()
     force = np.where((phase >= 0) & (phase < 2.0), 0.0, 12.0)
     # window 16-56 s: stroke middles at 10, 20, ..., 60 s -> those at 20, 30, 40, 50 s
     m = stroke_metrics(t, force, xy, (16.0, 56.0))
-    assert m.count == 4 and np.allclose([k.start for k in m.strokes], [15, 25, 35, 45], atol=0.3)
+    assert m.count == 4 and np.allclose([k.start for k in m.strokes], [15, 25, 35, 45], atol=0.01)
     assert m.contact_share == pytest.approx(0.8, abs=0.01)
     segs = stroke_segments(t, xy, (16.0, 56.0))
     assert [round(t[i1]) for _, i1, _ in segs] == [20, 30, 40, 50]  # the far turns
@@ -95,7 +94,7 @@ def test_play_condition_names_what_a_run_misses() -> None:
     demo_t, demo_xy, _ = strokes_signal([10.0] * 4, [0.24] * 4)
     demo = stroke_metrics(demo_t, np.full_like(demo_t, 10.0), demo_xy, (5.0, 45.0))
     ref = reference_strokes([demo])
-    assert ref[0] == pytest.approx(10.0, abs=0.4) and ref[1] == pytest.approx(0.24, abs=1e-3)
+    assert ref[0] == pytest.approx(10.0, abs=0.01) and ref[1] == pytest.approx(0.24, abs=1e-3)
     assert cond.failures(demo, 0, ref) == []
     # a policy pressing at a third of the tempo: one slow stroke of 30 s in the window
     t, xy, _ = strokes_signal([30.0], [0.24])

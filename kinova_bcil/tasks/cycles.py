@@ -79,7 +79,9 @@ class PlayCycle:
     The prediction is checked before use: outside the arm's joint range, twice its speed limit or twice its torque
     limit, it is refused (SafetyError, the runner stops the arm); within those it is clamped to the limits.
     `replay` (theta, dtheta, tau arrays at the control period) replaces the predictor by a recorded master
-    response, played open loop: the motion-copying baseline.
+    response, played open loop: the motion-copying baseline. `force_channel=False` drops the law's force term
+    (the predicted torque is replaced by -tau_s, so tau_m_hat + tau_s is exactly 0): the position form in which
+    conventional imitation learning commands the slave with a prediction of its own next response.
     """
 
     def __init__(
@@ -91,6 +93,7 @@ class PlayCycle:
         limits: tuple[Vec6, Vec6, Vec6, Vec6] | None = None,
         extras: ExtrasFn | None = None,
         blend_in: float = 0.0,
+        force_channel: bool = True,
     ) -> None:
         if (predictor is None) == (replay is None):
             raise ValueError("give exactly one of predictor or replay")
@@ -103,6 +106,7 @@ class PlayCycle:
         # s over which the target moves from the slave's own response to the prediction: the LSTM starts from a
         # zero state, and its first outputs (least constrained by training) would otherwise kick the arm
         self.blend_in = blend_in
+        self.force_channel = force_channel
         self._prepare = getattr(predictor, "prepare_next", None) if getattr(predictor, "deferred", False) else None
         self.refused = 0
         self._prev: tuple[Vec6, Vec6, Vec6] | None = None
@@ -173,6 +177,8 @@ class PlayCycle:
             th, dth, tau = self._hat
             # from "master = slave, forces balanced" to the prediction
             self._hat = (s.theta + b * (th - s.theta), b * dth + (1 - b) * s.dtheta, b * tau - (1 - b) * s.tau)
+        if not self.force_channel:
+            self._hat = (self._hat[0], self._hat[1], -np.asarray(s.tau, dtype=np.float64))
         out = self.controller.step_slave(self._hat[0], self._hat[1], self._hat[2], s.theta, s.dtheta, s.tau)
         self._last_res_dtheta = out.res_s.dtheta
         self._last = out

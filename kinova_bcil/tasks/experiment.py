@@ -7,7 +7,7 @@ trace of what matters for the metrics and the figures, and can record the run in
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +17,7 @@ import numpy.typing as npt
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.cycles import Predictor
-from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
+from kinova_bcil.tasks.metrics import MoppingMetrics, StrokeMetrics, mopping_metrics, stroke_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_play
@@ -77,6 +77,7 @@ class PlayReport:
     trace: Trace
     refused: int = 0
     clipped: int = 0  # network steps whose input lay beyond the training range and was clipped (policy runs)
+    strokes: StrokeMetrics = field(default_factory=StrokeMetrics)  # the strokes one by one
 
 
 def stroke_window(op: OperatorConfig | None = None) -> tuple[float, float]:
@@ -99,8 +100,11 @@ def play_run(
     window: tuple[float, float] | None = None,
     simulated: bool = True,
     blend_in: float = 1.0,
+    force_channel: bool = True,
 ) -> PlayReport:
-    """One autonomous run on the slave; on the simulator the mopping world is built for it."""
+    """One autonomous run on the slave; on the simulator the mopping world is built for it.
+
+    force_channel=False drops the law's force term (position form, for a predictor of the slave's own response)."""
     tcfg = slave or TransportConfig(channel="slave")
     world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
     if world is not None and change is not None:
@@ -115,16 +119,18 @@ def play_run(
         result = run_play(
             tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
             listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep, blend_in=blend_in,
+            force_channel=force_channel,
         )
     finally:
         if world is not None:
             world.release()
     tr = trace.trimmed()
     m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
+    strokes = stroke_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
     runner = holder.get("runner")
     refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
     clipped = int(getattr(predictor, "out_of_range_count", 0))
-    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped)
+    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped, strokes)
 
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:

@@ -26,7 +26,6 @@ CONTACT_FORCE = 0.5  # N: above this the pad is said to touch the desk
 SAFE_FORCE = 60.0  # N: a normal force above this is an excess-force event
 HYSTERESIS = 0.02  # m: a reversal of the pad's travel shorter than this is jitter, not a turn (strokes are 0.1-0.3 m)
 SMOOTH = 0.2  # s: the travel is smoothed over this before its turns are found
-BAND = 5e-4  # m: within this of a low turn the pad is at rest there (a stroke leaves it and arrives at it)
 
 
 @dataclass(slots=True)
@@ -262,14 +261,14 @@ def travel(time: Arr, pad_xy: Arr, axis: tuple[float, float] = (1.0, 0.0), smoot
 
 
 def stroke_segments(time: Arr, pad_xy: Arr, window: tuple[float, float], axis: tuple[float, float] = (1.0, 0.0),
-                    hysteresis: float = HYSTERESIS, smooth: float = SMOOTH, band: float = BAND
-                    ) -> list[tuple[int, int, int]]:
+                    hysteresis: float = HYSTERESIS, smooth: float = SMOOTH) -> list[tuple[int, int, int]]:
     """(start, high turn, end) sample indices of each stroke whose middle lies in [window[0], window[1]).
 
     Turning points are taken over the whole run, on the travel smoothed over `smooth` seconds, so a stroke that
-    begins just before the window counts whole. Where the pad rests at a low end (before the first stroke, between
-    strokes, after the last), the stroke starts when it leaves the rest and ends when it arrives: the last and
-    first samples within `band` (m) of the low. A pure sinusoid of 0.24 m and 10 s so reads 0.3 s short.
+    begins just before the window counts whole. A stroke's span is centred on the time the pad spends beyond the
+    middle of its travel (between the crossings of the half-way level out and back), and lasts twice that: for a
+    sinusoidal stroke exactly its period, and a rest at the low end (before the first stroke, between strokes,
+    after the last) is not part of a stroke.
     """
     t = np.asarray(time, dtype=np.float64)
     s = travel(t, pad_xy, axis, smooth)
@@ -279,8 +278,12 @@ def stroke_segments(time: Arr, pad_xy: Arr, window: tuple[float, float], axis: t
         (i0, k0), (i1, _), (i2, _) = turns[k], turns[k + 1], turns[k + 2]
         if k0 != -1:
             continue  # a stroke starts at a low turn; kinds alternate, so the next two are high, then low
-        start = i0 + int(np.flatnonzero(s[i0:i1 + 1] <= s[i0] + band)[-1])
-        end = i1 + int(np.flatnonzero(s[i1:i2 + 1] <= s[i2] + band)[0])
+        # twice the time beyond the middle of the stroke, centred on that stretch: a sinusoidal stroke's
+        # period and span exactly, blind to jitter (the crossings are steep) and to rests at the low end
+        rise = i0 + int(np.flatnonzero(s[i0:i1 + 1] < 0.5 * (s[i0] + s[i1]))[-1])
+        fall = i1 + int(np.flatnonzero(s[i1:i2 + 1] < 0.5 * (s[i1] + s[i2]))[0])
+        quarter = 0.5 * (fall - rise)
+        start, end = max(0, round(rise - quarter)), min(len(s) - 1, round(fall + quarter))
         if window[0] <= 0.5 * (t[start] + t[end]) < window[1]:
             out.append((start, i1, end))
     return out

@@ -102,6 +102,7 @@ def run_play(
     extras: ExtrasFn | None = None,
     on_runner: Callable[[Runner], None] | None = None,
     blend_in: float = 0.0,
+    force_channel: bool = True,
 ) -> RunResult:
     arm = setup.arm
     limits = (
@@ -113,7 +114,7 @@ def run_play(
     with open_arms([slave], setup) as arms:
         cycle = PlayCycle(
             setup.controller(), setup.loop.decimation, predictor=predictor, replay=replay, limits=limits, extras=extras,
-            blend_in=blend_in,
+            blend_in=blend_in, force_channel=force_channel,
         )
         runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=listeners)
         if on_runner:
