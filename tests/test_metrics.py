@@ -107,7 +107,8 @@ def test_play_condition_names_what_a_run_misses() -> None:
     short = stroke_metrics(t, np.where(t < 25, 0.0, 10.0), xy, (5.0, 45.0))
     why = cond.failures(short, 1, ref)
     assert [w.split()[0] for w in why] == ["stroke", "pad", "1"] and "length" in why[0]
-    assert cond.failures(stroke_metrics(t, t * 0, xy, (50.0, 60.0)), 0, ref)[0] == "0 of 4 strokes"
+    none = stroke_metrics(t, t * 0, xy, (50.0, 60.0))
+    assert cond.failures(none, 2, ref) == ["0 of 4 strokes", "2 excess-force event(s)"]
 
 
 def test_phase_resampling_aligns_strokes_of_different_periods() -> None:

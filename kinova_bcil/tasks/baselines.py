@@ -31,11 +31,11 @@ class SlaveOnly:
 
     @property
     def master(self) -> ArmTraceLike:
-        return self.episode.slave  # type: ignore[no-any-return]
+        return self.episode.slave
 
     @property
     def slave(self) -> ArmTraceLike:
-        return self.episode.slave  # type: ignore[no-any-return]
+        return self.episode.slave
 
     @property
     def attrs(self) -> dict[str, Any]:

@@ -35,6 +35,7 @@ from kinova_bcil.config import (
 )
 from kinova_bcil.fileio import atomic_write_bytes, atomic_write_text
 from kinova_bcil.tasks.experiment import PLAY_EXTRAS, PlayReport, amplitude, play_run, stroke_window
+from kinova_bcil.tasks.metrics import PlayCondition, StrokeMetrics
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup
 
@@ -102,7 +103,18 @@ class DemoConfig(BaseModel):
     )
     select_contact: float = Field(
         default=0.9, ge=0, le=1,
-        description="pad-on-desk share a selection run must reach to count as met (the play condition) (1)",
+        description="share of stroke time with the pad on the desk that a run must reach (the play condition) (1)",
+    )
+    stroke_tolerance: float = Field(
+        default=0.25, gt=0,
+        description="the play condition: a run's mean stroke period and length within this share of the "
+        "demonstrations' (1); it also needs operator.n_strokes complete strokes in the stroke window. Contact "
+        "alone rewarded a policy that pressed and barely moved (0.031 Hz against the demonstrations' 0.100 Hz)",
+    )
+    conventional_il: bool = Field(
+        default=True,
+        description="train and play the paper's second baseline: the same network trained on the slave's "
+        "responses alone, predicting its own next response, played in position form (no force channel)",
     )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
@@ -114,6 +126,10 @@ class DemoConfig(BaseModel):
         default=2, ge=1, le=8,
         description="simulator processes for the record and play stages: lock-step episodes are independent (1)",
     )
+
+    def condition(self) -> PlayCondition:
+        """The play condition the selection runs and the reported runs are judged by."""
+        return PlayCondition(self.operator.n_strokes, self.stroke_tolerance, self.select_contact)
 
     @staticmethod
     def quick() -> DemoConfig:
@@ -142,10 +158,13 @@ class Candidate:
     runs: int
     excess: int  # excess-force events over the runs
     completed: bool  # every run ran to its end (no stop)
+    strokes_mean: float = 0.0  # mean count of complete strokes in the stroke window over the runs
 
-    def rank(self) -> tuple[bool, int, float, int]:
-        """Safe and complete first, then the most runs meeting the condition, the longest contact, the later epoch."""
-        return (self.excess == 0 and self.completed, self.met, self.contact_mean, self.epoch)
+    def rank(self) -> tuple[bool, int, float, float, int]:
+        """Safe and complete first, then the most runs meeting the condition, the most strokes (so that pressing
+        without moving is not what wins a tie), the longest contact, the later epoch."""
+        return (self.excess == 0 and self.completed, self.met, round(self.strokes_mean, 1), self.contact_mean,
+                self.epoch)
 
 
 @dataclass
@@ -156,11 +175,25 @@ class DemoResult:
     observations: dict[str, Any] = field(default_factory=dict)
     selection: list[Candidate] = field(default_factory=list)
     selected: str = "best.pt"
+    il_plays: list[PlayReport] = field(default_factory=list)  # conventional IL, one per condition of `plays`
+    reference: tuple[float, float] = (float("nan"), float("nan"))  # demonstrations' mean stroke period s, length m
+    demo_strokes: list[StrokeMetrics] = field(default_factory=list)
+    selection_runs: list[tuple[int, PlayReport]] = field(default_factory=list)  # (epoch, run)
 
 
-def _meets(p: PlayReport, share: float) -> bool:
-    """The play condition: the pad on the desk for `share` of stroke time, without an excess-force event."""
-    return p.metrics.contact_share >= share and p.metrics.excess_events == 0
+def _failures(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> list[str]:
+    """What a run misses of the play condition ([] when it meets it); a stopped run misses it too."""
+    why = cond.failures(p.strokes, p.metrics.excess_events, ref)
+    return why if p.result.completed else [*why, "stopped"]
+
+
+def _meets(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> bool:
+    return not _failures(p, cond, ref)
+
+
+def _nan0(x: float) -> float:
+    """A share that is NaN for want of a stroke counts as 0."""
+    return x if math.isfinite(x) else 0.0
 
 
 def _closest(lengths: list[float], target: float) -> int:
@@ -221,18 +254,36 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
                files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
                progress=lambda s: emit("      " + s))
     res.stage_times["train"] = time.perf_counter() - t0
+    il_path = None
+    if cfg.conventional_il:
+        from kinova_bcil.tasks.baselines import slave_only
+
+        emit("      conventional imitation learning: the same network on the slave's responses alone")
+        t0 = time.perf_counter()
+        il_dir = out / "model_il"
+        train(slave_only(eps), il_dir, cfg.model, cfg.data, tcfg.model_copy(update={"snapshot_epochs": []}),
+              files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
+              progress=lambda s: emit("      IL " + s))
+        il_path = il_dir / "best.pt"
+        res.stage_times["train conventional IL"] = time.perf_counter() - t0
+
+    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
 
     duration = cfg.play_duration or cfg.operator.duration
     window = stroke_window(cfg.operator)
+    demo_eps = [ep for f in demo_files for ep in read_episodes(f)]
+    demo_eps = [demo_eps[_file_index(i, workers, cfg.n_demos)] for i in range(cfg.n_demos)]
+    res.demo_strokes = [stroke_metrics(ep.time, ep.extras["pad_force"],
+                                       np.stack([ep.extras["pad_x"], ep.extras["pad_y"]], axis=1), window)
+                        for ep in demo_eps]
+    res.reference = reference_strokes(res.demo_strokes)
     policy_path = _select(model_dir, cfg, res, setup, duration, window, emit)
 
     # 4. play --------------------------------------------------------------------------------------------------
-    from kinova_bcil.recording.reader import read_episodes
-
-    emit(f"[4/5] play ({policy_path.name}): policy and motion-copying baseline at 480 mm, 530 mm, and 480 -> 530 mm")
+    emit(f"[4/5] play ({policy_path.name}): policy, motion-copying baseline"
+         f"{' and conventional IL' if il_path else ''} at 480 mm, 530 mm, and 480 -> 530 mm")
     t0 = time.perf_counter()
-    demo_eps = [ep for f in demo_files for ep in read_episodes(f)]
-    demo_eps = [demo_eps[_file_index(i, workers, cfg.n_demos)] for i in range(cfg.n_demos)]
     l480, l530 = cfg.play_lengths
     conditions = [
         ("480 mm", l480, None, _closest(lengths, l530)),
@@ -245,13 +296,17 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
         ep = demo_eps[k]
         runs.append((f"baseline {name} (replays demonstration {k}, recorded at {ep.mop_length * 1000:.0f} mm)",
                      "baseline", length, change, (ep.master.theta, ep.master.dtheta, ep.master.tau)))
+        if il_path is not None:
+            runs.append((f"conventional IL {name}", "il", length, change, il_path))
     pworkers = min(cfg.workers, len(runs))
     play_files = [out / (f"play_{w}.h5" if pworkers > 1 else "play.h5") for w in range(pworkers)]
     for f in [*play_files, out / "play.h5"]:
         if f.exists():
             f.unlink()
     played = _play_runs(list(play_files), runs, setup, (cfg.seed, duration, window), emit)
-    res.plays = [(played[2 * c], played[2 * c + 1]) for c in range(len(conditions))]
+    per = 3 if il_path is not None else 2  # runs per condition
+    res.plays = [(played[per * c], played[per * c + 1]) for c in range(len(conditions))]
+    res.il_plays = [played[per * c + 2] for c in range(len(conditions))] if il_path is not None else []
     res.stage_times["play"] = time.perf_counter() - t0
 
     # 5. report ------------------------------------------------------------------------------------------------
@@ -259,7 +314,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     t0 = time.perf_counter()
     near = (demo_eps[_closest(lengths, l480)], demo_eps[_closest(lengths, l530)])
     res.observations = _observations(res.plays[0][0], res.plays[1][0], window, near)
-    figures = _figures(out, play_files, pworkers)
+    figures = _figures(out, play_files, pworkers, per)
     res.stage_times["report"] = time.perf_counter() - t0
     res.stage_times["total"] = time.perf_counter() - t_all
     _write_report(out, cfg, res, calibration, reports, tr, teleop_stats, figures, demo_eps, window)
@@ -299,11 +354,26 @@ def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float
     sel = (a.t[:n] >= window[0]) & (a.t[:n] < window[1])
     if not sel.any():
         return {"angle_holds": None, "torque_holds": None}
-    d = a.theta_s[:n][sel] - b.theta_s[:n][sel]
-    rms_diff = np.sqrt(np.mean(d * d, axis=0))
-    stroke_amp = np.array([amplitude(a.theta_s[:n][sel][:, j]) for j in range(6)])
-    moving = stroke_amp > 0.02
-    ratio = float(np.max(rms_diff[moving] / stroke_amp[moving])) if moving.any() else float("nan")
+    phase = _by_phase((a.t, a.pad_xy, a.theta_s, a.tau_s), (b.t, b.pad_xy, b.theta_s, b.tau_s), window)
+    if demos is not None:
+        near = [(ep.time, np.stack([ep.extras["pad_x"], ep.extras["pad_y"]], axis=1), ep.slave.theta, ep.slave.tau)
+                for ep in demos]
+        phase |= {f"demo_{k}": v for k, v in _by_phase(near[0], near[1], window).items()}
+    phase["first_contact_480"] = p480.strokes.first_contact
+    phase["first_contact_530"] = p530.strokes.first_contact
+    if phase.get("angle_ratio") is not None:  # strokes on both sides: compare them phase by phase
+        rms_diff = np.asarray(phase.pop("angle_rms_diff"))
+        stroke_amp = np.asarray(phase.pop("angle_stroke_amplitude"))
+        ratio = float(phase.pop("angle_ratio"))
+        phase["angle_aligned"] = "phase"
+    else:  # no complete stroke in one run: sample by sample over the window, as a last resort
+        d = a.theta_s[:n][sel] - b.theta_s[:n][sel]
+        rms_diff = np.sqrt(np.mean(d * d, axis=0))
+        stroke_amp = np.array([amplitude(a.theta_s[:n][sel][:, j]) for j in range(6)])
+        moving = stroke_amp > 0.02
+        ratio = float(np.max(rms_diff[moving] / stroke_amp[moving])) if moving.any() else float("nan")
+        phase["angle_aligned"] = "time"
+
     def tau1(t: np.ndarray, tau: np.ndarray) -> np.ndarray:  # joint 1's torque over the stroke phase
         return tau[(t >= window[0]) & (t < window[1]), 1]
 
@@ -317,7 +387,12 @@ def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float
         d480, d530 = (amplitude(tau1(ep.time, ep.slave.tau)) for ep in demos)  # nan when outside the window
         context |= {"demo_lengths": [float(ep.mop_length) for ep in demos],
                     "demo_tau1_amp_480": d480, "demo_tau1_amp_530": d530}
-    return context | {
+    per_stroke = phase.get("tau1_amp_strokes_480") and phase.get("tau1_amp_strokes_530")
+    if per_stroke:  # the mean of joint 1's torque amplitude stroke by stroke
+        holds = bool(np.mean(phase["tau1_amp_strokes_480"]) > np.mean(phase["tau1_amp_strokes_530"]))
+    else:
+        holds = bool(amp480 > amp530)
+    return context | phase | {
         "angle_rms_diff": rms_diff.tolist(),
         "angle_stroke_amplitude": stroke_amp.tolist(),
         "angle_ratio": ratio,
@@ -326,17 +401,49 @@ def _observations(p480: PlayReport, p530: PlayReport, window: tuple[float, float
         "tau1_amp_530": amp530,
         "tau1_mean_480": float(np.mean(t480)),
         "tau1_mean_530": float(np.mean(t530)),
-        "torque_holds": bool(amp480 > amp530),
+        "torque_holds": holds,
+        "torque_per_stroke": bool(per_stroke),
     }
 
 
-def _figures(out: Path, play_files: list[Path], workers: int) -> list[str]:
+def _by_phase(a: tuple[Any, ...], b: tuple[Any, ...], window: tuple[float, float], n: int = 100) -> dict[str, Any]:
+    """Two runs (time, pad xy, theta_s, tau_s) stroke by stroke: each stroke resampled onto a common phase axis
+    and averaged into the run's mean stroke, the RMS difference of the two mean strokes per joint against the
+    stroke's amplitude, and joint 1's torque amplitude in each stroke. No angle figures when a run has no stroke."""
+    from kinova_bcil.tasks.metrics import phase_resample, stroke_segments
+
+    out: dict[str, Any] = {}
+    shapes = []
+    for tag, (t, xy, theta, tau) in zip(("480", "530"), (a, b), strict=True):
+        segs = stroke_segments(t, xy, window)
+        out[f"strokes_{tag}"] = len(segs)
+        out[f"tau1_amp_strokes_{tag}"] = [amplitude(np.asarray(tau)[i0:i2 + 1, 1]) for i0, _, i2 in segs]
+        shapes.append(phase_resample(theta, segs, n).mean(axis=0) if segs else None)
+    if shapes[0] is None or shapes[1] is None:
+        out["angle_ratio"] = None
+        return out
+    d = shapes[0] - shapes[1]
+    rms_diff = np.sqrt(np.mean(d * d, axis=0))
+    amp = np.ptp(shapes[0], axis=0)
+    moving = amp > 0.02
+    out["angle_rms_diff"] = rms_diff.tolist()
+    out["angle_stroke_amplitude"] = amp.tolist()
+    out["angle_ratio"] = float(np.max(rms_diff[moving] / amp[moving])) if moving.any() else None
+    # the shape alone, each mean stroke less its own mean: how far apart the motions are once the posture is not
+    d0 = d - d.mean(axis=0)
+    out["angle_shape_ratio"] = (float(np.max(np.sqrt(np.mean(d0 * d0, axis=0))[moving] / amp[moving]))
+                                if moving.any() else None)
+    return out
+
+
+def _figures(out: Path, play_files: list[Path], workers: int, per: int = 2) -> list[str]:
     from kinova_bcil.recording.plot import plot_episode
     from kinova_bcil.recording.reader import read_episode
 
     names = []
-    # the policy runs (run 0, 2, 4) at 480 mm, 530 mm and through the change: the paper's figures 5-8
-    for run, tag in ((0, "480"), (2, "530"), (4, "480_to_530")):
+    # the policy runs (the first of each condition's `per` runs) at 480 mm, 530 mm and through the change: the
+    # paper's figures 5-8
+    for run, tag in ((0, "480"), (per, "530"), (2 * per, "480_to_530")):
         f, idx = play_files[run % workers], run // workers
         ep = read_episode(f, idx)
         for what, fig in (("theta", "angle"), ("tau", "torque")):
@@ -424,8 +531,8 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
     with contextlib.ExitStack() as stack:
         rec = stack.enter_context(RecordingFile(path)) if path is not None else None
         for label, kind_, length, change, source in runs:
-            policy = Policy.load(source, backend="fast", deferred=True) if kind_ == "policy" else None
-            replay = None if kind_ == "policy" else source
+            policy = Policy.load(source, backend="fast", deferred=True) if kind_ in ("policy", "il") else None
+            replay = source if kind_ == "baseline" else None
             ep_rec = None
             if rec is not None:
                 attrs = episode_attrs(setup, length, label, seed, duration)
@@ -438,14 +545,17 @@ def _job(job: tuple[Any, ...], emit: Emit) -> list[Any]:
                     # into the run's line and the report instead of a warning per run on the console
                     warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
                     pr = play_run(setup, length, duration, predictor=policy, replay=replay, change=change,
-                                  listeners=[ep_rec] if ep_rec is not None else [], label=label, window=window)
+                                  listeners=[ep_rec] if ep_rec is not None else [], label=label, window=window,
+                                  force_channel=kind_ != "il")
             finally:
                 if ep_rec is not None:
                     ep_rec.end(completed=bool(pr and pr.result.completed))
             m = pr.metrics
             clip = f", input clipped on {pr.clipped} network steps" if policy is not None else ""
-            emit(f"      {label}: pad on desk {100 * m.contact_share:.1f}% of stroke time, force mean "
-                 f"{m.force_mean:.1f} N, peak {m.force_peak:.1f} N, {m.excess_events} excess-force events{clip}")
+            k = pr.strokes
+            emit(f"      {label}: {k.count} strokes, period {k.period_mean:.1f} s, length {k.length_mean:.3f} m, pad "
+                 f"on desk {100 * k.contact_share:.1f}% of stroke time, force mean {m.force_mean:.1f} N, peak "
+                 f"{m.force_peak:.1f} N, {m.excess_events} excess-force events{clip}")
             out.append(pr)
     return out
 
@@ -472,8 +582,9 @@ def _selection_runs(cfg: DemoConfig) -> list[tuple[str, float, tuple[float, ...]
 def _select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
             window: tuple[float, float], emit: Emit) -> Path:
     """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop selection runs (cfg.select_lengths
-    and the cfg.select_change run) most often keep the pad on the desk for cfg.select_contact of stroke time, safely
-    (no excess-force event, no stop); the mean share breaks ties. best.pt when there is nothing to choose from.
+    and the cfg.select_change run) most often meet the play condition (cfg.condition() against the demonstrations'
+    strokes, res.reference), safely (no excess-force event, no stop); the mean stroke count, then the mean share of
+    stroke time with the pad down break ties. best.pt when there is nothing to choose from.
 
     This is model selection by rollouts (as robomimic does), on mop lengths the report does not play at, so the
     reported runs stay out of the choice."""
@@ -487,25 +598,92 @@ def _select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSet
     runs = [(f"select epoch {e} at {name}", "policy", L, change, p) for e, p in cands for name, L, change in plan]
     played = _play_runs([None] * min(cfg.workers, len(runs)), runs, setup, (cfg.seed, duration, window), emit)
     n = len(plan)
+    cond = cfg.condition()
     for c, (e, _) in enumerate(cands):
         mine = played[c * n:(c + 1) * n]
+        res.selection_runs += [(e, p) for p in mine]
         res.selection.append(Candidate(
             epoch=e,
-            contact_mean=float(np.mean([p.metrics.contact_share for p in mine])),
-            met=sum(_meets(p, cfg.select_contact) for p in mine),
+            contact_mean=float(np.nanmean([_nan0(p.strokes.contact_share) for p in mine])),
+            met=sum(_meets(p, cond, res.reference) for p in mine),
             runs=n,
             excess=int(sum(p.metrics.excess_events for p in mine)),
             completed=all(p.result.completed for p in mine),
+            strokes_mean=float(np.mean([p.strokes.count for p in mine])),
         ))
     best = max(res.selection, key=Candidate.rank)
     chosen = model_dir / "selected.pt"
     atomic_write_bytes(chosen, (model_dir / f"epoch_{best.epoch:03d}.pt").read_bytes())
     res.selected = f"epoch {best.epoch}"
     res.stage_times["select"] = time.perf_counter() - t0
-    emit(f"      selected epoch {best.epoch}: {best.met} of {n} runs with the pad on the desk for "
-         f"{100 * cfg.select_contact:.0f}% of stroke time, {100 * best.contact_mean:.1f}% on average, "
-         f"{best.excess} excess-force events")
+    emit(f"      selected epoch {best.epoch}: {best.met} of {n} runs meet the play condition, "
+         f"{best.strokes_mean:.1f} strokes and the pad on the desk {100 * best.contact_mean:.1f}% of stroke time on "
+         f"average, {best.excess} excess-force events")
     return chosen
+
+
+def _observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> list[str]:
+    """The report's items on the paper's observations, each with its explanation under it."""
+    lines = []
+    how = ("each run's strokes resampled onto a common phase axis and averaged, then the two mean strokes compared"
+           if o.get("angle_aligned") == "phase" else
+           "sample by sample over the stroke window, since a run has no complete stroke to align by phase")
+    lines.append(
+        f"1. Angle responses at 480 and 530 mm are close: largest RMS difference / stroke amplitude over the "
+        f"moving joints = {o['angle_ratio']:.3f} (criterion < 0.25; {how}): "
+        f"**{'holds' if o['angle_holds'] else 'does not hold'}**. "
+        f"RMS differences (rad): {np.round(o['angle_rms_diff'], 4).tolist()}; stroke amplitudes (rad): "
+        f"{np.round(o['angle_stroke_amplitude'], 4).tolist()}."
+    )
+    if o.get("angle_aligned") == "phase":
+        def num(key: str) -> str:
+            v = o.get(key)
+            return _fmt(float(v)) if v is not None else "n/a"
+
+        lines.append(
+            f"   Strokes compared: {o['strokes_480']} at 480 mm, {o['strokes_530']} at 530 mm. The shape alone (each "
+            f"mean stroke less its own mean): {num('angle_shape_ratio')}. In the two demonstrations nearest the "
+            f"lengths, the same measure gives {num('demo_angle_ratio')} (shape alone {num('demo_angle_shape_ratio')})."
+        )
+    elif not o["angle_holds"]:
+        f480 = res.plays[0][0].metrics.stroke_frequency
+        f530 = res.plays[1][0].metrics.stroke_frequency
+        lines.append(
+            "   Why: the two autonomous runs are not aligned in time and one has no complete stroke. Nothing clocks "
+            f"the policy's strokes but its own state, and here they ran at {f480:.3f} Hz at 480 mm and {f530:.3f} Hz "
+            "at 530 mm, so a sample-by-sample difference compares different phases of a stroke."
+        )
+    a480, a530 = o.get("tau1_amp_strokes_480") or [], o.get("tau1_amp_strokes_530") or []
+    if o.get("torque_per_stroke"):
+        lines.append(
+            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm, stroke by stroke: "
+            f"{np.round(a480, 2).tolist()} Nm against {np.round(a530, 2).tolist()} Nm (means {np.mean(a480):.2f} vs "
+            f"{np.mean(a530):.2f} Nm): **{'holds' if o['torque_holds'] else 'does not hold'}**."
+        )
+        d480, d530 = o.get("demo_tau1_amp_strokes_480") or [], o.get("demo_tau1_amp_strokes_530") or []
+        if d480 and d530:
+            larger = "larger" if np.mean(d480) > np.mean(d530) else "not larger"
+            lines.append(f"   In the demonstrations nearest the two lengths: means {np.mean(d480):.2f} vs "
+                         f"{np.mean(d530):.2f} Nm a stroke ({larger} at the shorter mop).")
+    else:
+        lines.append(
+            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm: {o['tau1_amp_480']:.3f} Nm vs "
+            f"{o['tau1_amp_530']:.3f} Nm over the window (means {o['tau1_mean_480']:.3f} vs "
+            f"{o['tau1_mean_530']:.3f} Nm; a run has no complete stroke to measure stroke by stroke): "
+            f"**{'holds' if o['torque_holds'] else 'does not hold'}**."
+        )
+    if not o["torque_holds"]:
+        lines.append("   Why: " + _torque_why(o))
+    reach = cfg.operator.approach_time
+    c480, c530 = o.get("first_contact_480", float("nan")), o.get("first_contact_530", float("nan"))
+    touched = math.isfinite(c530) and c530 < reach
+    lines.append(
+        f"3. At 530 mm the mop touches the desk while the arm is still reaching the posture (the paper's did): the "
+        f"pad first touched at {_fmt(c530, '.1f')} s at 530 mm and {_fmt(c480, '.1f')} s at 480 mm, the reach "
+        f"ending at {reach:.0f} s and the strokes starting at {cfg.operator.strokes_start:.0f} s: "
+        f"**{'it does' if touched else 'it does not'}**."
+    )
+    return lines
 
 
 def _torque_why(o: dict[str, Any]) -> str:
@@ -606,43 +784,67 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
         lines += _joint_table([("theta (mrad)", 1e3 * r[:6], ".2f"), ("dtheta (mrad/s)", 1e3 * r[6:12], ".2f"),
                                ("tau (Nm)", r[12:], ".3f")])
         lines.append("")
+    cond = cfg.condition()
+    ref_p, ref_l = res.reference
+    cond_text = (f"at least {cond.min_strokes} complete stroke(s) in the stroke window, mean stroke period and length "
+                 f"within {100 * cond.tolerance:.0f}% of the demonstrations' ({_fmt(ref_p)} s, {_fmt(ref_l)} m), "
+                 f"the pad on the desk for {100 * cond.contact:.0f}% of stroke time, no excess-force event")
+    if res.demo_strokes:
+        ok = sum(not cond.failures(k, 0, res.reference) for k in res.demo_strokes)
+        shares = [100 * k.contact_share for k in res.demo_strokes]
+        lines += [f"Strokes of the demonstrations (complete in the stroke window): "
+                  f"{', '.join(str(k.count) for k in res.demo_strokes)}; mean period {_fmt(ref_p)} s, mean length "
+                  f"{_fmt(ref_l)} m; the pad on the desk {_fmt(min(shares), '.1f')}-{_fmt(max(shares), '.1f')}% of "
+                  "stroke time. "
+                  f"{ok} of {len(res.demo_strokes)} meet the play condition themselves (without the force test).", ""]
     if res.selection:
         val = {int(r["epoch"]): float(r["val_mse"]) for r in tr.history}
         lines += ["## Checkpoint selection", "",
                   f"Played: **{res.selected}**, chosen among epochs {[c.epoch for c in res.selection]} by "
                   f"closed-loop runs at {', '.join(n for n, _, _ in _selection_runs(cfg))} (none of the lengths "
-                  "reported below): safe and complete first, then the most runs with the pad on the desk for "
-                  f"{100 * cfg.select_contact:.0f}% of stroke time, then the longest mean share.", "",
-                  f"| epoch | validation MSE | runs at >= {100 * cfg.select_contact:.0f}% | pad on desk, mean of the "
-                  "runs (%) | excess-force events | completed |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "reported below): safe and complete first, then the most runs meeting the play condition "
+                  f"({cond_text}), then the most strokes, then the longest mean share.", "",
+                  "| epoch | validation MSE | runs meeting the condition | strokes, mean of the runs | pad on desk, "
+                  "mean of the runs (% of stroke time) | excess-force events | completed |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         lines += [f"| {c.epoch} | {_fmt(val.get(c.epoch, float('nan')), '.4g')} | {c.met} of {c.runs} | "
-                  f"{100 * c.contact_mean:.1f} | {c.excess} | {'yes' if c.completed else 'no'} |"
+                  f"{c.strokes_mean:.1f} | {100 * c.contact_mean:.1f} | {c.excess} | {'yes' if c.completed else 'no'} |"
                   for c in res.selection]
         lines.append("")
-    lines += ["## Autonomous mopping: policy beside the motion-copying baseline", "",
-              "| run | pad on desk (% of stroke time) | force mean (N) | force RMS (N) | force peak (N) | "
-              "excess-force events | stroke length (m) | stroke frequency (Hz) |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for pol, base in res.plays:
-        for p in (pol, base):
-            m = p.metrics
-            lines.append(f"| {p.label} | {_fmt(100 * m.contact_share, '.1f')} | {_fmt(m.force_mean)} | "
-                         f"{_fmt(m.force_rms)} | {_fmt(m.force_peak)} | {m.excess_events} | "
-                         f"{_fmt(m.stroke_length)} | {_fmt(m.stroke_frequency)} |")
+    title = "policy beside motion copying" + (" and conventional imitation learning" if res.il_plays else "")
+    lines += [f"## Autonomous mopping: {title}", "",
+              f"The play condition: {cond_text}. Conventional IL is the same network trained on the slave's "
+              "responses alone (predicting its own next response) and played in position form, without the force "
+              "channel; it plays its best checkpoint by validation error.", "",
+              "| run | strokes | stroke period (s) | stroke length (m) | pad on desk (% of stroke time) | pad on desk "
+              "(% of window) | force mean (N) | force peak (N) | excess-force events | meets the condition |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    triples = [(pol, base, *([res.il_plays[i]] if res.il_plays else [])) for i, (pol, base) in enumerate(res.plays)]
+    for group in triples:
+        for p in group:
+            m, k = p.metrics, p.strokes
+            why = _failures(p, cond, res.reference)
+            lines.append(f"| {p.label} | {k.count} | {_fmt(k.period_mean)} | {_fmt(k.length_mean)} | "
+                         f"{_fmt(100 * k.contact_share, '.1f')} | {_fmt(100 * m.contact_share, '.1f')} | "
+                         f"{_fmt(m.force_mean)} | {_fmt(m.force_peak)} | {m.excess_events} | "
+                         f"{'yes' if not why else 'no: ' + '; '.join(why)} |")
     if demo_m:
-        lines += ["", f"Demonstrations for comparison: stroke length "
-                  f"{np.nanmean([m.stroke_length for m in demo_m]):.3f} m, frequency "
-                  f"{np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz (means)."]
+        lines += ["", f"Demonstrations for comparison: {_fmt(ref_p)} s and {_fmt(ref_l)} m a stroke (means over "
+                  f"their strokes); over the window, travel {np.nanmean([m.stroke_length for m in demo_m]):.3f} m "
+                  f"peak to peak at {np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz."]
     lines += _position_error_lines(res, demo_eps, window, cal)
     steps = round((cfg.play_duration or cfg.operator.duration) / default_loop().network_period)
     lines += ["", "Network steps whose input lay more than 0.5 (normalised) beyond the training range, and was "
               "clipped: " + ", ".join(f"{p.label.removeprefix('policy ')} {p.clipped}" for p, _ in res.plays)
               + f" (of about {steps} per run)."]
-    pol_ok = all(_meets(p, 0.9) for p, _ in res.plays)
-    base_ok = all(_meets(b, 0.9) for _, b in res.plays)
-    lines += ["", f"Policy keeps the pad on the desk >= 90% of stroke time without excess force in every run: "
-              f"**{'yes' if pol_ok else 'no'}**. Baseline: **{'yes' if base_ok else 'no'}**."]
+    pol_ok = all(_meets(p, cond, res.reference) for p, _ in res.plays)
+    base_ok = all(_meets(b, cond, res.reference) for _, b in res.plays)
+    il_text = ""
+    if res.il_plays:
+        il_ok = all(_meets(p, cond, res.reference) for p in res.il_plays)
+        il_text = f" Conventional IL: **{'yes' if il_ok else 'no'}**."
+    lines += ["", f"Policy meets the play condition in every run: **{'yes' if pol_ok else 'no'}**. Motion copying: "
+              f"**{'yes' if base_ok else 'no'}**.{il_text}"]
     if base_ok:
         lines += ["", "The motion-copying baseline does as well here. Why: the simulated pad is a compliant sponge "
                   "(3 kN/m) and the four-channel law stays in force on the slave, so a replayed master response "
@@ -653,31 +855,7 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
     if o.get("angle_holds") is None:
         lines.append("Not evaluated: the runs are shorter than the stroke window.")
     else:
-        # each observation's explanation sits under its own item
-        lines.append(
-            f"1. Angle responses at 480 and 530 mm are close: largest RMS difference / stroke amplitude over the "
-            f"moving joints = {o['angle_ratio']:.3f} (criterion < 0.25): "
-            f"**{'holds' if o['angle_holds'] else 'does not hold'}**. "
-            f"RMS differences (rad): {np.round(o['angle_rms_diff'], 4).tolist()}; stroke amplitudes (rad): "
-            f"{np.round(o['angle_stroke_amplitude'], 4).tolist()}."
-        )
-        if not o["angle_holds"]:
-            f480 = res.plays[0][0].metrics.stroke_frequency
-            f530 = res.plays[1][0].metrics.stroke_frequency
-            lines.append(
-                "   Why: the two autonomous runs are not aligned in time. Nothing clocks the policy's strokes but its "
-                f"own state, and here they ran at {f480:.3f} Hz at 480 mm and {f530:.3f} Hz at 530 mm, so a "
-                "sample-by-sample difference compares different phases of a stroke and is as large as the stroke. "
-                "The paper's figures compare shapes by eye; compare the angle figures below, or stroke length and "
-                "frequency in the table above."
-            )
-        lines.append(
-            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm: {o['tau1_amp_480']:.3f} Nm vs "
-            f"{o['tau1_amp_530']:.3f} Nm (means {o['tau1_mean_480']:.3f} vs {o['tau1_mean_530']:.3f} Nm): "
-            f"**{'holds' if o['torque_holds'] else 'does not hold'}**."
-        )
-        if not o["torque_holds"]:
-            lines.append("   Why: " + _torque_why(o))
+        lines += _observation_lines(o, res, cfg)
     play_work = res.plays[0][0].result.stats
     lines += ["", "## Loop timing", "", "| loop | cycle work median (us) | p99 (us) | x real time |",
               "| --- | --- | --- | --- |",
@@ -687,9 +865,54 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
               f"{play_work.get('work_p99_us', float('nan')):.0f} | {play_work.get('realtime_factor', 0):.1f} |",
               "", "## Figures", ""]
     lines += [f"![{f}]({f})" for f in figures]
-    lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`, `play*.h5`, "
-              "`observations.json`.", ""]
+    lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`"
+              + (", `model_il/` (conventional IL)" if res.il_plays else "")
+              + ", `play*.h5`, `observations.json`, `metrics.json` (every run's figures).", ""]
     atomic_write_text(out / "report.md", "\n".join(lines))
     atomic_write_text(out / "observations.json", json.dumps(
         {"stage_times": res.stage_times, "observations": o,
          "plays": [{"label": p.label, **p.metrics.as_dict()} for pair in res.plays for p in pair]}, indent=2))
+    _write_metrics_json(out / "metrics.json", cfg, res, demo_eps)
+
+
+def _method(label: str) -> str:
+    return ("policy" if label.startswith(("policy", "select")) else
+            "conventional IL" if label.startswith("conventional IL") else "motion copying")
+
+
+def run_entry(p: PlayReport, role: str, seed: int, cond: PlayCondition, ref: tuple[float, float],
+              **extra: Any) -> dict[str, Any]:
+    """One run's figures as metrics.json holds them: what played, where, and every metric."""
+    why = _failures(p, cond, ref)
+    return {"role": role, "method": _method(p.label), "label": p.label, "seed": seed,
+            "mop_length": p.mop_length, "change": list(p.change) if p.change else None, **extra,
+            "completed": bool(p.result.completed), "meets_condition": not why, "misses": why,
+            **p.metrics.as_dict(), **p.strokes.as_dict(), "clipped_inputs": p.clipped}
+
+
+def _write_metrics_json(path: Path, cfg: DemoConfig, res: DemoResult, demo_eps: list[Any]) -> None:
+    """Every run of the demo in one machine-readable file: demonstrations, selection runs and reported runs."""
+    cond = cfg.condition()
+    runs: list[dict[str, Any]] = []
+    for ep, k in zip(demo_eps, res.demo_strokes, strict=False):
+        runs.append({"role": "demonstration", "method": "teleoperation", "label": str(ep.name), "seed": cfg.seed,
+                     "mop_length": float(ep.mop_length), "change": None,
+                     "meets_condition": not cond.failures(k, 0, res.reference), **k.as_dict()})
+    runs += [run_entry(p, "select", cfg.seed, cond, res.reference, epoch=e) for e, p in res.selection_runs]
+    played = [p for pair in res.plays for p in pair] + res.il_plays
+    runs += [run_entry(p, "play", cfg.seed, cond, res.reference) for p in played]
+    doc = {"condition": {"min_strokes": cond.min_strokes, "tolerance": cond.tolerance, "contact": cond.contact,
+                         "reference_period": res.reference[0], "reference_length": res.reference[1]},
+           "selected": res.selected, "runs": runs}
+    atomic_write_text(path, json.dumps(_finite(doc), indent=2, allow_nan=False))
+
+
+def _finite(x: Any) -> Any:
+    """NaN and infinities as null, so that metrics.json is strict JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x

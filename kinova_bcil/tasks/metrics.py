@@ -323,6 +323,8 @@ class PlayCondition:
         out = []
         if strokes.count < self.min_strokes:
             out.append(f"{strokes.count} of {self.min_strokes} strokes")
+        if strokes.count == 0:  # nothing to time, measure or weigh
+            return out + ([f"{excess_events} excess-force event(s)"] if excess_events else [])
         if not abs(strokes.period_mean - period) <= self.tolerance * period:  # NaN fails
             out.append(f"stroke period {strokes.period_mean:.2f} s against {period:.2f} s")
         if not abs(strokes.length_mean - length) <= self.tolerance * length:
