@@ -1,0 +1,56 @@
+"""`bcil evaluate`: K training seeds of the policy and its baselines over a sweep of mop lengths and changes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from kinova_bcil.cli.common import bcil_errors
+
+
+def _lengths(text: str) -> list[float]:
+    """LO:HI:STEP in metres, ends included."""
+    try:
+        lo, hi, step = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: give LO:HI:STEP in metres, e.g. 0.44:0.58:0.01") from None
+    if not (0 < lo <= hi and step > 0) or (hi - lo) / step > 1000:
+        raise click.BadParameter(f"{text!r}: need 0 < LO <= HI and 0 < STEP, at most 1000 lengths")
+    n = round((hi - lo) / step)
+    return [round(lo + i * step, 6) for i in range(n + 1)]
+
+
+@click.command("evaluate")
+@click.option("--out", default="evaluation", show_default=True, type=click.Path(file_okay=False),
+              help="folder for evaluate.md, evaluate.json, evaluate.png, the models (its own files are replaced)")
+@click.option("--seeds", type=click.IntRange(1, 50), default=None, help="training seeds K  [default: 3]")
+@click.option("--lengths", "lengths_text", default=None, metavar="LO:HI:STEP",
+              help="mop lengths of the sweep (m)  [default: 0.44:0.58:0.01]")
+@click.option("--demos", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="a `bcil demo` report folder: use its calibration.yaml and demos*.h5 instead of recording anew")
+@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True,
+              help="processes of the local pool")
+@click.option("--ray", "ray_address", default=None, metavar="ADDRESS",
+              help="run the jobs on this Ray cluster (needs the ray extra; the folders must be shared)")
+@click.option("--quick", is_flag=True, help="a small version (tiny model, two seeds, two lengths) for tests")
+@bcil_errors
+def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,
+             ray_address: str | None, quick: bool) -> None:
+    """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
+    sweep of mop lengths and at length changes both ways; per condition, mean and range over seeds."""
+    from kinova_bcil.tasks.evaluate import EvaluateConfig, run_evaluate
+
+    cfg = EvaluateConfig.quick() if quick else EvaluateConfig()
+    update: dict[str, object] = {"workers": workers}
+    if seeds is not None:
+        update["seeds"] = seeds
+    if lengths_text is not None:
+        update["lengths"] = _lengths(lengths_text)
+    cfg = cfg.model_copy(update=update)
+    doc = run_evaluate(Path(out), cfg, demos, ray_address, emit=lambda s: click.echo(s, err=True))
+    click.echo(f"evaluation: {Path(out) / 'evaluate.md'}")
+    for m in cfg.methods:
+        met = sum(s["met"] for s in doc["summary"][m].values())
+        total = sum(s["seeds"] for s in doc["summary"][m].values())
+        click.echo(f"  {m:16s} meets the condition in {met} of {total} runs")

@@ -1,0 +1,50 @@
+"""`bcil evaluate` as a user runs it: the quick sweep end to end, and bad input as one line."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from kinova_bcil.cli.main import cli
+
+
+def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path: Path) -> None:
+    out = tmp_path / "ev"
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((out / "evaluate.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert doc["conditions"] == ["500 mm", "480 -> 530 mm", "530 -> 480 mm"] and doc["seeds"] == 2
+    runs = doc["runs"]
+    assert len(runs) == 3 * 2 * 3
+    for m in ("policy", "motion copying", "conventional IL"):
+        for name in doc["conditions"]:
+            mine = [x for x in runs if x["method"] == m and x["condition"] == name]
+            assert sorted(x["seed"] for x in mine) == [0, 1]
+            s = doc["summary"][m][name]
+            assert s["met"] == sum(x["meets_condition"] for x in mine) and s["seeds"] == 2
+            k = [x["strokes"] for x in mine]  # the summary is the runs' own mean and range
+            assert (s["strokes_mean"], s["strokes_min"], s["strokes_max"]) == (np.mean(k), min(k), max(k))
+    changes = {tuple(x["change"]) for x in runs if x["change"]}
+    assert changes == {(6.0, 0.53, 3.0), (6.0, 0.48, 3.0)}  # extended and shortened mid-run
+    # two seeds are two trainings: different weights from the same demonstrations
+    assert (out / "model_seed0" / "best.pt").read_bytes() != (out / "model_seed1" / "best.pt").read_bytes()
+    assert (out / "model_il_seed1" / "best.pt").is_file()
+    assert (out / "evaluate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (out / "evaluate.md").read_text()
+    assert sum(ln.startswith(("| 500 mm |", "| 480 -> 530 mm |", "| 530 -> 480 mm |")) for ln in text.splitlines()) == 9
+    assert "meets the condition in" in r.output
+
+
+def test_evaluate_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
+    cases = [(["--lengths", "0.5:0.4:0.01"], "LO <= HI"), (["--lengths", "wide"], "LO:HI:STEP"),
+             (["--demos", str(tmp_path)], "not a demo report")]
+    if importlib.util.find_spec("ray") is None:  # the optional extra is missing: say how to get it
+        cases.append((["--ray", "127.0.0.1:1"], "pip install 'kinova-bcil[ray]'"))
+    for args, words in cases:
+        r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(tmp_path / "x"), *args])
+        assert r.exit_code != 0 and "Traceback" not in r.output and words in r.output, (args, r.output)
