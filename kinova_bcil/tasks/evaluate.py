@@ -120,11 +120,16 @@ class Pool:
         import multiprocessing as mp
 
         # spawned: each simulator process starts with a fresh registry and no inherited locks
-        with ProcessPoolExecutor(min(self.workers, len(jobs)) or 1, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(fn, *j): i for i, j in enumerate(jobs)}
-            for n, f in enumerate(as_completed(futs), 1):
-                out[futs[f]] = f.result()
-                emit(f"      {what}: {n} of {len(jobs)} ({time.perf_counter() - t0:.0f} s)")
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            with ProcessPoolExecutor(min(self.workers, len(jobs)) or 1, mp_context=mp.get_context("spawn")) as ex:
+                futs = {ex.submit(fn, *j): i for i, j in enumerate(jobs)}
+                for n, f in enumerate(as_completed(futs), 1):
+                    out[futs[f]] = f.result()
+                    emit(f"      {what}: {n} of {len(jobs)} ({time.perf_counter() - t0:.0f} s)")
+        except BrokenProcessPool:
+            raise BcilError(f"{what}: a worker process died (killed, or out of memory)") from None
         return out
 
 
