@@ -140,14 +140,14 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     # every run's figures in strict JSON: 2 demonstrations, 2 epochs x 2 selection runs, 3 methods x 3 conditions
     doc = json.loads((out / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     runs = doc["runs"]
-    assert [r["role"] for r in runs] == ["demonstration"] * 2 + ["select"] * 4 + ["play"] * 9
-    plays = [r for r in runs if r["role"] == "play"]
-    assert sorted({r["method"] for r in plays}) == ["conventional IL", "motion copying", "policy"]
-    assert all(r["seed"] == 0 and r["mop_length"] in (0.48, 0.53) for r in plays)
-    assert [r["change"] for r in plays if r["method"] == "policy"] == [None, None, [6.0, 0.53, 3.0]]
-    for r in plays:  # the report's verdict and the file's agree, run by run
-        assert r["meets_condition"] == (not r["misses"]) and r["strokes"] == len(r["stroke_periods"])
-        assert ("| " + r["label"] + " | " + str(r["strokes"]) + " |") in text
+    assert [e["role"] for e in runs] == ["demonstration"] * 2 + ["select"] * 4 + ["play"] * 9
+    plays = [e for e in runs if e["role"] == "play"]
+    assert sorted({e["method"] for e in plays}) == ["conventional IL", "motion copying", "policy"]
+    assert all(e["seed"] == 0 and e["mop_length"] in (0.48, 0.53) for e in plays)
+    assert [e["change"] for e in plays if e["method"] == "policy"] == [None, None, [6.0, 0.53, 3.0]]
+    for e in plays:  # the report's verdict and the file's agree, run by run
+        assert e["meets_condition"] == (not e["misses"]) and e["strokes"] == len(e["stroke_periods"])
+        assert ("| " + e["label"] + " | " + str(e["strokes"]) + " |") in text
     assert doc["condition"]["min_strokes"] == 1 and doc["condition"]["reference_period"] > 0
     # the played checkpoint is one of the two snapshots, byte for byte, and the report says which and why
     assert "## Checkpoint selection" in text and "[4/5] play (selected.pt)" in r.output
