@@ -33,7 +33,7 @@ def _lengths(text: str) -> list[float]:
               help="processes of the local pool")
 @click.option("--ray", "ray_address", default=None, metavar="ADDRESS",
               help="run the jobs on this Ray cluster (needs the ray extra; the folders must be shared)")
-@click.option("--quick", is_flag=True, help="a small version (tiny model, two seeds, two lengths) for tests")
+@click.option("--quick", is_flag=True, help="a small version (tiny model, two seeds, one length, a change each way)")
 @bcil_errors
 def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,
              ray_address: str | None, quick: bool) -> None:
