@@ -309,17 +309,21 @@ class TrainConfig(Model):
     """Optimiser and stopping rule. The paper gives the batch of 100 series; the rest are common choices."""
 
     batch_size: int = Field(default=100, gt=0, description="series (windows) per mini-batch (1)")
-    lr: float = Field(default=1e-3, gt=0, description="Adam learning rate, not given in the paper (1)")
+    lr: float = Field(
+        default=1e-3, gt=0, le=1.0, description="Adam learning rate, not given in the paper (1); above 1 the weights "
+        "diverge at once"
+    )
     max_epochs: int = Field(default=100, gt=0, description="upper bound on passes over the training windows (1)")
     patience: int = Field(default=10, ge=1, description="epochs without a better validation MSE before stopping (1)")
     min_delta: float = Field(default=0.0, ge=0, description="smallest decrease of the validation MSE that counts (1)")
     seed: int = Field(default=0, description="seed of weight initialisation and batch order (1)")
     device: Literal["auto", "cpu", "cuda"] = Field(default="auto", description="auto: cuda when available, else cpu")
     threads: int | None = Field(default=None, gt=0, description="CPU threads; None keeps torch's default (1)")
-    precision: Literal["float32", "bf16"] = Field(
+    precision: Literal["auto", "float32", "bf16"] = Field(
         default="float32",
         description="arithmetic of forward/backward: float32, or bf16 autocast (about 2x faster on CPUs with AMX; "
-        "weights and the optimiser stay float32)",
+        "weights and the optimiser stay float32), or auto: bf16 where a probe at start shows the device runs a bf16 "
+        "LSTM, else float32",
     )
     clip_grad: float | None = Field(
         default=None, gt=0, description="clip the gradient's global norm to this (1); None: no clipping"

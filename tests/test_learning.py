@@ -27,7 +27,7 @@ from kinova_bcil.learning.dataset import (
 from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.normalize import MinMaxNormalizer
 from kinova_bcil.learning.policy import Policy
-from kinova_bcil.learning.trainer import Checkpoint, channel_rms, evaluate, load_checkpoint, train
+from kinova_bcil.learning.trainer import Checkpoint, bf16_unavailable, channel_rms, evaluate, load_checkpoint, train
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -216,13 +216,23 @@ def test_training_is_repeatable_and_resume_continues_the_same_run(episodes: list
     b = train(eps, tmp_path / "b", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2))
     assert [r["train_mse"] for r in a.history] == [r["train_mse"] for r in b.history]
     assert [r["val_mse"] for r in a.history] == [r["val_mse"] for r in b.history]
-    bf = [train(eps, tmp_path / f"bf{i}", tiny, dcfg, TrainConfig(max_epochs=1, precision="bf16")) for i in (0, 1)]
-    assert bf[0].history[0]["val_mse"] == bf[1].history[0]["val_mse"]
     c = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=2, lr=1e-2))
     assert c.epochs_run == 2
     c2 = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2), resume=True)
     assert c2.epochs_run == 1
     assert [r["val_mse"] for r in c2.history] == [r["val_mse"] for r in a.history]
+
+
+@pytest.mark.skipif(bf16_unavailable("cpu") is not None,
+                    reason=f"oneDNN cannot run a bf16 LSTM on this CPU: {bf16_unavailable('cpu')}")
+def test_bf16_training_is_repeatable(episodes: list[Ep], tmp_path: Path) -> None:
+    """Split from the float32 test above so that it runs where bf16 runs (AVX-512 bf16 or AMX) and only there."""
+    tiny = ModelConfig(hidden_size=16, num_layers=1)
+    dcfg = DataConfig(window=50, stride=25, val_episodes=1)
+    bf = [train(episodes[:4], tmp_path / f"bf{i}", tiny, dcfg, TrainConfig(max_epochs=1, precision="bf16"))
+          for i in (0, 1)]
+    assert bf[0].history[0]["val_mse"] == bf[1].history[0]["val_mse"]
+    assert bf[0].precision == "bf16" and load_checkpoint(tmp_path / "bf0").precision == "bf16"
 
 
 # --- checkpoints ---------------------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -28,8 +29,51 @@ from kinova_bcil.errors import BcilError
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+# commands that move arms (simulated or real): an interruption stops them, and the message says so
+ARM_COMMANDS = frozenset({"identify", "teleop", "record", "play", "demo"})
+DEBUG_ENV = "BCIL_DEBUG"
+
+
+def debug_enabled(ctx: click.Context | None = None) -> bool:
+    """--debug on the group, or BCIL_DEBUG set to anything but empty/0/false."""
+    if ctx is not None and ctx.find_root().params.get("debug"):
+        return True
+    return os.environ.get(DEBUG_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def set_stage(ctx: click.Context, stage: str) -> None:
+    """Name the stage a long command is in, for the one-line report of an unexpected error."""
+    ctx.find_root().meta["bcil.stage"] = stage
+
+
+def _hint(e: BaseException) -> str:
+    """What to try for an unexpected exception, by its kind."""
+    text = str(e).lower()
+    if isinstance(e, MemoryError) or "out of memory" in text:
+        return "lower --batch-size or the model size"
+    if isinstance(e, OSError):
+        return "check the path, its permissions and the free disk space"
+    if "cuda" in text:
+        return "try --device cpu"
+    if "onednn" in text or "primitive" in text or "bfloat16" in text:
+        return "try --precision float32"
+    return "check the inputs"
+
+
+def unexpected_error_line(e: BaseException, command: str | None, stage: str | None) -> str:
+    """One line for an exception no layer turned into a BcilError: where, what, what to try, how to see more."""
+    where = f"bcil {command or ''}".strip() + (f" ({stage})" if stage else "")
+    first = (str(e).strip().splitlines() or [""])[0]
+    if isinstance(e, OSError) and e.strerror:
+        first = f"{e.filename + ': ' if e.filename else ''}{e.strerror}"
+    what = f"{type(e).__name__}: {first}" if first else type(e).__name__
+    return (f"{where}: unexpected {what}; {_hint(e)}; rerun with --debug (or {DEBUG_ENV}=1) for the traceback "
+            "to report")
+
+
 class BcilGroup(click.Group):
-    """Turns every project error into one line and a non-zero exit, and Ctrl-C into exit code 130."""
+    """Turns every project error into one line and a non-zero exit, any other exception into one line naming the
+    command and its stage (the traceback with --debug), and Ctrl-C into exit code 130."""
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
@@ -37,8 +81,16 @@ class BcilGroup(click.Group):
         except BcilError as e:
             raise click.ClickException(str(e)) from None
         except KeyboardInterrupt:
-            click.echo("interrupted: arms stopped", err=True)
+            stopped = ctx.invoked_subcommand in ARM_COMMANDS
+            click.echo("interrupted: arms stopped" if stopped else "interrupted", err=True)
             sys.exit(130)
+        except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+            raise
+        except Exception as e:
+            if debug_enabled(ctx):
+                raise
+            stage = ctx.meta.get("bcil.stage")
+            raise click.ClickException(unexpected_error_line(e, ctx.invoked_subcommand, stage)) from None
 
 
 def transport_options(prefix: str = "", default_channel: str = "slave") -> Callable[[F], F]:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors
+from kinova_bcil.cli.common import bcil_errors, set_stage
 
 
 @click.command("demo")
@@ -27,7 +27,14 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
         cfg = cfg.model_copy(update={"train": cfg.train.model_copy(update={"max_epochs": epochs})})
     if n_demos is not None:
         cfg = cfg.model_copy(update={"n_demos": n_demos})
-    res = run_demo(Path(out), cfg, emit=lambda s: click.echo(s, err=True))
+    ctx = click.get_current_context()
+
+    def emit(line: str) -> None:
+        if line.startswith("[") and "] " in line:  # "[3/5] train: ..." starts a stage
+            set_stage(ctx, line.split("] ", 1)[1].split(":", 1)[0])
+        click.echo(line, err=True)
+
+    res = run_demo(Path(out), cfg, emit=emit)
     click.echo(f"report: {res.out / 'report.md'}")
     for k, v in res.stage_times.items():
         click.echo(f"  {k:10s} {v:8.1f} s")

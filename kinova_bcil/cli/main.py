@@ -11,7 +11,9 @@ from kinova_bcil.cli.common import BcilGroup
 
 @click.group(cls=BcilGroup)
 @click.version_option(package_name="kinova-bcil")
-def cli() -> None:
+@click.option("--debug", is_flag=True, envvar="BCIL_DEBUG",
+              help="show the traceback of an unexpected error (also BCIL_DEBUG=1)")
+def cli(debug: bool) -> None:
     """Bilateral control-based imitation learning for velocity-controlled Kinova Gen2 arms."""
 
 
@@ -37,3 +39,6 @@ for _mod, _attr in _COMMANDS:
             raise
         continue
     cli.add_command(getattr(_m, _attr))
+
+if __name__ == "__main__":  # `python -m kinova_bcil.cli.main`, as `bcil`
+    cli()

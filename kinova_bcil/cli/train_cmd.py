@@ -12,7 +12,7 @@ from kinova_bcil.errors import BcilError
 
 @click.command("train")
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="model folder to write")
+@click.option("--out", "out_arg", required=True, help="model folder to write")
 @click.option("--epochs", type=int, default=100, show_default=True, help="most epochs to run")
 @click.option("--batch-size", type=int, default=100, show_default=True, help="series per mini-batch")
 @click.option("--window", type=int, default=200, show_default=True, help="window length (20 ms steps)")
@@ -30,10 +30,10 @@ from kinova_bcil.errors import BcilError
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option(
     "--precision",
-    type=click.Choice(["float32", "bf16"]),
+    type=click.Choice(["auto", "float32", "bf16"]),
     default="float32",
     show_default=True,
-    help="bf16 autocast trains about 2x faster on CPUs with AMX",
+    help="bf16 autocast trains about 2x faster on CPUs with AMX; auto: bf16 where a probe shows it runs, else float32",
 )
 @click.option("--clip-grad", type=float, default=None, help="clip the gradient's global norm (off by default)")
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant", show_default=True,
@@ -43,10 +43,11 @@ from kinova_bcil.errors import BcilError
 @click.option("--snapshot", "snapshot_epochs", type=int, multiple=True,
               help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
+@click.option("--force", is_flag=True, help="replace the model in an occupied --out folder")
 @click.option("--quiet", is_flag=True, help="print only the summary")
 def train(
     data: tuple[Path, ...],
-    out_dir: Path,
+    out_arg: str,
     epochs: int,
     batch_size: int,
     window: int,
@@ -66,12 +67,13 @@ def train(
     input_noise: float,
     snapshot_epochs: tuple[int, ...],
     resume: bool,
+    force: bool,
     quiet: bool,
 ) -> None:
     """Train the LSTM policy on the episodes of DATA.h5 files; writes best.pt, last.pt, metrics.csv to --out."""
     from kinova_bcil.config import validate
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
-    from kinova_bcil.learning.trainer import describe_rms
+    from kinova_bcil.learning.trainer import describe_rms, model_folder_error, pick_device, resolve_precision
     from kinova_bcil.learning.trainer import train as run
 
     try:
@@ -105,6 +107,14 @@ def train(
             },
             "options",
         )
+        if resume and force:
+            raise BcilError("--resume continues the model in --out, --force replaces it: give one")
+        if (why := model_folder_error(out_arg)) is not None:  # a str: Path("") would be the current folder
+            raise BcilError(why)
+        out_dir = Path(out_arg)
+        if resume:
+            _refuse_contradictions(click.get_current_context(), out_dir, mcfg, dcfg, tcfg)
+        resolve_precision(precision, pick_device(device))  # a bf16 this machine cannot run: refused before work
         episodes = load_episodes(list(data))
         res = run(
             episodes,
@@ -115,6 +125,7 @@ def train(
             files=[str(p) for p in data],
             data_fingerprint=fingerprint(list(data)),
             resume=resume,
+            force=force,
             progress=None if quiet else (lambda s: click.echo(s, err=True)),
         )
     except BcilError as e:
@@ -126,6 +137,51 @@ def train(
     )
     if res.val_rms is not None and quiet:  # otherwise the progress lines already said it
         click.echo(describe_rms(res.val_rms))
+
+
+# option name -> (config part, field): what a checkpoint fixes and --resume therefore cannot change
+_FIXED_ON_RESUME = {
+    "hidden": ("model", "hidden_size"),
+    "layers": ("model", "num_layers"),
+    "window": ("data", "window"),
+    "stride": ("data", "stride"),
+    "stateful": ("data", "stateful"),
+    "val_episodes": ("data", "val_episodes"),
+    "val_fraction": ("data", "val_fraction"),
+    "batch_size": ("train", "batch_size"),
+    "lr": ("train", "lr"),
+    "patience": ("train", "patience"),
+    "seed": ("train", "seed"),
+    "precision": ("train", "precision"),
+    "clip_grad": ("train", "clip_grad"),
+    "lr_schedule": ("train", "lr_schedule"),
+    "input_noise": ("train", "input_noise"),
+    "snapshot_epochs": ("train", "snapshot_epochs"),
+}
+
+
+def _refuse_contradictions(ctx: click.Context, out_dir: Path, *cfgs: object) -> None:
+    """--resume keeps the checkpoint's model, data and optimiser settings: an option given that differs is refused."""
+    from click.core import ParameterSource
+
+    from kinova_bcil.learning.trainer import load_checkpoint
+
+    last = out_dir / "last.pt"
+    if not last.is_file():
+        raise BcilError(f"{out_dir}: no last.pt to resume from")
+    ck = load_checkpoint(last)
+    saved = {"model": ck.model_cfg, "data": ck.data_cfg, "train": ck.train_cfg}
+    asked = dict(zip(("model", "data", "train"), cfgs, strict=True))
+    bad = []
+    for opt, (part, name) in _FIXED_ON_RESUME.items():
+        if ctx.get_parameter_source(opt) not in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            continue
+        want, have = getattr(asked[part], name), getattr(saved[part], name)
+        if want != have:
+            bad.append(f"--{opt.replace('_', '-')} {want} (checkpoint: {have})")
+    if bad:
+        raise BcilError(f"--resume continues {last} as it was trained; these options contradict it: "
+                        f"{', '.join(bad)}; drop them, or train anew into another --out")
 
 
 @click.command("export")

@@ -12,8 +12,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
+import fcntl
+import functools
 import io
 import math
+import os
+import shutil
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -52,6 +57,8 @@ class Checkpoint:
     fingerprint: str
     files: list[str]
     optimizer_state: dict[str, Any] | None = None
+    # the arithmetic the run really used ("float32" or "bf16"); train_cfg.precision is what was asked (maybe "auto")
+    precision: str = "float32"
 
 
 def save_checkpoint(path: Path, ck: Checkpoint, optimizer: torch.optim.Optimizer | None = None) -> None:
@@ -71,12 +78,16 @@ def save_checkpoint(path: Path, ck: Checkpoint, optimizer: torch.optim.Optimizer
         "history": ck.history,
         "fingerprint": ck.fingerprint,
         "files": ck.files,
+        "precision": ck.precision,
         "optimizer_state": optimizer.state_dict() if optimizer is not None else ck.optimizer_state,
     }
     buf = io.BytesIO()
     torch.save(blob, buf)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.getvalue())
+    try:
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(buf.getvalue())
+    except OSError as e:
+        raise LearningError(f"cannot write {path}: {e.strerror or e}") from None
 
 
 def load_checkpoint(path: Path | str) -> Checkpoint:
@@ -116,6 +127,7 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
             fingerprint=str(blob["fingerprint"]),
             files=list(blob["files"]),
             optimizer_state=blob.get("optimizer_state"),
+            precision=str(blob.get("precision", blob["train_config"].get("precision", "float32"))),
         )
     except LearningError as e:
         raise LearningError(f"{p}: {e}") from None
@@ -142,6 +154,57 @@ def mkldnn(enabled: bool) -> Iterator[None]:
         yield
     finally:
         setattr(torch.backends.mkldnn, "enabled", before)  # noqa: B010
+
+
+@functools.cache
+def bf16_unavailable(device_type: str = "cpu") -> str | None:
+    """Why bf16 autocast cannot train an LSTM on this device type, or None when it can.
+
+    A probe, not a table of CPU flags: one forward and backward of a small 2-layer LSTM under bf16 autocast with
+    oneDNN on, as the trainer runs it. oneDNN's bf16 LSTM needs AVX-512 bf16 or AMX; elsewhere it raises
+    "could not create a primitive descriptor" (ONEDNN_MAX_CPU_ISA=AVX2, read when oneDNN starts, imitates that).
+
+    :param device_type: "cpu" or "cuda"
+    :returns: None, or the first line of the error the probe met
+    """
+    gen = torch.random.get_rng_state()  # the probe must not move the caller's seeded stream
+    try:
+        with mkldnn(True):
+            lstm = torch.nn.LSTM(4, 8, num_layers=2, batch_first=True).to(device_type)
+            x = torch.ones(2, 3, 4, device=device_type)
+            with torch.autocast(device_type, dtype=torch.bfloat16):
+                out, _ = lstm(x)
+            out.float().sum().backward()
+    except RuntimeError as e:
+        return (str(e).splitlines() or [type(e).__name__])[0]
+    finally:
+        torch.random.set_rng_state(gen)
+    return None
+
+
+def resolve_precision(requested: str, device: torch.device) -> str:
+    """The precision a run uses: "float32" or "bf16". "auto" is bf16 where the probe runs, else float32.
+
+    :raises LearningError: "bf16" asked where the device cannot run it (before any work is done)
+    """
+    if requested == "float32":
+        return "float32"
+    why = bf16_unavailable(device.type)
+    if requested == "bf16" and why is not None:
+        raise LearningError(
+            f"--precision bf16: this {device.type} cannot train a bf16 LSTM ({why.split('. ')[0]}); "
+            "use --precision auto or float32"
+        )
+    return "bf16" if why is None else "float32"
+
+
+def precision_line(requested: str, used: str, device: torch.device) -> str:
+    """One line saying what arithmetic the run uses and why."""
+    if requested != "auto":
+        return f"precision {used} (asked)"
+    if used == "bf16":
+        return f"precision bf16 autocast (auto: the {device.type} runs a bf16 LSTM)"
+    return f"precision float32 (auto: the {device.type} cannot run a bf16 LSTM)"
 
 
 def _series_batches(ws: WindowSet, order: np.ndarray, batch_size: int) -> list[tuple[np.ndarray, int]]:
@@ -226,6 +289,7 @@ class TrainResult:
     # best.pt's RMS error per output channel on the validation episodes, in SI units (channel_rms); None without
     # validation episodes
     val_rms: list[float] | None = None
+    precision: str = "float32"  # the arithmetic that ran: "float32" or "bf16"
 
 
 Progress = Callable[[str], None]
@@ -248,6 +312,67 @@ def _tensorboard(out_dir: Path) -> Any:
     return SummaryWriter(log_dir=str(out_dir / "tb"))
 
 
+def model_folder_error(out_dir: Path | str) -> str | None:
+    """Why `out_dir` cannot be a model folder, checked without creating anything."""
+    if isinstance(out_dir, str) and not out_dir.strip():
+        return "--out is empty: name a model folder"
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        return f"--out {out}: exists and is not a folder"
+    return None
+
+
+OWN_FILES = ("best.pt", "last.pt", "metrics.csv", "tb")
+
+
+def _occupied_error(out: Path, resume: bool, force: bool) -> str | None:
+    """Why training into `out` would replace another model (None: it would not, or resume/force allow it)."""
+    others = sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) if out.is_dir() else []
+    if not others or resume or force:
+        return None
+    return (f"{out} is not empty ({', '.join(others[:3])}{', ...' if len(others) > 3 else ''}): "
+            "--resume continues its training, --force replaces its model, or choose another --out")
+
+
+@contextlib.contextmanager
+def model_folder(out: Path, resume: bool, force: bool) -> Iterator[None]:
+    """Create `out` (with parents), hold its lock for the block, and refuse a folder that holds another model.
+
+    The lock is an flock on the folder itself (no lock file): a second training into the same folder is refused
+    while the first runs, and the lock goes with the process however it ends.
+
+    :raises LearningError: the folder cannot be created or locked, or it is occupied (without resume or force)
+    """
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError as e:
+        raise LearningError(f"cannot create model folder {out}: {e.strerror or e}") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EACCES):
+                raise LearningError(f"{out}: another training is writing to this folder; wait for it or "
+                                    "choose another --out") from None
+            raise LearningError(f"{out}: cannot lock the folder: {e.strerror or e}") from None
+        if (why := _occupied_error(out, resume, force)) is not None:  # again, now that the folder is ours
+            raise LearningError(why)
+        if force and not resume:
+            for path in out.iterdir():  # only what a training writes; anything else in the folder is left alone
+                if path.name in OWN_FILES or (path.name.startswith("epoch_") and path.suffix == ".pt"):
+                    shutil.rmtree(path) if path.is_dir() else path.unlink()
+        yield
+    finally:
+        os.close(fd)
+
+
+def _diverged(epoch: int, what: str, value: float, saved: int) -> LearningError:
+    kept = f"last.pt holds epoch {saved}" if saved else "nothing was saved"
+    return LearningError(f"epoch {epoch}: the {what} became {value:g} (the weights diverged; {kept}): "
+                         "lower --lr or set --clip-grad")
+
+
 def train(
     episodes: Sequence[EpisodeLike],
     out_dir: Path | str,
@@ -258,23 +383,37 @@ def train(
     files: Sequence[str] = (),
     data_fingerprint: str = "",
     resume: bool = False,
+    force: bool = False,
     progress: Progress | None = None,
 ) -> TrainResult:
-    """Train, validate each epoch, stop early, write best.pt / last.pt / metrics.csv into out_dir."""
+    """Train, validate each epoch, stop early, write best.pt / last.pt / metrics.csv into out_dir.
+
+    Nothing is created before the data, the checkpoint to resume and the precision are checked; the folder is
+    locked while training.
+
+    :param resume: continue from out_dir/last.pt
+    :param force: replace the model in an occupied folder (otherwise refused)
+    :raises LearningError: bad data, folder, checkpoint or precision; a loss that turns non-finite
+    """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if (why := model_folder_error(out_dir)) is not None:
+        raise LearningError(why)
+    if (why := _occupied_error(out, resume, force)) is not None:
+        raise LearningError(why)
     say = progress or (lambda _s: None)
-    last_path, best_path = out / "last.pt", out / "best.pt"
+    last_path = out / "last.pt"
 
     prev: Checkpoint | None = None
     if resume:
+        if not last_path.is_file():
+            raise LearningError(f"{out}: no last.pt to resume from")
         prev = load_checkpoint(last_path)
         if data_fingerprint and prev.fingerprint and prev.fingerprint != data_fingerprint:
             raise LearningError(f"{last_path}: was trained on other data files (fingerprint differs); cannot resume")
-        # The run's identity comes from the checkpoint; only the epoch budget may grow on resume.
+        # The run's identity comes from the checkpoint; only the epoch budget and the device may change on resume.
         model_cfg, data_cfg = prev.model_cfg, prev.data_cfg
-        max_epochs = (train_cfg or prev.train_cfg).max_epochs
-        train_cfg = prev.train_cfg.model_copy(update={"max_epochs": max_epochs})
+        new = train_cfg or prev.train_cfg
+        train_cfg = prev.train_cfg.model_copy(update={"max_epochs": new.max_epochs, "device": new.device})
     mcfg = model_cfg or ModelConfig()
     dcfg = data_cfg or DataConfig()
     tcfg = train_cfg or TrainConfig()
@@ -282,16 +421,35 @@ def train(
     if tcfg.threads is not None:
         torch.set_num_threads(tcfg.threads)
     device = pick_device(tcfg.device)
+    precision = resolve_precision(tcfg.precision, device)
     data: Prepared = prepare(episodes, dcfg)
     if data.train.x.shape[1] != mcfg.input_size or data.train.y.shape[1] != mcfg.output_size:
         raise LearningError(
             f"data have {data.train.x.shape[1]} inputs / {data.train.y.shape[1]} outputs, "
             f"model expects {mcfg.input_size} / {mcfg.output_size}"
         )
+    with model_folder(out, resume, force):
+        return _train_loop(out, data, mcfg, dcfg, tcfg, prev, device, precision, files, data_fingerprint, say)
+
+
+def _train_loop(
+    out: Path,
+    data: Prepared,
+    mcfg: ModelConfig,
+    dcfg: DataConfig,
+    tcfg: TrainConfig,
+    prev: Checkpoint | None,
+    device: torch.device,
+    precision: str,
+    files: Sequence[str],
+    data_fingerprint: str,
+    say: Progress,
+) -> TrainResult:
+    last_path, best_path = out / "last.pt", out / "best.pt"
     say(
         f"{len(data.train_names)} training / {len(data.val_names)} validation episodes; "
         f"{len(data.train)} training windows of {dcfg.window} steps from {data.train.n_series} series; "
-        f"device {device}"
+        f"device {device}; {precision_line(tcfg.precision, precision, device)}"
     )
 
     torch.manual_seed(tcfg.seed)
@@ -321,6 +479,7 @@ def train(
             history=history,
             fingerprint=data_fingerprint,
             files=list(files),
+            precision=precision,
         )
 
     tb = _tensorboard(out)
@@ -339,7 +498,6 @@ def train(
                     group["lr"] = lr_now
             rng = np.random.default_rng((tcfg.seed, epoch))
             t0 = time.perf_counter()
-            total, n_batches, n_windows = 0.0, 0, 0
             if dcfg.stateful:
                 # Truncated backpropagation through whole series: window after window of the same series, the
                 # state carried (detached) from one to the next, so the network learns to run from t=0 on.
@@ -358,32 +516,38 @@ def train(
                     x = _noisy(x, tcfg, rng)
                     chunks.append((x, y, True))
             state = None
+            # the epoch's loss is summed on the device: one host sync an epoch, not one a batch
+            total = torch.zeros((), device=device)
+            n_batches, n_windows = 0, 0
             for x, y, first in chunks:
                 xt = torch.from_numpy(x).to(device=device, dtype=torch.float32)
                 yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
                 if first:
                     state = None
                 opt.zero_grad(set_to_none=True)
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tcfg.precision == "bf16"):
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
                     pred, new_state = model(xt, state)
                 loss = loss_fn(pred.float(), yt)  # the loss and its gradient's start stay float32
-                if not torch.isfinite(loss):
-                    raise LearningError(f"epoch {epoch}: training loss became {float(loss)}; lower --lr")
                 loss.backward()
                 if tcfg.clip_grad is not None:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.clip_grad)
                 opt.step()
                 if dcfg.stateful:
                     state = (new_state[0].detach().float(), new_state[1].detach().float())
-                total += float(loss.detach())
+                total += loss.detach()
                 n_batches += 1
                 n_windows += xt.shape[0]
             seconds = time.perf_counter() - t0
-            train_mse = total / max(n_batches, 1)
+            train_mse = float(total) / max(n_batches, 1)
+            saved = epoch - 1 if last_path.is_file() else 0
+            if not math.isfinite(train_mse):
+                raise _diverged(epoch, "training loss", train_mse, saved)
             # Without validation episodes the stopping rule falls back to the training loss.
             val_mse = (
                 evaluate(model, data.val, tcfg.batch_size, device, dcfg.stateful) if data.val is not None else train_mse
             )
+            if not math.isfinite(val_mse) or not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+                raise _diverged(epoch, "validation loss", val_mse, saved)
             improved = val_mse < best_val - tcfg.min_delta
             if improved:
                 best_val, bad, best_epoch = val_mse, 0, epoch
@@ -430,6 +594,7 @@ def train(
         stopped_early=stopped and epoch < tcfg.max_epochs,
         history=history,
         val_rms=val_rms,
+        precision=precision,
     )
 
 

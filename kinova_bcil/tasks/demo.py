@@ -74,9 +74,10 @@ class DemoConfig(BaseModel):
     )
     train: TrainConfig = Field(
         default_factory=lambda: TrainConfig(
-            max_epochs=24, patience=8, precision="bf16", clip_grad=1.0, lr_schedule="cosine", input_noise=0.1
+            max_epochs=24, patience=8, precision="auto", clip_grad=1.0, lr_schedule="cosine", input_noise=0.1
         ),
-        description="training: batches of 100 series; bf16 autocast (float32 weights) to fit the 15 min budget; "
+        description="training: batches of 100 series; bf16 autocast (float32 weights) where the CPU runs it "
+        "(auto: a probe at start; float32 elsewhere); "
         "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run; "
         "Gaussian input noise (std 0.1 in normalised units, 5% of each channel's range), without which the "
         "network mostly copies its input (master ~ slave) and in play, where that input follows its own last "
@@ -218,7 +219,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     model_dir = out / "model"
     tcfg = cfg.train.model_copy(update={"seed": cfg.seed, "snapshot_epochs": sorted(set(cfg.select_epochs))})
     tr = train(eps, model_dir, cfg.model, cfg.data, tcfg,
-               files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
+               files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files), force=True,
                progress=lambda s: emit("      " + s))
     res.stage_times["train"] = time.perf_counter() - t0
 
@@ -597,7 +598,8 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
             lines.append(f"| {r.name} | {r.mop_length:.3f} | {r.samples} | {100 * r.contact_share:.1f} | "
                          f"{_fmt(m.stroke_length)} | {_fmt(m.stroke_frequency)} |")
     lines += ["", "## Training", "",
-              f"{tr.epochs_run} epochs, best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
+              f"{tr.epochs_run} epochs in {tr.precision} (precision "
+              f"{cfg.train.precision}), best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
               f"{tr.best_epoch}{', stopped early' if tr.stopped_early else ''}. Metrics per epoch: "
               "`model/metrics.csv`.", ""]
     if tr.val_rms is not None and len(tr.val_rms) == 18:
