@@ -232,3 +232,24 @@ def test_the_demo_names_its_stage_in_an_unexpected_error(tmp_path: Path, monkeyp
     last = r.output.strip().splitlines()[-1]
     assert last.startswith("Error: bcil demo (train): unexpected RuntimeError: could not create"), r.output
     assert "--precision float32" in last and "Traceback" not in r.output
+
+
+# --- progress ------------------------------------------------------------------------------------------------------
+def test_progress_bars_on_a_terminal_plain_lines_otherwise(data: Path, tmp_path: Path) -> None:
+    import io
+
+    from kinova_bcil.cli.common import ProgressBars
+    from kinova_bcil.learning.dataset import load_episodes
+
+    term = io.StringIO()
+    bars = ProgressBars(enabled=True, file=term)
+    lines: list[str] = []
+    train(load_episodes([data]), tmp_path / "t", ModelConfig(hidden_size=8, num_layers=1),
+          DataConfig(window=20, val_episodes=1), TrainConfig(max_epochs=2, batch_size=16), progress=lines.append,
+          tick=bars.tick)
+    bars.close()
+    shown = term.getvalue()
+    assert "epochs: 100%" in shown and "batches: 100%" in shown and "2/2 [" in shown and "<" in shown, shown
+    assert lines[1].startswith("estimate: ") and " min for 2 epoch(s) of 5 batches" in lines[1], lines
+    rc, out = _bcil("train", str(data), "--out", str(tmp_path / "p"), *TINY)  # CliRunner: not a terminal
+    assert rc == 0 and "it/s" not in out and "%|" not in out and "epoch 1/1" in out, out

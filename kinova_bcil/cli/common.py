@@ -93,6 +93,48 @@ class BcilGroup(click.Group):
             raise click.ClickException(unexpected_error_line(e, ctx.invoked_subcommand, stage)) from None
 
 
+class ProgressBars:
+    """Progress bars with an ETA (tqdm) on stderr when it is a terminal; otherwise plain lines only.
+
+    `tick(what, done, total)` drives one bar per kind (epochs, batches, episodes, runs): a bar opens at its first
+    tick, closes when done reaches total, and reopens when a new round starts. `line` prints above the bars.
+    """
+
+    def __init__(self, enabled: bool | None = None, file: Any = None) -> None:
+        self.file = file if file is not None else sys.stderr
+        self.enabled = bool(getattr(self.file, "isatty", lambda: False)()) if enabled is None else enabled
+        self.bars: dict[str, Any] = {}
+
+    def line(self, text: str) -> None:
+        if self.enabled:
+            from tqdm import tqdm
+
+            tqdm.write(text, file=self.file)
+        else:
+            click.echo(text, file=self.file)
+
+    def tick(self, what: str, done: int, total: int) -> None:
+        if not self.enabled or total <= 0:
+            return
+        from tqdm import tqdm
+
+        bar = self.bars.get(what)
+        if bar is None or bar.total != total or done < bar.n:
+            if bar is not None:
+                bar.close()
+            bar = self.bars[what] = tqdm(total=total, initial=done, desc=what, file=self.file, leave=False,
+                                         position=len(self.bars), dynamic_ncols=True)
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+            del self.bars[what]
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        self.bars.clear()
+
+
 def transport_options(prefix: str = "", default_channel: str = "slave") -> Callable[[F], F]:
     """--interface/--channel/--bitrate/--fd (optionally prefixed, e.g. --master-interface)."""
     p = f"{prefix}-" if prefix else ""

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, set_stage
+from kinova_bcil.cli.common import ProgressBars, bcil_errors, set_stage
 
 
 @click.command("demo")
@@ -28,13 +28,17 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
     if n_demos is not None:
         cfg = cfg.model_copy(update={"n_demos": n_demos})
     ctx = click.get_current_context()
+    bars = ProgressBars()
 
     def emit(line: str) -> None:
         if line.startswith("[") and "] " in line:  # "[3/5] train: ..." starts a stage
             set_stage(ctx, line.split("] ", 1)[1].split(":", 1)[0])
-        click.echo(line, err=True)
+        bars.line(line)
 
-    res = run_demo(Path(out), cfg, emit=emit)
+    try:
+        res = run_demo(Path(out), cfg, emit=emit, tick=bars.tick)
+    finally:
+        bars.close()
     click.echo(f"report: {res.out / 'report.md'}")
     for k, v in res.stage_times.items():
         click.echo(f"  {k:10s} {v:8.1f} s")

@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.common import ProgressBars, bcil_errors, make_transport, table, transport_options
 from kinova_bcil.cli.teleop_cmd import is_sim, setup_from
 from kinova_bcil.errors import BcilError, RecordingError
 from kinova_bcil.fileio import check_writable
@@ -74,9 +74,11 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         return
     plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap, slave_push=push)
 
+    bars = ProgressBars(enabled=False) if quiet else ProgressBars()  # an ETA over the episodes on a terminal
+
     def started(i: int, length: float) -> None:
         if not quiet:
-            click.echo(f"episode {i}: mop {length * 1000:.0f} mm ...", err=True)
+            bars.line(f"episode {i}: mop {length * 1000:.0f} mm ...")
 
     rows: list[list[Any]] = []
 
@@ -86,9 +88,13 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
                      f"{100 * r.contact_share:.1f}", f"{r.rms_error_max:.2e}", f"{rt:.1f}",
                      int(r.recorder.get("max_queue_depth", 0)), int(r.recorder.get("queue_full_events", 0))])
         if not quiet:
-            click.echo(f"  {r.name}: {r.samples} samples, {r.reason}", err=True)
+            bars.line(f"  {r.name}: {r.samples} samples, {r.reason}")
+        bars.tick("episodes", len(rows), episodes)
 
-    reports = record_simulated(plan, setup, master, slave, on_episode=started, on_done=done)
+    try:
+        reports = record_simulated(plan, setup, master, slave, on_episode=started, on_done=done)
+    finally:
+        bars.close()
     click.echo(table(["episode", "mop m", "samples", "completed", "contact %", "rms err rad", "x realtime",
                       "max queue", "queue full"], rows))
     click.echo(f"wrote {len(reports)} episode(s) to {path}")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from kinova_bcil.cli.common import ProgressBars
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.errors import BcilError
 
@@ -76,6 +77,7 @@ def train(
     from kinova_bcil.learning.trainer import describe_rms, model_folder_error, pick_device, resolve_precision
     from kinova_bcil.learning.trainer import train as run
 
+    bars = ProgressBars(enabled=False) if quiet else ProgressBars()
     try:
         mcfg = validate(ModelConfig, {"hidden_size": hidden, "num_layers": layers}, "options")
         dcfg = validate(
@@ -126,10 +128,13 @@ def train(
             data_fingerprint=fingerprint(list(data)),
             resume=resume,
             force=force,
-            progress=None if quiet else (lambda s: click.echo(s, err=True)),
+            progress=None if quiet else bars.line,
+            tick=bars.tick,
         )
     except BcilError as e:
         raise click.ClickException(str(e)) from None
+    finally:
+        bars.close()
     click.echo(
         f"best validation MSE {res.best_val:.4g} at epoch {res.best_epoch}; "
         f"{res.epochs_run} epoch(s) run{' (stopped early)' if res.stopped_early else ''}; "

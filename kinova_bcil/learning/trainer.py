@@ -293,6 +293,8 @@ class TrainResult:
 
 
 Progress = Callable[[str], None]
+# tick(what, done, total): "epochs" once an epoch, "batches" once a batch (0 at an epoch's start), for progress bars
+Ticker = Callable[[str, int, int], None]
 
 
 def _write_metrics(path: Path, history: Sequence[dict[str, float]]) -> None:
@@ -367,6 +369,13 @@ def model_folder(out: Path, resume: bool, force: bool) -> Iterator[None]:
         os.close(fd)
 
 
+def _estimate(per_batch: float, measured: int, per_epoch: int, epochs: int) -> str:
+    """The wall time of `epochs` epochs of `per_epoch` batches at `per_batch` seconds (over `measured` batches)."""
+    total = per_batch * per_epoch * epochs
+    return (f"estimate: {total / 60:.1f} min for {epochs} epoch(s) of {per_epoch} batches at {per_batch:.2f} s a "
+            f"batch (measured over {measured}; validation adds a little; early stopping may end it sooner)")
+
+
 def _diverged(epoch: int, what: str, value: float, saved: int) -> LearningError:
     kept = f"last.pt holds epoch {saved}" if saved else "nothing was saved"
     return LearningError(f"epoch {epoch}: the {what} became {value:g} (the weights diverged; {kept}): "
@@ -385,6 +394,7 @@ def train(
     resume: bool = False,
     force: bool = False,
     progress: Progress | None = None,
+    tick: Ticker | None = None,
 ) -> TrainResult:
     """Train, validate each epoch, stop early, write best.pt / last.pt / metrics.csv into out_dir.
 
@@ -393,6 +403,9 @@ def train(
 
     :param resume: continue from out_dir/last.pt
     :param force: replace the model in an occupied folder (otherwise refused)
+    :param progress: receives the progress lines (an estimate of the wall time after the first batches, one line
+        an epoch)
+    :param tick: receives (what, done, total) for progress bars: "batches" each batch, "epochs" each epoch
     :raises LearningError: bad data, folder, checkpoint or precision; a loss that turns non-finite
     """
     out = Path(out_dir)
@@ -429,7 +442,8 @@ def train(
             f"model expects {mcfg.input_size} / {mcfg.output_size}"
         )
     with model_folder(out, resume, force):
-        return _train_loop(out, data, mcfg, dcfg, tcfg, prev, device, precision, files, data_fingerprint, say)
+        return _train_loop(out, data, mcfg, dcfg, tcfg, prev, device, precision, files, data_fingerprint, say,
+                           tick or (lambda _w, _d, _t: None))
 
 
 def _train_loop(
@@ -444,8 +458,10 @@ def _train_loop(
     files: Sequence[str],
     data_fingerprint: str,
     say: Progress,
+    tick: Ticker,
 ) -> TrainResult:
     last_path, best_path = out / "last.pt", out / "best.pt"
+    estimate_pending, t_first = True, 0.0
     say(
         f"{len(data.train_names)} training / {len(data.val_names)} validation episodes; "
         f"{len(data.train)} training windows of {dcfg.window} steps from {data.train.n_series} series; "
@@ -498,30 +514,30 @@ def _train_loop(
                     group["lr"] = lr_now
             rng = np.random.default_rng((tcfg.seed, epoch))
             t0 = time.perf_counter()
+            def dev(a: np.ndarray) -> torch.Tensor:  # to the device once; the windows below are views of it
+                return torch.from_numpy(a).to(device=device, dtype=torch.float32)
+
+            chunks: list[tuple[torch.Tensor, torch.Tensor, bool]] = []
             if dcfg.stateful:
                 # Truncated backpropagation through whole series: window after window of the same series, the
                 # state carried (detached) from one to the next, so the network learns to run from t=0 on.
-                chunks: list[tuple[np.ndarray, np.ndarray, bool]] = []
                 for idx, length in _series_batches(data.train, rng.permutation(data.train.n_series),
                                                    tcfg.batch_size):
                     x, y = data.train.series_batch(idx, length)
-                    x = _noisy(x, tcfg, rng)
+                    xt, yt = dev(_noisy(x, tcfg, rng)), dev(y)
                     for c in range(0, length, dcfg.window):
-                        chunks.append((x[:, c : c + dcfg.window], y[:, c : c + dcfg.window], c == 0))
+                        chunks.append((xt[:, c : c + dcfg.window], yt[:, c : c + dcfg.window], c == 0))
             else:
                 order = rng.permutation(len(data.train))
-                chunks = []
                 for i in range(0, len(order), tcfg.batch_size):
                     x, y = data.train.batch(order[i : i + tcfg.batch_size])
-                    x = _noisy(x, tcfg, rng)
-                    chunks.append((x, y, True))
+                    chunks.append((dev(_noisy(x, tcfg, rng)), dev(y), True))
             state = None
             # the epoch's loss is summed on the device: one host sync an epoch, not one a batch
             total = torch.zeros((), device=device)
-            n_batches, n_windows = 0, 0
-            for x, y, first in chunks:
-                xt = torch.from_numpy(x).to(device=device, dtype=torch.float32)
-                yt = torch.from_numpy(y).to(device=device, dtype=torch.float32)
+            n_windows = 0
+            tick("batches", 0, len(chunks))
+            for n_batches, (xt, yt, first) in enumerate(chunks, 1):
                 if first:
                     state = None
                 opt.zero_grad(set_to_none=True)
@@ -535,8 +551,16 @@ def _train_loop(
                 if dcfg.stateful:
                     state = (new_state[0].detach().float(), new_state[1].detach().float())
                 total += loss.detach()
-                n_batches += 1
                 n_windows += xt.shape[0]
+                tick("batches", n_batches, len(chunks))
+                if estimate_pending:  # the first batch sets oneDNN's kernels up: time the next three
+                    t_first = time.perf_counter() if n_batches == 1 else t_first
+                    if n_batches == min(4, len(chunks)):
+                        estimate_pending = False
+                        measured = max(n_batches - 1, 1)
+                        per = (time.perf_counter() - (t_first if n_batches > 1 else t0)) / measured
+                        say(_estimate(per, measured, len(chunks), tcfg.max_epochs - epoch + 1))
+            n_batches = len(chunks)
             seconds = time.perf_counter() - t0
             train_mse = float(total) / max(n_batches, 1)
             saved = epoch - 1 if last_path.is_file() else 0
@@ -577,6 +601,7 @@ def _train_loop(
                 f"{'  *' if improved else ''}  {row['series_per_s']:.0f} series/s"
             )
             stopped = bad >= tcfg.patience
+            tick("epochs", epoch, tcfg.max_epochs)
     if tb is not None:
         tb.close()
     if stopped and epoch < tcfg.max_epochs:

@@ -8,6 +8,7 @@ that replays a demonstration made at another length. Every stage's output is a f
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import json
 import math
@@ -39,6 +40,8 @@ from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup
 
 Emit = Callable[[str], None]
+Tick = Callable[[str, int, int], None]  # (what, done, total), for progress bars
+_TICK: contextvars.ContextVar[Tick | None] = contextvars.ContextVar("bcil_demo_tick", default=None)
 
 
 class DemoConfig(BaseModel):
@@ -168,7 +171,16 @@ def _closest(lengths: list[float], target: float) -> int:
     return int(np.argmin([abs(x - target) for x in lengths]))
 
 
-def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
+def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None = None) -> DemoResult:
+    """Run the demo into `out`; `emit` gets the progress lines, `tick` (what, done, total) for progress bars."""
+    token = _TICK.set(tick)
+    try:
+        return _run_demo(out, cfg, emit)
+    finally:
+        _TICK.reset(token)
+
+
+def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     out.mkdir(parents=True, exist_ok=True)
     res = DemoResult(out)
     loop, arm = default_loop(), default_arm()
@@ -220,7 +232,7 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     tcfg = cfg.train.model_copy(update={"seed": cfg.seed, "snapshot_epochs": sorted(set(cfg.select_epochs))})
     tr = train(eps, model_dir, cfg.model, cfg.data, tcfg,
                files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files), force=True,
-               progress=lambda s: emit("      " + s))
+               progress=lambda s: emit("      " + s), tick=_TICK.get())
     res.stage_times["train"] = time.perf_counter() - t0
 
     duration = cfg.play_duration or cfg.operator.duration
@@ -357,6 +369,16 @@ def _file_index(i: int, workers: int, n: int) -> int:
 def _run_workers(jobs: list[tuple[Any, ...]], emit: Emit) -> list[list[Any]]:
     """Run each job in its own simulator process (spawned: a fresh registry and no inherited locks)."""
     import multiprocessing as mp
+
+    tick, total, done = _TICK.get(), sum(len(j[2]) for j in jobs), 0  # a job's [2]: its episodes or its runs
+    if tick is not None:  # every line a worker sends reports one finished episode or run
+        what, say = ("episodes" if jobs[0][0] == "record" else "runs"), emit
+
+        def emit(line: str) -> None:
+            nonlocal done
+            say(line)
+            done += 1
+            tick(what, done, total)
 
     if len(jobs) == 1:
         return [_job(jobs[0], emit)]
