@@ -1,9 +1,14 @@
-"""Training throughput and single-step policy latency, paper-size network (4 x 200 LSTM + FC, 18 in / 18 out).
+"""Training throughput against the machine's limit, and single-step policy latency, paper-size network (4 x 200
+LSTM + FC, 18 in / 18 out).
 
     python benchmarks/bench_learning.py [--quick]
 
-Training: series/s for mini-batches of 100 windows of 200 network steps (forward, MSE, backward, Adam step), on the
-default torch thread count: oneDNN off, oneDNN on (what trainer.py uses), and bf16 autocast (--precision bf16).
+Training, in one run and side by side, batches of 100 windows of 200 network steps on the default thread count:
+a large float32 GEMM (GFLOP/s, the machine's ceiling); a bare nn.LSTM forward and backward of the same shapes;
+the trainer itself (trainer.train on synthetic episodes, its own series/s of a whole epoch after a warm-up
+epoch); the stock module with oneDNN off; and bf16 autocast where the CPU runs it (skipped, saying why, where not).
+Each row's achieved GFLOP/s counts the LSTM's matrix products (forward 2 x 4H(I+H) per step, layer and series;
+backward twice that) and is printed as a fraction of the GEMM's; trainer / bare LSTM says what the trainer adds.
 Policy: one step, batch 1, one thread; median and p99 of wall time per step() call, for the plain module with oneDNN
 on (stock), the torch backend (oneDNN off), the numpy fast backend (whole step, and the deferred split where the
 recurrent half is precomputed off the critical path), and onnxruntime.
@@ -13,10 +18,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -25,28 +33,105 @@ from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.normalize import MinMaxNormalizer
 from kinova_bcil.learning.policy import Backend, Policy
-from kinova_bcil.learning.trainer import Checkpoint, mkldnn
+from kinova_bcil.learning.trainer import Checkpoint, bf16_unavailable, mkldnn, train
+
+H, LAYERS, IN, B, T = 200, 4, 18, 100, 200
 
 
-def bench_training(onednn: bool, batches: int, bf16: bool = False) -> float:
+def lstm_flops(batch: int = B, steps: int = T, hidden: int = H, layers: int = LAYERS, inputs: int = IN) -> float:
+    """FLOPs of one forward and backward of the LSTM (matrix products only; the gates' elementwise work is a few
+    percent): forward 2 x 4H (I + H) a step, layer and series; backward about twice the forward."""
+    per_step = sum(2 * 4 * hidden * ((inputs if k == 0 else hidden) + hidden) for k in range(layers))
+    return 3.0 * per_step * batch * steps
+
+
+def bench_gemm(n: int = 2048, reps: int = 5) -> float:
+    """GFLOP/s of an n x n float32 matrix product (2 n^3 FLOPs), best of `reps`."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    best = min(_timed(lambda: torch.mm(a, b)) for _ in range(reps))
+    return 2 * n**3 / best / 1e9
+
+
+def _timed(f: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    f()
+    return time.perf_counter() - t0
+
+
+def bench_bare_lstm(batches: int) -> float:
+    """Series/s of a bare nn.LSTM forward and backward (a sum as the loss, no FC, no optimiser), oneDNN on."""
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(IN, H, num_layers=LAYERS, batch_first=True)
+    x = torch.randn(B, T, IN)
+
+    def step() -> None:
+        lstm.zero_grad(set_to_none=True)
+        out, _ = lstm(x)
+        out.sum().backward()
+
+    with mkldnn(True):
+        step()  # the first pass sets oneDNN's kernels up
+        return B / float(np.median([_timed(step) for _ in range(batches)]))
+
+
+def bench_stock(onednn: bool, batches: int, bf16: bool = False) -> float:
+    """Series/s of the module's forward, MSE, backward and Adam step, written out (the trainer's arithmetic)."""
     torch.manual_seed(0)
     model = BcilLSTM(ModelConfig())
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    x = torch.randn(100, 200, 18)
-    y = torch.randn(100, 200, 18)
-    times = []
+    x, y = torch.randn(B, T, IN), torch.randn(B, T, IN)
+
+    def step() -> None:
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            pred, _ = model(x)
+        torch.nn.functional.mse_loss(pred.float(), y).backward()
+        opt.step()
+
     with mkldnn(onednn):
-        for i in range(batches + 2):
-            t0 = time.perf_counter()
-            opt.zero_grad(set_to_none=True)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                pred, _ = model(x)
-            loss = torch.nn.functional.mse_loss(pred.float(), y)
-            loss.backward()
-            opt.step()
-            if i >= 2:  # the first batches include one-off kernel setup
-                times.append(time.perf_counter() - t0)
-    return 100 / float(np.median(times))
+        step()
+        return B / float(np.median([_timed(step) for _ in range(batches)]))
+
+
+class _Arm:
+    def __init__(self, a: np.ndarray) -> None:
+        self.theta, self.dtheta, self.tau = a[:, :6], a[:, 6:12], a[:, 12:]
+
+
+class _Episode:
+    def __init__(self, i: int, n: int) -> None:
+        rng = np.random.default_rng(i)
+        self.name = f"ep_{i}"
+        self.time: npt.NDArray[np.float64] = np.arange(n, dtype=np.float64) * 1e-3
+        self.master, self.slave = _Arm(rng.standard_normal((n, 18))), _Arm(rng.standard_normal((n, 18)))
+
+
+def bench_trainer(batches: int, precision: str = "float32") -> float:
+    """Series/s of trainer.train's second epoch (the first warms up) of `batches` batches of 100 x 200 steps."""
+    # one episode of n samples gives 20 phase series of n/20 steps, each (n/20 - 200)/stride + 1 windows
+    stride = 10
+    n = 20 * (T + stride * (B * batches // 20 - 1)) + 40
+    with tempfile.TemporaryDirectory() as d:
+        res = train([_Episode(0, n)], Path(d) / "m", ModelConfig(), DataConfig(window=T, stride=stride,
+                    val_episodes=0, val_fraction=0.0), TrainConfig(max_epochs=2, patience=5, precision=precision))
+    assert res.history[-1]["series_per_s"] > 0
+    return float(res.history[-1]["series_per_s"])
+
+
+def training_rows(batches: int) -> list[tuple[str, float | None, str]]:
+    """(label, series/s or None when skipped, note) of every training row; the GEMM row's value is GFLOP/s."""
+    why_not = bf16_unavailable("cpu")
+    rows: list[tuple[str, float | None, str]] = [
+        ("float32 GEMM 2048^3 (GFLOP/s)", bench_gemm(), ""),
+        ("bare nn.LSTM fwd+bwd, oneDNN on", bench_bare_lstm(batches), ""),
+        ("trainer float32 (trainer.train)", bench_trainer(batches), ""),
+        ("stock float32, oneDNN off", bench_stock(False, batches), ""),
+        ("bf16 autocast, oneDNN on", None if why_not else bench_stock(True, batches, bf16=True),
+         f"skipped: {why_not.split('. ')[0]}" if why_not else ""),
+        ("trainer precision auto", bench_trainer(batches, "auto"), "bf16" if why_not is None else "float32"),
+    ]
+    return rows
 
 
 def _checkpoint() -> Checkpoint:
@@ -128,14 +213,22 @@ def main() -> None:
     n = 2000 if args.quick else 10000
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads for training")
-    print("\ntraining, paper-size model, batch 100 x 200 steps (target >= 100 series/s)")
-    print(f"{'variant':34s} {'series/s':>10s}")
-    for label, on, bf16 in (
-        ("stock float32, oneDNN off", False, False),
-        ("float32, oneDNN on (trainer)", True, False),
-        ("bf16 autocast, oneDNN on", True, True),
-    ):
-        print(f"{label:34s} {bench_training(on, batches, bf16):10.1f}")
+    print(f"\ntraining, paper-size model, batch {B} x {T} steps; {lstm_flops() / 1e9:.1f} GFLOP a batch "
+          "(LSTM matrix products, forward + backward)")
+    print(f"{'variant':34s} {'series/s':>10s} {'GFLOP/s':>9s} {'of GEMM':>8s}  note")
+    rows = training_rows(batches)
+    gemm = rows[0][1] or 0.0
+    print(f"{rows[0][0]:34s} {'':>10s} {gemm:9.1f} {1:8.2f}")
+    for label, sps, note in rows[1:]:
+        if sps is None:
+            print(f"{label:34s} {'-':>10s} {'-':>9s} {'-':>8s}  {note}")
+            continue
+        gf = sps / B * lstm_flops() / 1e9
+        print(f"{label:34s} {sps:10.1f} {gf:9.1f} {gf / gemm:8.2f}  {note}")
+    bare, trainer = rows[1][1], rows[2][1]
+    assert bare is not None and trainer is not None
+    print(f"\ntrainer / bare LSTM {trainer / bare:.2f} (target >= 0.9); trainer GFLOP/s / GEMM "
+          f"{trainer / B * lstm_flops() / 1e9 / gemm:.2f}")
 
     print("\npolicy single step, batch 1, one thread (targets: median < 150 us, p99 < 300 us)")
     print(f"{'variant':34s} {'median us':>10s} {'p99 us':>10s}")

@@ -253,3 +253,24 @@ def test_progress_bars_on_a_terminal_plain_lines_otherwise(data: Path, tmp_path:
     assert lines[1].startswith("estimate: ") and " min for 2 epoch(s) of 5 batches" in lines[1], lines
     rc, out = _bcil("train", str(data), "--out", str(tmp_path / "p"), *TINY)  # CliRunner: not a terminal
     assert rc == 0 and "it/s" not in out and "%|" not in out and "epoch 1/1" in out, out
+
+
+# --- torchrun ------------------------------------------------------------------------------------------------------
+def test_torchrun_two_processes_train_as_one(data: Path, tmp_path: Path) -> None:
+    """Two gloo ranks, each with its shard of every batch (25 series: shards of 13 and 12, then 3 and 2), end one
+    epoch (and Adam) with the weights of a single process on the same global batches."""
+    args = ["train", str(data), *TINY, "--batch-size", "25", "--lr", "0.01", "--quiet"]
+    one = subprocess.run([sys.executable, "-m", "kinova_bcil.cli.main", *args, "--out", str(tmp_path / "one")],
+                         env=_env(), capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                          "-m", "kinova_bcil.cli.main", *args, "--out", str(tmp_path / "two")],
+                         env=_env(), capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr
+    assert two.stdout.count("best validation MSE") == 1  # rank 0 alone reports
+    a, b = load_checkpoint(tmp_path / "one" / "last.pt"), load_checkpoint(tmp_path / "two" / "last.pt")
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert max(float((sa[k] - sb[k]).abs().max()) for k in sa) < 1e-5
+    assert abs(a.history[0]["train_mse"] - b.history[0]["train_mse"]) < 1e-6
+    assert abs(a.history[0]["val_mse"] - b.history[0]["val_mse"]) < 1e-6
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["best.pt", "last.pt", "metrics.csv"]

@@ -71,9 +71,14 @@ def train(
     force: bool,
     quiet: bool,
 ) -> None:
-    """Train the LSTM policy on the episodes of DATA.h5 files; writes best.pt, last.pt, metrics.csv to --out."""
+    """Train the LSTM policy on the episodes of DATA.h5 files; writes best.pt, last.pt, metrics.csv to --out.
+
+    Under torchrun (torchrun --standalone --nproc_per_node=N $(which bcil) train ...) the processes share each
+    batch's series (DistributedDataParallel; gloo on CPU, nccl on GPU) and rank 0 alone writes.
+    """
     from kinova_bcil.config import validate
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
+    from kinova_bcil.learning.distributed import from_environment
     from kinova_bcil.learning.trainer import describe_rms, model_folder_error, pick_device, resolve_precision
     from kinova_bcil.learning.trainer import train as run
 
@@ -117,6 +122,9 @@ def train(
         if resume:
             _refuse_contradictions(click.get_current_context(), out_dir, mcfg, dcfg, tcfg)
         resolve_precision(precision, pick_device(device))  # a bf16 this machine cannot run: refused before work
+        shard = from_environment(pick_device(device))  # under torchrun: this rank; else a single process
+        if not shard.writer:
+            bars = ProgressBars(enabled=False)
         episodes = load_episodes(list(data))
         res = run(
             episodes,
@@ -130,11 +138,14 @@ def train(
             force=force,
             progress=None if quiet else bars.line,
             tick=bars.tick,
+            shard=shard,
         )
     except BcilError as e:
         raise click.ClickException(str(e)) from None
     finally:
         bars.close()
+    if not shard.writer:
+        return
     click.echo(
         f"best validation MSE {res.best_val:.4g} at epoch {res.best_epoch}; "
         f"{res.epochs_run} epoch(s) run{' (stopped early)' if res.stopped_early else ''}; "

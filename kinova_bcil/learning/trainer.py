@@ -32,6 +32,7 @@ from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.errors import LearningError
 from kinova_bcil.fileio import atomic_path, atomic_write_text
 from kinova_bcil.learning.dataset import EpisodeLike, Prepared, WindowSet, prepare
+from kinova_bcil.learning.distributed import Shard
 from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.normalize import MinMaxNormalizer
 
@@ -395,6 +396,7 @@ def train(
     force: bool = False,
     progress: Progress | None = None,
     tick: Ticker | None = None,
+    shard: Shard | None = None,
 ) -> TrainResult:
     """Train, validate each epoch, stop early, write best.pt / last.pt / metrics.csv into out_dir.
 
@@ -406,6 +408,7 @@ def train(
     :param progress: receives the progress lines (an estimate of the wall time after the first batches, one line
         an epoch)
     :param tick: receives (what, done, total) for progress bars: "batches" each batch, "epochs" each epoch
+    :param shard: this process's rank among torchrun's (learning.distributed); rank 0 alone writes and reports
     :raises LearningError: bad data, folder, checkpoint or precision; a loss that turns non-finite
     """
     out = Path(out_dir)
@@ -433,7 +436,10 @@ def train(
 
     if tcfg.threads is not None:
         torch.set_num_threads(tcfg.threads)
+    shard = shard or Shard()
     device = pick_device(tcfg.device)
+    if shard.active and device.type == "cuda":
+        device = torch.device("cuda", shard.local_rank)
     precision = resolve_precision(tcfg.precision, device)
     data: Prepared = prepare(episodes, dcfg)
     if data.train.x.shape[1] != mcfg.input_size or data.train.y.shape[1] != mcfg.output_size:
@@ -441,9 +447,11 @@ def train(
             f"data have {data.train.x.shape[1]} inputs / {data.train.y.shape[1]} outputs, "
             f"model expects {mcfg.input_size} / {mcfg.output_size}"
         )
-    with model_folder(out, resume, force):
+    if not shard.writer:  # the other ranks compute, but write and say nothing
+        say, tick = (lambda _s: None), None
+    with model_folder(out, resume, force) if shard.writer else contextlib.nullcontext():
         return _train_loop(out, data, mcfg, dcfg, tcfg, prev, device, precision, files, data_fingerprint, say,
-                           tick or (lambda _w, _d, _t: None))
+                           tick or (lambda _w, _d, _t: None), shard)
 
 
 def _train_loop(
@@ -459,6 +467,7 @@ def _train_loop(
     data_fingerprint: str,
     say: Progress,
     tick: Ticker,
+    shard: Shard,
 ) -> TrainResult:
     last_path, best_path = out / "last.pt", out / "best.pt"
     estimate_pending, t_first = True, 0.0
@@ -471,6 +480,11 @@ def _train_loop(
     torch.manual_seed(tcfg.seed)
     model = BcilLSTM(mcfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    net: torch.nn.Module = model
+    if shard.active:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model)
     start_epoch, best_val, bad, history = 0, math.inf, 0, []
     best_epoch = 0
     if prev is not None:
@@ -498,7 +512,7 @@ def _train_loop(
             precision=precision,
         )
 
-    tb = _tensorboard(out)
+    tb = _tensorboard(out) if shard.writer else None
     loss_fn = torch.nn.MSELoss()
     stopped = bad >= tcfg.patience
     epoch = start_epoch
@@ -537,21 +551,25 @@ def _train_loop(
             total = torch.zeros((), device=device)
             n_windows = 0
             tick("batches", 0, len(chunks))
-            for n_batches, (xt, yt, first) in enumerate(chunks, 1):
+            for n_batches, (xb, yb, first) in enumerate(chunks, 1):
                 if first:
                     state = None
+                # this rank's series of the batch, its loss weighted by its share (DDP averages the gradients)
+                lo, hi = shard.rows(xb.shape[0])
+                share = (hi - lo) / xb.shape[0]
+                xt, yt = (xb[lo:hi], yb[lo:hi]) if hi > lo else (xb[:1], yb[:1])  # an empty shard weighs 0
                 opt.zero_grad(set_to_none=True)
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-                    pred, new_state = model(xt, state)
-                loss = loss_fn(pred.float(), yt)  # the loss and its gradient's start stay float32
-                loss.backward()
+                    pred, new_state = net(xt, state)
+                loss = loss_fn(pred.float(), yt) * share  # the loss and its gradient's start stay float32
+                (loss * shard.world if shard.active else loss).backward()
                 if tcfg.clip_grad is not None:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.clip_grad)
                 opt.step()
                 if dcfg.stateful:
                     state = (new_state[0].detach().float(), new_state[1].detach().float())
                 total += loss.detach()
-                n_windows += xt.shape[0]
+                n_windows += xb.shape[0]
                 tick("batches", n_batches, len(chunks))
                 if estimate_pending:  # the first batch sets oneDNN's kernels up: time the next three
                     t_first = time.perf_counter() if n_batches == 1 else t_first
@@ -561,6 +579,10 @@ def _train_loop(
                         per = (time.perf_counter() - (t_first if n_batches > 1 else t0)) / measured
                         say(_estimate(per, measured, len(chunks), tcfg.max_epochs - epoch + 1))
             n_batches = len(chunks)
+            if shard.active:  # the batch's loss is the sum of the ranks' weighted shares
+                import torch.distributed as dist
+
+                dist.all_reduce(total)
             seconds = time.perf_counter() - t0
             train_mse = float(total) / max(n_batches, 1)
             saved = epoch - 1 if last_path.is_file() else 0
@@ -587,12 +609,13 @@ def _train_loop(
                 "series_per_s": n_windows / seconds if seconds > 0 else 0.0,
             }
             history.append(row)
-            if improved:
-                save_checkpoint(best_path, snapshot(epoch), opt)
-            save_checkpoint(last_path, snapshot(epoch), opt)
-            if epoch in tcfg.snapshot_epochs:
-                save_checkpoint(out / f"epoch_{epoch:03d}.pt", snapshot(epoch))
-            _write_metrics(out / "metrics.csv", history)
+            if shard.writer:
+                if improved:
+                    save_checkpoint(best_path, snapshot(epoch), opt)
+                save_checkpoint(last_path, snapshot(epoch), opt)
+                if epoch in tcfg.snapshot_epochs:
+                    save_checkpoint(out / f"epoch_{epoch:03d}.pt", snapshot(epoch))
+                _write_metrics(out / "metrics.csv", history)
             if tb is not None:
                 tb.add_scalar("mse/train", train_mse, epoch)
                 tb.add_scalar("mse/val", val_mse, epoch)
@@ -607,7 +630,7 @@ def _train_loop(
     if stopped and epoch < tcfg.max_epochs:
         say(f"stopped early: {tcfg.patience} epochs without a better validation MSE")
     val_rms = None
-    if data.val is not None and best_path.is_file():
+    if data.val is not None and shard.writer and best_path.is_file():
         best = load_checkpoint(best_path).model.to(device)
         val_rms = channel_rms(best, data.val, data.y_norm, tcfg.batch_size, device, dcfg.stateful).tolist()
         say(describe_rms(val_rms))
