@@ -119,18 +119,20 @@ def bench_trainer(batches: int, precision: str = "float32") -> float:
     return float(res.history[-1]["series_per_s"])
 
 
-def training_rows(batches: int) -> list[tuple[str, float | None, str]]:
-    """(label, series/s or None when skipped, note) of every training row; the GEMM row's value is GFLOP/s."""
+def training_rows(batches: int, quick: bool) -> list[tuple[str, float | None, str]]:
+    """(label, series/s or None when skipped, note) of every training row; the GEMM row's value is GFLOP/s.
+    quick leaves out the oneDNN-off and precision-auto rows."""
     why_not = bf16_unavailable("cpu")
     rows: list[tuple[str, float | None, str]] = [
         ("float32 GEMM 2048^3 (GFLOP/s)", bench_gemm(), ""),
         ("bare nn.LSTM fwd+bwd, oneDNN on", bench_bare_lstm(batches), ""),
         ("trainer float32 (trainer.train)", bench_trainer(batches), ""),
-        ("stock float32, oneDNN off", bench_stock(False, batches), ""),
         ("bf16 autocast, oneDNN on", None if why_not else bench_stock(True, batches, bf16=True),
          f"skipped: {why_not.split('. ')[0]}" if why_not else ""),
-        ("trainer precision auto", bench_trainer(batches, "auto"), "bf16" if why_not is None else "float32"),
     ]
+    if not quick:
+        rows += [("stock float32, oneDNN off", bench_stock(False, batches), ""),
+                 ("trainer precision auto", bench_trainer(batches, "auto"), "bf16" if why_not is None else "float32")]
     return rows
 
 
@@ -209,14 +211,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     args = ap.parse_args()
-    batches = 3 if args.quick else 8
+    batches = 2 if args.quick else 8
     n = 2000 if args.quick else 10000
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads for training")
     print(f"\ntraining, paper-size model, batch {B} x {T} steps; {lstm_flops() / 1e9:.1f} GFLOP a batch "
           "(LSTM matrix products, forward + backward)")
     print(f"{'variant':34s} {'series/s':>10s} {'GFLOP/s':>9s} {'of GEMM':>8s}  note")
-    rows = training_rows(batches)
+    rows = training_rows(batches, args.quick)
     gemm = rows[0][1] or 0.0
     print(f"{rows[0][0]:34s} {'':>10s} {gemm:9.1f} {1:8.2f}")
     for label, sps, note in rows[1:]:
@@ -224,7 +226,7 @@ def main() -> None:
             print(f"{label:34s} {'-':>10s} {'-':>9s} {'-':>8s}  {note}")
             continue
         gf = sps / B * lstm_flops() / 1e9
-        print(f"{label:34s} {sps:10.1f} {gf:9.1f} {gf / gemm:8.2f}  {note}")
+        print(f"{label:34s} {sps:10.1f} {gf:9.1f} {gf / gemm:8.2f}  {note}", flush=True)
     bare, trainer = rows[1][1], rows[2][1]
     assert bare is not None and trainer is not None
     print(f"\ntrainer / bare LSTM {trainer / bare:.2f} (target >= 0.9); trainer GFLOP/s / GEMM "
