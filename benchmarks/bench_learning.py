@@ -119,14 +119,20 @@ def bench_trainer(batches: int, precision: str = "float32") -> float:
     return float(res.history[-1]["series_per_s"])
 
 
-def training_rows(batches: int, quick: bool) -> list[tuple[str, float | None, str]]:
+def training_rows(batches: int, quick: bool, repeat: int) -> list[tuple[str, float | None, str]]:
     """(label, series/s or None when skipped, note) of every training row; the GEMM row's value is GFLOP/s.
     quick leaves out the oneDNN-off and precision-auto rows."""
     why_not = bf16_unavailable("cpu")
+    # bare LSTM and trainer interleaved, best of each: other tenants of a shared machine only ever slow a run
+    bare, trainer, gemm = [], [], []
+    for _ in range(repeat):
+        gemm.append(bench_gemm())
+        bare.append(bench_bare_lstm(batches))
+        trainer.append(bench_trainer(batches))
     rows: list[tuple[str, float | None, str]] = [
-        ("float32 GEMM 2048^3 (GFLOP/s)", bench_gemm(), ""),
-        ("bare nn.LSTM fwd+bwd, oneDNN on", bench_bare_lstm(batches), ""),
-        ("trainer float32 (trainer.train)", bench_trainer(batches), ""),
+        ("float32 GEMM 2048^3 (GFLOP/s)", max(gemm), ""),
+        ("bare nn.LSTM fwd+bwd, oneDNN on", max(bare), f"best of {repeat}: {' '.join(f'{v:.1f}' for v in bare)}"),
+        ("trainer float32 (trainer.train)", max(trainer), f"best of {repeat}: {' '.join(f'{v:.1f}' for v in trainer)}"),
         ("bf16 autocast, oneDNN on", None if why_not else bench_stock(True, batches, bf16=True),
          f"skipped: {why_not.split('. ')[0]}" if why_not else ""),
     ]
@@ -210,6 +216,7 @@ def bench_latency(n: int) -> list[tuple[str, float, float]]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved runs of the GEMM, bare LSTM and trainer")
     args = ap.parse_args()
     batches = 2 if args.quick else 8
     n = 2000 if args.quick else 10000
@@ -218,7 +225,7 @@ def main() -> None:
     print(f"\ntraining, paper-size model, batch {B} x {T} steps; {lstm_flops() / 1e9:.1f} GFLOP a batch "
           "(LSTM matrix products, forward + backward)")
     print(f"{'variant':34s} {'series/s':>10s} {'GFLOP/s':>9s} {'of GEMM':>8s}  note")
-    rows = training_rows(batches, args.quick)
+    rows = training_rows(batches, args.quick, args.repeat)
     gemm = rows[0][1] or 0.0
     print(f"{rows[0][0]:34s} {'':>10s} {gemm:9.1f} {1:8.2f}")
     for label, sps, note in rows[1:]:

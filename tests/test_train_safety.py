@@ -249,7 +249,9 @@ def test_progress_bars_on_a_terminal_plain_lines_otherwise(data: Path, tmp_path:
           tick=bars.tick)
     bars.close()
     shown = term.getvalue()
-    assert "epochs: 100%" in shown and "batches: 100%" in shown and "2/2 [" in shown and "<" in shown, shown
+    # tqdm redraws at most every 0.1 s and a closed bar is wiped: what is sure to show is each bar's first frame
+    assert "epochs: " in shown and "/2 [" in shown and "batches: " in shown and "/5 [" in shown, shown
+    assert "<" in shown and "it/s]" in shown, shown  # elapsed<remaining, and the rate
     assert lines[1].startswith("estimate: ") and " min for 2 epoch(s) of 5 batches" in lines[1], lines
     rc, out = _bcil("train", str(data), "--out", str(tmp_path / "p"), *TINY)  # CliRunner: not a terminal
     assert rc == 0 and "it/s" not in out and "%|" not in out and "epoch 1/1" in out, out
