@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -29,8 +30,51 @@ from kinova_bcil.errors import BcilError
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+# commands that move arms (simulated or real): an interruption stops them, and the message says so
+ARM_COMMANDS = frozenset({"identify", "teleop", "record", "play", "demo"})
+DEBUG_ENV = "BCIL_DEBUG"
+
+
+def debug_enabled(ctx: click.Context | None = None) -> bool:
+    """--debug on the group, or BCIL_DEBUG set to anything but empty/0/false."""
+    if ctx is not None and ctx.find_root().params.get("debug"):
+        return True
+    return os.environ.get(DEBUG_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def set_stage(ctx: click.Context, stage: str) -> None:
+    """Name the stage a long command is in, for the one-line report of an unexpected error."""
+    ctx.find_root().meta["bcil.stage"] = stage
+
+
+def _hint(e: BaseException) -> str:
+    """What to try for an unexpected exception, by its kind."""
+    text = str(e).lower()
+    if isinstance(e, MemoryError) or "out of memory" in text:
+        return "lower --batch-size or the model size"
+    if isinstance(e, OSError):
+        return "check the path, its permissions and the free disk space"
+    if "cuda" in text:
+        return "try --device cpu"
+    if "onednn" in text or "primitive" in text or "bfloat16" in text:
+        return "try --precision float32"
+    return "check the inputs"
+
+
+def unexpected_error_line(e: BaseException, command: str | None, stage: str | None) -> str:
+    """One line for an exception no layer turned into a BcilError: where, what, what to try, how to see more."""
+    where = f"bcil {command or ''}".strip() + (f" ({stage})" if stage else "")
+    first = (str(e).strip().splitlines() or [""])[0]
+    if isinstance(e, OSError) and e.strerror:
+        first = f"{e.filename + ': ' if e.filename else ''}{e.strerror}"
+    what = f"{type(e).__name__}: {first}" if first else type(e).__name__
+    return (f"{where}: unexpected {what}; {_hint(e)}; rerun with --debug (or {DEBUG_ENV}=1) for the traceback "
+            "to report")
+
+
 class BcilGroup(click.Group):
-    """Turns every project error into one line and a non-zero exit, and Ctrl-C into exit code 130."""
+    """Turns every project error into one line and a non-zero exit, any other exception into one line naming the
+    command and its stage (the traceback with --debug), and Ctrl-C into exit code 130."""
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
@@ -38,8 +82,58 @@ class BcilGroup(click.Group):
         except BcilError as e:
             raise click.ClickException(str(e)) from None
         except KeyboardInterrupt:
-            click.echo("interrupted: arms stopped", err=True)
+            stopped = ctx.invoked_subcommand in ARM_COMMANDS
+            click.echo("interrupted: arms stopped" if stopped else "interrupted", err=True)
             sys.exit(130)
+        except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+            raise
+        except Exception as e:
+            if debug_enabled(ctx):
+                raise
+            stage = ctx.meta.get("bcil.stage")
+            raise click.ClickException(unexpected_error_line(e, ctx.invoked_subcommand, stage)) from None
+
+
+class ProgressBars:
+    """Progress bars with an ETA (tqdm) on stderr when it is a terminal; otherwise plain lines only.
+
+    `tick(what, done, total)` drives one bar per kind (epochs, batches, episodes, runs): a bar opens at its first
+    tick, closes when done reaches total, and reopens when a new round starts. `line` prints above the bars.
+    """
+
+    def __init__(self, enabled: bool | None = None, file: Any = None) -> None:
+        self.file = file if file is not None else sys.stderr
+        self.enabled = bool(getattr(self.file, "isatty", lambda: False)()) if enabled is None else enabled
+        self.bars: dict[str, Any] = {}
+
+    def line(self, text: str) -> None:
+        if self.enabled:
+            from tqdm import tqdm
+
+            tqdm.write(text, file=self.file)
+        else:
+            click.echo(text, file=self.file)
+
+    def tick(self, what: str, done: int, total: int) -> None:
+        if not self.enabled or total <= 0:
+            return
+        from tqdm import tqdm
+
+        bar = self.bars.get(what)
+        if bar is None or bar.total != total or done < bar.n:
+            if bar is not None:
+                bar.close()
+            bar = self.bars[what] = tqdm(total=total, initial=done, desc=what, file=self.file, leave=False,
+                                         position=len(self.bars), dynamic_ncols=True)
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+            del self.bars[what]
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        self.bars.clear()
 
 
 def transport_options(prefix: str = "", default_channel: str = "slave") -> Callable[[F], F]:

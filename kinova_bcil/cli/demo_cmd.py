@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, stop_arms_on_signals
+from kinova_bcil.cli.common import ProgressBars, bcil_errors, set_stage, stop_arms_on_signals
 from kinova_bcil.errors import ConfigError
 
 
@@ -46,7 +46,18 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
         prepare_folder(Path(out))
     except OSError as e:
         raise ConfigError(f"--out: {e}") from None
-    res = run_demo(Path(out), cfg, emit=lambda s: click.echo(s, err=True))
+    ctx = click.get_current_context()
+    bars = ProgressBars()
+
+    def emit(line: str) -> None:
+        if line.startswith("[") and "] " in line:  # "[3/5] train: ..." starts a stage
+            set_stage(ctx, line.split("] ", 1)[1].split(":", 1)[0])
+        bars.line(line)
+
+    try:
+        res = run_demo(Path(out), cfg, emit=emit, tick=bars.tick)
+    finally:
+        bars.close()
     click.echo(f"report: {res.out / 'report.md'}")
     for k, v in res.stage_times.items():
         click.echo(f"  {k:10s} {v:8.1f} s")

@@ -9,6 +9,7 @@ from typing import Any
 import click
 
 from kinova_bcil.cli.common import (
+    ProgressBars,
     Terminated,
     bcil_errors,
     check_duration,
@@ -99,11 +100,12 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap, slave_push=push)
 
     current = [0]
+    bars = ProgressBars(enabled=False) if quiet else ProgressBars()  # an ETA over the episodes on a terminal
 
     def started(i: int, length: float) -> None:
         current[0] = i
         if not quiet:
-            click.echo(f"episode {i}: mop {length * 1000:.0f} mm ...", err=True)
+            bars.line(f"episode {i}: mop {length * 1000:.0f} mm ...")
 
     rows: list[list[Any]] = []
 
@@ -113,7 +115,8 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
                      f"{100 * r.contact_share:.1f}", f"{r.rms_error_max:.2e}", f"{rt:.1f}",
                      int(r.recorder.get("max_queue_depth", 0)), int(r.recorder.get("queue_full_events", 0))])
         if not quiet:
-            click.echo(f"  {r.name}: {r.samples} samples, {r.reason}", err=True)
+            bars.line(f"  {r.name}: {r.samples} samples, {r.reason}")
+        bars.tick("episodes", len(rows), episodes)
 
     films: list[VideoRecorder] = []  # one video of all episodes, bound to each episode's slave in turn
 
@@ -137,6 +140,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
                                        on_world=filmed if spec else None)
         finally:
             close_view(lv, view_save)
+            bars.close()
     click.echo(table(["episode", "mop m", "samples", "completed", "contact %", "rms err rad", "x realtime",
                       "max queue", "queue full"], rows))
     click.echo(f"wrote {len(reports)} episode(s) to {path}")

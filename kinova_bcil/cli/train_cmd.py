@@ -6,13 +6,14 @@ from pathlib import Path
 
 import click
 
+from kinova_bcil.cli.common import ProgressBars
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.errors import BcilError
 
 
 @click.command("train")
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="model folder to write")
+@click.option("--out", "out_arg", required=True, help="model folder to write")
 @click.option("--epochs", type=int, default=100, show_default=True, help="most epochs to run")
 @click.option("--batch-size", type=int, default=100, show_default=True, help="series per mini-batch")
 @click.option("--window", type=int, default=200, show_default=True, help="window length (20 ms steps)")
@@ -30,10 +31,10 @@ from kinova_bcil.errors import BcilError
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option(
     "--precision",
-    type=click.Choice(["float32", "bf16"]),
+    type=click.Choice(["auto", "float32", "bf16"]),
     default="float32",
     show_default=True,
-    help="bf16 autocast trains about 2x faster on CPUs with AMX",
+    help="bf16 autocast trains about 2x faster on CPUs with AMX; auto: bf16 where a probe shows it runs, else float32",
 )
 @click.option("--clip-grad", type=float, default=None, help="clip the gradient's global norm (off by default)")
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant", show_default=True,
@@ -43,11 +44,12 @@ from kinova_bcil.errors import BcilError
 @click.option("--snapshot", "snapshot_epochs", type=int, multiple=True,
               help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
+@click.option("--force", is_flag=True, help="replace the model in an occupied --out folder")
 @click.option("--quiet", is_flag=True, help="print only the summary")
 @click.option("--include-play", is_flag=True, help="also learn from recorded `bcil play` runs (left out by default)")
 def train(
     data: tuple[Path, ...],
-    out_dir: Path,
+    out_arg: str,
     epochs: int,
     batch_size: int,
     window: int,
@@ -67,15 +69,22 @@ def train(
     input_noise: float,
     snapshot_epochs: tuple[int, ...],
     resume: bool,
+    force: bool,
     quiet: bool,
     include_play: bool,
 ) -> None:
-    """Train the LSTM policy on the episodes of DATA.h5 files; writes best.pt, last.pt, metrics.csv to --out."""
+    """Train the LSTM policy on the episodes of DATA.h5 files; writes best.pt, last.pt, metrics.csv to --out.
+
+    Under torchrun (torchrun --standalone --nproc_per_node=N $(which bcil) train ...) the processes share each
+    batch's series (DistributedDataParallel; gloo on CPU, nccl on GPU) and rank 0 alone writes.
+    """
     from kinova_bcil.config import validate
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
-    from kinova_bcil.learning.trainer import describe_rms
+    from kinova_bcil.learning.distributed import from_environment
+    from kinova_bcil.learning.trainer import describe_rms, model_folder_error, pick_device, resolve_precision
     from kinova_bcil.learning.trainer import train as run
 
+    bars = ProgressBars(enabled=False) if quiet else ProgressBars()
     try:
         mcfg = validate(ModelConfig, {"hidden_size": hidden, "num_layers": layers}, "options")
         dcfg = validate(
@@ -107,6 +116,17 @@ def train(
             },
             "options",
         )
+        if resume and force:
+            raise BcilError("--resume continues the model in --out, --force replaces it: give one")
+        if (why := model_folder_error(out_arg)) is not None:  # a str: Path("") would be the current folder
+            raise BcilError(why)
+        out_dir = Path(out_arg)
+        if resume:
+            _refuse_contradictions(click.get_current_context(), out_dir, mcfg, dcfg, tcfg)
+        resolve_precision(precision, pick_device(device))  # a bf16 this machine cannot run: refused before work
+        shard = from_environment(pick_device(device))  # under torchrun: this rank; else a single process
+        if not shard.writer:
+            bars = ProgressBars(enabled=False)
         episodes = load_episodes(list(data), include_play=include_play)
         res = run(
             episodes,
@@ -117,10 +137,17 @@ def train(
             files=[str(p) for p in data],
             data_fingerprint=fingerprint(list(data)),
             resume=resume,
-            progress=None if quiet else (lambda s: click.echo(s, err=True)),
+            force=force,
+            progress=None if quiet else bars.line,
+            tick=bars.tick,
+            shard=shard,
         )
     except BcilError as e:
         raise click.ClickException(str(e)) from None
+    finally:
+        bars.close()
+    if not shard.writer:
+        return
     click.echo(
         f"best validation MSE {res.best_val:.4g} at epoch {res.best_epoch}; "
         f"{res.epochs_run} epoch(s) run{' (stopped early)' if res.stopped_early else ''}; "
@@ -128,6 +155,51 @@ def train(
     )
     if res.val_rms is not None and quiet:  # otherwise the progress lines already said it
         click.echo(describe_rms(res.val_rms))
+
+
+# option name -> (config part, field): what a checkpoint fixes and --resume therefore cannot change
+_FIXED_ON_RESUME = {
+    "hidden": ("model", "hidden_size"),
+    "layers": ("model", "num_layers"),
+    "window": ("data", "window"),
+    "stride": ("data", "stride"),
+    "stateful": ("data", "stateful"),
+    "val_episodes": ("data", "val_episodes"),
+    "val_fraction": ("data", "val_fraction"),
+    "batch_size": ("train", "batch_size"),
+    "lr": ("train", "lr"),
+    "patience": ("train", "patience"),
+    "seed": ("train", "seed"),
+    "precision": ("train", "precision"),
+    "clip_grad": ("train", "clip_grad"),
+    "lr_schedule": ("train", "lr_schedule"),
+    "input_noise": ("train", "input_noise"),
+    "snapshot_epochs": ("train", "snapshot_epochs"),
+}
+
+
+def _refuse_contradictions(ctx: click.Context, out_dir: Path, *cfgs: object) -> None:
+    """--resume keeps the checkpoint's model, data and optimiser settings: an option given that differs is refused."""
+    from click.core import ParameterSource
+
+    from kinova_bcil.learning.trainer import load_checkpoint
+
+    last = out_dir / "last.pt"
+    if not last.is_file():
+        raise BcilError(f"{out_dir}: no last.pt to resume from")
+    ck = load_checkpoint(last)
+    saved = {"model": ck.model_cfg, "data": ck.data_cfg, "train": ck.train_cfg}
+    asked = dict(zip(("model", "data", "train"), cfgs, strict=True))
+    bad = []
+    for opt, (part, name) in _FIXED_ON_RESUME.items():
+        if ctx.get_parameter_source(opt) not in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            continue
+        want, have = getattr(asked[part], name), getattr(saved[part], name)
+        if want != have:
+            bad.append(f"--{opt.replace('_', '-')} {want} (checkpoint: {have})")
+    if bad:
+        raise BcilError(f"--resume continues {last} as it was trained; these options contradict it: "
+                        f"{', '.join(bad)}; drop them, or train anew into another --out")
 
 
 @click.command("export")

@@ -8,6 +8,7 @@ that replays a demonstration made at another length. Every stage's output is a f
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import json
 import math
@@ -40,6 +41,8 @@ from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup
 
 Emit = Callable[[str], None]
+Tick = Callable[[str, int, int], None]  # (what, done, total), for progress bars
+_TICK: contextvars.ContextVar[Tick | None] = contextvars.ContextVar("bcil_demo_tick", default=None)
 
 
 class DemoConfig(BaseModel):
@@ -75,9 +78,10 @@ class DemoConfig(BaseModel):
     )
     train: TrainConfig = Field(
         default_factory=lambda: TrainConfig(
-            max_epochs=24, patience=8, precision="bf16", clip_grad=1.0, lr_schedule="cosine", input_noise=0.1
+            max_epochs=24, patience=8, precision="auto", clip_grad=1.0, lr_schedule="cosine", input_noise=0.1
         ),
-        description="training: batches of 100 series; bf16 autocast (float32 weights) to fit the 15 min budget; "
+        description="training: batches of 100 series; bf16 autocast (float32 weights) where the CPU runs it "
+        "(auto: a probe at start; float32 elsewhere); "
         "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run; "
         "Gaussian input noise (std 0.1 in normalised units, 5% of each channel's range), without which the "
         "network mostly copies its input (master ~ slave) and in play, where that input follows its own last "
@@ -200,7 +204,16 @@ def _closest(lengths: list[float], target: float) -> int:
     return int(np.argmin([abs(x - target) for x in lengths]))
 
 
-def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
+def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None = None) -> DemoResult:
+    """Run the demo into `out`; `emit` gets the progress lines, `tick` (what, done, total) for progress bars."""
+    token = _TICK.set(tick)
+    try:
+        return _run_demo(out, cfg, emit)
+    finally:
+        _TICK.reset(token)
+
+
+def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     out.mkdir(parents=True, exist_ok=True)
     res = DemoResult(out)
     loop, arm = default_loop(), default_arm()
@@ -251,8 +264,8 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print) -> DemoResult:
     model_dir = out / "model"
     tcfg = cfg.train.model_copy(update={"seed": cfg.seed, "snapshot_epochs": sorted(set(cfg.select_epochs))})
     tr = train(eps, model_dir, cfg.model, cfg.data, tcfg,
-               files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
-               progress=lambda s: emit("      " + s))
+               files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files), force=True,
+               progress=lambda s: emit("      " + s), tick=_TICK.get())
     res.stage_times["train"] = time.perf_counter() - t0
     il_path = None
     if cfg.conventional_il:
@@ -463,6 +476,16 @@ def _file_index(i: int, workers: int, n: int) -> int:
 def _run_workers(jobs: list[tuple[Any, ...]], emit: Emit) -> list[list[Any]]:
     """Run each job in its own simulator process (spawned: a fresh registry and no inherited locks)."""
     import multiprocessing as mp
+
+    tick, total, done = _TICK.get(), sum(len(j[2]) for j in jobs), 0  # a job's [2]: its episodes or its runs
+    if tick is not None:  # every line a worker sends reports one finished episode or run
+        what, say = ("episodes" if jobs[0][0] == "record" else "runs"), emit
+
+        def emit(line: str) -> None:
+            nonlocal done
+            say(line)
+            done += 1
+            tick(what, done, total)
 
     if len(jobs) == 1:
         return [_job(jobs[0], emit)]
@@ -796,7 +819,8 @@ def _write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationC
             lines.append(f"| {r.name} | {r.mop_length:.3f} | {r.samples} | {100 * r.contact_share:.1f} | "
                          f"{_fmt(m.stroke_length)} | {_fmt(m.stroke_frequency)} |")
     lines += ["", "## Training", "",
-              f"{tr.epochs_run} epochs, best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
+              f"{tr.epochs_run} epochs in {tr.precision} (precision "
+              f"{cfg.train.precision}), best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
               f"{tr.best_epoch}{', stopped early' if tr.stopped_early else ''}. Metrics per epoch: "
               "`model/metrics.csv`.", ""]
     if tr.val_rms is not None and len(tr.val_rms) == 18:
