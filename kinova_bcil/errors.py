@@ -25,9 +25,21 @@ class SafetyError(BcilError):
     """A limit, a watchdog or a sanity check stopped the arm."""
 
 
+class ReadingRefused(SafetyError):
+    """A complete set of replies arrived but a value is outside the physical range: a corrupted frame or a sensor
+    fault. The runner treats it like a missed reply (docs/safety.md)."""
+
+
 class RecordingError(BcilError):
     """An HDF5 episode file cannot be written or read."""
 
 
 class LearningError(BcilError):
     """A data set or a checkpoint cannot be used."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first non-blank line of an exception's message, or its type's name when it has none: the one line a
+    user is shown when a library (h5py, onnx) raises a long, multi-line message."""
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__

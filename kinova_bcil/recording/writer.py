@@ -27,9 +27,6 @@ from __future__ import annotations
 import atexit
 import collections
 import contextlib
-import datetime as _dt
-import errno
-import json
 import math
 import multiprocessing as mp
 import multiprocessing.process
@@ -38,44 +35,45 @@ import queue
 import shutil
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Literal
 
-import h5py
 import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
 from kinova_bcil.recording import schema
+from kinova_bcil.recording.sink import (
+    COL_ARMS,
+    COL_EXTRAS,
+    COL_K,
+    COL_T,
+    Begin,
+    Block,
+    Close,
+    CounterSnapshot,
+    DequeSource,
+    End,
+    Ended,
+    Message,
+    Opened,
+    Reply,
+    WriterCounters,
+    _now_iso,
+    process_main,
+    relay,
+    serve,
+)
 from kinova_bcil.types import N_JOINTS, CycleSample
 
 WriterKind = Literal["process", "thread"]
 F64 = npt.NDArray[np.float64]
 
-# Packed block columns: 0 time, 1 k, then arm-major / field-major (6 each), then extras.
-_COL_T = 0
-_COL_K = 1
-_COL_ARMS = 2
-_N_ARM_COLS = len(schema.ARMS) * len(schema.ARM_FIELDS) * N_JOINTS  # 72
-_COL_EXTRAS = _COL_ARMS + _N_ARM_COLS
-
 _REPLY_TIMEOUT = 60.0  # s: longest wait for the writer to open a file or drain an episode (a slow disk)
-# bytes of free disk below which the writer ends the episode: enough for the file's metadata to be finished cleanly
-DISK_RESERVE = 64 * 2**20
-_POLL = 0.5  # s: how often an idle writer process checks its parent is alive
-# s: how often the writer thread / relay thread looks for new blocks. Polling, because waking a thread blocked on a
-# queue costs the 1 kHz control thread 40-50 us per hand-off (a futex wake-up and the GIL; measured here), while a
-# 10 ms poll costs it nothing and adds at most 10 ms of latency to a block that waits 100 ms for its rows anyway.
-_POLL_WRITER = 0.01
 _QUEUE_FULL_STEP = 0.0002  # s: how finely a producer facing a full queue checks for room
-
-
-def _now_iso() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,341 +95,61 @@ class RecordingStats:
         return asdict(self)
 
 
-# --------------------------------------------------------------------------------------------------------------
-# The writer side: owns the h5py.File. Runs in the writer thread or the writer process, never in the control thread.
+@dataclass(slots=True)
+class _HandOffCounts:
+    """The producer's side of one episode's hand-offs."""
+
+    max_queue_depth: int = 0
+    queue_full_events: int = 0
+    dropped_blocks: int = 0
+    dropped_samples: int = 0
 
 
-class _EpisodeSink:
-    def __init__(self, group: h5py.Group, cmd_unit: str) -> None:
-        self.group = group
-        self.n = 0
-        self.n_flushed = 0  # rows of the last block whose flush succeeded: all the disk is known to hold
-        self.t_first = math.nan
-        self.t_last = math.nan
-        self.extras: dict[str, h5py.Dataset] = {}
-        self.period = float(group.attrs["control_period"])
+class _HandOff:
+    """The recycled block pool and the bounded hand-off deque between the control thread and the writer.
 
-        def make(parent: h5py.Group, name: str, width: int, dtype: Any, unit: str) -> h5py.Dataset:
-            shape: tuple[int, ...] = (0, width) if width else (0,)
-            maxshape: tuple[int | None, ...] = (None, width) if width else (None,)
-            chunks: tuple[int, ...] = (schema.CHUNK_ROWS, width) if width else (schema.CHUNK_ROWS,)
-            ds = parent.create_dataset(name, shape=shape, maxshape=maxshape, chunks=chunks, dtype=dtype)
-            ds.attrs["unit"] = unit
-            return ds
-
-        self.time = make(group, "time", 0, np.float64, schema.TIME_UNIT)
-        self.k = make(group, "k", 0, np.int64, "1")
-        self.arm: list[tuple[h5py.Dataset, slice]] = []
-        col = _COL_ARMS
-        for arm in schema.ARMS:
-            g = group.create_group(arm)
-            for fld in schema.ARM_FIELDS:
-                unit = cmd_unit if fld == "cmd" else schema.FIELD_UNITS[fld]
-                self.arm.append((make(g, fld, N_JOINTS, np.float64, unit), slice(col, col + N_JOINTS)))
-                col += N_JOINTS
-
-    def append(self, data: F64, extras_names: Sequence[str]) -> None:
-        n = data.shape[0]
-        if n == 0:
-            return
-        n0, n1 = self.n, self.n + n
-        if extras_names and not self.extras:
-            eg = self.group.require_group(schema.EXTRAS_GROUP)
-            for name in extras_names:
-                ds = eg.create_dataset(
-                    name, shape=(0,), maxshape=(None,), chunks=(schema.CHUNK_ROWS,), dtype=np.float64
-                )
-                ds.attrs["unit"] = ""
-                self.extras[name] = ds
-        columns: list[tuple[h5py.Dataset, Any]] = [(self.time, data[:, _COL_T]), (self.k, data[:, _COL_K])]
-        columns += [(ds, data[:, sl]) for ds, sl in self.arm]
-        columns += [(ds, data[:, _COL_EXTRAS + j]) for j, ds in enumerate(self.extras.values())]
-        for ds, values in columns:
-            ds.resize(n1, axis=0)
-            ds[n0:n1] = values
-        self.n = n1
-        if n0 == 0:
-            self.t_first = float(data[0, _COL_T])
-        self.t_last = float(data[-1, _COL_T])
-        # n_samples is updated after the rows exist: a reader trusting n_samples never reads unwritten rows.
-        self.group.attrs["n_samples"] = self.n
-        self.group.attrs["duration"] = self.duration()
-
-    def duration(self) -> float:
-        return 0.0 if self.n == 0 else self.t_last - self.t_first + self.period
-
-
-class _FileSink:
-    """Opens / creates / validates the file and applies the producer's messages to it."""
-
-    def __init__(self, path: str, resume: bool, fsync: bool, notes: str) -> None:
-        self.path = path
-        self.fsync = fsync
-        self.folder = os.path.dirname(os.path.abspath(path))
-        exists = os.path.exists(path)
-        if exists and not resume:
-            raise RecordingError(f"{path}: file exists; pass --resume to append episodes to it")
-        if exists:
-            try:
-                self.f = h5py.File(path, "r+")
-            except OSError as exc:
-                raise RecordingError(f"{path}: cannot open as HDF5 for appending ({_first_line(exc)})") from None
-            try:
-                schema.validate_file_attrs(self.f.attrs, path)
-            except RecordingError:
-                self.f.close()
-                raise
-        else:
-            try:
-                self.f = h5py.File(path, "w-")
-            except OSError as exc:
-                raise RecordingError(f"{path}: cannot create ({_first_line(exc)})") from None
-            self.f.attrs["format"] = schema.FORMAT_NAME
-            self.f.attrs["format_version"] = schema.FORMAT_VERSION
-            self.f.attrs["created"] = _now_iso()
-            self.f.attrs["software_version"] = schema.software_version()
-            self.f.attrs["notes"] = notes
-        self.root = self.f.require_group(schema.EPISODES_GROUP)
-        self.indices = sorted(i for i in (schema.episode_index(n) for n in self.root) if i >= 0)
-        self.episodes: dict[str, _EpisodeSink] = {}
-        self.flush()
-
-    def flush(self) -> None:
-        self.f.flush()
-        if self.fsync:
-            os.fsync(self.f.id.get_vfd_handle())
-
-    def begin(self, name: str, attrs: dict[str, Any]) -> None:
-        if name in self.root:
-            raise RecordingError(f"{self.path}: episode {name} already exists")
-        g = self.root.create_group(name)
-        for key, value in attrs.items():
-            g.attrs[key] = value
-        self.episodes[name] = _EpisodeSink(g, str(attrs.get("cmd_unit", "rad/s")))
-        self.flush()
-
-    def block(self, name: str, data: F64, extras_names: Sequence[str]) -> None:
-        ep = self.episodes[name]
-        # HDF5 cannot survive a write that meets a full disk (its metadata ends up pointing past the end of the
-        # file), so the episode stops while there is room to finish the file cleanly
-        free = shutil.disk_usage(self.folder).free
-        if free < DISK_RESERVE:
-            raise DiskNearlyFull(
-                f"only {free / 2**20:.1f} MiB left on the disk (reserve {DISK_RESERVE / 2**20:.0f} MiB): recording "
-                f"stopped after {ep.n_flushed} samples, the last block written in full"
-            )
-        ep.append(data, extras_names)
-        self.flush()
-        ep.n_flushed = ep.n
-
-    def fail(self, name: str, reason: str, attrs: dict[str, Any] | None = None,
-             json_keys: Sequence[str] = ()) -> None:
-        """After a failed write (a full disk): cut the episode back to its last block flushed in full, mark it
-        incomplete with the reason. Best effort: the attributes may not reach a disk that is full."""
-        ep = self.episodes.get(name)
-        if ep is None:
-            return
-        g = ep.group
-        with contextlib.suppress(Exception):
-            ep.n = ep.n_flushed
-            g.attrs["n_samples"] = ep.n_flushed
-            g.attrs["completed"] = False
-            g.attrs["write_error"] = reason
-            g.attrs["duration"] = ep.duration() if ep.n_flushed else 0.0
-            for key, value in (attrs or {}).items():
-                g.attrs[key] = value
-            old = json.loads(str(g.attrs.get("json_attrs", "[]")))
-            g.attrs["json_attrs"] = schema.json_dumps_list(sorted(set(old) | set(json_keys)))
-        with contextlib.suppress(Exception):
-            self.flush()
-
-    def end(
-        self, name: str, completed: bool, dropped: int, attrs: dict[str, Any] | None = None,
-        json_keys: Sequence[str] = (),
-    ) -> None:
-        ep = self.episodes.pop(name)
-        if attrs:
-            # attributes known only at the end (the run's fault counts); JSON names join those of begin
-            for key, value in attrs.items():
-                ep.group.attrs[key] = value
-            old = json.loads(str(ep.group.attrs.get("json_attrs", "[]")))
-            ep.group.attrs["json_attrs"] = schema.json_dumps_list(sorted(set(old) | set(json_keys)))
-        ep.group.attrs["dropped_samples"] = dropped
-        ep.group.attrs["duration"] = ep.duration()
-        ep.group.attrs["n_samples"] = ep.n
-        ep.group.attrs["completed"] = bool(completed and dropped == 0)
-        self.flush()
-
-    def close(self) -> None:
-        # Open episodes stay completed=False: their end() never came. A failing close (a full disk) was reported
-        # already, through the failed write before it.
-        with contextlib.suppress(Exception):
-            self.flush()
-        with contextlib.suppress(Exception):
-            self.f.close()
-
-
-class DiskNearlyFull(OSError):
-    """Free space fell below DISK_RESERVE while recording."""
-
-
-def _reason(exc: BaseException) -> str:
-    """What went wrong, in words: h5py hides errno behind long messages, a full disk must still say so."""
-    text = str(exc)
-    if isinstance(exc, DiskNearlyFull):
-        return text
-    errno_ = getattr(exc, "errno", None)
-    if errno_ == errno.ENOSPC or "no space left" in text.lower() or "errno = 28" in text.lower():
-        return "No space left on device: the disk is full"
-    if errno_ == errno.EDQUOT or "quota" in text.lower():
-        return "Disk quota exceeded"
-    return _first_line(exc)
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
-
-
-# Counters shared with the producer: [blocks_written, samples_written, write_time_total, write_time_max].
-_N_COUNTERS = 4
-
-
-class _DequeSource:
-    """The writer thread's inbox: the producer's deque, polled (see _POLL_WRITER for why not a blocking queue)."""
-
-    def __init__(self, dq: collections.deque[tuple[Any, ...]]) -> None:
-        self.dq = dq
-
-    def get(self, timeout: float) -> tuple[Any, ...]:
-        try:
-            return self.dq.popleft()
-        except IndexError:
-            time.sleep(_POLL_WRITER)
-            raise queue.Empty from None
-
-
-class _PipeSource:
-    """The writer process's inbox: the read end of the pipe the relay thread writes to."""
-
-    def __init__(self, conn: Connection) -> None:
-        self.conn = conn
-
-    def get(self, timeout: float) -> tuple[Any, ...]:
-        if self.conn.poll(timeout):
-            msg: tuple[Any, ...] = self.conn.recv()  # EOFError when the recording process is gone
-            return msg
-        raise queue.Empty
-
-
-class _PipeOutbox:
-    def __init__(self, conn: Connection) -> None:
-        self.conn = conn
-
-    def put(self, msg: tuple[Any, ...]) -> None:
-        with contextlib.suppress(OSError):  # the parent may be gone; nobody to tell
-            self.conn.send(msg)
-
-
-def _serve(
-    path: str,
-    resume: bool,
-    fsync: bool,
-    notes: str,
-    inbox: Any,
-    outbox: Any,
-    counters: Any,
-    parent_alive: Callable[[], bool],
-) -> None:
-    """The writer's loop, the same in a thread and in a process."""
-    c = np.frombuffer(counters, dtype=np.float64, count=_N_COUNTERS)
-    try:
-        sink = _FileSink(path, resume, fsync, notes)
-    except RecordingError as exc:
-        outbox.put(("error", str(exc)))
-        return
-    except Exception as exc:  # a writer must answer, whatever happened
-        outbox.put(("error", f"{path}: cannot open ({_first_line(exc)})"))
-        return
-    outbox.put(("ok", sink.indices))
-    error: str | None = None
-    try:
-        while True:
-            try:
-                msg = inbox.get(timeout=_POLL)
-            except queue.Empty:
-                if not parent_alive():
-                    break  # the recording process died: close the file cleanly, episodes stay incomplete
-                continue
-            except (EOFError, OSError):
-                break  # the recording process died (possibly mid-message): close the file cleanly
-            kind = msg[0]
-            try:
-                if kind == "block":
-                    if error is None:
-                        t0 = time.perf_counter()
-                        sink.block(msg[1], msg[2], msg[3])
-                        dt = time.perf_counter() - t0
-                        c[0] += 1
-                        c[1] += msg[2].shape[0]
-                        c[2] += dt
-                        c[3] = max(c[3], dt)
-                elif kind == "begin":
-                    if error is None:
-                        sink.begin(msg[1], msg[2])
-                elif kind == "end":
-                    if error is None:
-                        sink.end(*msg[1:])
-                    else:
-                        sink.fail(msg[1], error, *msg[4:6])  # the end attributes (faults, end_reason) too
-                        sink.episodes.pop(msg[1], None)
-                    outbox.put(("ok", None) if error is None else ("error", error))
-                    error = None
-                elif kind == "close":
-                    break
-            except Exception as exc:  # e.g. disk full: cut the episode back now, report at its end()
-                error = f"{path}: writing {msg[1] if len(msg) > 1 else ''} failed ({_reason(exc)})"
-                if kind == "block":
-                    sink.fail(msg[1], error)
-    finally:
-        sink.close()
-        outbox.put(("closed", error))
-
-
-def _process_main(
-    path: str, resume: bool, fsync: bool, notes: str, inbox: Connection, outbox: Connection, counters: Any
-) -> None:
-    parent = multiprocessing.process.parent_process()
-
-    def alive() -> bool:
-        return parent is not None and parent.is_alive()
-
-    _serve(path, resume, fsync, notes, _PipeSource(inbox), _PipeOutbox(outbox), counters, parent_alive=alive)
-
-
-def _relay(dq: collections.deque[tuple[Any, ...]], conn: Connection, sent: list[int]) -> None:
-    """Process mode: move messages from the producer's deque into the pipe to the writer process.
-
-    Runs in a thread of the recording process. Polling (not a blocking queue) keeps the control thread's hand-off
-    free of thread wake-ups; the pipe write itself releases the GIL, and a full pipe only blocks this thread.
+    Blocks are preallocated and touched once here: a fresh block per hand-off costs the control thread page faults
+    (docs/performance.md). A block is reused only after `bound + 1` later hand-offs succeeded; by then the bounded
+    queue guarantees the writer has taken it and finished with it (it handles one block at a time). The deque's
+    append and len are atomic under the GIL and wake nobody; the producer bounds it itself.
     """
-    while True:
-        try:
-            msg = dq.popleft()
-        except IndexError:
-            time.sleep(_POLL_WRITER)
-            continue
-        try:
-            conn.send(msg)
-        except OSError:
-            return  # the writer process is gone; the producer notices through _reply
-        sent[0] += 1
-        if msg[0] == "close":
-            return
 
+    def __init__(self, n_values: int, bound: int, put_timeout: float) -> None:
+        self.bound = bound
+        self.put_timeout = put_timeout
+        self.dq: collections.deque[Message] = collections.deque()
+        self._pool = [np.zeros(n_values, dtype=np.float64) for _ in range(bound + 2)]
+        for b in self._pool:
+            b.fill(0.0)  # touch the pages now, not in the control thread
+        self._next = 0
 
-# --------------------------------------------------------------------------------------------------------------
-# The producer side.
+    def take_block(self, rows: int, width: int) -> F64:
+        """The next block of the pool as a contiguous (rows, width) array (pickles without a copy)."""
+        flat = self._pool[self._next % len(self._pool)]
+        self._next += 1
+        return flat[: rows * width].reshape(rows, width)
+
+    def put_block(self, msg: Block, counts: _HandOffCounts) -> bool:
+        """Queue a block for the writer, waiting up to put_timeout for room; False when it was dropped."""
+        dq, bound = self.dq, self.bound
+        if len(dq) >= bound:
+            counts.queue_full_events += 1
+            deadline = time.perf_counter() + self.put_timeout
+            while len(dq) >= bound:
+                if time.perf_counter() >= deadline:
+                    counts.dropped_blocks += 1
+                    counts.dropped_samples += msg.data.shape[0]
+                    return False
+                time.sleep(_QUEUE_FULL_STEP)
+        dq.append(msg)
+        depth = len(dq)
+        if depth > counts.max_queue_depth:
+            counts.max_queue_depth = depth
+        return True
+
+    def send(self, msg: Message) -> None:
+        """Queue a control message (begin, end, close, an episode's tail): never dropped, not time-critical."""
+        self.dq.append(msg)
 
 
 class RecordingFile:
@@ -483,32 +201,21 @@ class RecordingFile:
         self.writer: WriterKind = writer
         self.block_rows = block_rows
         self.max_extras = max_extras
-        # Block pool: allocating a fresh 60 kB block per hand-off costs 20-40 us of page faults in the control
-        # thread (measured), so blocks are preallocated, touched once here, and recycled. A block is reused only
-        # after queue_blocks + 1 later hand-offs succeeded; by then the bounded queue guarantees the writer has
-        # taken it (and finished with it: it handles one block at a time). See EpisodeRecorder._hand_off.
-        width = _COL_EXTRAS + max_extras
-        self._pool = [np.zeros(block_rows * width, dtype=np.float64) for _ in range(queue_blocks + 2)]
-        for b in self._pool:
-            b.fill(0.0)  # touch the pages now, not in the control thread
-        self._pool_next = 0
+        self.handoff = _HandOff(block_rows * (COL_EXTRAS + max_extras), queue_blocks, put_timeout)
         self.put_timeout = put_timeout
         self._closed = False
         self._current: EpisodeRecorder | None = None
         self.queue_blocks = queue_blocks
         args = (str(self.path), resume, fsync, notes)
-        # The hand-off queue: a deque (append and len are atomic under the GIL and wake nobody), bounded by the
-        # producer itself against queue_blocks.
-        self._dq: collections.deque[tuple[Any, ...]] = collections.deque()
         self._relay: threading.Thread | None = None
         self._worker: threading.Thread | multiprocessing.process.BaseProcess
         if writer == "process":
             ctx = mp.get_context("spawn")  # fork would copy the locks other threads of the control process hold
-            self._counters: Any = ctx.RawArray("d", _N_COUNTERS)
+            self._counters: WriterCounters = ctx.RawValue(WriterCounters)
             child_in, self._pipe = ctx.Pipe(duplex=False)
             self._replies, child_out = ctx.Pipe(duplex=False)
             self._worker = ctx.Process(
-                target=_process_main,
+                target=process_main,
                 args=(*args, child_in, child_out, self._counters),
                 name="bcil-recorder",
                 daemon=True,
@@ -518,51 +225,51 @@ class RecordingFile:
             child_in.close()
             child_out.close()
             self._relay = threading.Thread(
-                target=_relay, args=(self._dq, self._pipe, [0]), name="bcil-recorder-relay", daemon=True
+                target=relay, args=(self.handoff.dq, self._pipe), name="bcil-recorder-relay", daemon=True
             )
             self._relay.start()
         else:
-            self._counters = mp.RawArray("d", _N_COUNTERS)
-            self._outbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
+            self._counters = WriterCounters()
+            self._outbox: queue.Queue[Reply] = queue.Queue()
             self._worker = threading.Thread(
-                target=_serve,
-                args=(*args, _DequeSource(self._dq), self._outbox, self._counters, lambda: True),
+                target=serve,
+                args=(*args, DequeSource(self.handoff.dq), self._outbox, self._counters, lambda: True),
                 name="bcil-recorder",
                 daemon=True,
             )
             self._worker.start()
         reply = self._reply("open the file")
-        if reply[0] != "ok":
-            self._dq.append(("close",))  # the relay thread's cue to end; without it _join waits out its timeout
+        if not isinstance(reply, Opened):
+            self.handoff.send(Close())  # the relay thread's cue to end; without it _join waits out its timeout
             self._join()
-            raise RecordingError(str(reply[1]))
-        self._next_index = (max(reply[1]) + 1) if reply[1] else 0
-        self._n_existing = len(reply[1])
+            raise RecordingError(str(reply.error))
+        self._next_index = (max(reply.indices) + 1) if reply.indices else 0
+        self._n_existing = len(reply.indices)
         self._created = not existed  # removed again at close when nothing was recorded into it
         self._rows_seen = 0  # samples handed to this file's episodes, written or not
         atexit.register(self.close)
 
-    @property
-    def counters(self) -> F64:
-        return np.frombuffer(self._counters, dtype=np.float64, count=_N_COUNTERS)
+    def counters(self) -> CounterSnapshot:
+        """What the writer has done so far in this file (all episodes)."""
+        return CounterSnapshot.of(self._counters)
 
     @property
     def episodes_before(self) -> int:
         """Episodes the file held when it was opened."""
         return self._n_existing
 
-    def _get_reply(self, timeout: float) -> tuple[Any, ...]:
+    def _get_reply(self, timeout: float) -> Reply:
         if self.writer == "process":
             if self._replies.poll(timeout):
                 try:
-                    reply: tuple[Any, ...] = self._replies.recv()
+                    reply: Reply = self._replies.recv()
                 except EOFError:
                     raise queue.Empty from None
                 return reply
             raise queue.Empty
         return self._outbox.get(timeout=timeout)
 
-    def _reply(self, what: str) -> tuple[Any, ...]:
+    def _reply(self, what: str) -> Reply:
         deadline = time.monotonic() + _REPLY_TIMEOUT
         while True:
             try:
@@ -572,10 +279,6 @@ class RecordingFile:
                     raise RecordingError(f"{self.path}: the writer stopped unexpectedly ({what})") from None
                 if time.monotonic() > deadline:
                     raise RecordingError(f"{self.path}: the writer did not answer in time ({what})") from None
-
-    def _send(self, msg: tuple[Any, ...]) -> None:
-        """Queue a control message (begin, end, close, an episode's tail): never dropped, not time-critical."""
-        self._dq.append(msg)
 
     def begin_episode(self, attrs: dict[str, Any], extras: Sequence[str] | None = None) -> EpisodeRecorder:
         """Start the next episode (ep_NNNN) and return its listener.
@@ -627,8 +330,8 @@ class RecordingFile:
         )
         name = schema.episode_name(self._next_index)
         self._next_index += 1
-        self._send(("begin", name, encoded))
-        rec = EpisodeRecorder(self, name, extras, self.counters.copy())
+        self.handoff.send(Begin(name, encoded))
+        rec = EpisodeRecorder(self, name, extras, self.counters())
         self._current = rec
         return rec
 
@@ -643,7 +346,7 @@ class RecordingFile:
         with contextlib.suppress(Exception):
             atexit.unregister(self.close)
         with contextlib.suppress(Exception):
-            self._send(("close",))
+            self.handoff.send(Close())
         self._join()
         if self._created and self._rows_seen == 0:
             # a file this run created whose episodes never received a sample (a run that failed before its
@@ -671,8 +374,11 @@ class RecordingFile:
 class EpisodeRecorder:
     """The listener of one episode: call it with each CycleSample (in the control thread), then end() it."""
 
-    def __init__(self, owner: RecordingFile, name: str, extras: Sequence[str] | None, counters0: F64) -> None:
+    def __init__(
+        self, owner: RecordingFile, name: str, extras: Sequence[str] | None, counters0: CounterSnapshot
+    ) -> None:
         self._owner = owner
+        self._handoff = owner.handoff
         self.name = name
         self._rows = owner.block_rows
         self._keys: tuple[str, ...] | None = tuple(extras) if extras is not None else None
@@ -682,24 +388,16 @@ class EpisodeRecorder:
         self._counters0 = counters0
         self.ended = False
         self.samples_recorded = 0
-        self.max_queue_depth = 0
-        self.queue_full_events = 0
-        self.dropped_blocks = 0
-        self.dropped_samples = 0
+        self.counts = _HandOffCounts()
         self.listener_time_max = 0.0
         if self._keys is not None:
             self._new_buffer()
 
     def _new_buffer(self) -> None:
         assert self._keys is not None
-        owner = self._owner
-        width = _COL_EXTRAS + len(self._keys)
-        flat = owner._pool[owner._pool_next % len(owner._pool)]
-        owner._pool_next += 1
-        # The first rows*width values of the flat block, as a contiguous (rows, width) array: pickles without a copy.
-        self._buf = flat[: self._rows * width].reshape(self._rows, width)
+        self._buf = self._handoff.take_block(self._rows, COL_EXTRAS + len(self._keys))
         # (rows, 12, 6) view: one assignment copies all twelve arm vectors of a sample.
-        self._arms = self._buf[:, _COL_ARMS:_COL_EXTRAS].reshape(self._rows, 12, N_JOINTS)
+        self._arms = self._buf[:, COL_ARMS:COL_EXTRAS].reshape(self._rows, 12, N_JOINTS)
         self._i = 0
 
     def __call__(self, sample: CycleSample) -> None:
@@ -713,8 +411,8 @@ class EpisodeRecorder:
         assert buf is not None and arms is not None and self._keys is not None
         m, s = sample.master, sample.slave
         ms, ss = m.state, s.state
-        buf[i, _COL_T] = sample.t
-        buf[i, _COL_K] = sample.k
+        buf[i, COL_T] = sample.t
+        buf[i, COL_K] = sample.k
         arms[i] = (
             ms.theta, ms.dtheta, ms.tau, ms.tau_raw, m.cmd, m.tau_ref,
             ss.theta, ss.dtheta, ss.tau, ss.tau_raw, s.cmd, s.tau_ref,
@@ -722,11 +420,11 @@ class EpisodeRecorder:
         if self._keys:
             ex = sample.extras
             for j, key in enumerate(self._keys):
-                buf[i, _COL_EXTRAS + j] = ex.get(key, math.nan)
+                buf[i, COL_EXTRAS + j] = ex.get(key, math.nan)
         self._i = i + 1
         self.samples_recorded += 1
         if self._i == self._rows:
-            if self._hand_off(buf):
+            if self._handoff.put_block(Block(self.name, buf, self._keys), self.counts):
                 self._new_buffer()
             else:
                 self._i = 0  # dropped: this block was never queued, so it is refilled in place
@@ -734,37 +432,23 @@ class EpisodeRecorder:
         if dt > self.listener_time_max:
             self.listener_time_max = dt
 
-    def _hand_off(self, block: F64) -> bool:
-        """Queue a block for the writer; True when queued (the block then belongs to the writer until recycled)."""
-        owner = self._owner
-        dq, bound = owner._dq, owner.queue_blocks
-        if len(dq) >= bound:
-            self.queue_full_events += 1
-            deadline = time.perf_counter() + owner.put_timeout
-            while len(dq) >= bound:
-                if time.perf_counter() >= deadline:
-                    self.dropped_blocks += 1
-                    self.dropped_samples += block.shape[0]
-                    return False
-                time.sleep(_QUEUE_FULL_STEP)
-        dq.append(("block", self.name, block, self._keys))
-        depth = len(dq)
-        if depth > self.max_queue_depth:
-            self.max_queue_depth = depth
-        return True
+    @property
+    def dropped_samples(self) -> int:
+        return self.counts.dropped_samples
 
     def stats(self) -> RecordingStats:
-        c = self._owner.counters - self._counters0
+        now = self._owner.counters()
+        c0 = self._counters0
         return RecordingStats(
             samples_recorded=self.samples_recorded,
-            samples_written=int(c[1]),
-            blocks_written=int(c[0]),
-            max_queue_depth=self.max_queue_depth,
-            queue_full_events=self.queue_full_events,
-            dropped_blocks=self.dropped_blocks,
-            dropped_samples=self.dropped_samples,
-            write_time_total=float(c[2]),
-            write_time_max=float(self._owner.counters[3]),
+            samples_written=int(now.samples_written - c0.samples_written),
+            blocks_written=int(now.blocks_written - c0.blocks_written),
+            max_queue_depth=self.counts.max_queue_depth,
+            queue_full_events=self.counts.queue_full_events,
+            dropped_blocks=self.counts.dropped_blocks,
+            dropped_samples=self.counts.dropped_samples,
+            write_time_total=float(now.write_time_total - c0.write_time_total),
+            write_time_max=float(now.write_time_max),
             listener_time_max=self.listener_time_max,
         )
 
@@ -780,22 +464,23 @@ class EpisodeRecorder:
         self.ended = True
         owner = self._owner
         owner._rows_seen += self.samples_recorded
-        if self._buf is not None and self._i > 0:
+        if self._buf is not None and self._keys is not None and self._i > 0:
             tail = self._buf[: self._i].copy()
             # The tail is not time-critical: wait as long as needed rather than drop it.
-            owner._send(("block", self.name, tail, self._keys))
+            self._handoff.send(Block(self.name, tail, self._keys))
         try:
             encoded, json_keys = schema.encode_attrs(attrs or {})
         except TypeError as exc:  # never lose the episode's end over a bad extra attribute
             encoded, json_keys = {"end_attrs_error": str(exc)}, []
-        owner._send(("end", self.name, bool(completed), self.dropped_samples, encoded, json_keys))
+        self._handoff.send(End(self.name, bool(completed), self.counts.dropped_samples, encoded, json_keys))
         reply = owner._reply(f"end {self.name}")
         stats = self.stats()
-        if reply[0] != "ok":
-            raise RecordingError(str(reply[1]))
-        if self.dropped_samples:
+        error = None if isinstance(reply, Opened) else reply.error
+        if not isinstance(reply, Ended) or error is not None:
+            raise RecordingError(str(error))
+        if self.counts.dropped_samples:
             raise RecordingError(
-                f"{owner.path}: episode {self.name} lost {self.dropped_samples} samples "
-                f"({self.dropped_blocks} blocks) because the writer fell behind; it is marked incomplete"
+                f"{owner.path}: episode {self.name} lost {self.counts.dropped_samples} samples "
+                f"({self.counts.dropped_blocks} blocks) because the writer fell behind; it is marked incomplete"
             )
         return stats
