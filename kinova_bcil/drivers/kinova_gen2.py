@@ -34,7 +34,7 @@ from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.gravity import ArmGravity
 from kinova_bcil.drivers.transport import Transport, TransportStats
-from kinova_bcil.errors import ProtocolError, ReplyTimeout, SafetyError, TransportError
+from kinova_bcil.errors import ProtocolError, ReadingRefused, ReplyTimeout, SafetyError, TransportError
 from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 
 _RAD = math.pi / 180.0
@@ -56,11 +56,6 @@ STOP_TIME = 1.0 / 40.0
 GravityModel = Callable[[Vec6], Vec6]
 _RECEIVED = (P.Command.POSITION, P.Command.ALL_VALUES_1, P.Command.REPORT_ERROR, P.Command.NACK, P.Command.ACK,
              P.Command.SWITCH_MODE_REPLY)
-
-
-class ReadingRefused(SafetyError):
-    """A complete set of replies arrived but a value is outside the physical range: a corrupted frame or a sensor
-    fault. The runner treats it like a missed reply (docs/safety.md)."""
 
 
 class ActuatorError(SafetyError):

@@ -27,8 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from kinova_bcil.config import LoopConfig
-from kinova_bcil.drivers.kinova_gen2 import ReadingRefused
-from kinova_bcil.errors import ReplyTimeout, SafetyError
+from kinova_bcil.errors import ReadingRefused, ReplyTimeout, SafetyError
 from kinova_bcil.runtime.clock import CycleStats, Tick, make_clock
 from kinova_bcil.types import ArmState, CycleSample, Vec6
 
@@ -66,6 +65,7 @@ class RunResult:
     missed: int = 0  # cycles with a missed reply or a refused reading, ridden through
     extras: dict[str, float] = field(default_factory=dict)
     faults: dict[str, int] = field(default_factory=dict)  # Runner.fault_counts() at the end of the run
+    refused_predictions: int = 0  # network outputs the play cycle refused (tasks.session.run_play fills it)
 
 
 class Runner:

@@ -173,7 +173,9 @@ def run_play(
         runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=[ForceGuard(), *listeners])
         if on_runner:
             on_runner(runner)
-        return runner.run(duration)
+        result = runner.run(duration)
+        result.refused_predictions = cycle.refused
+        return result
 
 
 def format_faults(faults: dict[str, int]) -> str:
