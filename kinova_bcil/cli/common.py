@@ -13,6 +13,7 @@ from typing import Any, TypeVar
 import click
 
 from kinova_bcil.config import (
+    MOP_LENGTH_RANGE,
     ArmConfig,
     CalibrationConfig,
     GainsConfig,
@@ -25,6 +26,9 @@ from kinova_bcil.config import (
     paper_gains,
 )
 from kinova_bcil.errors import BcilError
+from kinova_bcil.runtime.loop import RunResult
+from kinova_bcil.tasks.metrics import TrackingMonitor
+from kinova_bcil.tasks.session import ControlSetup, format_faults
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -61,8 +65,6 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
     return deco
 
 
-# The simulated mop's handle range (m), drivers.sim.config.SimConfig.mop_length; a real mop is recorded the same way.
-MOP_LENGTH_RANGE = (0.3, 0.7)
 LONGEST_RUN = 3600.0  # s: the longest teleop, record or play run one command takes
 SHORTEST_RUN = 0.01  # s: ten 1 ms cycles; below it a run (an episode) would hold no sample
 
@@ -130,6 +132,46 @@ def stop_arms_on_signals(f: F) -> F:
                 signal.signal(s, h)
 
     return wrapper  # type: ignore[return-value]
+
+
+def config_file_options(f: F) -> F:
+    """--gains, --calibration, --loop, --arm: the YAML files of a run's ControlSetup (setup_from reads them)."""
+    for opt in reversed([
+        click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)"),
+        click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False),
+                     help="calibration YAML (default: Table I)"),
+        click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML"),
+        click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML"),
+    ]):
+        f = opt(f)
+    return f
+
+
+mop_length_option = click.option("--mop-length", type=float, default=0.48, show_default=True,
+                                 help="simulated mop length, grasp point to pad (m)")
+realtime_option = click.option("--realtime/--lockstep", default=False, show_default=True,
+                               help="pace to the wall clock, or step the simulator as fast as possible")
+
+
+def common_run_options(f: F) -> F:
+    """--mop-length, --duration, --realtime, the config files and --quiet: the options of teleop."""
+    f = click.option("--quiet", is_flag=True, help="no live status line")(f)
+    f = config_file_options(f)
+    f = realtime_option(f)
+    f = click.option("--duration", type=float, default=None, help="run length (s); default: the operator's script")(f)
+    return mop_length_option(f)
+
+
+def setup_from(gains_file: str | None, calibration_file: str | None, loop_file: str | None,
+               arm_file: str | None) -> ControlSetup:
+    """The ControlSetup of the config-file options; each file missing takes its default (the paper's tables)."""
+    return ControlSetup(load_gains(gains_file), load_calibration(calibration_file), load_loop(loop_file),
+                        load_arm(arm_file))
+
+
+def is_sim(*interfaces: str) -> bool:
+    """True when every interface is the simulator's (then the mopping world is built for the run)."""
+    return all(i == "kinova-sim" for i in interfaces)
 
 
 def make_transport(interface: str, channel: str, bitrate: int, fd: bool) -> TransportConfig:
@@ -218,3 +260,19 @@ def close_view(lv: Any, saved: Path | None) -> None:
     where = f" to {saved}" if saved else ""
     dropped = f", {c['dropped']} dropped" if c["dropped"] else ""
     click.echo(f"live view: {c['sent']} snapshots sent{where}{dropped}", err=True)
+
+
+def print_summary(result: RunResult, monitor: TrackingMonitor | None = None) -> None:
+    """The run's outcome, cycle timing and fault counters (and, with a monitor, the tracking table) on stdout."""
+    s = result.stats
+    click.echo(f"run {'completed' if result.completed else 'ended'}: {result.reason}; "
+               f"{result.cycles} cycles, {result.missed} missed replies ridden through")
+    keys = ["work_median_us", "work_p99_us", "work_max_us", "period_error_median_us", "period_error_p99_us",
+            "overruns", "overruns_per_min", "wall_s", "realtime_factor"]
+    click.echo(table(["cycle statistic", "value"], [[k, float(s.get(k, float("nan")))] for k in keys]))
+    click.echo(format_faults(result.faults))
+    if monitor is not None and monitor.n:
+        e, f = monitor.rms_error(), monitor.rms_force_sum()
+        click.echo(table(["joint", "rms theta_m-theta_s rad", "max |err| rad", "rms tau_m+tau_s Nm"],
+                         [[j, float(e[j]), float(monitor.err_max[j]), float(f[j])] for j in range(6)]))
+        click.echo(f"pad on the desk {100 * monitor.contact / monitor.n:.1f}% of the run")

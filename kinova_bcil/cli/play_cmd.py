@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -14,14 +15,20 @@ from kinova_bcil.cli.common import (
     check_mop_length,
     check_number,
     close_view,
+    config_file_options,
+    is_sim,
     live_view,
     make_transport,
+    mop_length_option,
+    print_summary,
+    realtime_option,
+    setup_from,
     stop_arms_on_signals,
     table,
     transport_options,
     viz_options,
 )
-from kinova_bcil.cli.teleop_cmd import is_sim, print_summary, setup_from
+from kinova_bcil.config import MOP_LENGTH_RANGE
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
 
@@ -40,9 +47,10 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
         raise click.BadParameter(
             f"'{spec}' is not T:L (time s, length m), e.g. 30:0.53", param_hint="--change-length"
         ) from None
-    if not all(math.isfinite(x) for x in parts) or t < 0 or ramp < 0 or not 0.3 <= length <= 0.7:
+    lo, hi = MOP_LENGTH_RANGE
+    if not all(math.isfinite(x) for x in parts) or t < 0 or ramp < 0 or not lo <= length <= hi:
         raise click.BadParameter(
-            f"'{spec}': T and RAMP must be finite and >= 0 s, L within 0.3..0.7 m", param_hint="--change-length"
+            f"'{spec}': T and RAMP must be finite and >= 0 s, L within {lo:g}..{hi:g} m", param_hint="--change-length"
         )
     return t, length, ramp
 
@@ -53,7 +61,7 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--replay", "replay_file", type=click.Path(exists=True, dir_okay=False),
               help="motion-copying baseline: replay the master response of an episode of this HDF5 file")
 @click.option("--episode", type=click.IntRange(0), default=0, show_default=True, help="episode to replay with --replay")
-@click.option("--mop-length", type=float, default=0.48, show_default=True, help="simulated mop length (m)")
+@mop_length_option
 @click.option("--change-length", "change", default=None,
               help="T:L[:RAMP], extend/shorten the mop to L m from t = T s over RAMP s (default 3)")
 @click.option("--duration", type=float, default=60.0, show_default=True, help="run length (s)")
@@ -62,11 +70,8 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
               help="single-step inference path")
 @click.option("--blend-in", type=float, default=1.0, show_default=True,
               help="s over which the slave's target moves from its own response to the prediction")
-@click.option("--realtime/--lockstep", default=False, show_default=True)
-@click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)")
-@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
-@click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
-@click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
+@realtime_option
+@config_file_options
 @viz_options
 @bcil_errors
 @stop_arms_on_signals
@@ -78,8 +83,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline)."""
-    from kinova_bcil.tasks.experiment import PLAY_EXTRAS, play_run, replay_arrays
-    from kinova_bcil.tasks.record import episode_attrs
+    from kinova_bcil.tasks.experiment import play_recorded, replay_arrays
     from kinova_bcil.tasks.video import checked_spec
 
     if (model is None) == (replay_file is None):
@@ -114,32 +118,21 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
         replay = (th, dth, tau)
         label = f"replay {replay_file}#{episode} (recorded at {rec_len:.3f} m)"
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
-    listeners = []
-    rec = ep = None
-    if record_file:
-        from kinova_bcil.recording.writer import RecordingFile
+    from kinova_bcil.recording.writer import RecordingFile
 
-        rec = RecordingFile(record_file, resume=True)
-        attrs = episode_attrs(setup, mop_length, label, -1, duration)
-        attrs["kind"] = "play"  # not a demonstration: training leaves it out unless asked (learning.dataset)
-        attrs["notes"] = f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else "")
-        ep = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
-        listeners.append(ep)
-    report = None
     lv = live_view(view, view_save, setup.loop.control_period)
     try:
-        if lv is not None:
-            listeners.append(lv)
-        report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
-                          realtime=realtime, listeners=listeners, label=label,
-                          simulated=is_sim(slave_interface), blend_in=blend_in,
-                          video=spec)
+        with RecordingFile(record_file, resume=True) if record_file else contextlib.nullcontext() as rec:
+            report = play_recorded(
+                rec, setup, mop_length, duration,
+                kind="play",  # not a demonstration: training leaves it out unless asked (learning.dataset)
+                notes=f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else ""),
+                predictor=predictor, replay=replay, change=ch, slave=slave, realtime=realtime,
+                listeners=[lv] if lv is not None else [], label=label, simulated=is_sim(slave_interface),
+                blend_in=blend_in, video=spec,
+            )
     finally:
         close_view(lv, view_save)
-        if ep is not None:
-            ep.end(completed=bool(report and report.result.completed))
-        if rec is not None:
-            rec.close()
     print_summary(report.result)
     m = report.metrics
     click.echo(table(["task metric", "value"], [

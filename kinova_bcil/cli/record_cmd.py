@@ -15,14 +15,17 @@ from kinova_bcil.cli.common import (
     check_mop_length,
     check_two_arms,
     close_view,
+    config_file_options,
+    is_sim,
     live_view,
     make_transport,
+    realtime_option,
+    setup_from,
     stop_arms_on_signals,
     table,
     transport_options,
     viz_options,
 )
-from kinova_bcil.cli.teleop_cmd import is_sim, setup_from
 from kinova_bcil.errors import BcilError, RecordingError
 from kinova_bcil.fileio import check_writable
 
@@ -36,7 +39,7 @@ from kinova_bcil.fileio import check_writable
               help="mop length (m): one value, or LO:HI spread over the episodes")
 @click.option("--duration", type=float, default=None, help="episode length (s); default: the operator's script")
 @click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
-@click.option("--realtime/--lockstep", default=False, show_default=True)
+@realtime_option
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operators")
 @click.option("--reach-gap", default="0.005:0.04", show_default=True,
               help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
@@ -45,10 +48,7 @@ from kinova_bcil.fileio import check_writable
               help="simulator: a random push on the slave's grasp point during each episode, STD:TIME (N per axis, "
               "correlation time s), or 0 for none. The operator then pulls a slave pushed off its path back, "
               "which the demonstrations must show for a policy to recover in play")
-@click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)")
-@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
-@click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
-@click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
+@config_file_options
 @click.option("--quiet", is_flag=True, help="no per-episode lines")
 @viz_options
 @bcil_errors

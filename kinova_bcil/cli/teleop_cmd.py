@@ -14,67 +14,18 @@ from kinova_bcil.cli.common import (
     check_mop_length,
     check_two_arms,
     close_view,
+    common_run_options,
+    is_sim,
     live_view,
-    load_arm,
-    load_calibration,
-    load_gains,
-    load_loop,
     make_transport,
+    print_summary,
+    setup_from,
     stop_arms_on_signals,
-    table,
     transport_options,
     viz_options,
 )
-from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup
-
-
-def common_run_options(f: Any) -> Any:
-    """Options shared by teleop, record and play."""
-    for opt in reversed([
-        click.option("--mop-length", type=float, default=0.48, show_default=True,
-                     help="simulated mop length, grasp point to pad (m)"),
-        click.option("--duration", type=float, default=None, help="run length (s); default: the operator's script"),
-        click.option("--realtime/--lockstep", default=False, show_default=True,
-                     help="pace to the wall clock, or step the simulator as fast as possible"),
-        click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="gains YAML (default: Table II)"),
-        click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False),
-                     help="calibration YAML (default: Table I)"),
-        click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML"),
-        click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML"),
-        click.option("--quiet", is_flag=True, help="no live status line"),
-    ]):
-        f = opt(f)
-    return f
-
-
-def setup_from(gains_file: str | None, calibration_file: str | None, loop_file: str | None,
-               arm_file: str | None) -> ControlSetup:
-    return ControlSetup(load_gains(gains_file), load_calibration(calibration_file), load_loop(loop_file),
-                        load_arm(arm_file))
-
-
-def is_sim(*interfaces: str) -> bool:
-    return all(i == "kinova-sim" for i in interfaces)
-
-
-def print_summary(result: RunResult, monitor: TrackingMonitor | None = None) -> None:
-    s = result.stats
-    click.echo(f"run {'completed' if result.completed else 'ended'}: {result.reason}; "
-               f"{result.cycles} cycles, {result.missed} missed replies ridden through")
-    keys = ["work_median_us", "work_p99_us", "work_max_us", "period_error_median_us", "period_error_p99_us",
-            "overruns", "overruns_per_min", "wall_s", "realtime_factor"]
-    click.echo(table(["cycle statistic", "value"], [[k, float(s.get(k, float("nan")))] for k in keys]))
-    from kinova_bcil.tasks.session import format_faults
-
-    click.echo(format_faults(result.faults))
-    if monitor is not None and monitor.n:
-        e, f = monitor.rms_error(), monitor.rms_force_sum()
-        click.echo(table(["joint", "rms theta_m-theta_s rad", "max |err| rad", "rms tau_m+tau_s Nm"],
-                         [[j, float(e[j]), float(monitor.err_max[j]), float(f[j])] for j in range(6)]))
-        click.echo(f"pad on the desk {100 * monitor.contact / monitor.n:.1f}% of the run")
 
 
 @click.command("teleop")

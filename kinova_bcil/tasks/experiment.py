@@ -15,11 +15,13 @@ import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.config import TransportConfig
-from kinova_bcil.runtime.loop import Listener, Runner, RunResult
+from kinova_bcil.recording.writer import RecordingFile
+from kinova_bcil.runtime.loop import Listener, RunResult
 from kinova_bcil.tasks.cycles import Predictor
 from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.record import episode_attrs
 from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_play
 from kinova_bcil.tasks.video import VideoSpec, recording_video, window_phase
 from kinova_bcil.types import CycleSample
@@ -110,11 +112,6 @@ def play_run(
     if world is not None and change is not None:
         world.schedule_length_change(*change)
     trace = Trace(round(duration / setup.loop.control_period) + 1)
-    holder: dict[str, Any] = {}
-
-    def keep(r: Runner) -> None:
-        holder["runner"] = r
-
     try:
         play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
         phase = window_phase(window or stroke_window())
@@ -122,17 +119,71 @@ def play_run(
             result = run_play(
                 tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
                 listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
-                on_runner=keep, blend_in=blend_in,
+                blend_in=blend_in,
             )
     finally:
         if world is not None:
             world.release()
     tr = trace.trimmed()
     m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
-    runner = holder.get("runner")
-    refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
     clipped = int(getattr(predictor, "out_of_range_count", 0))
-    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped, video.path if video else None)
+    return PlayReport(label, mop_length, change, result, m, tr, result.refused_predictions, clipped,
+                      video.path if video else None)
+
+
+def play_recorded(
+    rec: RecordingFile | None,
+    setup: ControlSetup,
+    mop_length: float,
+    duration: float,
+    *,
+    seed: int = -1,
+    notes: str = "",
+    kind: str | None = None,
+    predictor: Predictor | None = None,
+    replay: tuple[Arr, Arr, Arr] | None = None,
+    change: tuple[float, ...] | None = None,
+    slave: TransportConfig | None = None,
+    realtime: bool = False,
+    listeners: Sequence[Listener] = (),
+    label: str = "",
+    window: tuple[float, float] | None = None,
+    simulated: bool = True,
+    blend_in: float = 1.0,
+    video: VideoSpec | None = None,
+) -> PlayReport:
+    """One play run (`play_run`), recorded as the next episode of `rec` when one is given: `bcil play --record`
+    and the demo's play stage both run through here.
+
+    :param rec: the open episode file, or None to run without recording.
+    :param setup: the slave's controller, calibration, loop and arm limits.
+    :param mop_length: the mop's handle, grasp point to pad (m).
+    :param duration: run length (s of loop time).
+    :param seed: the episode's `seed` attribute (-1: none).
+    :param notes: the episode's `notes` attribute.
+    :param kind: the episode's `kind` attribute; None keeps the writer's default.
+    :param label: the run's name, also the episode's `operator` attribute.
+    The other parameters are `play_run`'s.
+    :returns: the run's PlayReport.
+    :raises RecordingError: the episode could not be begun or finished (the run's own errors pass through; the
+        episode then ends incomplete).
+    """
+    ep = None
+    if rec is not None:
+        attrs = episode_attrs(setup, mop_length, label, seed, duration)
+        attrs["notes"] = notes
+        if kind is not None:
+            attrs["kind"] = kind
+        ep = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
+    report = None
+    try:
+        report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=change, slave=slave,
+                          realtime=realtime, listeners=[*([ep] if ep is not None else []), *listeners], label=label,
+                          window=window, simulated=simulated, blend_in=blend_in, video=video)
+    finally:
+        if ep is not None:
+            ep.end(completed=bool(report and report.result.completed))
+    return report
 
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:

@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from kinova_bcil.config import ArmConfig, Model, Six
+from kinova_bcil.config import MOP_LENGTH_RANGE, ArmConfig, Model, Six
 
 # Table I of the paper (kg m^2); kept here literally so the simulator does not depend on a calibration file.
 TABLE_I_INERTIA = [0.939, 1.32, 1.32, 0.363, 0.196, 0.246]
@@ -66,7 +66,8 @@ class SimConfig(Model):
     initial_pose: Six = Field(default_factory=_default_home, description="joint angles at start (rad)")
     tool: Literal["none", "mop"] = Field(default="mop", description="tool in the hand: none (master) or mop (slave)")
     mop_length: float = Field(
-        default=0.48, ge=0.3, le=0.7, description="grasp point to pad tip along the approach axis (m)"
+        default=0.48, ge=MOP_LENGTH_RANGE[0], le=MOP_LENGTH_RANGE[1],
+        description="grasp point to pad tip along the approach axis (m)",
     )
     mop_mass: float = Field(default=0.10, gt=0, le=2.0, description="mass of the mop handle (kg)")
     pad_mass: float = Field(default=0.05, gt=0, le=1.0, description="mass of the mop pad (kg)")
