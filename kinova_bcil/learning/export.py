@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from kinova_bcil.errors import LearningError
+from kinova_bcil.errors import LearningError, first_line
 from kinova_bcil.fileio import atomic_path
 from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.trainer import SCHEMA, SCHEMA_VERSION, load_checkpoint
@@ -67,8 +67,7 @@ def export_onnx_model(model: BcilLSTM, path: Path | str, metadata: dict[str, str
     except OSError as e:
         raise LearningError(f"{target}: cannot write ONNX file: {e.strerror or e}") from None
     except Exception as e:
-        first = (str(e).splitlines() or [type(e).__name__])[0]
-        raise LearningError(f"ONNX export failed: {first}") from None
+        raise LearningError(f"ONNX export failed: {first_line(e)}") from None
     return target
 
 

@@ -9,12 +9,10 @@ cycles the runner held.
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -25,13 +23,6 @@ from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.mopping import MoppingWorld, build_world, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
-
-
-def software_version() -> str:
-    try:
-        return version("kinova-bcil")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def parse_range(spec: str) -> tuple[float, float] | None:
@@ -98,6 +89,7 @@ PUSH_SEED_OFFSET = 7
 
 def episode_attrs(setup: ControlSetup, mop_length: float, operator: dict[str, Any] | str, seed: int,
                   duration: float) -> dict[str, Any]:
+    """An episode's attributes from its run (software_version and start_time are the writer's to set)."""
     return {
         "control_period": setup.loop.control_period,
         "mop_length": mop_length,
@@ -107,8 +99,6 @@ def episode_attrs(setup: ControlSetup, mop_length: float, operator: dict[str, An
         "calibration": setup.calibration.model_dump(mode="json"),
         "loop": setup.loop.model_dump(mode="json"),
         "arm": setup.arm.model_dump(mode="json"),
-        "software_version": software_version(),
-        "start_time": dt.datetime.now(dt.UTC).isoformat(),
         "planned_duration": duration,
         "cmd_unit": {"velocity": "rad/s", "position": "rad", "torque": "Nm"}[setup.gains.mode],
     }
