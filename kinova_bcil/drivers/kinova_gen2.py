@@ -78,6 +78,19 @@ class DriverStats:
 
 
 class KinovaGen2:
+    """One Kinova Gen2 6-DOF arm, driven joint by joint over its actuators' RS-485 message set.
+
+    Use as a context manager (connect on entry, stop and close on exit), then `enable` a mode and call `read` and
+    `command` once a control cycle. Everything at this face is SI (rad, rad/s, Nm, s) and per-joint numpy (6,).
+
+    :param transport: the bus the arm is on (python-can interface and channel); default the simulated slave.
+    :param arm: joint limits (rad), velocity limits (rad/s), torque limits (Nm) and the joint margin (rad).
+    :param loop: control period (s) and reply timeout (s).
+    :param gravity: the host's gravity model, theta (rad) -> tau (Nm); default the bare arm's (`ArmGravity()`).
+    :param lead: largest distance of the velocity-mode target ahead of the measured angle (rad), 0 < lead <= 10 deg.
+    :raises SafetyError: `lead` is outside its range.
+    """
+
     def __init__(
         self,
         transport: TransportConfig | None = None,
@@ -86,10 +99,6 @@ class KinovaGen2:
         gravity: GravityModel | None = None,
         lead: float = LEAD,
     ) -> None:
-        """:param transport: the bus; :param arm: limits; :param loop: timing and reply timeout
-        :param gravity: the host's gravity model theta (rad) -> Nm; default the bare arm's (`ArmGravity()`)
-        :param lead: largest distance of the velocity-mode target ahead of the measured angle (rad), 0 < lead <= 10 deg
-        """
         if not 0.0 < lead <= 10.0 * _RAD:
             raise SafetyError(f"lead {lead} rad outside (0, {10.0 * _RAD:.4f}] rad")
         self.transport_cfg = transport or TransportConfig()
@@ -160,7 +169,11 @@ class KinovaGen2:
         return self._t
 
     def connect(self) -> None:
-        """Open the bus and check that all six joints answer GET_POSITION."""
+        """Open the bus and check that all six joints answer GET_POSITION.
+
+        :raises TransportError: the bus cannot be opened.
+        :raises ReplyTimeout: a joint did not answer (the message names it).
+        """
         if self._t is None:
             self._t = Transport(self.transport_cfg)
             self._tstats = self._t.stats
@@ -231,7 +244,14 @@ class KinovaGen2:
     def read(self) -> ArmState:
         """This cycle's values in SI units: the answers to the last command (ALL_VALUES_1), or, with no command
         outstanding, GET_POSITION's. A joint still missing after the reply timeout is asked once more with
-        GET_POSITION; a reply carrying NaN or inf is counted and dropped, as if it never came."""
+        GET_POSITION; a reply carrying NaN or inf is counted and dropped, as if it never came.
+
+        :returns: theta (rad), dtheta (rad/s), tau (Nm, gravity removed by the host's model) and tau_raw (Nm, the
+            sensors' reading), each (6,), and the time (s).
+        :raises ReplyTimeout: a joint's reply is still missing after the second request.
+        :raises ReadingRefused: a value lies outside the physical range (a corrupted frame or a sensor fault).
+        :raises ActuatorError: an actuator reported an error (REPORT_ERROR).
+        """
         if self._awaiting:
             self._awaiting = False
             rows = self._gather(P.Command.ALL_VALUES_1, [None] * N_JOINTS)
@@ -326,9 +346,13 @@ class KinovaGen2:
         return m
 
     def command(self, cmd: Vec6) -> Vec6:
-        """Send one command per joint, shape (6,): rad/s in velocity mode, rad in position mode, Nm in torque mode.
+        """Send one command per joint, clamped to the speed, torque and joint limits.
 
-        Returns what was really sent, after clamping to the limits (velocity mode: the target's rate)."""
+        :param cmd: shape (6,): rad/s in velocity mode, rad in position mode, Nm in torque mode.
+        :returns: what was really sent, after clamping (velocity mode: the target's rate, rad/s), shape (6,).
+        :raises SafetyError: a NaN or inf command (the arm is stopped first), a wrong shape, or no `enable` before.
+        :raises TransportError: the frame could not be sent.
+        """
         cmd = np.asarray(cmd, dtype=np.float64)
         if cmd.shape != (N_JOINTS,):
             raise SafetyError(f"{self.name}: command must have shape (6,), got {cmd.shape}")

@@ -153,16 +153,22 @@ class _HandOff:
 
 
 class RecordingFile:
-    """An episode file open for recording. Use as a context manager, or call close().
+    """An episode file open for recording: `begin_episode` returns the listener of each episode in turn. Use as a
+    context manager, or call close().
 
-    path: the HDF5 file. resume: append to an existing file (created when missing); without it an existing file is
-    refused so a recording can never overwrite demonstrations. writer: "process" (default) or "thread", see the
-    module doc. queue_blocks: bound of the hand-off queue, in blocks (64 x 100 rows = 6.4 s at 1 kHz).
-    block_rows: rows per block (each block is one append + flush).
-    put_timeout: longest wait (s) of the producer for room in a full queue before a block is dropped.
-    min_free_bytes: refuse to start with less free disk than this. fsync: also ask the disk to commit each block
-    (survives power loss, costs write time). max_extras: most extras signals an episode may record (sizes the
-    preallocated block pool).
+    :param path: the HDF5 file (docs/data-format.md).
+    :param resume: append to an existing file (created when missing); without it an existing file is refused, so
+        a recording can never overwrite demonstrations.
+    :param writer: "process" (default) or "thread", see the module doc.
+    :param block_rows: rows per block (each block is one append and flush).
+    :param queue_blocks: bound of the hand-off queue, in blocks (64 x 100 rows = 6.4 s at 1 kHz).
+    :param put_timeout: longest wait (s) of the producer for room in a full queue before a block is dropped.
+    :param min_free_bytes: refuse to start with less free disk than this (bytes).
+    :param fsync: also ask the disk to commit each block (survives power loss, costs write time).
+    :param notes: the file's `notes` attribute (a new file only).
+    :param max_extras: most extras signals an episode may record (sizes the preallocated block pool).
+    :raises RecordingError: a bad argument, a file that exists without `resume`, a folder that cannot be written,
+        too little free disk, or a file the writer cannot open (another format, an unknown version).
     """
 
     def __init__(
@@ -283,9 +289,13 @@ class RecordingFile:
     def begin_episode(self, attrs: dict[str, Any], extras: Sequence[str] | None = None) -> EpisodeRecorder:
         """Start the next episode (ep_NNNN) and return its listener.
 
-        attrs: episode attributes (docs/data-format.md); `control_period` (s) is required, the others default.
-        extras: names of the CycleSample.extras signals to record; None takes the keys of the first sample (the
-        first max_extras of them).
+        :param attrs: episode attributes (docs/data-format.md); `control_period` (s) is required, the others
+            default.
+        :param extras: names of the CycleSample.extras signals to record; None takes the keys of the first sample
+            (the first max_extras of them).
+        :returns: the EpisodeRecorder to call with each CycleSample, then to end().
+        :raises RecordingError: the file is closed, the previous episode has not ended, too many extras, or an
+            attribute that cannot be stored.
         """
         if self._closed:
             raise RecordingError(f"{self.path}: file is closed")

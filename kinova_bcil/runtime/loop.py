@@ -33,14 +33,33 @@ from kinova_bcil.types import ArmState, CycleSample, Vec6
 
 
 class ArmLike(Protocol):
+    """What the runner needs of an arm (KinovaGen2, the SDK arm, a test double): opened and enabled already."""
+
     @property
-    def name(self) -> str: ...
+    def name(self) -> str:
+        """The arm's name in messages (its channel)."""
+        ...
 
-    def read(self) -> ArmState: ...
+    def read(self) -> ArmState:
+        """This cycle's state: theta (rad), dtheta (rad/s), tau and tau_raw (Nm), each (6,), and the time (s).
 
-    def command(self, cmd: Vec6) -> Vec6: ...
+        :raises ReplyTimeout: a reply did not come in time (the runner rides it through, bounded).
+        :raises ReadingRefused: a value is outside the physical range (ridden through like a missed reply).
+        :raises TransportError: the bus failed (the runner stops every arm).
+        """
+        ...
 
-    def stop(self) -> None: ...
+    def command(self, cmd: Vec6) -> Vec6:
+        """Send one command, shape (6,), in the arm's mode's unit (rad/s, rad or Nm).
+
+        :returns: what was really sent after the arm's own clamping, shape (6,).
+        :raises SafetyError: the command is refused (non-finite, or the arm is not enabled).
+        """
+        ...
+
+    def stop(self) -> None:
+        """Bring the arm to rest and hold it. Never raises: it runs in every exit path."""
+        ...
 
 
 class Cycle(Protocol):
@@ -69,6 +88,15 @@ class RunResult:
 
 
 class Runner:
+    """The fixed-rate loop over a set of arms and one control law (the module doc lists its safety rules).
+
+    :param arms: the arms, opened and enabled; the cycle's commands come in this order.
+    :param cycle: the control law: `reset` once, then `compute` each cycle, and `sample` for the listeners.
+    :param loop: control period (s) and `max_missed_cycles`, the consecutive faults ridden through.
+    :param realtime: pace to the wall clock (real arms); False steps as fast as possible (the lock-step simulator).
+    :param listeners: called with each cycle's CycleSample, in the control thread (a recorder, a monitor).
+    """
+
     def __init__(
         self,
         arms: Sequence[ArmLike],
@@ -108,7 +136,16 @@ class Runner:
         return out
 
     def run(self, duration: float | None = None, max_cycles: int | None = None) -> RunResult:
-        """Run until `duration` (s of loop time), `max_cycles`, or request_stop(); always stops every arm."""
+        """Run until `duration` (s of loop time), `max_cycles`, or request_stop(); always stops every arm.
+
+        :param duration: run length (s of loop time); None with no `max_cycles` runs until request_stop().
+        :param max_cycles: run length in cycles; takes precedence over `duration`.
+        :returns: the RunResult: cycles run, whether the run completed, why it ended, the cycle statistics (each
+            key names its unit: work_median_us, wall_s) and the fault counters.
+        :raises SafetyError: more consecutive faults than `max_missed_cycles`, a missed deadline (realtime), or a
+            non-finite command; every arm is stopped first.
+        :raises TransportError: the bus failed; every arm is stopped first.
+        """
         T = self.loop.control_period
         n_max = max_cycles if max_cycles is not None else (round(duration / T) if duration is not None else None)
         old_switch = sys.getswitchinterval()
