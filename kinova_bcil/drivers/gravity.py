@@ -37,7 +37,7 @@ class ArmGravity:
     def __call__(self, theta: Vec6) -> Vec6:
         self._qpos[:N_JOINTS] = theta
         m, d = self._model, self._data
-        # kinematics, centres of mass and RNE at zero velocity: gravity alone (1.6 us)
+        # kinematics, centres of mass and RNE at zero velocity: gravity alone, a few us (docs/performance.md)
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_rne(m, d, 0, self._bias)

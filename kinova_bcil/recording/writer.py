@@ -6,14 +6,14 @@ every 10 ms. The writer appends the block to every dataset, updates `n_samples` 
 file is consistent on disk, so a SIGKILL loses at most the unflushed tail (see docs/data-format.md).
 
 The writer runs in a separate process by default (`writer="process"`; a relay thread moves blocks from the deque
-into a pipe): h5py holds the GIL for the whole of each call (about 1.5-2.3 ms per 100-row block of 14 datasets
-here), and a writer *thread* makes the 1 kHz control thread wait for the GIL when it wakes up. The numbers behind
-that choice come from benchmarks/bench_recording.py. `writer="thread"` remains for platforms where starting a process
-is not wanted. A writer process also finishes the file cleanly when the recording process is killed: it reads EOF
-on its pipe (or sees its parent gone), closes the file and exits.
+into a pipe): h5py holds the GIL for the whole of each call, milliseconds per block, and a writer *thread* makes the
+1 kHz control thread wait for the GIL when it wakes up (the figures and their command: docs/performance.md,
+"Recording"). `writer="thread"` remains for platforms where starting a process is not wanted. A writer process also
+finishes the file cleanly when the recording process is killed: it reads EOF on its pipe (or sees its parent gone),
+closes the file and exits. The writer side lives in recording/sink.py.
 
-Why a polled deque and not queue.Queue / multiprocessing.Queue: waking a thread blocked on a queue cost the control
-thread 40-50 us per hand-off here (futex wake-up, context switch, GIL); appending to a deque wakes nobody.
+Why a polled deque and not queue.Queue / multiprocessing.Queue: waking a thread blocked on a queue costs the control
+thread a futex wake-up, a context switch and the GIL per hand-off; appending to a deque wakes nobody.
 
 Queue-full policy: when `queue_blocks` blocks are already waiting, the producer counts a queue-full event and waits
 (polling every 0.2 ms) up to `put_timeout` (default 20 ms, twenty control cycles) for room; if there is still none

@@ -1,9 +1,9 @@
 """The one clock that owns time: lock-step (as fast as the host goes, time = k T) or paced to the wall clock.
 
 Real-time pacing sleeps until shortly before the deadline and spins the rest, because `time.sleep` alone wakes
-50-100 us late on a stock kernel. A cycle that starts after the next deadline is an overrun: counted, and the
-schedule is re-anchored rather than burst through to catch up (bursting would send commands faster than the arm's
-servo period).
+late by a tenth of the period and more (docs/performance.md, "Small choices"). A cycle that starts after the next
+deadline is an overrun: counted, and the schedule is re-anchored rather than burst through to catch up (bursting
+would send commands faster than the arm's servo period).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_SPIN = 0.0009  # s of busy-waiting before each deadline (sleep wakes up to ~0.5 ms late on this VM)
+_SPIN = 0.0009  # s of busy-waiting before each deadline: covers sleep's lateness on a VM (docs/performance.md)
 
 
 @dataclass(slots=True)

@@ -137,7 +137,7 @@ class FaultInjector:
         self.cfg = cfg
         self.channel = channel
         self.counts = FaultCounts()
-        # random.Random, not numpy: one draw per frame, and a Python float draw is ~20x cheaper than numpy's
+        # random.Random, not numpy: one draw per frame, and a Python float draw is far cheaper (docs/performance.md)
         self._rng = random.Random(cfg.seed)
         self._held: list[tuple[int, can.Message]] = []  # (cycle it is released in, frame)
         self._stuck_at: dict[int, float] = {}
