@@ -83,7 +83,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline)."""
-    from kinova_bcil.tasks.experiment import play_recorded, replay_arrays
+    from kinova_bcil.tasks.experiment import play_run, replay_arrays
     from kinova_bcil.tasks.video import checked_spec
 
     if (model is None) == (replay_file is None):
@@ -123,13 +123,12 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     lv = live_view(view, view_save, setup.loop.control_period)
     try:
         with RecordingFile(record_file, resume=True) if record_file else contextlib.nullcontext() as rec:
-            report = play_recorded(
-                rec, setup, mop_length, duration,
+            report = play_run(
+                setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
+                realtime=realtime, listeners=[lv] if lv is not None else [], label=label,
+                simulated=is_sim(slave_interface), blend_in=blend_in, video=spec, record=rec,
                 kind="play",  # not a demonstration: training leaves it out unless asked (learning.dataset)
                 notes=f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else ""),
-                predictor=predictor, replay=replay, change=ch, slave=slave, realtime=realtime,
-                listeners=[lv] if lv is not None else [], label=label, simulated=is_sim(slave_interface),
-                blend_in=blend_in, video=spec,
             )
     finally:
         close_view(lv, view_save)

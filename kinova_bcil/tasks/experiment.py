@@ -104,86 +104,73 @@ def play_run(
     simulated: bool = True,
     blend_in: float = 1.0,
     video: VideoSpec | None = None,
+    *,
+    record: RecordingFile | None = None,
+    seed: int = -1,
+    notes: str = "",
+    kind: str | None = None,
 ) -> PlayReport:
     """One autonomous run on the slave; on the simulator the mopping world is built for it (and, with `video`,
-    filmed)."""
+    filmed). With `record`, the run is also the next episode of that file: `bcil play --record` and the demo's
+    play stage both record through here.
+
+    :param setup: the slave's controller, calibration, loop and arm limits.
+    :param mop_length: the mop's handle, grasp point to pad (m).
+    :param duration: run length (s of loop time).
+    :param predictor: the policy that predicts the master's response; or give `replay` instead.
+    :param replay: a recorded master response (theta rad, dtheta rad/s, tau Nm, each (N, 6)) played open loop.
+    :param change: (t s, length m[, ramp s]): the simulated handle changes length during the run.
+    :param slave: the slave's transport; default the simulated slave.
+    :param realtime: pace to the wall clock; False steps the simulator as fast as it goes.
+    :param listeners: called with each cycle's sample (after the trace and the episode's recorder).
+    :param label: the run's name, also the recorded episode's `operator` attribute.
+    :param window: (start s, end s) where the task metrics are taken; default the operator's stroke phase.
+    :param simulated: build the mopping world (False: real arms).
+    :param blend_in: s over which the target moves from the slave's own response to the prediction.
+    :param video: film the simulated slave (None: no video).
+    :param record: the open episode file to record the run into, or None.
+    :param seed: the recorded episode's `seed` attribute (-1: none).
+    :param notes: the recorded episode's `notes` attribute.
+    :param kind: the recorded episode's `kind` attribute; None keeps the writer's default.
+    :returns: the run's PlayReport (result, task metrics, trace).
+    :raises RecordingError: the episode could not be begun or finished; the run's own errors pass through, and
+        the episode then ends incomplete.
+    """
+    ep = None
+    if record is not None:
+        attrs = episode_attrs(setup, mop_length, label, seed, duration)
+        attrs["notes"] = notes
+        if kind is not None:
+            attrs["kind"] = kind
+        ep = record.begin_episode(attrs, extras=list(PLAY_EXTRAS))
+        listeners = [ep, *listeners]
     tcfg = slave or TransportConfig(channel="slave")
-    world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
-    if world is not None and change is not None:
-        world.schedule_length_change(*change)
-    trace = Trace(round(duration / setup.loop.control_period) + 1)
+    result: RunResult | None = None
     try:
-        play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
-        phase = window_phase(window or stroke_window())
-        with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
-            result = run_play(
-                tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
-                listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
-                blend_in=blend_in,
-            )
+        world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
+        if world is not None and change is not None:
+            world.schedule_length_change(*change)
+        trace = Trace(round(duration / setup.loop.control_period) + 1)
+        try:
+            play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
+            phase = window_phase(window or stroke_window())
+            with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
+                result = run_play(
+                    tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
+                    listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
+                    blend_in=blend_in,
+                )
+        finally:
+            if world is not None:
+                world.release()
     finally:
-        if world is not None:
-            world.release()
+        if ep is not None:
+            ep.end(completed=bool(result and result.completed))
     tr = trace.trimmed()
     m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
     clipped = int(getattr(predictor, "out_of_range_count", 0))
     return PlayReport(label, mop_length, change, result, m, tr, result.refused_predictions, clipped,
                       video.path if video else None)
-
-
-def play_recorded(
-    rec: RecordingFile | None,
-    setup: ControlSetup,
-    mop_length: float,
-    duration: float,
-    *,
-    seed: int = -1,
-    notes: str = "",
-    kind: str | None = None,
-    predictor: Predictor | None = None,
-    replay: tuple[Arr, Arr, Arr] | None = None,
-    change: tuple[float, ...] | None = None,
-    slave: TransportConfig | None = None,
-    realtime: bool = False,
-    listeners: Sequence[Listener] = (),
-    label: str = "",
-    window: tuple[float, float] | None = None,
-    simulated: bool = True,
-    blend_in: float = 1.0,
-    video: VideoSpec | None = None,
-) -> PlayReport:
-    """One play run (`play_run`), recorded as the next episode of `rec` when one is given: `bcil play --record`
-    and the demo's play stage both run through here.
-
-    :param rec: the open episode file, or None to run without recording.
-    :param setup: the slave's controller, calibration, loop and arm limits.
-    :param mop_length: the mop's handle, grasp point to pad (m).
-    :param duration: run length (s of loop time).
-    :param seed: the episode's `seed` attribute (-1: none).
-    :param notes: the episode's `notes` attribute.
-    :param kind: the episode's `kind` attribute; None keeps the writer's default.
-    :param label: the run's name, also the episode's `operator` attribute.
-    The other parameters are `play_run`'s.
-    :returns: the run's PlayReport.
-    :raises RecordingError: the episode could not be begun or finished (the run's own errors pass through; the
-        episode then ends incomplete).
-    """
-    ep = None
-    if rec is not None:
-        attrs = episode_attrs(setup, mop_length, label, seed, duration)
-        attrs["notes"] = notes
-        if kind is not None:
-            attrs["kind"] = kind
-        ep = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
-    report = None
-    try:
-        report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=change, slave=slave,
-                          realtime=realtime, listeners=[*([ep] if ep is not None else []), *listeners], label=label,
-                          window=window, simulated=simulated, blend_in=blend_in, video=video)
-    finally:
-        if ep is not None:
-            ep.end(completed=bool(report and report.result.completed))
-    return report
 
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:
