@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 import numpy.typing as npt
 
-from kinova_bcil.errors import RecordingError
+from kinova_bcil.errors import RecordingError, first_line
 from kinova_bcil.recording import schema
 from kinova_bcil.types import N_JOINTS
 
@@ -284,7 +284,7 @@ def _damage(p: str) -> Iterator[None]:
     except RecordingError:
         raise
     except (KeyError, OSError, RuntimeError, ValueError) as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0].strip("'\"")
+        first = first_line(exc).strip("'\"")
         raise RecordingError(f"{p}: the file is damaged and cannot be read ({first})") from None
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.drivers.sim.arm import SimArm
-from kinova_bcil.errors import BcilError
+from kinova_bcil.errors import BcilError, first_line
 from kinova_bcil.tasks.operator import OperatorConfig, script_phase
 from kinova_bcil.types import CycleSample
 
@@ -64,8 +64,7 @@ def gl_context(width: int, height: int) -> tuple[str, Any]:
                 ctx.make_current()
                 return name, ctx
             except Exception as e:  # each backend fails in its own way (ImportError, OSError, GLError, ...)
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                tried.append(f"{name}: {first[:100]}")
+                tried.append(f"{name}: {first_line(e)[:100]}")
     finally:
         sys.unraisablehook = hook
     need = " or ".join(GL_PACKAGES[n] for n in order)
