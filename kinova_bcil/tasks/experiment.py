@@ -15,11 +15,13 @@ import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.config import TransportConfig
-from kinova_bcil.runtime.loop import Listener, Runner, RunResult
+from kinova_bcil.recording.writer import RecordingFile
+from kinova_bcil.runtime.loop import Listener, RunResult
 from kinova_bcil.tasks.cycles import Predictor
 from kinova_bcil.tasks.metrics import MoppingMetrics, StrokeMetrics, mopping_metrics, stroke_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.record import episode_attrs
 from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_play
 from kinova_bcil.tasks.video import VideoSpec, recording_video, window_phase
 from kinova_bcil.types import CycleSample
@@ -104,40 +106,75 @@ def play_run(
     blend_in: float = 1.0,
     video: VideoSpec | None = None,
     force_channel: bool = True,
+    *,
+    record: RecordingFile | None = None,
+    seed: int = -1,
+    notes: str = "",
+    kind: str | None = None,
 ) -> PlayReport:
     """One autonomous run on the slave; on the simulator the mopping world is built for it (and, with `video`,
-    filmed).
+    filmed). With `record`, the run is also the next episode of that file: `bcil play --record` and the demo's
+    play stage both record through here.
 
-    force_channel=False drops the law's force term (position form, for a predictor of the slave's own response)."""
+    :param setup: the slave's controller, calibration, loop and arm limits.
+    :param mop_length: the mop's handle, grasp point to pad (m).
+    :param duration: run length (s of loop time).
+    :param predictor: the policy that predicts the master's response; or give `replay` instead.
+    :param replay: a recorded master response (theta rad, dtheta rad/s, tau Nm, each (N, 6)) played open loop.
+    :param change: (t s, length m[, ramp s]): the simulated handle changes length during the run.
+    :param slave: the slave's transport; default the simulated slave.
+    :param realtime: pace to the wall clock; False steps the simulator as fast as it goes.
+    :param listeners: called with each cycle's sample (after the trace and the episode's recorder).
+    :param label: the run's name, also the recorded episode's `operator` attribute.
+    :param window: (start s, end s) where the task metrics are taken; default the operator's stroke phase.
+    :param simulated: build the mopping world (False: real arms).
+    :param blend_in: s over which the target moves from the slave's own response to the prediction.
+    :param video: film the simulated slave (None: no video).
+    :param force_channel: False drops the law's force term (position form, for a predictor of the slave's own
+        response: the conventional-IL baseline).
+    :param record: the open episode file to record the run into, or None.
+    :param seed: the recorded episode's `seed` attribute (-1: none).
+    :param notes: the recorded episode's `notes` attribute.
+    :param kind: the recorded episode's `kind` attribute; None keeps the writer's default.
+    :returns: the run's PlayReport (result, task metrics, trace).
+    :raises RecordingError: the episode could not be begun or finished; the run's own errors pass through, and
+        the episode then ends incomplete.
+    """
+    ep = None
+    if record is not None:
+        attrs = episode_attrs(setup, mop_length, label, seed, duration)
+        attrs["notes"] = notes
+        if kind is not None:
+            attrs["kind"] = kind
+        ep = record.begin_episode(attrs, extras=list(PLAY_EXTRAS))
+        listeners = [ep, *listeners]
     tcfg = slave or TransportConfig(channel="slave")
-    world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
-    if world is not None and change is not None:
-        world.schedule_length_change(*change)
-    trace = Trace(round(duration / setup.loop.control_period) + 1)
-    holder: dict[str, Any] = {}
-
-    def keep(r: Runner) -> None:
-        holder["runner"] = r
-
+    result: RunResult | None = None
     try:
-        play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
-        phase = window_phase(window or stroke_window())
-        with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
-            result = run_play(
-                tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
-                listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
-                on_runner=keep, blend_in=blend_in, force_channel=force_channel,
-            )
+        world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
+        if world is not None and change is not None:
+            world.schedule_length_change(*change)
+        trace = Trace(round(duration / setup.loop.control_period) + 1)
+        try:
+            play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
+            phase = window_phase(window or stroke_window())
+            with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
+                result = run_play(
+                    tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
+                    listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
+                    blend_in=blend_in, force_channel=force_channel,
+                )
+        finally:
+            if world is not None:
+                world.release()
     finally:
-        if world is not None:
-            world.release()
+        if ep is not None:
+            ep.end(completed=bool(result and result.completed))
     tr = trace.trimmed()
     m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
     strokes = stroke_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
-    runner = holder.get("runner")
-    refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
     clipped = int(getattr(predictor, "out_of_range_count", 0))
-    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped, strokes,
+    return PlayReport(label, mop_length, change, result, m, tr, result.refused_predictions, clipped, strokes,
                       video.path if video else None)
 
 
