@@ -145,20 +145,7 @@ def training_rows(batches: int, quick: bool, repeat: int) -> list[tuple[str, flo
 def _checkpoint() -> Checkpoint:
     torch.manual_seed(0)
     norm = MinMaxNormalizer(lo=-np.ones(18), hi=np.ones(18))
-    return Checkpoint(
-        model=BcilLSTM(ModelConfig()).eval(),
-        x_norm=norm,
-        y_norm=norm,
-        model_cfg=ModelConfig(),
-        data_cfg=DataConfig(),
-        train_cfg=TrainConfig(),
-        epoch=0,
-        best_val=0.0,
-        bad_epochs=0,
-        history=[],
-        fingerprint="",
-        files=[],
-    )
+    return Checkpoint.untrained(BcilLSTM(ModelConfig()).eval(), norm)
 
 
 def _stats(ts: list[float]) -> tuple[float, float]:

@@ -290,20 +290,7 @@ def _paper_size_checkpoint() -> Checkpoint:
     rng = np.random.default_rng(0)
     lo = rng.uniform(-3, 0, 18)
     norm = MinMaxNormalizer(lo=lo, hi=lo + rng.uniform(0.5, 5, 18))
-    return Checkpoint(
-        model=model,
-        x_norm=norm,
-        y_norm=norm,
-        model_cfg=ModelConfig(),
-        data_cfg=DataConfig(),
-        train_cfg=TrainConfig(),
-        epoch=0,
-        best_val=0.0,
-        bad_epochs=0,
-        history=[],
-        fingerprint="",
-        files=[],
-    )
+    return Checkpoint.untrained(model, norm)
 
 
 def test_backends_agree_with_the_plain_model_within_1e_5() -> None:

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.config import DataConfig
-from kinova_bcil.errors import LearningError
+from kinova_bcil.errors import LearningError, first_line
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -265,8 +265,7 @@ def load_episodes(paths: Sequence[Path | str], include_play: bool = False) -> li
         except LearningError:
             raise
         except Exception as e:  # the reader's own error types, h5py's OSError, a KeyError for a missing field
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise LearningError(f"{p}: cannot read episodes: {msg}") from None
+            raise LearningError(f"{p}: cannot read episodes: {first_line(e)}") from None
         for ep in eps:
             if (getattr(ep, "attrs", None) or {}).get("kind") == "play" and not include_play:
                 skipped += 1

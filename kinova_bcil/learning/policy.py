@@ -21,7 +21,7 @@ from __future__ import annotations
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypedDict, Unpack
 
 import numpy as np
 import numpy.typing as npt
@@ -182,20 +182,32 @@ class _OnnxStep:
         return np.asarray(y[0, 0])
 
 
-class Policy:
-    """One LSTM step per network period: slave response -> predicted master response 20 ms later."""
+class PolicyOptions(TypedDict, total=False):
+    """How a Policy runs, the same for `Policy(...)` and `Policy.load(...)`; a missing key takes its default."""
 
-    def __init__(
-        self,
-        ck: Checkpoint,
-        backend: Backend = "fast",
-        *,
-        margin: float = 0.5,
-        clip: bool = True,
-        threads: int = 1,
-        onnx_path: Path | str | None = None,
-        deferred: bool = False,
-    ) -> None:
+    margin: float  # normalised units beyond the training range before an input counts as out of range (0.5)
+    clip: bool  # clip such an input back to the margin (True)
+    threads: int  # torch and onnxruntime threads (1)
+    onnx_path: Path | str | None  # the exported model for the 'onnx' backend; None exports it in memory
+    deferred: bool  # 'fast' only: split each step so the recurrent half runs after the loop's command (False)
+
+
+class Policy:
+    """The trained network as the slave's controller runs it: one LSTM step per network period, from the slave's
+    response to the master's response predicted one period (20 ms) later, in SI units on both sides.
+
+    Inputs and outputs go through the checkpoint's min-max normalisers; an input more than `margin` beyond the
+    training range is counted (`out_of_range_count`), warned about once and, with `clip`, clipped.
+
+    :param ck: the checkpoint: network, normalisers and the configs it was trained with.
+    :param backend: "fast" (numpy, the default), "torch" or "onnx" (needs onnxruntime); the three agree to 1e-5.
+    :param options: PolicyOptions: margin (normalised units), clip, threads, onnx_path, deferred.
+    :raises LearningError: an unknown backend, `deferred` with a backend other than "fast", or "onnx" without
+        onnxruntime.
+    """
+
+    def __init__(self, ck: Checkpoint, backend: Backend = "fast", **options: Unpack[PolicyOptions]) -> None:
+        deferred = options.get("deferred", False)
         if deferred and backend != "fast":
             raise LearningError("deferred=True needs the 'fast' backend")
         self.deferred = deferred
@@ -203,8 +215,10 @@ class Policy:
         self.x_norm: MinMaxNormalizer = ck.x_norm
         self.y_norm: MinMaxNormalizer = ck.y_norm
         self.backend = backend
-        self.margin = float(margin)
-        self.clip = clip
+        self.margin = float(options.get("margin", 0.5))
+        self.clip = options.get("clip", True)
+        threads = options.get("threads", 1)
+        onnx_path = options.get("onnx_path")
         a, b = self.x_norm.bounds
         self.out_of_range_count = 0
         self.steps = 0
@@ -237,27 +251,16 @@ class Policy:
             raise LearningError(f"unknown policy backend {backend!r}; choose torch, fast or onnx")
 
     @classmethod
-    def load(
-        cls,
-        path: Path | str,
-        backend: Backend = "fast",
-        *,
-        margin: float = 0.5,
-        clip: bool = True,
-        threads: int = 1,
-        onnx_path: Path | str | None = None,
-        deferred: bool = False,
-    ) -> Policy:
-        """From a checkpoint file, or a training folder (its best.pt)."""
-        return cls(
-            load_checkpoint(path),
-            backend,
-            margin=margin,
-            clip=clip,
-            threads=threads,
-            onnx_path=onnx_path,
-            deferred=deferred,
-        )
+    def load(cls, path: Path | str, backend: Backend = "fast", **options: Unpack[PolicyOptions]) -> Policy:
+        """The policy of a checkpoint file, or of a training folder (its best.pt).
+
+        :param path: a checkpoint (.pt) or a folder holding best.pt.
+        :param backend: as for Policy.
+        :param options: as for Policy (PolicyOptions).
+        :returns: the policy, its LSTM state zero.
+        :raises LearningError: the checkpoint is missing, unreadable or of another schema; or as for Policy.
+        """
+        return cls(load_checkpoint(path), backend, **options)
 
     def prepare_next(self) -> None:
         """Deferred mode: compute the recurrent half of the next step now, in the loop's idle time after step().

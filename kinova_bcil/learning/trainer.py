@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
-from kinova_bcil.errors import LearningError
+from kinova_bcil.errors import LearningError, first_line
 from kinova_bcil.fileio import atomic_path, atomic_write_text
 from kinova_bcil.learning.dataset import EpisodeLike, Prepared, WindowSet, prepare
 from kinova_bcil.learning.distributed import Shard
@@ -60,6 +60,13 @@ class Checkpoint:
     optimizer_state: dict[str, Any] | None = None
     # the arithmetic the run really used ("float32" or "bf16"); train_cfg.precision is what was asked (maybe "auto")
     precision: str = "float32"
+
+    @classmethod
+    def untrained(cls, model: BcilLSTM, norm: MinMaxNormalizer) -> Checkpoint:
+        """A checkpoint of `model` as it is, `norm` on both sides and no training behind it: for tests and benchmarks
+        of the policy's arithmetic, where what the weights learnt does not matter."""
+        return cls(model=model, x_norm=norm, y_norm=norm, model_cfg=model.cfg, data_cfg=DataConfig(),
+                   train_cfg=TrainConfig(), epoch=0, best_val=0.0, bad_epochs=0, history=[], fingerprint="", files=[])
 
 
 def save_checkpoint(path: Path, ck: Checkpoint, optimizer: torch.optim.Optimizer | None = None) -> None:
@@ -101,7 +108,7 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     try:
         blob = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:
-        first = (str(e).splitlines() or [type(e).__name__])[0]
+        first = first_line(e)
         if "weights only" in str(e).lower() or "weights_only" in str(e):
             # never relay torch's advice to load with weights_only=False: that runs whatever code the file holds
             first = "it holds Python objects beyond tensors and plain data, which are never loaded"
@@ -136,8 +143,7 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     except LearningError as e:
         raise LearningError(f"{p}: {e}") from None
     except Exception as e:
-        first = (str(e).splitlines() or [type(e).__name__])[0]
-        raise LearningError(f"{p}: malformed checkpoint: {first}") from None
+        raise LearningError(f"{p}: malformed checkpoint: {first_line(e)}") from None
 
 
 def pick_device(name: str) -> torch.device:
@@ -180,7 +186,7 @@ def bf16_unavailable(device_type: str = "cpu") -> str | None:
                 out, _ = lstm(x)
             out.float().sum().backward()
     except RuntimeError as e:
-        return (str(e).splitlines() or [type(e).__name__])[0]
+        return first_line(e)
     finally:
         torch.random.set_rng_state(gen)
     return None
