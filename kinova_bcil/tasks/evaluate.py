@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from kinova_bcil.errors import BcilError
 from kinova_bcil.fileio import atomic_write_text
 from kinova_bcil.tasks.demo import DemoConfig
+from kinova_bcil.tasks.demo.workers import PlayRun, RecordJob, record_job
 
 Emit = Callable[[str], None]
 METHODS = ("policy", "motion copying", "conventional IL")
@@ -83,11 +84,12 @@ def _train_job(method: str, seed: int, files: list[str], out_dir: str, demo: Dem
     return out_dir
 
 
-def _play_job(run: tuple[Any, ...], setup: Any, seed: int, duration: float, window: tuple[float, float],
+def _play_job(run: PlayRun, setup: Any, seed: int, duration: float, window: tuple[float, float],
               ref: tuple[float, float], demo: DemoConfig, extra: dict[str, Any]) -> dict[str, Any]:
-    from kinova_bcil.tasks.demo import _job, run_entry
+    from kinova_bcil.tasks.demo import run_entry
+    from kinova_bcil.tasks.demo.workers import PlayJob, play_job
 
-    (pr,) = _job(("play", None, [run], setup, (seed, duration, window)), lambda _text: None)
+    (pr,) = play_job(PlayJob(None, [run], setup, seed, duration, window), lambda _text: None)
     return run_entry(pr, "evaluate", seed, demo.condition(), ref, **extra)
 
 
@@ -149,12 +151,12 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
         cal = load_yaml(cal_file, CalibrationConfig)
         emit(f"[1/4] demonstrations: {len(files)} file(s) and the calibration of {demos}")
         return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
-    from kinova_bcil.tasks.demo import _identify
+    from kinova_bcil.tasks.demo.pipeline import identify
     from kinova_bcil.tasks.mopping import demo_operators
 
     d = cfg.demo
     emit(f"[1/4] identify and record {d.n_demos} demonstrations")
-    cal = _identify(out, d, emit)
+    cal = identify(out, d, emit)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
     lengths = [float(x) for x in np.linspace(d.demo_lengths[0], d.demo_lengths[1], d.n_demos)]
     ops = demo_operators(d.n_demos, d.seed, d.operator, d.posture_clearance)
@@ -162,15 +164,13 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
     files = [out / f"demos_{k}.h5" for k in range(w)]
     for f in files:
         f.unlink(missing_ok=True)  # this command's own output from an earlier run
-    jobs = [(("record", files[k], lengths[k::w], ops[k::w], setup, d.seed, d.slave_push),) for k in range(w)]
+    jobs = [(RecordJob(files[k], lengths[k::w], ops[k::w], setup, d.seed, d.slave_push),) for k in range(w)]
     pool.map(_record_job, jobs, emit, "record")
     return setup, files
 
 
-def _record_job(job: tuple[Any, ...]) -> int:
-    from kinova_bcil.tasks.demo import _job
-
-    return len(_job(job, lambda _text: None))
+def _record_job(job: RecordJob) -> int:
+    return len(record_job(job, lambda _text: None))
 
 
 def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
@@ -196,7 +196,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     :raises BcilError: on a bad demos folder, an unknown method or Ray missing
     """
     from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.tasks.demo import Candidate, _selection_runs
+    from kinova_bcil.tasks.demo import Candidate
     from kinova_bcil.tasks.experiment import stroke_window
     from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
 
@@ -231,7 +231,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     chosen: dict[tuple[str, int], Path] = {(m, s): out / f"{'model' if m == 'policy' else 'model_il'}_seed{s}"
                                            / "best.pt" for m in learned for s in range(cfg.seeds)}
     selection: dict[int, list[Candidate]] = {}
-    plan = _selection_runs(d)
+    plan = d.selection_runs()
     epochs = sorted(set(d.select_epochs))
     if "policy" in learned and plan and len(epochs) > 1:
         sjobs, keys = [], []
@@ -239,7 +239,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
             for e in epochs:
                 ck = out / f"model_seed{s}" / f"epoch_{e:03d}.pt"
                 for name, L, change in plan:
-                    srun = (f"select epoch {e} at {name}", "policy", L, change, ck)
+                    srun = PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=ck)
                     sjobs.append((srun, setup, s, duration, window, ref, d, {"epoch": e}))
                     keys.append((s, e))
         emit(f"[3/4] select: {len(sjobs)} runs ({cfg.seeds} seeds x epochs {epochs} x {len(plan)} conditions)")
@@ -268,15 +268,17 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
         for s in range(cfg.seeds):
             for name, L, change in conds:
                 extra: dict[str, Any] = {"condition": name}
-                run: tuple[Any, ...]
+                run: PlayRun
                 if m == "motion copying":
                     k = _other_demo(demo_lengths, L, s)
                     ep = eps[k]
-                    run = (f"motion copying {name} (replays a demonstration at {1000 * demo_lengths[k]:.0f} mm)",
-                           "baseline", L, change, (ep.master.theta, ep.master.dtheta, ep.master.tau))
+                    label = f"motion copying {name} (replays a demonstration at {1000 * demo_lengths[k]:.0f} mm)"
+                    run = PlayRun(label, "baseline", L, change,
+                                  replay=(ep.master.theta, ep.master.dtheta, ep.master.tau))
                     extra["replays"] = demo_lengths[k]
                 else:
-                    run = (f"{m} {name}", "policy" if m == "policy" else "il", L, change, chosen[(m, s)])
+                    run = PlayRun(f"{m} {name}", "policy" if m == "policy" else "il", L, change,
+                                  checkpoint=chosen[(m, s)])
                     extra["checkpoint"] = chosen[(m, s)].name
                 pjobs.append((run, setup, s, duration, window, ref, d, extra))
     emit(f"[4/4] play: {len(pjobs)} runs ({len(cfg.methods)} methods x {cfg.seeds} seeds x {len(conds)} conditions)")
@@ -292,9 +294,9 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
            "demonstrations": [str(f) for f in files], "stage_times": times,
            "selection": {str(s): [c.__dict__ | {"rank": list(c.rank())} for c in cs] for s, cs in selection.items()},
            "summary": summary, "runs": runs}
-    from kinova_bcil.tasks.demo import _finite
+    from kinova_bcil.tasks.demo.analysis import finite
 
-    atomic_write_text(out / "evaluate.json", json.dumps(_finite(doc), indent=2, allow_nan=False, default=str))
+    atomic_write_text(out / "evaluate.json", json.dumps(finite(doc), indent=2, allow_nan=False, default=str))
     _figure(out / "evaluate.png", cfg, runs)
     atomic_write_text(out / "evaluate.md", _markdown(cfg, doc))
     emit(f"evaluation written to {out / 'evaluate.md'} ({times['total']:.0f} s in all)")

@@ -1,0 +1,127 @@
+"""The demo's sizes: `DemoConfig`, the paper's experiment by default and a small version for the tests."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
+from kinova_bcil.tasks.metrics import PlayCondition
+from kinova_bcil.tasks.mopping import MOP_RANGE
+from kinova_bcil.tasks.operator import OperatorConfig
+
+
+class DemoConfig(BaseModel):
+    """Sizes of the demo; the defaults are the paper's experiment, `quick()` a small version for the tests."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(default=0, description="seed of operators, training and noise (1)")
+    identify_joints: list[int] = Field(default=[0, 1, 2, 3, 4, 5], description="joints to identify (index)")
+    identify_duration: float = Field(default=20.0, gt=0, description="excitation per joint (s)")
+    n_demos: int = Field(default=15, ge=2, description="demonstrations to record (1)")
+    demo_lengths: tuple[float, float] = Field(default=MOP_RANGE, description="mop lengths spread over demos (m)")
+    operator: OperatorConfig = Field(default_factory=OperatorConfig, description="the simulated demonstrator")
+    posture_clearance: tuple[float, float] | None = Field(
+        default=(0.005, 0.04),
+        description="where each demonstrator ends its reach: the pad this far above the desk, drawn per "
+        "demonstration between the two (m); None: the operator's own posture_clearance. With the gap always 5 mm "
+        "the demonstrations never showed the search for the desk that a short mop needs in play",
+    )
+    slave_push: tuple[float, float] | None = Field(
+        default=(12.0, 1.0),
+        description="a random push on the slave's grasp point while each demonstration is recorded: standard "
+        "deviation (N, per axis) and correlation time (s); None: no push. Noise injected into the demonstrations "
+        "(DART): they then show the operator pulling a slave back that was pushed off its path, as a policy's "
+        "slave drifts in play. Without it the policy at 530 mm oscillated through its reach and kept the pad down "
+        "87.8% of stroke time; with 6 N 91.2-95.3%, with 9 and 12 N 100% for every candidate epoch, and at 480 mm "
+        "12 N did best (docs/demo.md)",
+    )
+    model: ModelConfig = Field(default_factory=ModelConfig, description="LSTM sizes (paper: 4 x 200)")
+    data: DataConfig = Field(
+        default_factory=lambda: DataConfig(window=200, stride=200, stateful=True),
+        description="whole series from t=0, 4 s windows with the state carried (as the policy runs in play)",
+    )
+    train: TrainConfig = Field(
+        default_factory=lambda: TrainConfig(
+            max_epochs=24, patience=8, precision="auto", clip_grad=1.0, lr_schedule="cosine", input_noise=0.1
+        ),
+        description="training: batches of 100 series; bf16 autocast (float32 weights) where the CPU runs it "
+        "(auto: a probe at start; float32 elsewhere); "
+        "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run; "
+        "Gaussian input noise (std 0.1 in normalised units, 5% of each channel's range), without which the "
+        "network mostly copies its input (master ~ slave) and in play, where that input follows its own last "
+        "output, strokes at a third of the demonstrations' rate. On the selection runs (lengths the report does "
+        "not play), epochs 20-24 kept the pad down 90.8% on average with 0.1, 87.0% with 0.05, 75.7% with 0.2",
+    )
+    select_epochs: list[int] = Field(
+        default=[20, 21, 22, 23, 24],
+        description="checkpoints to choose from by closed-loop runs before play (epochs); [] plays best.pt. The "
+        "validation MSE of 20 ms predictions did not rank policies by how they mop (a lower one played worse), and "
+        "neighbouring epochs, alike offline, can mop 10 points apart",
+    )
+    select_lengths: list[float] = Field(
+        default=[0.46, 0.49, 0.505, 0.52, 0.55],
+        description="mop lengths of the selection runs (m): across the range, none of the reported play lengths. "
+        "Three lengths ranked the candidates by luck: one run's pad-on-desk share moves by about 10 points with "
+        "the candidate, so a checkpoint has to do well on many",
+    )
+    select_change: tuple[float, float] | None = Field(
+        default=(0.47, 0.52),
+        description="one more selection run whose mop changes between these lengths (m) at change_time, as the "
+        "reported change does, but between other lengths; None: no such run",
+    )
+    select_contact: float = Field(
+        default=0.9, ge=0, le=1,
+        description="share of stroke time with the pad on the desk that a run must reach (the play condition) (1)",
+    )
+    stroke_tolerance: float = Field(
+        default=0.25, gt=0,
+        description="the play condition: a run's mean stroke period and length within this share of the "
+        "demonstrations' (1); it also needs operator.n_strokes complete strokes in the stroke window. Contact "
+        "alone rewarded a policy that pressed and barely moved (0.031 Hz against the demonstrations' 0.100 Hz)",
+    )
+    conventional_il: bool = Field(
+        default=True,
+        description="train and play the paper's second baseline: the same network trained on the slave's "
+        "responses alone, predicting its own next response, played in position form (no force channel)",
+    )
+    play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
+    change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
+    change_ramp: float = Field(
+        default=3.0, ge=0, description="how long the telescopic handle takes to extend, as a person does it (s)"
+    )
+    play_duration: float | None = Field(default=None, description="play run length (s); None: the operator's script")
+    workers: int = Field(
+        default=2, ge=1, le=8,
+        description="simulator processes for the record and play stages: lock-step episodes are independent (1)",
+    )
+
+    def condition(self) -> PlayCondition:
+        """The play condition the selection runs and the reported runs are judged by."""
+        return PlayCondition(self.operator.n_strokes, self.stroke_tolerance, self.select_contact)
+
+    def selection_runs(self) -> list[tuple[str, float, tuple[float, ...] | None]]:
+        """The selection plan: (name, mop length m, change or None) of each closed-loop run a candidate plays."""
+        runs: list[tuple[str, float, tuple[float, ...] | None]] = [
+            (f"{1000 * L:.0f} mm", L, None) for L in self.select_lengths
+        ]
+        if self.select_change is not None:
+            a, b = self.select_change
+            runs.append((f"{1000 * a:.0f} -> {1000 * b:.0f} mm", a, (self.change_time, b, self.change_ramp)))
+        return runs
+
+    @staticmethod
+    def quick() -> DemoConfig:
+        op = OperatorConfig(approach_time=4.0, settle_time=2.0, n_strokes=1, stroke_period=5.0)
+        return DemoConfig(
+            identify_joints=[0],
+            identify_duration=4.0,
+            n_demos=2,
+            operator=op,
+            model=ModelConfig(hidden_size=16, num_layers=1),
+            data=DataConfig(window=50, stride=50, stateful=True),
+            train=TrainConfig(max_epochs=2, patience=2),
+            select_epochs=[1, 2],
+            select_lengths=[0.5],
+            change_time=6.0,
+        )

@@ -1,0 +1,237 @@
+"""The demo's pipeline: identify, record, train, select a checkpoint, play, report."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kinova_bcil.config import (
+    CalibrationConfig,
+    TransportConfig,
+    default_arm,
+    default_loop,
+    paper_calibration,
+    paper_gains,
+    save_yaml,
+)
+from kinova_bcil.fileio import atomic_write_bytes
+from kinova_bcil.tasks.demo.analysis import Candidate, DemoResult, closest, meets, nan0, observations
+from kinova_bcil.tasks.demo.config import DemoConfig
+from kinova_bcil.tasks.demo.report import figures, write_report
+from kinova_bcil.tasks.demo.workers import (
+    TICK,
+    Emit,
+    PlayRun,
+    RecordJob,
+    Tick,
+    deal,
+    gather,
+    map_in_processes,
+    play_shares,
+    record_job,
+    where,
+)
+from kinova_bcil.tasks.experiment import PlayReport, stroke_window
+from kinova_bcil.tasks.session import ControlSetup
+
+
+def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None = None) -> DemoResult:
+    """Run the demo into `out`; `emit` gets the progress lines, `tick` (what, done, total) for progress bars."""
+    token = TICK.set(tick)
+    try:
+        return _run_demo(out, cfg, emit)
+    finally:
+        TICK.reset(token)
+
+
+def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
+    out.mkdir(parents=True, exist_ok=True)
+    res = DemoResult(out)
+    loop, arm = default_loop(), default_arm()
+    t_all = time.perf_counter()
+
+    # 1. identify ----------------------------------------------------------------------------------------------
+    emit(f"[1/5] identify: joints {cfg.identify_joints}, {cfg.identify_duration:.0f} s each")
+    t0 = time.perf_counter()
+    calibration = identify(out, cfg, emit)
+    res.stage_times["identify"] = time.perf_counter() - t0
+    setup = ControlSetup(paper_gains(), calibration, loop, arm)
+
+    # 2. record ------------------------------------------------------------------------------------------------
+    from kinova_bcil.tasks.mopping import demo_operators
+
+    lengths = [float(x) for x in np.linspace(cfg.demo_lengths[0], cfg.demo_lengths[1], cfg.n_demos)]
+    operators = demo_operators(cfg.n_demos, cfg.seed, cfg.operator, cfg.posture_clearance)
+    workers = min(cfg.workers, cfg.n_demos)
+    demo_files = [out / (f"demos_{w}.h5" if workers > 1 else "demos.h5") for w in range(workers)]
+    for f in [*demo_files, out / "demos.h5"]:
+        if f.exists():
+            f.unlink()  # the demo's own output from an earlier run; a user's recordings are never in out/
+    emit(f"[2/5] record: {cfg.n_demos} demonstrations, mop {lengths[0]:.3f}-{lengths[-1]:.3f} m, "
+         f"{workers} simulator process(es)")
+    t0 = time.perf_counter()
+    shares = deal(cfg.n_demos, demo_files)
+    jobs = [RecordJob(path, [lengths[i] for i in share.indices], [operators[i] for i in share.indices], setup,
+                      cfg.seed, cfg.slave_push)
+            for share in shares if (path := share.path) is not None]
+    # each file numbers its episodes from 0: with several files, name the file too
+    named = [[dataclasses.replace(r, name=f"{job.path.stem}/{r.name}") if workers > 1 else r for r in done]
+             for job, done in zip(jobs, map_in_processes(record_job, jobs, emit, "episodes"), strict=True)]
+    reports = gather(shares, named)
+    res.stage_times["record"] = time.perf_counter() - t0
+    teleop_stats = reports[0].stats
+
+    # 3. train -------------------------------------------------------------------------------------------------
+    from kinova_bcil.learning.dataset import fingerprint, load_episodes
+    from kinova_bcil.learning.trainer import train
+
+    emit(f"[3/5] train: LSTM {cfg.model.num_layers} x {cfg.model.hidden_size}, up to {cfg.train.max_epochs} epochs")
+    t0 = time.perf_counter()
+    eps = load_episodes(demo_files)
+    model_dir = out / "model"
+    tcfg = cfg.train.model_copy(update={"seed": cfg.seed, "snapshot_epochs": sorted(set(cfg.select_epochs))})
+    tr = train(eps, model_dir, cfg.model, cfg.data, tcfg,
+               files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files), force=True,
+               progress=lambda s: emit("      " + s), tick=TICK.get())
+    res.stage_times["train"] = time.perf_counter() - t0
+    il_path = None
+    if cfg.conventional_il:
+        from kinova_bcil.tasks.baselines import slave_only
+
+        emit("      conventional imitation learning: the same network on the slave's responses alone")
+        t0 = time.perf_counter()
+        il_dir = out / "model_il"
+        train(slave_only(eps), il_dir, cfg.model, cfg.data, tcfg.model_copy(update={"snapshot_epochs": []}),
+              files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
+              progress=lambda s: emit("      IL " + s))
+        il_path = il_dir / "best.pt"
+        res.stage_times["train conventional IL"] = time.perf_counter() - t0
+
+    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
+
+    duration = cfg.play_duration or cfg.operator.duration
+    window = stroke_window(cfg.operator)
+    demo_eps = gather(shares, [read_episodes(f) for f in demo_files])
+    res.demo_strokes = [stroke_metrics(ep.time, ep.extras["pad_force"],
+                                       np.stack([ep.extras["pad_x"], ep.extras["pad_y"]], axis=1), window)
+                        for ep in demo_eps]
+    res.reference = reference_strokes(res.demo_strokes)
+    policy_path = select(model_dir, cfg, res, setup, duration, window, emit)
+
+    # 4. play --------------------------------------------------------------------------------------------------
+    emit(f"[4/5] play ({policy_path.name}): policy, motion-copying baseline"
+         f"{' and conventional IL' if il_path else ''} at 480 mm, 530 mm, and 480 -> 530 mm")
+    t0 = time.perf_counter()
+    l480, l530 = cfg.play_lengths
+    conditions = [
+        ("480 mm", l480, None, closest(lengths, l530)),
+        ("530 mm", l530, None, closest(lengths, l480)),
+        ("480 -> 530 mm", l480, (cfg.change_time, l530, cfg.change_ramp), closest(lengths, l480)),
+    ]
+    runs: list[PlayRun] = []
+    for name, length, change, k in conditions:
+        ep = demo_eps[k]
+        runs.append(PlayRun(f"policy {name}", "policy", length, change, checkpoint=policy_path, condition=name))
+        runs.append(PlayRun(f"baseline {name} (replays demonstration {k}, recorded at {ep.mop_length * 1000:.0f} mm)",
+                            "baseline", length, change, replay=(ep.master.theta, ep.master.dtheta, ep.master.tau),
+                            condition=name))
+        if il_path is not None:
+            runs.append(PlayRun(f"conventional IL {name}", "il", length, change, checkpoint=il_path, condition=name))
+    pworkers = min(cfg.workers, len(runs))
+    play_files = [out / (f"play_{w}.h5" if pworkers > 1 else "play.h5") for w in range(pworkers)]
+    for f in [*play_files, out / "play.h5"]:
+        if f.exists():
+            f.unlink()
+    play_deal = deal(len(runs), play_files)
+    played = dict(zip(runs, play_shares(play_deal, runs, setup, cfg.seed, duration, window, emit), strict=True))
+
+    def of(method: str) -> list[PlayReport]:  # one run of `method` per condition, in the order of the conditions
+        return [p for r, p in played.items() if r.method == method]
+
+    res.plays = list(zip(of("policy"), of("baseline"), strict=True))
+    res.il_plays = of("il")
+    res.stage_times["play"] = time.perf_counter() - t0
+
+    # 5. report ------------------------------------------------------------------------------------------------
+    emit("[5/5] report")
+    t0 = time.perf_counter()
+    near = (demo_eps[closest(lengths, l480)], demo_eps[closest(lengths, l530)])
+    res.observations = observations(res.plays[0][0], res.plays[1][0], window, near)
+    policy_runs = [where(play_deal, i) for i, r in enumerate(runs) if r.method == "policy"]
+    figure_names = figures(out, policy_runs)
+    res.stage_times["report"] = time.perf_counter() - t0
+    res.stage_times["total"] = time.perf_counter() - t_all
+    write_report(out, cfg, res, calibration, reports, tr, teleop_stats, figure_names, demo_eps, window)
+    emit(f"report written to {out / 'report.md'} ({res.stage_times['total']:.0f} s in all)")
+    return res
+
+
+def identify(out: Path, cfg: DemoConfig, emit: Emit) -> CalibrationConfig:
+    from kinova_bcil.calibration.excitation import ExcitationSpec
+    from kinova_bcil.calibration.session import identify_run, run_excitation, to_calibration
+    from kinova_bcil.drivers.sim import registry
+    from kinova_bcil.drivers.sim.config import SimConfig
+
+    noise = 0.05
+    registry.create("identify", SimConfig(tool="none", sensor_noise=[noise] * 6, seed=cfg.seed))
+    try:
+        spec = ExcitationSpec(duration=cfg.identify_duration)
+        session = run_excitation(TransportConfig(channel="identify"), cfg.identify_joints, spec)
+        fits = identify_run(session)
+        cal = to_calibration(session, fits, paper_calibration(), "j2n6s300 (simulated)")
+    finally:
+        registry.release("identify")
+    save_yaml(cal, out / "calibration.yaml")
+    for f in fits:
+        emit(f"      joint {f.joint}: J = {f.J:.4f} kg m^2 (Table I {paper_calibration().inertia[f.joint]:.3f}), "
+             f"D = {f.D:.3f} Nm s/rad, R^2 = {f.r2:.5f}")
+    return cal
+
+
+def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
+            window: tuple[float, float], emit: Emit) -> Path:
+    """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop selection runs (cfg.select_lengths
+    and the cfg.select_change run) most often meet the play condition (cfg.condition() against the demonstrations'
+    strokes, res.reference), safely (no excess-force event, no stop); the mean stroke count, then the mean share of
+    stroke time with the pad down break ties. best.pt when there is nothing to choose from.
+
+    This is model selection by rollouts (as robomimic does), on mop lengths the report does not play at, so the
+    reported runs stay out of the choice."""
+    cands = [(e, model_dir / f"epoch_{e:03d}.pt") for e in sorted(set(cfg.select_epochs))]
+    cands = [(e, p) for e, p in cands if p.exists()]
+    plan = cfg.selection_runs()
+    if len(cands) < 2 or not plan:
+        return model_dir / "best.pt"
+    emit(f"      select: epochs {[e for e, _ in cands]} by closed-loop runs at {', '.join(n for n, _, _ in plan)}")
+    t0 = time.perf_counter()
+    runs = [PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=p, condition=name, epoch=e)
+            for e, p in cands for name, L, change in plan]
+    played = list(zip(runs, play_shares(deal(len(runs), [None] * min(cfg.workers, len(runs))), runs, setup,
+                                        cfg.seed, duration, window, emit), strict=True))
+    n = len(plan)
+    cond = cfg.condition()
+    for e, _ in cands:
+        mine = [p for r, p in played if r.epoch == e]
+        res.selection_runs += [(e, p) for p in mine]
+        res.selection.append(Candidate(
+            epoch=e,
+            contact_mean=float(np.nanmean([nan0(p.strokes.contact_share) for p in mine])),
+            met=sum(meets(p, cond, res.reference) for p in mine),
+            runs=n,
+            excess=int(sum(p.metrics.excess_events for p in mine)),
+            completed=all(p.result.completed for p in mine),
+            strokes_mean=float(np.mean([p.strokes.count for p in mine])),
+        ))
+    best = max(res.selection, key=Candidate.rank)
+    chosen = model_dir / "selected.pt"
+    atomic_write_bytes(chosen, (model_dir / f"epoch_{best.epoch:03d}.pt").read_bytes())
+    res.selected = f"epoch {best.epoch}"
+    res.stage_times["select"] = time.perf_counter() - t0
+    emit(f"      selected epoch {best.epoch}: {best.met} of {n} runs meet the play condition, "
+         f"{best.strokes_mean:.1f} strokes and the pad on the desk {100 * best.contact_mean:.1f}% of stroke time on "
+         f"average, {best.excess} excess-force events")
+    return chosen

@@ -1,0 +1,306 @@
+"""The demo's report folder: report.md, observations.json, metrics.json and the figures."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kinova_bcil.config import CalibrationConfig, default_loop, paper_calibration, paper_gains
+from kinova_bcil.fileio import atomic_write_text
+from kinova_bcil.tasks.demo.analysis import DemoResult, failures, finite, meets, run_entry
+from kinova_bcil.tasks.demo.config import DemoConfig
+
+
+def fmt(x: float, spec: str = ".3g") -> str:
+    return "n/a" if not math.isfinite(x) else format(x, spec)
+
+
+def joint_table(rows: list[tuple[str, Any, str]]) -> list[str]:
+    """A Markdown table with one column per joint: rows of (label, six values, format spec)."""
+    out = ["| | " + " | ".join(f"joint {j}" for j in range(6)) + " |", "| --- " * 7 + "|"]
+    return out + [f"| {label} | " + " | ".join(format(float(v), spec) for v in vals) + " |"
+                  for label, vals, spec in rows]
+
+
+def position_error_lines(res: DemoResult, demo_eps: list[Any], window: tuple[float, float],
+                          cal: CalibrationConfig) -> list[str]:
+    """The report's table of theta_m - theta_s RMS over the stroke phase: demonstrations against policy runs."""
+    from kinova_bcil.tasks.metrics import position_error_rms
+
+    demo = [position_error_rms(ep.time, ep.master.theta, ep.slave.theta, window) for ep in demo_eps]
+    pols = [(p.label.removeprefix("policy "), position_error_rms(p.trace.t, p.trace.theta_m, p.trace.theta_s, window))
+            for p, _ in res.plays]
+    if not demo or not np.all(np.isfinite(np.mean(demo, axis=0))):
+        return []
+    d = np.mean(demo, axis=0)
+    out = ["", "Position error between the master (in play: the network's prediction) and the slave, "
+           "theta_m - theta_s, RMS over the stroke phase (mrad):", ""]
+    out += joint_table([("demonstrations (mean)", 1e3 * d, ".2f")]
+                        + [(f"play {label}", 1e3 * e, ".2f") for label, e in pols])
+    worst = max((float(np.nanmax(e / np.maximum(d, 1e-9))) for _, e in pols), default=float("nan"))
+    if worst > 5:
+        g = paper_gains()
+        jkp = cal.inertia[1] * g.kp[1]  # the law's position gain on joint 1 (Nm/rad)
+        out += ["", f"The policy's prediction strays from the slave up to {worst:.0f} times further than the master "
+                "did in the demonstrations. There the coupling holds the two arms together and the force channel "
+                "moves them; in play such an error drives the slave through the position channel instead "
+                f"(J Kp = {jkp:.0f} Nm/rad on joint 1: 10 mrad pushes as hard as {0.01 * jkp / g.kf[1]:.1f} Nm of "
+                "force sum through the force channel), which "
+                "is how a policy run loses the desk."]
+    return out
+
+
+def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationConfig, reports: list[Any], tr: Any,
+                  teleop_stats: dict[str, float], figures: list[str], demo_eps: list[Any],
+                  window: tuple[float, float]) -> None:
+    from kinova_bcil.tasks.metrics import mopping_metrics
+
+    lines = ["# kinova-bcil demo report", "",
+             f"Simulated Kinova Gen2 pair, Table II gains; {cfg.n_demos} demonstrations; LSTM "
+             f"{cfg.model.num_layers} x {cfg.model.hidden_size}. Metrics over the stroke phase "
+             f"{window[0]:.0f}-{window[1]:.0f} s of each run.", "", "## Stage wall times", "",
+             "| stage | wall time (s) |", "| --- | --- |"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in res.stage_times.items()]
+    lines += ["", "## Identification", "", "| joint | J identified (kg m^2) | J Table I | std. error |",
+              "| --- | --- | --- | --- |"]
+    table_i = paper_calibration().inertia
+    se = cal.inertia_stderr or [float("nan")] * 6
+    for j in range(6):
+        lines.append(f"| {j} | {cal.inertia[j]:.4f} | {table_i[j]:.3f} | {fmt(se[j])} |")
+    lines += ["", "## Demonstrations", "",
+              "| episode | mop (m) | samples | pad on desk (% of run) | stroke length (m) | stroke frequency (Hz) |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    demo_m = []
+    for r, ep in zip(reports, demo_eps, strict=False):
+        xy = np.stack([ep.extras["pad_x"], ep.extras["pad_y"]], axis=1) if "pad_x" in ep.extras else None
+        if xy is not None:
+            m = mopping_metrics(ep.time, ep.extras["pad_force"], xy, window)
+            demo_m.append(m)
+            lines.append(f"| {r.name} | {r.mop_length:.3f} | {r.samples} | {100 * r.contact_share:.1f} | "
+                         f"{fmt(m.stroke_length)} | {fmt(m.stroke_frequency)} |")
+    lines += ["", "## Training", "",
+              f"{tr.epochs_run} epochs in {tr.precision} (precision "
+              f"{cfg.train.precision}), best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
+              f"{tr.best_epoch}{', stopped early' if tr.stopped_early else ''}. Metrics per epoch: "
+              "`model/metrics.csv`.", ""]
+    if tr.val_rms is not None and len(tr.val_rms) == 18:
+        r = np.asarray(tr.val_rms)
+        lines += ["RMS error of the 20 ms predictions on the validation episodes (best.pt), per channel:", ""]
+        lines += joint_table([("theta (mrad)", 1e3 * r[:6], ".2f"), ("dtheta (mrad/s)", 1e3 * r[6:12], ".2f"),
+                               ("tau (Nm)", r[12:], ".3f")])
+        lines.append("")
+    cond = cfg.condition()
+    ref_p, ref_l = res.reference
+    cond_text = (f"at least {cond.min_strokes} complete stroke(s) in the stroke window, mean stroke period and length "
+                 f"within {100 * cond.tolerance:.0f}% of the demonstrations' ({fmt(ref_p)} s, {fmt(ref_l)} m), "
+                 f"the pad on the desk for {100 * cond.contact:.0f}% of stroke time, no excess-force event")
+    if res.demo_strokes:
+        ok = sum(not cond.failures(k, 0, res.reference) for k in res.demo_strokes)
+        shares = [100 * k.contact_share for k in res.demo_strokes]
+        lines += [f"Strokes of the demonstrations (complete in the stroke window): "
+                  f"{', '.join(str(k.count) for k in res.demo_strokes)}; mean period {fmt(ref_p)} s, mean length "
+                  f"{fmt(ref_l)} m; the pad on the desk {fmt(min(shares), '.1f')}-{fmt(max(shares), '.1f')}% of "
+                  "stroke time. "
+                  f"{ok} of {len(res.demo_strokes)} meet the play condition themselves (without the force test).", ""]
+    if res.selection:
+        val = {int(r["epoch"]): float(r["val_mse"]) for r in tr.history}
+        lines += ["## Checkpoint selection", "",
+                  f"Played: **{res.selected}**, chosen among epochs {[c.epoch for c in res.selection]} by "
+                  f"closed-loop runs at {', '.join(n for n, _, _ in cfg.selection_runs())} (none of the lengths "
+                  "reported below): safe and complete first, then the most runs meeting the play condition "
+                  f"({cond_text}), then the most strokes, then the longest mean share.", "",
+                  "| epoch | validation MSE | runs meeting the condition | strokes, mean of the runs | pad on desk, "
+                  "mean of the runs (% of stroke time) | excess-force events | completed |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {c.epoch} | {fmt(val.get(c.epoch, float('nan')), '.4g')} | {c.met} of {c.runs} | "
+                  f"{c.strokes_mean:.1f} | {100 * c.contact_mean:.1f} | {c.excess} | {'yes' if c.completed else 'no'} |"
+                  for c in res.selection]
+        lines.append("")
+    title = "policy beside motion copying" + (" and conventional imitation learning" if res.il_plays else "")
+    lines += [f"## Autonomous mopping: {title}", "",
+              f"The play condition: {cond_text}. Conventional IL is the same network trained on the slave's "
+              "responses alone (predicting its own next response) and played in position form, without the force "
+              "channel; it plays its best checkpoint by validation error.", "",
+              "| run | strokes | stroke period (s) | stroke length (m) | pad on desk (% of stroke time) | pad on desk "
+              "(% of window) | force mean (N) | force peak (N) | excess-force events | meets the condition |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    triples = [(pol, base, *([res.il_plays[i]] if res.il_plays else [])) for i, (pol, base) in enumerate(res.plays)]
+    for group in triples:
+        for p in group:
+            m, k = p.metrics, p.strokes
+            why = failures(p, cond, res.reference)
+            lines.append(f"| {p.label} | {k.count} | {fmt(k.period_mean)} | {fmt(k.length_mean)} | "
+                         f"{fmt(100 * k.contact_share, '.1f')} | {fmt(100 * m.contact_share, '.1f')} | "
+                         f"{fmt(m.force_mean)} | {fmt(m.force_peak)} | {m.excess_events} | "
+                         f"{'yes' if not why else 'no: ' + '; '.join(why)} |")
+    if demo_m:
+        lines += ["", f"Demonstrations for comparison: {fmt(ref_p)} s and {fmt(ref_l)} m a stroke (means over "
+                  f"their strokes); over the window, travel {np.nanmean([m.stroke_length for m in demo_m]):.3f} m "
+                  f"peak to peak at {np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz."]
+    lines += position_error_lines(res, demo_eps, window, cal)
+    steps = round((cfg.play_duration or cfg.operator.duration) / default_loop().network_period)
+    lines += ["", "Network steps whose input lay more than 0.5 (normalised) beyond the training range, and was "
+              "clipped: " + ", ".join(f"{p.label.removeprefix('policy ')} {p.clipped}" for p, _ in res.plays)
+              + f" (of about {steps} per run)."]
+    pol_ok = all(meets(p, cond, res.reference) for p, _ in res.plays)
+    base_ok = all(meets(b, cond, res.reference) for _, b in res.plays)
+    il_text = ""
+    if res.il_plays:
+        il_ok = all(meets(p, cond, res.reference) for p in res.il_plays)
+        il_text = f" Conventional IL: **{'yes' if il_ok else 'no'}**."
+    lines += ["", f"Policy meets the play condition in every run: **{'yes' if pol_ok else 'no'}**. Motion copying: "
+              f"**{'yes' if base_ok else 'no'}**.{il_text}"]
+    if base_ok:
+        lines += ["", "The motion-copying baseline does as well here. Why: the simulated pad is a compliant sponge "
+                  "(3 kN/m) and the four-channel law stays in force on the slave, so a replayed master response "
+                  "that ends a few cm above or below the desk still yields contact through the position and force "
+                  "channels; the world was not tuned to make it fail."]
+    o = res.observations
+    lines += ["", "## The paper's two observations", ""]
+    if o.get("angle_holds") is None:
+        lines.append("Not evaluated: the runs are shorter than the stroke window.")
+    else:
+        lines += observation_lines(o, res, cfg)
+    play_work = res.plays[0][0].result.stats
+    lines += ["", "## Loop timing", "", "| loop | cycle work median (us) | p99 (us) | x real time |",
+              "| --- | --- | --- | --- |",
+              f"| teleoperation (2 arms) | {teleop_stats.get('work_median_us', float('nan')):.0f} | "
+              f"{teleop_stats.get('work_p99_us', float('nan')):.0f} | {teleop_stats.get('realtime_factor', 0):.1f} |",
+              f"| play with the network (1 arm) | {play_work.get('work_median_us', float('nan')):.0f} | "
+              f"{play_work.get('work_p99_us', float('nan')):.0f} | {play_work.get('realtime_factor', 0):.1f} |",
+              "", "## Figures", ""]
+    lines += [f"![{f}]({f})" for f in figures]
+    clips = [p for pair in res.plays for p in pair if p.video is not None]
+    lines += ["", "## Clips", ""]
+    lines += [f"- {p.label}: ![{p.video.name}]({p.video.name})" for p in clips if p.video is not None] or [
+        "No clips: this machine has no offscreen OpenGL (EGL or OSMesa; scripts/setup.sh names the package)."]
+    lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`"
+              + (", `model_il/` (conventional IL)" if res.il_plays else "")
+              + ", `play*.h5`, `observations.json`, `metrics.json` (every run's figures).", ""]
+    atomic_write_text(out / "report.md", "\n".join(lines))
+    atomic_write_text(out / "observations.json", json.dumps(
+        {"stage_times": res.stage_times, "observations": o,
+         "plays": [{"label": p.label, **p.metrics.as_dict()} for pair in res.plays for p in pair]}, indent=2))
+    write_metrics_json(out / "metrics.json", cfg, res, demo_eps)
+
+
+def observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> list[str]:
+    """The report's items on the paper's observations, each with its explanation under it."""
+    lines = []
+    how = ("each run's strokes resampled onto a common phase axis and averaged, then the two mean strokes compared"
+           if o.get("angle_aligned") == "phase" else
+           "sample by sample over the stroke window, since a run has no complete stroke to align by phase")
+    lines.append(
+        f"1. Angle responses at 480 and 530 mm are close: largest RMS difference / stroke amplitude over the "
+        f"moving joints = {o['angle_ratio']:.3f} (criterion < 0.25; {how}): "
+        f"**{'holds' if o['angle_holds'] else 'does not hold'}**. "
+        f"RMS differences (rad): {np.round(o['angle_rms_diff'], 4).tolist()}; stroke amplitudes (rad): "
+        f"{np.round(o['angle_stroke_amplitude'], 4).tolist()}."
+    )
+    if o.get("angle_aligned") == "phase":
+        def num(key: str) -> str:
+            v = o.get(key)
+            return fmt(float(v)) if v is not None else "n/a"
+
+        lines.append(
+            f"   Strokes compared: {o['strokes_480']} at 480 mm, {o['strokes_530']} at 530 mm. The shape alone (each "
+            f"mean stroke less its own mean): {num('angle_shape_ratio')}. In the two demonstrations nearest the "
+            f"lengths, the same measure gives {num('demo_angle_ratio')} (shape alone {num('demo_angle_shape_ratio')})."
+        )
+    elif not o["angle_holds"]:
+        f480 = res.plays[0][0].metrics.stroke_frequency
+        f530 = res.plays[1][0].metrics.stroke_frequency
+        lines.append(
+            "   Why: the two autonomous runs are not aligned in time and one has no complete stroke. Nothing clocks "
+            f"the policy's strokes but its own state, and here they ran at {f480:.3f} Hz at 480 mm and {f530:.3f} Hz "
+            "at 530 mm, so a sample-by-sample difference compares different phases of a stroke."
+        )
+    a480, a530 = o.get("tau1_amp_strokes_480") or [], o.get("tau1_amp_strokes_530") or []
+    if o.get("torque_per_stroke"):
+        lines.append(
+            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm, stroke by stroke: "
+            f"{np.round(a480, 2).tolist()} Nm against {np.round(a530, 2).tolist()} Nm (means {np.mean(a480):.2f} vs "
+            f"{np.mean(a530):.2f} Nm): **{'holds' if o['torque_holds'] else 'does not hold'}**."
+        )
+        d480, d530 = o.get("demo_tau1_amp_strokes_480") or [], o.get("demo_tau1_amp_strokes_530") or []
+        if d480 and d530:
+            larger = "larger" if np.mean(d480) > np.mean(d530) else "not larger"
+            lines.append(f"   In the demonstrations nearest the two lengths: means {np.mean(d480):.2f} vs "
+                         f"{np.mean(d530):.2f} Nm a stroke ({larger} at the shorter mop).")
+    else:
+        lines.append(
+            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm: {o['tau1_amp_480']:.3f} Nm vs "
+            f"{o['tau1_amp_530']:.3f} Nm over the window (means {o['tau1_mean_480']:.3f} vs "
+            f"{o['tau1_mean_530']:.3f} Nm; a run has no complete stroke to measure stroke by stroke): "
+            f"**{'holds' if o['torque_holds'] else 'does not hold'}**."
+        )
+    if not o["torque_holds"]:
+        lines.append("   Why: " + torque_why(o))
+    reach = cfg.operator.approach_time
+    c480, c530 = o.get("first_contact_480", float("nan")), o.get("first_contact_530", float("nan"))
+    touched = math.isfinite(c530) and c530 < reach
+    lines.append(
+        f"3. At 530 mm the mop touches the desk while the arm is still reaching the posture (the paper's did): the "
+        f"pad first touched at {fmt(c530, '.1f')} s at 530 mm and {fmt(c480, '.1f')} s at 480 mm, the reach "
+        f"ending at {reach:.0f} s and the strokes starting at {cfg.operator.strokes_start:.0f} s: "
+        f"**{'it does' if touched else 'it does not'}**."
+    )
+    return lines
+
+
+def torque_why(o: dict[str, Any]) -> str:
+    """Why joint 1's torque amplitude is not larger at 480 mm in play, from the run's own numbers."""
+    text = (
+        "joint 1's torque carries both the push on the pad and the strokes along the desk, and the two policy runs "
+        f"did both differently: pad force {o['force_mean_480']:.1f} N at 480 mm against {o['force_mean_530']:.1f} N "
+        f"at 530 mm (means), strokes at {o['stroke_frequency_480']:.3f} against {o['stroke_frequency_530']:.3f} Hz."
+    )
+    d480, d530 = o.get("demo_tau1_amp_480"), o.get("demo_tau1_amp_530")
+    if d480 is None or d530 is None or not (math.isfinite(d480) and math.isfinite(d530)):
+        return text + " See the torque figures."
+    l480, l530 = (1000 * x for x in o["demo_lengths"])
+    text += (f" In the demonstrations nearest the two lengths ({l480:.0f} and {l530:.0f} mm), where one operator "
+             f"drove both the same way, the amplitude is {d480:.2f} against {d530:.2f} Nm: ")
+    if d480 > d530:
+        return text + ("the observation holds there, and the policy's two runs differ by their own way of pressing "
+                       "and stroking more than the mop's length changes the torque. See the torque figures.")
+    return text + ("it does not hold there either: in this world the length moves joint 1's torque amplitude by less "
+                   "than one demonstration differs from the next (each draws its own stroke length, period and "
+                   "pressing force). See the torque figures.")
+
+
+def write_metrics_json(path: Path, cfg: DemoConfig, res: DemoResult, demo_eps: list[Any]) -> None:
+    """Every run of the demo in one machine-readable file: demonstrations, selection runs and reported runs."""
+    cond = cfg.condition()
+    runs: list[dict[str, Any]] = []
+    for ep, k in zip(demo_eps, res.demo_strokes, strict=False):
+        runs.append({"role": "demonstration", "method": "teleoperation", "label": str(ep.name), "seed": cfg.seed,
+                     "mop_length": float(ep.mop_length), "change": None,
+                     "meets_condition": not cond.failures(k, 0, res.reference), **k.as_dict()})
+    runs += [run_entry(p, "select", cfg.seed, cond, res.reference, epoch=e) for e, p in res.selection_runs]
+    played = [p for pair in res.plays for p in pair] + res.il_plays
+    runs += [run_entry(p, "play", cfg.seed, cond, res.reference) for p in played]
+    doc = {"condition": {"min_strokes": cond.min_strokes, "tolerance": cond.tolerance, "contact": cond.contact,
+                         "reference_period": res.reference[0], "reference_length": res.reference[1]},
+           "selected": res.selected, "runs": runs}
+    atomic_write_text(path, json.dumps(finite(doc), indent=2, allow_nan=False))
+
+
+def figures(out: Path, policy_runs: list[tuple[Path, int]]) -> list[str]:
+    """The paper's figures 5-8: angle and torque of the policy runs at 480 mm, 530 mm and through the change, each
+    given as (play file, episode index)."""
+    from kinova_bcil.recording.plot import plot_episode
+    from kinova_bcil.recording.reader import read_episode
+
+    names = []
+    for (f, idx), tag in zip(policy_runs, ("480", "530", "480_to_530"), strict=True):
+        ep = read_episode(f, idx)
+        for what, fig in (("theta", "angle"), ("tau", "torque")):
+            name = f"fig_{fig}_{tag}.png"
+            plot_episode(ep, out / name, what=(what,))
+            names.append(name)
+    return names

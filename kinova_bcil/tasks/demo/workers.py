@@ -1,0 +1,239 @@
+"""The demo's simulator work in processes: typed job records, the two job functions, and one order-keeping map.
+
+Lock-step episodes are independent, so a stage's episodes or runs are dealt round-robin to `workers` processes
+(spawned: a fresh simulator registry and no inherited locks), each recording its share into its own file. The map
+gives the results back in the order of the items, whichever process ran them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import multiprocessing as mp
+import queue
+import warnings
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Protocol, TypeVar
+
+from kinova_bcil.config import TransportConfig
+from kinova_bcil.errors import BcilError
+from kinova_bcil.tasks.experiment import PlayReport, play_run
+from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.session import ControlSetup
+
+Emit = Callable[[str], None]
+Tick = Callable[[str, int, int], None]  # (what, done, total), for progress bars
+TICK: contextvars.ContextVar[Tick | None] = contextvars.ContextVar("bcil_demo_tick", default=None)
+
+Arr = Any
+Method = Literal["policy", "baseline", "il"]
+
+
+class Job(Protocol):
+    def items(self) -> int:
+        """How many episodes or runs the job holds: one progress line each."""
+        ...
+
+
+J = TypeVar("J", bound=Job)
+R = TypeVar("R")
+
+
+@dataclass(frozen=True)
+class RecordJob:
+    """One process's share of the demonstrations, recorded into `path`."""
+
+    path: Path
+    lengths: list[float]  # mop length of each demonstration (m)
+    operators: list[OperatorConfig]
+    setup: ControlSetup
+    seed: int
+    slave_push: tuple[float, float] | None  # (std N, correlation time s), see DemoConfig.slave_push
+
+    def items(self) -> int:
+        return len(self.lengths)
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: a run is itself, a key by identity (its arrays do not hash)
+class PlayRun:
+    """One autonomous run: a policy's or conventional IL's checkpoint, or a recorded master response to replay."""
+
+    label: str
+    method: Method
+    mop_length: float  # m
+    change: tuple[float, ...] | None  # (t s, length m, ramp s): the handle changes length during the run
+    checkpoint: Path | None = None  # policy and il
+    replay: tuple[Arr, Arr, Arr] | None = None  # baseline: master theta rad, dtheta rad/s, tau Nm, each (N, 6)
+    condition: str = ""  # the reported condition ("480 mm"), or the selection plan's name
+    epoch: int | None = None  # the candidate checkpoint's epoch, for selection runs
+
+
+@dataclass(frozen=True)
+class PlayJob:
+    """One process's share of the play runs, recorded into `path` (not at all when None)."""
+
+    path: Path | None
+    runs: list[PlayRun]
+    setup: ControlSetup
+    seed: int
+    duration: float  # s
+    window: tuple[float, float]  # the stroke phase (s), where the metrics are taken
+
+    def items(self) -> int:
+        return len(self.runs)
+
+
+def record_job(job: RecordJob, emit: Emit) -> list[Any]:
+    """Record a share of the demonstrations; one line per finished episode."""
+    from kinova_bcil.tasks.record import RecordPlan, record_simulated
+
+    plan = RecordPlan(out=job.path, episodes=len(job.lengths), mop_lengths=job.lengths, duration=None,
+                      seed=job.seed, resume=False, realtime=False, operators=job.operators,
+                      slave_push=job.slave_push)
+    return record_simulated(
+        plan, job.setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
+        on_done=lambda r: emit(
+            f"      {job.path.name}/{r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, pad on desk "
+            f"{100 * r.contact_share:.0f}% of the run, {r.stats.get('realtime_factor', 0):.1f}x real time"
+        ),
+    )
+
+
+def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
+    """Play a share of the runs, each the next episode of job.path; one line per finished run."""
+    from kinova_bcil.learning.policy import Policy
+    from kinova_bcil.recording.writer import RecordingFile
+
+    out: list[PlayReport] = []
+    with contextlib.ExitStack() as stack:
+        rec = stack.enter_context(RecordingFile(job.path)) if job.path is not None else None
+        for run in job.runs:
+            policy = (Policy.load(run.checkpoint, backend="fast", deferred=True)
+                      if run.checkpoint is not None else None)
+            with warnings.catch_warnings():
+                # the policy warns once per run when its input leaves the training range; the count goes into the
+                # run's line and the report instead of a warning per run on the console
+                warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
+                pr = play_run(job.setup, run.mop_length, job.duration, predictor=policy, replay=run.replay,
+                              change=run.change, label=run.label, window=job.window,
+                              video=clip(job.path, run.label, job.window, run.change, job.duration),
+                              force_channel=run.method != "il", record=rec, seed=job.seed, notes=run.label)
+            m, k = pr.metrics, pr.strokes
+            clipped = f", input clipped on {pr.clipped} network steps" if policy is not None else ""
+            emit(f"      {run.label}: {k.count} strokes, period {k.period_mean:.1f} s, length {k.length_mean:.3f} m, "
+                 f"pad on desk {100 * k.contact_share:.1f}% of stroke time, force mean {m.force_mean:.1f} N, peak "
+                 f"{m.force_peak:.1f} N, {m.excess_events} excess-force events{clipped}")
+            out.append(pr)
+    return out
+
+
+CLIP_FPS, CLIP_SIZE, CLIP_SECONDS = 10.0, (320, 240), 10.0  # one stroke of the paper's operator
+
+
+def clip(play_file: Path | None, label: str, window: tuple[float, float], change: tuple[float, ...] | None,
+         duration: float) -> Any:
+    """The report's clip of a play run (None for selection runs, or where no offscreen OpenGL exists): a GIF of
+    up to CLIP_SECONDS of the stroke phase from its start, or from the length change of a change run."""
+    from kinova_bcil.tasks.video import VideoSpec, gl_available
+
+    if play_file is None or gl_available() is None:
+        return None
+    start = change[0] if change else window[0]
+    end = min(start + CLIP_SECONDS, window[1], duration)
+    if end <= start:
+        return None
+    slug = label.split(" (")[0].replace(" -> ", " to ").replace(" ", "_")
+    return VideoSpec(Path(play_file).parent / f"clip_{slug}.gif", CLIP_FPS, CLIP_SIZE, (start, end),
+                     title=label.split(" (")[0])
+
+
+@dataclass(frozen=True)
+class Share:
+    """Which items (by their index in the stage's list) a process got, and where it records them."""
+
+    indices: list[int]
+    path: Path | None
+
+
+def deal(n_items: int, paths: Sequence[Path | None]) -> list[Share]:
+    """Items round-robin over the processes: process w gets items w, w + n, w + 2n, ... and records to paths[w]."""
+    n = len(paths)
+    return [Share(list(range(w, n_items, n)), p) for w, p in enumerate(paths)]
+
+
+def gather(shares: Sequence[Share], results: Sequence[Sequence[R]]) -> list[R]:
+    """The processes' results back in the order of the items."""
+    by_item = {i: r for share, rs in zip(shares, results, strict=True) for i, r in zip(share.indices, rs, strict=True)}
+    return [by_item[i] for i in sorted(by_item)]
+
+
+def where(shares: Sequence[Share], item: int) -> tuple[Path, int]:
+    """The file an item was recorded into and its episode index there."""
+    for share in shares:
+        if item in share.indices and share.path is not None:
+            return share.path, share.indices.index(item)
+    raise ValueError(f"item {item} was not recorded")
+
+
+def play_shares(shares: Sequence[Share], runs: Sequence[PlayRun], setup: ControlSetup, seed: int, duration: float,
+                window: tuple[float, float], emit: Emit) -> list[PlayReport]:
+    """Play `runs`, dealt over `shares`; the reports in the order of the runs."""
+    jobs = [PlayJob(s.path, [runs[i] for i in s.indices], setup, seed, duration, window) for s in shares]
+    return gather(shares, map_in_processes(play_job, jobs, emit, "runs"))
+
+
+_LOG: Any = None  # a worker process's queue of progress lines to the parent
+
+
+def _init_worker(log: Any) -> None:
+    global _LOG
+    _LOG = log
+
+
+def _in_worker(fn: Callable[[Any, Emit], list[Any]], job: Any) -> list[Any]:
+    return fn(job, _LOG.put)
+
+
+def map_in_processes(fn: Callable[[J, Emit], list[R]], jobs: Sequence[J], emit: Emit, what: str) -> list[list[R]]:
+    """fn(job, emit) for each job, each in its own spawned process (in this one when there is one job); the
+    results in the order of the jobs. Every progress line a worker sends is one finished episode or run (a tick).
+
+    :raises BcilError: a job raised (its first line, naming the worker) or a worker process died.
+    """
+    tick, total, done = TICK.get(), sum(j.items() for j in jobs), 0
+
+    def say(line: str) -> None:
+        nonlocal done
+        emit(line)
+        done += 1
+        if tick is not None:
+            tick(what, done, total)
+
+    if len(jobs) == 1:
+        return [fn(jobs[0], say)]
+    ctx = mp.get_context("spawn")
+    log = ctx.Queue()
+    try:
+        with ProcessPoolExecutor(len(jobs), mp_context=ctx, initializer=_init_worker, initargs=(log,)) as ex:
+            futs: list[Future[list[R]]] = [ex.submit(_in_worker, fn, job) for job in jobs]
+            while not all(f.done() for f in futs):
+                with contextlib.suppress(queue.Empty):
+                    say(log.get(timeout=0.2))
+                failed = [w for w, f in enumerate(futs) if f.done() and f.exception() is not None]
+                if failed:
+                    for f in futs:
+                        f.cancel()
+                    e = futs[failed[0]].exception()
+                    if isinstance(e, BrokenProcessPool):
+                        raise BcilError(f"demo worker {failed[0]} died (killed, or out of memory)")
+                    raise BcilError(f"demo worker {failed[0]}: {type(e).__name__}: {e}")
+            with contextlib.suppress(queue.Empty):  # the lines still on their way
+                while done < total:
+                    say(log.get(timeout=5.0))
+            return [f.result() for f in futs]
+    finally:
+        log.close()
