@@ -136,6 +136,8 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     for path in sorted(out.glob("play*.h5")):
         with h5py.File(path, "r") as f:
             n_played += len(f["episodes"])
+            # autonomous runs, as bcil play records them: `bcil train` leaves them out unless asked
+            assert {f["episodes"][e].attrs["kind"] for e in f["episodes"]} == {"play"}
     assert n_played == 9  # policy, motion copying and conventional IL at three conditions; not the selection runs
     # every run's figures in strict JSON: 2 demonstrations, 2 epochs x 2 selection runs, 3 methods x 3 conditions
     doc = json.loads((out / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))

@@ -121,7 +121,8 @@ def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
                 pr = play_run(job.setup, run.mop_length, job.duration, predictor=policy, replay=run.replay,
                               change=run.change, label=run.label, window=job.window,
                               video=clip(job.path, run.label, job.window, run.change, job.duration),
-                              force_channel=run.method != "il", record=rec, seed=job.seed, notes=run.label)
+                              force_channel=run.method != "il", record=rec, seed=job.seed, notes=run.label,
+                              kind="play")  # as bcil play records it: training leaves it out unless asked
             m, k = pr.metrics, pr.strokes
             clipped = f", input clipped on {pr.clipped} network steps" if policy is not None else ""
             emit(f"      {run.label}: {k.count} strokes, period {k.period_mean:.1f} s, length {k.length_mean:.3f} m, "
