@@ -4,7 +4,8 @@
 denormalises the predicted (theta_m_hat, dtheta_m_hat, tau_m_hat). Three interchangeable backends:
 
 - "torch": the trained nn.Module, one step, torch.inference_mode, oneDNN switched off around the call. oneDNN is fast
-  for batched training but its per-call setup dominates a batch-1, one-step call (about 4x slower measured).
+  for batched training but its per-call setup dominates a batch-1, one-step call
+  (`python benchmarks/bench_learning.py` times both, its policy table).
 - "fast": the same maths as four fused LSTM cells in numpy float32, all buffers preallocated. Each layer is one
   matrix-vector product [W_ih | W_hh | b] @ [x; h; 1] and one tanh over the four gates: the sigmoid gates use
   sigmoid(z) = (tanh(z / 2) + 1) / 2 with the 1/2 folded into the weights, so there is no exp and no extra pass.

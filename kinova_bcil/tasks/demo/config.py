@@ -24,17 +24,15 @@ class DemoConfig(BaseModel):
     posture_clearance: tuple[float, float] | None = Field(
         default=(0.005, 0.04),
         description="where each demonstrator ends its reach: the pad this far above the desk, drawn per "
-        "demonstration between the two (m); None: the operator's own posture_clearance. With the gap always 5 mm "
-        "the demonstrations never showed the search for the desk that a short mop needs in play",
+        "demonstration between the two (m); None: the operator's own posture_clearance. A drawn gap shows the "
+        "search for the desk that a short mop needs in play (docs/demo.md, record)",
     )
     slave_push: tuple[float, float] | None = Field(
         default=(12.0, 1.0),
         description="a random push on the slave's grasp point while each demonstration is recorded: standard "
         "deviation (N, per axis) and correlation time (s); None: no push. Noise injected into the demonstrations "
-        "(DART): they then show the operator pulling a slave back that was pushed off its path, as a policy's "
-        "slave drifts in play. Without it the policy at 530 mm oscillated through its reach and kept the pad down "
-        "87.8% of stroke time; with 6 N 91.2-95.3%, with 9 and 12 N 100% for every candidate epoch, and at 480 mm "
-        "12 N did best (docs/demo.md)",
+        "(DART), so that they show the way back that a policy's drifting slave needs in play (figures per push "
+        "size: docs/demo.md)",
     )
     model: ModelConfig = Field(default_factory=ModelConfig, description="LSTM sizes (paper: 4 x 200)")
     data: DataConfig = Field(
@@ -46,24 +44,19 @@ class DemoConfig(BaseModel):
             max_epochs=24, patience=8, precision="auto", clip_grad=1.0, lr_schedule="cosine", input_noise=0.1
         ),
         description="training: batches of 100 series; bf16 autocast (float32 weights) where the CPU runs it "
-        "(auto: a probe at start; float32 elsewhere); "
-        "clipped gradients and a cosine decay, without which the closed-loop policy varied from run to run; "
-        "Gaussian input noise (std 0.1 in normalised units, 5% of each channel's range), without which the "
-        "network mostly copies its input (master ~ slave) and in play, where that input follows its own last "
-        "output, strokes at a third of the demonstrations' rate. On the selection runs (lengths the report does "
-        "not play), epochs 20-24 kept the pad down 90.8% on average with 0.1, 87.0% with 0.05, 75.7% with 0.2",
+        "(auto: a probe at start; float32 elsewhere); clipped gradients and a cosine decay, so that the "
+        "closed-loop policy does not vary from run to run; Gaussian input noise (std 0.1 in normalised units), so "
+        "that the network does not learn to copy its input (figures: docs/demo.md, settings)",
     )
     select_epochs: list[int] = Field(
         default=[20, 21, 22, 23, 24],
-        description="checkpoints to choose from by closed-loop runs before play (epochs); [] plays best.pt. The "
-        "validation MSE of 20 ms predictions did not rank policies by how they mop (a lower one played worse), and "
-        "neighbouring epochs, alike offline, can mop 10 points apart",
+        description="checkpoints to choose from by closed-loop runs before play (epochs); [] plays best.pt. "
+        "The validation MSE of 20 ms predictions does not rank policies by how they mop (docs/demo.md, settings)",
     )
     select_lengths: list[float] = Field(
         default=[0.46, 0.49, 0.505, 0.52, 0.55],
-        description="mop lengths of the selection runs (m): across the range, none of the reported play lengths. "
-        "Three lengths ranked the candidates by luck: one run's pad-on-desk share moves by about 10 points with "
-        "the candidate, so a checkpoint has to do well on many",
+        description="mop lengths of the selection runs (m): across the range, none of the reported play lengths; "
+        "one run is a noisy draw, so a checkpoint has to do well on many (docs/demo.md, settings)",
     )
     select_change: tuple[float, float] | None = Field(
         default=(0.47, 0.52),
@@ -77,8 +70,8 @@ class DemoConfig(BaseModel):
     stroke_tolerance: float = Field(
         default=0.25, gt=0,
         description="the play condition: a run's mean stroke period and length within this share of the "
-        "demonstrations' (1); it also needs operator.n_strokes complete strokes in the stroke window. Contact "
-        "alone rewarded a policy that pressed and barely moved (0.031 Hz against the demonstrations' 0.100 Hz)",
+        "demonstrations' (1); it also needs operator.n_strokes complete strokes in the stroke window, since "
+        "contact alone rewards a policy that presses and barely moves (docs/demo.md)",
     )
     conventional_il: bool = Field(
         default=True,
