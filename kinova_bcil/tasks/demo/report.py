@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import string
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +16,22 @@ from kinova_bcil.config import CalibrationConfig, default_loop, paper_calibratio
 from kinova_bcil.fileio import atomic_write_text
 from kinova_bcil.tasks.demo.analysis import DemoResult, failures, finite, meets, run_entry
 from kinova_bcil.tasks.demo.config import DemoConfig
+
+
+@functools.cache
+def _prose_blocks() -> dict[str, str]:
+    """prose.md's blocks by name: each block's lines joined with spaces (see the file's own note)."""
+    text = resources.files("kinova_bcil.tasks.demo").joinpath("prose.md").read_text(encoding="utf-8")
+    blocks: dict[str, str] = {}
+    for chunk in text.split("\n@@ ")[1:]:
+        name, _, body = chunk.partition("\n")
+        blocks[name.strip()] = " ".join(ln.rstrip() for ln in body.strip("\n").splitlines() if ln.strip())
+    return blocks
+
+
+def prose(name: str, **values: str) -> str:
+    """A paragraph of prose.md with the run's numbers filled in (values already formatted)."""
+    return string.Template(_prose_blocks()[name]).substitute(values)
 
 
 def fmt(x: float, spec: str = ".3g") -> str:
@@ -45,12 +64,8 @@ def position_error_lines(res: DemoResult, demo_eps: list[Any], window: tuple[flo
     if worst > 5:
         g = paper_gains()
         jkp = cal.inertia[1] * g.kp[1]  # the law's position gain on joint 1 (Nm/rad)
-        out += ["", f"The policy's prediction strays from the slave up to {worst:.0f} times further than the master "
-                "did in the demonstrations. There the coupling holds the two arms together and the force channel "
-                "moves them; in play such an error drives the slave through the position channel instead "
-                f"(J Kp = {jkp:.0f} Nm/rad on joint 1: 10 mrad pushes as hard as {0.01 * jkp / g.kf[1]:.1f} Nm of "
-                "force sum through the force channel), which "
-                "is how a policy run loses the desk."]
+        out += ["", prose("prediction_strays", worst=f"{worst:.0f}", jkp=f"{jkp:.0f}",
+                          force_sum=f"{0.01 * jkp / g.kf[1]:.1f}")]
     return out
 
 
@@ -122,9 +137,7 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
         lines.append("")
     title = "policy beside motion copying" + (" and conventional imitation learning" if res.il_plays else "")
     lines += [f"## Autonomous mopping: {title}", "",
-              f"The play condition: {cond_text}. Conventional IL is the same network trained on the slave's "
-              "responses alone (predicting its own next response) and played in position form, without the force "
-              "channel; it plays its best checkpoint by validation error.", "",
+              prose("mopping_intro", condition=cond_text), "",
               "| run | strokes | stroke period (s) | stroke length (m) | pad on desk (% of stroke time) | pad on desk "
               "(% of window) | force mean (N) | force peak (N) | excess-force events | meets the condition |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -155,10 +168,7 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
     lines += ["", f"Policy meets the play condition in every run: **{'yes' if pol_ok else 'no'}**. Motion copying: "
               f"**{'yes' if base_ok else 'no'}**.{il_text}"]
     if base_ok:
-        lines += ["", "The motion-copying baseline does as well here. Why: the simulated pad is a compliant sponge "
-                  "(3 kN/m) and the four-channel law stays in force on the slave, so a replayed master response "
-                  "that ends a few cm above or below the desk still yields contact through the position and force "
-                  "channels; the world was not tuned to make it fail."]
+        lines += ["", prose("baseline_does_as_well")]
     o = res.observations
     lines += ["", "## The paper's two observations", ""]
     if o.get("angle_holds") is None:
@@ -177,7 +187,7 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
     clips = [p for pair in res.plays for p in pair if p.video is not None]
     lines += ["", "## Clips", ""]
     lines += [f"- {p.label}: ![{p.video.name}]({p.video.name})" for p in clips if p.video is not None] or [
-        "No clips: this machine has no offscreen OpenGL (EGL or OSMesa; scripts/setup.sh names the package)."]
+        prose("no_clips")]
     lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`"
               + (", `model_il/` (conventional IL)" if res.il_plays else "")
               + ", `play*.h5`, `observations.json`, `metrics.json` (every run's figures).", ""]
@@ -214,11 +224,7 @@ def observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> li
     elif not o["angle_holds"]:
         f480 = res.plays[0][0].metrics.stroke_frequency
         f530 = res.plays[1][0].metrics.stroke_frequency
-        lines.append(
-            "   Why: the two autonomous runs are not aligned in time and one has no complete stroke. Nothing clocks "
-            f"the policy's strokes but its own state, and here they ran at {f480:.3f} Hz at 480 mm and {f530:.3f} Hz "
-            "at 530 mm, so a sample-by-sample difference compares different phases of a stroke."
-        )
+        lines.append(prose("angle_not_aligned", f480=f"{f480:.3f}", f530=f"{f530:.3f}"))
     a480, a530 = o.get("tau1_amp_strokes_480") or [], o.get("tau1_amp_strokes_530") or []
     if o.get("torque_per_stroke"):
         lines.append(
@@ -254,23 +260,14 @@ def observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> li
 
 def torque_why(o: dict[str, Any]) -> str:
     """Why joint 1's torque amplitude is not larger at 480 mm in play, from the run's own numbers."""
-    text = (
-        "joint 1's torque carries both the push on the pad and the strokes along the desk, and the two policy runs "
-        f"did both differently: pad force {o['force_mean_480']:.1f} N at 480 mm against {o['force_mean_530']:.1f} N "
-        f"at 530 mm (means), strokes at {o['stroke_frequency_480']:.3f} against {o['stroke_frequency_530']:.3f} Hz."
-    )
+    text = prose("torque_why", force480=f"{o['force_mean_480']:.1f}", force530=f"{o['force_mean_530']:.1f}",
+                 freq480=f"{o['stroke_frequency_480']:.3f}", freq530=f"{o['stroke_frequency_530']:.3f}")
     d480, d530 = o.get("demo_tau1_amp_480"), o.get("demo_tau1_amp_530")
     if d480 is None or d530 is None or not (math.isfinite(d480) and math.isfinite(d530)):
-        return text + " See the torque figures."
+        return text + " " + prose("torque_see_figures")
     l480, l530 = (1000 * x for x in o["demo_lengths"])
-    text += (f" In the demonstrations nearest the two lengths ({l480:.0f} and {l530:.0f} mm), where one operator "
-             f"drove both the same way, the amplitude is {d480:.2f} against {d530:.2f} Nm: ")
-    if d480 > d530:
-        return text + ("the observation holds there, and the policy's two runs differ by their own way of pressing "
-                       "and stroking more than the mop's length changes the torque. See the torque figures.")
-    return text + ("it does not hold there either: in this world the length moves joint 1's torque amplitude by less "
-                   "than one demonstration differs from the next (each draws its own stroke length, period and "
-                   "pressing force). See the torque figures.")
+    text += " " + prose("torque_demos", l480=f"{l480:.0f}", l530=f"{l530:.0f}", d480=f"{d480:.2f}", d530=f"{d530:.2f}")
+    return text + " " + prose("torque_holds_in_demos" if d480 > d530 else "torque_fails_in_demos")
 
 
 def write_metrics_json(path: Path, cfg: DemoConfig, res: DemoResult, demo_eps: list[Any]) -> None:
