@@ -152,13 +152,13 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
         emit(f"[1/4] demonstrations: {len(files)} file(s) and the calibration of {demos}")
         return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
     from kinova_bcil.tasks.demo.pipeline import identify
-    from kinova_bcil.tasks.mopping import demo_operators
+    from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
 
     d = cfg.demo
     emit(f"[1/4] identify and record {d.n_demos} demonstrations")
     cal = identify(out, d, emit)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
-    lengths = [float(x) for x in np.linspace(d.demo_lengths[0], d.demo_lengths[1], d.n_demos)]
+    lengths = spread_lengths(d.n_demos, *d.demo_lengths)
     ops = demo_operators(d.n_demos, d.seed, d.operator, d.posture_clearance)
     w = min(cfg.workers, d.n_demos)
     files = [out / f"demos_{k}.h5" for k in range(w)]

@@ -61,9 +61,9 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     setup = ControlSetup(paper_gains(), calibration, loop, arm)
 
     # 2. record ------------------------------------------------------------------------------------------------
-    from kinova_bcil.tasks.mopping import demo_operators
+    from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
 
-    lengths = [float(x) for x in np.linspace(cfg.demo_lengths[0], cfg.demo_lengths[1], cfg.n_demos)]
+    lengths = spread_lengths(cfg.n_demos, *cfg.demo_lengths)
     operators = demo_operators(cfg.n_demos, cfg.seed, cfg.operator, cfg.posture_clearance)
     workers = min(cfg.workers, cfg.n_demos)
     demo_files = [out / (f"demos_{w}.h5" if workers > 1 else "demos.h5") for w in range(workers)]
