@@ -13,14 +13,26 @@ from types import TracebackType
 from typing import Any
 
 import can
+import can.util
 
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.errors import TransportError
 
+# The project's own interfaces (pyproject's can.interface entry points), registered here too so that a checkout run
+# through PYTHONPATH, whose installed metadata may predate an interface, still finds them.
+OWN_INTERFACES = {
+    "kinova-sim": ("kinova_bcil.drivers.sim.bus", "KinovaSimBus"),
+    "kinova-usb": ("kinova_bcil.drivers.kinova_sdk.usb_bus", "KinovaUsbBus"),
+}
+for _name, _target in OWN_INTERFACES.items():
+    can.interfaces.BACKENDS.setdefault(_name, _target)
+if not set(OWN_INTERFACES) <= can.util.VALID_INTERFACES:  # can.Bus validates names against this frozen copy
+    can.util.VALID_INTERFACES = can.util.VALID_INTERFACES | frozenset(OWN_INTERFACES)
+
 
 def available_interfaces() -> list[str]:
     """The python-can interface names known on this machine, built-in and from plugins."""
-    names = set(can.interfaces.VALID_INTERFACES)
+    names = set(can.interfaces.VALID_INTERFACES) | set(OWN_INTERFACES)
     try:
         names.update(ep.name for ep in entry_points(group="can.interface"))
     except Exception:  # a broken plugin must not stop us listing the rest

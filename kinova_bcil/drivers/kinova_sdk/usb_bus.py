@@ -1,0 +1,237 @@
+"""`kinova-usb`: a python-can interface over Kinova's SDK RS-485 pass-through, so KinovaGen2 drives a real arm.
+
+    can.Bus(interface="kinova-usb", channel="PJ00900006153440001", confirm_rs485=True, sdk_dir="/opt/kinova/lib")
+
+opens the SDK, makes the arm with that serial the active device and activates RS-485 on it. **Activating RS-485
+switches the arm's base off until the arm is power-cycled**: the joystick, the high-level API and the base's
+protections (its joint, speed and torque limits, its collision checks) no longer act, only the host's do. So the
+bus refuses to open without `confirm_rs485=True` (the CLI's --confirm-rs485).
+
+Frames map to RS485_Message generically, with no knowledge of the message set: arbitration id bits 16-27 are the
+command, 8-15 the source, 0-7 the destination, and the 16 data bytes are the message's payload (a shorter frame is
+zero-padded; a longer one, such as a 32-byte group command, cannot cross RS-485 and is refused).
+
+Batching: the SDK's write takes up to 50 messages a call (one USB packet carries 3), so sends are kept and written
+together: when `batch` of them wait (default 6, one per joint: a cycle's command burst), when the host starts to
+read (a request then its replies), or on flush_tx_buffer() / shutdown. A read takes every message waiting, up to
+50 a call, and polls every `poll_interval` seconds until its timeout. An RS-485 timeout (1020) from a read is "no
+message yet"; any other error of the SDK is a CanOperationError naming Kinova's code, which the Transport turns
+into a TransportError (the runner stops every arm).
+
+The SDK holds one active device per process. Two buses in one process take turns (SetActiveDevice before each
+call when the other arm was active); the real SDK's behaviour when switching in RS-485 mode is not known (see
+docs/hardware.md), so with two real arms run one process per arm (`kinova_bcil.drivers.kinova_sdk.pair`).
+"""
+
+from __future__ import annotations
+
+import collections
+import ctypes
+import time
+from typing import Any
+
+import can
+
+from kinova_bcil.drivers.kinova_sdk import binding as B
+
+_BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "interface"}
+
+
+class _Session:
+    """The process's one SDK session: opened by the first bus, closed by the last."""
+
+    def __init__(self, sdk: B.Sdk) -> None:
+        self.sdk = sdk
+        self.users = 0
+        self.active: str | None = None
+        self.init_call = "InitCommunication" if "InitCommunication" in sdk.comm else "InitAPI"
+
+    def open(self) -> None:
+        if self.users == 0:
+            self.sdk.call(self.init_call)
+        self.users += 1
+
+    def close(self) -> None:
+        self.users -= 1
+        if self.users <= 0:
+            self.users = 0
+            self.active = None
+            try:
+                self.sdk.call("CloseCommunication" if self.init_call == "InitCommunication" else "CloseAPI")
+            except B.SdkError:
+                pass
+
+
+_SESSIONS: dict[str, _Session] = {}
+
+
+def session(sdk_dir: str | None) -> _Session:
+    """The session of the SDK in `sdk_dir` (loaded once per process)."""
+    sdk = B.load(sdk_dir)
+    s = _SESSIONS.get(sdk.command_path)
+    if s is None:
+        s = _SESSIONS[sdk.command_path] = _Session(sdk)
+    return s
+
+
+def select(s: _Session, serial: str) -> B.KinovaDevice:
+    """Make the arm with `serial` the active device; NoDevice naming the serials seen when it is not there."""
+    devices = s.sdk.devices()
+    for d in devices:
+        if d.SerialNumber.decode(errors="replace") == serial:
+            s.sdk.call("SetActiveDevice", d)
+            s.active = serial
+            return d
+    seen = ", ".join(d.SerialNumber.decode(errors="replace") for d in devices)
+    raise B.NoDevice(f"GetDevices (no arm with serial {serial}; seen: {seen})", 1015)
+
+
+class KinovaUsbBus(can.BusABC):
+    def __init__(self, channel: Any = None, can_filters: Any = None, confirm_rs485: bool = False,
+                 sdk_dir: str | None = None, batch: int = 6, poll_interval: float = 0.00025,
+                 **kwargs: Any) -> None:
+        """Open the arm with serial `channel` in RS-485 mode.
+
+        :param channel: the arm's serial number (``bcil hw probe`` lists it)
+        :param confirm_rs485: must be True: activating RS-485 disables the base until a power cycle
+        :param sdk_dir: folder of Kinova's libraries (None: $KINOVA_SDK_DIR, then the loader path)
+        :param batch: messages kept before one write call (1..50)
+        :param poll_interval: pause between read calls while waiting for a reply (s)
+        :raises can.CanInitializationError: not confirmed, no SDK, no such arm, or activation refused
+        """
+        unknown = set(kwargs) - _BUS_KWARGS
+        if unknown:
+            raise ValueError(f"kinova-usb: unknown option(s) {sorted(unknown)}")
+        if not channel:
+            raise can.CanInitializationError("kinova-usb: the channel must be the arm's serial (bcil hw probe)")
+        self.serial = str(channel)
+        if not confirm_rs485:
+            raise can.CanInitializationError(
+                f"kinova-usb: activating RS-485 on arm {self.serial} switches its base off (joystick, high-level API "
+                "and the base's protections) until the arm is power-cycled; confirm with --confirm-rs485 "
+                "(confirm_rs485=True) once the power switch is in reach"
+            )
+        if not 1 <= batch <= B.MAX_RS485:
+            raise ValueError(f"kinova-usb: batch must be 1..{B.MAX_RS485}, got {batch}")
+        self.batch = batch
+        self.poll_interval = poll_interval
+        self.channel_info = f"kinova-usb arm {self.serial}"
+        self._tx = B.RS485Array()
+        self._n_tx = 0
+        self._rxbuf = B.RS485Array()
+        self._rx: collections.deque[can.Message] = collections.deque()
+        self.writes = 0  # SDK write calls, for the batching's accounting
+        self.reads = 0
+        self.read_timeouts = 0
+        try:
+            self._s = session(sdk_dir)
+        except B.LibraryNotFound as e:
+            raise can.CanInitializationError(str(e)) from None
+        if not self._s.sdk.rs485:
+            raise can.CanInitializationError(
+                f"kinova-usb: {self._s.sdk.command_path} exports no RS-485 calls under any known name "
+                f"({', '.join(p + '*' for p, _ in B.RS485_FLAVOURS)})"
+            )
+        self._open = False
+        try:
+            self._s.open()
+            self._open = True
+            select(self._s, self.serial)
+            self._s.sdk.rs485_call("Activate")
+        except B.SdkError as e:
+            self._release()
+            raise can.CanInitializationError(f"kinova-usb arm {self.serial}: {e}") from None
+        super().__init__(channel=channel, can_filters=can_filters)
+
+    # ----------------------------------------------------------------- python-can face
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not msg.is_extended_id or msg.arbitration_id >> 28:
+            raise can.CanOperationError(
+                f"kinova-usb: frame 0x{msg.arbitration_id:X} is no RS-485 message (29-bit id, bits 16-27 the command)"
+            )
+        data = bytes(msg.data)
+        if len(data) > 16:
+            raise can.CanOperationError(
+                f"kinova-usb: a {len(data)}-byte frame cannot cross RS-485 (16 bytes a message); "
+                "send one command per joint (group_commands off)"
+            )
+        m = self._tx[self._n_tx]
+        aid = msg.arbitration_id
+        m.Command = (aid >> 16) & 0xFFF
+        m.SourceAddress = (aid >> 8) & 0xFF
+        m.DestinationAddress = aid & 0xFF
+        ctypes.memmove(m.Data.bytes, data.ljust(16, b"\0"), 16)
+        self._n_tx += 1
+        if self._n_tx >= self.batch:
+            self.flush_tx_buffer()
+
+    def flush_tx_buffer(self) -> None:
+        """Write the kept messages in one SDK call."""
+        n = self._n_tx
+        if not n:
+            return
+        self._n_tx = 0
+        self._activate()
+        sent = ctypes.c_int(0)
+        self.writes += 1
+        try:
+            self._s.sdk.rs485_call("Write", self._tx, n, ctypes.byref(sent))
+        except B.SdkError as e:
+            raise can.CanOperationError(f"kinova-usb arm {self.serial}: {e}") from None
+        if sent.value != n:
+            raise can.CanOperationError(f"kinova-usb arm {self.serial}: the SDK wrote {sent.value} of {n} messages")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        self.flush_tx_buffer()
+        deadline = None if timeout is None else time.perf_counter() + timeout
+        while not self._rx:
+            self._read_once()
+            if self._rx:
+                break
+            now = time.perf_counter()
+            if deadline is not None and now >= deadline:
+                return None, False
+            time.sleep(self.poll_interval if deadline is None else min(self.poll_interval, deadline - now))
+        return self._rx.popleft(), False
+
+    def _read_once(self) -> None:
+        self._activate()
+        got = ctypes.c_int(0)
+        self.reads += 1
+        try:
+            self._s.sdk.rs485_call("Read", self._rxbuf, B.MAX_RS485, ctypes.byref(got))
+        except B.SdkTimeout:
+            self.read_timeouts += 1  # nothing came: the caller's timeout decides
+            return
+        except B.SdkError as e:
+            raise can.CanOperationError(f"kinova-usb arm {self.serial}: {e}") from None
+        now = time.monotonic()
+        for i in range(max(0, min(got.value, B.MAX_RS485))):
+            m = self._rxbuf[i]
+            self._rx.append(can.Message(
+                timestamp=now,
+                arbitration_id=((m.Command & 0xFFF) << 16) | (m.SourceAddress << 8) | m.DestinationAddress,
+                is_extended_id=True, is_fd=True, bitrate_switch=True, data=bytes(m.Data.bytes),
+                channel=self.serial,
+            ))
+
+    def _activate(self) -> None:
+        if self._s.active != self.serial:
+            try:
+                select(self._s, self.serial)
+            except B.SdkError as e:
+                raise can.CanOperationError(f"kinova-usb arm {self.serial}: {e}") from None
+
+    def _release(self) -> None:
+        if self._open:
+            self._open = False
+            self._s.close()
+
+    def shutdown(self) -> None:
+        try:
+            self.flush_tx_buffer()
+        except can.CanError:
+            pass  # the arm's own watchdog brakes it if the last commands never arrive
+        finally:
+            self._release()
+            super().shutdown()
