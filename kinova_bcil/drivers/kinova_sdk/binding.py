@@ -80,7 +80,7 @@ class _RS485Data(ctypes.Union):
     _fields_ = [("bytes", ctypes.c_uint8 * 16), ("floats", ctypes.c_float * 4), ("words", ctypes.c_uint32 * 4)]
 
 
-class RS485_Message(ctypes.Structure):
+class RS485_Message(ctypes.Structure):  # noqa: N801 - the SDK's name
     _fields_ = [("Command", ctypes.c_int16), ("SourceAddress", ctypes.c_uint8),
                 ("DestinationAddress", ctypes.c_uint8), ("Data", _RS485Data)]
 
@@ -222,7 +222,7 @@ def _declare(lib: ctypes.CDLL, name: str, sig: tuple[list[Any], Any]) -> Callabl
     except AttributeError:
         return None
     fn.argtypes, fn.restype = sig
-    return fn  # type: ignore[no-any-return]
+    return fn
 
 
 def _search_dirs(sdk_dir: str | os.PathLike[str] | None) -> tuple[list[Path], str]:

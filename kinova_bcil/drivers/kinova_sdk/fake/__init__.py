@@ -173,7 +173,8 @@ class FakeKinova:
             raise RuntimeError(f"fake Kinova SDK: no simulated arm on channel '{d.channel}'")
         return arm
 
-    def _handle(self, op: Op, d: FakeDevice, buf: int | None, n: int, out: Any) -> int:
+    def _handle(self, op: Op, d: FakeDevice, buf_or_none: int | None, n: int, out: Any) -> int:
+        buf = buf_or_none or 0
         if op is Op.RS485_ACTIVATE:
             from kinova_bcil.drivers.sim.bus import KinovaSimBus
 

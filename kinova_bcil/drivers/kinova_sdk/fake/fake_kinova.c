@@ -99,7 +99,8 @@ static int transact(int op, void *buf, int n, int *out, int api_call) {
     int f = fault_now();
     if (f == FAULT_UNPLUG) { fault_count = -1; return NO_DEVICE; } /* an unplugged arm stays unplugged */
     if (f == FAULT_NACK) return NACK;
-    if (f == FAULT_TIMEOUT) return op <= OP_RS485_READ ? RS485_TIMEOUT : COMM_TIMEOUT;
+    /* a timeout is an answer that does not come: RS-485 reads and the API's calls meet it, writes do not */
+    if (f == FAULT_TIMEOUT && op != OP_RS485_WRITE) return op == OP_RS485_READ ? RS485_TIMEOUT : COMM_TIMEOUT;
     if (api_call && rs485_on[active]) return COMM_TIMEOUT; /* the base's API is off in RS-485 mode */
     if (!backend) return COMM_TIMEOUT;
     int code = backend(op, active, buf, n, out);
@@ -107,8 +108,10 @@ static int transact(int op, void *buf, int n, int *out, int api_call) {
     return code;
 }
 
+static int unplugged(void) { return fault_kind == FAULT_UNPLUG && fault_count < 0 && transactions > fault_after; }
+
 static int init_common(void) {
-    if (n_devices == 0) return NO_DEVICE;
+    if (n_devices == 0 || unplugged()) return NO_DEVICE;
     if (active < 0) active = 0; /* the SDK makes the first arm it finds the active one */
     return OK;
 }
@@ -121,7 +124,7 @@ EXPORT int RefresDevicesList(void) { return initialised || comm_initialised ? OK
 
 EXPORT int GetDevices(kinova_device list[MAX_DEVICES], int *result) {
     if (!initialised && !comm_initialised) { *result = NOT_INITIALISED; return 0; }
-    if (fault_kind == FAULT_UNPLUG && fault_count < 0) { *result = NO_DEVICE; return 0; }
+    if (unplugged()) { *result = NO_DEVICE; return 0; }
     for (int i = 0; i < n_devices; i++) list[i] = devices[i];
     *result = n_devices ? OK : NO_DEVICE;
     return n_devices;

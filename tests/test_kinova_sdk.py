@@ -1,0 +1,217 @@
+"""Kinova's SDK path on the fake SDK (a C library of the project's own, compiled here): the binding's structs and
+loading, the kinova-usb bus under KinovaGen2, an end-to-end teleoperation against kinova-sim, and the fault hooks."""
+
+from __future__ import annotations
+
+import ctypes
+import struct
+
+import numpy as np
+import pytest
+
+from kinova_bcil.config import TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
+from kinova_bcil.drivers.kinova_sdk import binding as B
+from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, Fault, build, fake_sdk, find_compiler, sdk_dir_of
+from kinova_bcil.drivers.sim import registry
+from kinova_bcil.drivers.sim.config import SimConfig
+from kinova_bcil.errors import TransportError
+from kinova_bcil.tasks.mopping import build_world
+from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.session import ControlSetup, run_teleop
+from kinova_bcil.types import CycleSample
+
+pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler (cc, gcc, clang) to build the fake SDK")
+
+
+@pytest.fixture
+def fk() -> FakeKinova:
+    f = fake_sdk()
+    yield f
+    assert not f.errors, f.errors  # the backend never raised into C
+    f.reset()
+
+
+def usb(serial: str, fk: FakeKinova, **kw: object) -> TransportConfig:
+    return TransportConfig(interface="kinova-usb", channel=serial, group_commands=False,
+                           kwargs={"sdk_dir": sdk_dir_of(fk), "confirm_rs485": True, **kw})
+
+
+def test_struct_layouts_match_the_c_compilers() -> None:
+    # the fake's _Static_asserts hold the C side's sizes (it compiled); here the bytes of one message as C lays them
+    m = B.RS485_Message()
+    m.Command, m.SourceAddress, m.DestinationAddress = 0x14, 0x00, 0x12
+    m.Data.floats[0], m.Data.words[3] = 12.5, 0xDEADBEEF
+    assert bytes(m) == struct.pack("<hBBf8xI", 0x14, 0, 0x12, 12.5, 0xDEADBEEF)
+    tp = B.TrajectoryPoint()
+    tp.Position.Type, tp.Position.Actuators.Actuator6, tp.LimitationsActive = 8, -3.0, 1
+    raw = bytes(tp)
+    assert struct.unpack_from("<i", raw, 0)[0] == 8 and struct.unpack_from("<f", raw, 32 + 20)[0] == -3.0
+    assert struct.unpack_from("<i", raw, 76)[0] == 1 and len(raw) == 120
+    assert {t.__name__: ctypes.sizeof(t) for t in B.SIZES} == {t.__name__: n for t, n in B.SIZES.items()}
+
+
+def test_return_codes_map_to_typed_errors_with_kinovas_meaning() -> None:
+    B.raise_for("InitAPI", 1)  # success is 1, not 0
+    with pytest.raises(B.NoDevice, match="1015"):
+        B.raise_for("InitAPI", 1015)
+    with pytest.raises(B.SdkTimeout):
+        B.raise_for("OpenRS485_Read", 1020)
+    with pytest.raises(B.Nack):
+        B.raise_for("SendAdvanceTrajectory", 9999)
+    with pytest.raises(B.SdkError, match=r"2101 .the API is not initialised"):
+        B.raise_for("GetAngularPosition", 2101)
+    with pytest.raises(B.SdkError, match="error 0 "):
+        B.raise_for("X", 0)
+
+
+@pytest.mark.parametrize("prefix", [p for p, _ in B.RS485_FLAVOURS])
+def test_rs485_names_are_probed_across_flavours(prefix: str, tmp_path: object) -> None:
+    d = build(tmp_path, prefix)  # type: ignore[arg-type]
+    sdk = B.load(d)
+    assert sdk.flavour_prefix == prefix and set(sdk.rs485) == {"Activate", "Read", "Write"}
+    assert sdk.command_path == str(d / B.COMMAND_LAYERS[0])
+
+
+def test_library_found_by_setting_then_env_then_loader(fk: FakeKinova, monkeypatch: pytest.MonkeyPatch,
+                                                        tmp_path: object) -> None:
+    with pytest.raises(B.LibraryNotFound, match="does not exist"):
+        B.load("/no/such/sdk")
+    with pytest.raises(B.LibraryNotFound, match="no Kinova SDK command layer"):
+        B.load(tmp_path)  # type: ignore[arg-type]
+    monkeypatch.setenv(B.ENV_DIR, sdk_dir_of(fk))
+    assert B.load().command_path == fk.path
+    monkeypatch.delenv(B.ENV_DIR)
+    monkeypatch.setenv("LD_LIBRARY_PATH", "")
+    with pytest.raises(B.LibraryNotFound, match="loader's path"):
+        B.load()
+
+
+def test_the_bus_refuses_without_confirmation_and_names_what_rs485_switches_off(fk: FakeKinova) -> None:
+    registry.create("slave", SimConfig())
+    fk.add_device("FAKE-S", "slave")
+    from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+
+    cfg = usb("FAKE-S", fk, confirm_rs485=False)
+    with pytest.raises(TransportError, match="power-cycled; confirm with --confirm-rs485"):
+        KinovaGen2(cfg).connect()
+    with pytest.raises(TransportError, match="no arm with serial NOPE; seen: FAKE-S"):
+        KinovaGen2(usb("NOPE", fk)).connect()
+    grouped = usb("FAKE-S", fk).model_copy(update={"group_commands": True})
+    with KinovaGen2(grouped) as a:
+        a.enable()
+        a.read()
+        with pytest.raises(TransportError, match="32-byte frame cannot cross RS-485"):
+            a.command(np.zeros(6))
+
+
+def test_missing_device_is_kinovas_1015_at_connect(fk: FakeKinova) -> None:
+    from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+
+    with pytest.raises(TransportError, match=r"error 1015 .no Kinova device found"):
+        KinovaGen2(usb("FAKE-S", fk)).connect()
+
+
+class Last:
+    def __init__(self) -> None:
+        self.samples: list[CycleSample] = []
+
+    def __call__(self, s: CycleSample) -> None:
+        self.samples.append(s)
+
+
+def _setup() -> ControlSetup:
+    return ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+
+
+def _teleop(master: TransportConfig, slave: TransportConfig, duration: float = 3.0) -> tuple[object, Last]:
+    op = OperatorConfig(approach_time=1.0, settle_time=0.5, n_strokes=1, stroke_period=1.5)
+    w = build_world(0.50, op)
+    log = Last()
+    try:
+        r = run_teleop(master, slave, _setup(), duration, listeners=[log], extras=w.extras)
+    finally:
+        w.release()
+    return r, log
+
+
+@pytest.mark.parametrize("both", [False, True])
+def test_teleop_through_the_fake_sdk_matches_kinova_sim(fk: FakeKinova, both: bool) -> None:
+    """The RS-485 layer passes the 16 payload bytes through unchanged and keeps the frames' order, so in lock-step
+    the run is the same to the bit: the only tolerance the layer needs is none."""
+    ref_r, ref = _teleop(TransportConfig(channel="master", group_commands=False),
+                         TransportConfig(channel="slave", group_commands=False))
+    fk.add_device("FAKE-M", "master")
+    fk.add_device("FAKE-S", "slave")
+    master = usb("FAKE-M", fk) if both else TransportConfig(channel="master", group_commands=False)
+    r, got = _teleop(master, usb("FAKE-S", fk))
+    assert r.completed and ref_r.completed, (r.reason, ref_r.reason)  # type: ignore[attr-defined]
+    assert len(got.samples) == len(ref.samples) == 3000
+    for a, b in zip(ref.samples[::250] + ref.samples[-1:], got.samples[::250] + got.samples[-1:], strict=True):
+        for arm_a, arm_b in ((a.master, b.master), (a.slave, b.slave)):
+            np.testing.assert_array_equal(arm_a.state.theta, arm_b.state.theta)
+            np.testing.assert_array_equal(arm_a.state.tau, arm_b.state.tau)
+            np.testing.assert_array_equal(arm_a.cmd, arm_b.cmd)
+    assert got.samples[-1].extras["pad_force"] == ref.samples[-1].extras["pad_force"]
+    moved = np.abs(got.samples[-1].slave.state.theta - got.samples[0].slave.state.theta).max()
+    assert moved > 0.01  # the run moved the arms: the equality above compares motion, not rest
+    assert fk.switches > 1000 if both else fk.switches <= 1  # two arms in one process take turns as active device
+
+
+def _one_arm_run(fk: FakeKinova, fault: Fault, after: int, count: int, cycles: int = 400,
+                 on_bus: object = None):
+    from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+    from kinova_bcil.runtime.loop import Runner
+
+    registry.create("slave", SimConfig(tool="none"))
+    fk.add_device("FAKE-S", "slave")
+
+    class Hold:
+        def reset(self, states):  # type: ignore[no-untyped-def]
+            self.k = 0
+
+        def compute(self, tick, states):  # type: ignore[no-untyped-def]
+            return [np.full(6, 0.05)]
+
+        def sample(self, tick, states, sent):  # type: ignore[no-untyped-def]
+            return CycleSample(tick.k, tick.t, None, None, {})  # type: ignore[arg-type]
+
+    arm = KinovaGen2(usb("FAKE-S", fk), default_arm(), default_loop())
+    arm.connect()
+    arm.enable()
+    if callable(on_bus):
+        on_bus(arm.transport.bus)
+    fk.set_fault(fault, after, count)
+    runner = Runner([arm], Hold(), default_loop())
+    try:
+        return runner.run(max_cycles=cycles), arm
+    finally:
+        arm.close()
+
+
+@pytest.mark.parametrize("fault", [Fault.TIMEOUT, Fault.SHORT_READ])
+def test_a_timeout_or_short_read_is_ridden_through(fk: FakeKinova, fault: Fault) -> None:
+    # one transaction fails mid-run: a read's 1020 is "no reply", a short read loses one reply; the driver's retry
+    # of the missing joints recovers within the cycle or the runner holds one cycle
+    bus = []
+    r, arm = _one_arm_run(fk, fault, after=300, count=30, on_bus=bus.append)
+    assert r.completed and r.cycles == 400, r.reason
+    assert arm.stats.retries + r.missed >= 1  # the driver saw replies missing
+    if fault is Fault.TIMEOUT:
+        assert bus[0].read_timeouts >= 1
+
+
+def test_a_nack_on_write_stops_the_run_with_kinovas_code(fk: FakeKinova) -> None:
+    with pytest.raises(TransportError, match=r"9999 .NACK"):
+        _one_arm_run(fk, Fault.NACK, after=301, count=-1)
+
+
+def test_an_arm_unplugged_mid_run_stops_the_run_and_its_watchdog_brakes_it(fk: FakeKinova) -> None:
+    with pytest.raises(TransportError, match="1015"):
+        _one_arm_run(fk, Fault.UNPLUG, after=200, count=-1)
+    arm = registry.get("slave")
+    assert arm is not None
+    # the host could not reach it to stop it: the simulated arm's own watchdog must brake it
+    arm.run(100)
+    assert arm.watchdog_trips >= 1 and np.abs(arm.qvel).max() < 0.05 / 10  # commanded 0.05 rad/s
+    with pytest.raises(B.NoDevice):  # and it stays gone until it is plugged in again
+        B.load(sdk_dir_of(fk)).call("InitAPI")
