@@ -94,7 +94,8 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     world = None
     op = OperatorConfig(seed=seed)
     if is_sim(master_interface, slave_interface):
-        world = build_world(mop_length, op, master_channel=master_channel, slave_channel=slave_channel)
+        world = build_world(mop_length, op, master_channel=master_channel, slave_channel=slave_channel,
+                            control_period=setup.loop.control_period)
     if duration is None:
         duration = op.duration if world is not None else 60.0
     monitor = TrackingMonitor()

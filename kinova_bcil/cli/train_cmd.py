@@ -106,6 +106,10 @@ def train(
             "options",
         )
         episodes = load_episodes(list(data))
+        # the episodes' own sample period (1, 4 or 10 ms), so data recorded on a real arm's loop train as they are
+        first = (getattr(episodes[0], "attrs", None) or {}).get("control_period") if episodes else None
+        if first is not None:
+            dcfg = validate(DataConfig, {**dcfg.model_dump(), "control_period": float(first)}, "recorded episodes")
         res = run(
             episodes,
             out_dir,

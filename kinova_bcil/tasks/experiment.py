@@ -102,7 +102,8 @@ def play_run(
 ) -> PlayReport:
     """One autonomous run on the slave; on the simulator the mopping world is built for it."""
     tcfg = slave or TransportConfig(channel="slave")
-    world = build_world(mop_length, with_master=False, slave_channel=tcfg.channel) if simulated else None
+    world = (build_world(mop_length, with_master=False, slave_channel=tcfg.channel,
+                         control_period=setup.loop.control_period) if simulated else None)
     if world is not None and change is not None:
         world.schedule_length_change(*change)
     trace = Trace(round(duration / setup.loop.control_period) + 1)

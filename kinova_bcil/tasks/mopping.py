@@ -18,6 +18,14 @@ from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.tasks.operator import OperatorConfig, SimulatedOperator
 
 MOP_RANGE = (0.46, 0.55)  # m, grasp point to pad, as the task asks
+# Physics step of the simulated arms at any control period: the 1 ms default's two substeps, so the actuators'
+# own servo keeps the resolution of its real 1 kHz loop when the host runs at 4 ms (RS-485) or 10 ms (API).
+PHYSICS_STEP = 0.0005  # s
+
+
+def sim_timing(control_period: float) -> dict[str, Any]:
+    """SimConfig fields that make a simulated arm advance `control_period` (s) a step, in PHYSICS_STEP substeps."""
+    return {"control_period": control_period, "substeps": max(2, round(control_period / PHYSICS_STEP))}
 
 
 @dataclass
@@ -110,9 +118,12 @@ def build_world(
     sim: dict[str, Any] | None = None,
     master_channel: str = "master",
     slave_channel: str = "slave",
+    control_period: float | None = None,
 ) -> MoppingWorld:
-    """Create the simulated slave (with mop) and, for teleoperation, the master with its operator."""
-    overrides = dict(sim or {})
+    """Create the simulated slave (with mop) and, for teleoperation, the master with its operator.
+
+    :param control_period: the loop's period (s), which each simulated step then lasts (None: SimConfig's 1 ms)"""
+    overrides = ({} if control_period is None else sim_timing(control_period)) | dict(sim or {})
     slave = registry.create(slave_channel, SimConfig(tool="mop", mop_length=mop_length, **overrides))
     master: SimArm | None = None
     op: SimulatedOperator | None = None

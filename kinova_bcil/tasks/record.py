@@ -130,7 +130,8 @@ def record_simulated(
             duration = plan.duration if plan.duration is not None else op.duration
             if on_episode:
                 on_episode(first + i, length)
-            world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel)
+            world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel,
+                                control_period=setup.loop.control_period)
             attrs = episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration)
             if plan.slave_push is not None:
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)

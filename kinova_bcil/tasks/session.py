@@ -15,7 +15,7 @@ import numpy as np
 
 from kinova_bcil.config import ArmConfig, CalibrationConfig, GainsConfig, LoopConfig, TransportConfig
 from kinova_bcil.control.bilateral import BilateralController
-from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+from kinova_bcil.drivers.arms import Arm, make_arm
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, Predictor, TeleopCycle
 from kinova_bcil.types import CycleSample
@@ -33,12 +33,12 @@ class ControlSetup:
 
 
 @contextlib.contextmanager
-def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Iterator[list[KinovaGen2]]:
+def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Iterator[list[Arm]]:
     """Connect and enable every arm; on the way out (normal, exception, Ctrl-C) stop and close each one."""
-    arms: list[KinovaGen2] = []
+    arms: list[Arm] = []
     try:
         for t in transports:
-            a = KinovaGen2(t, setup.arm, setup.loop)
+            a = make_arm(t, setup.arm, setup.loop)
             arms.append(a)
             a.connect()
         for a in arms:

@@ -37,14 +37,14 @@ from kinova_bcil.drivers.kinova_sdk import binding as B
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "interface"}
 
 
-class _Session:
+class Session:
     """The process's one SDK session: opened by the first bus, closed by the last."""
 
-    def __init__(self, sdk: B.Sdk) -> None:
+    def __init__(self, sdk: B.Sdk, api: bool) -> None:
         self.sdk = sdk
         self.users = 0
         self.active: str | None = None
-        self.init_call = "InitCommunication" if "InitCommunication" in sdk.comm else "InitAPI"
+        self.init_call = "InitCommunication" if "InitCommunication" in sdk.comm and not api else "InitAPI"
 
     def open(self) -> None:
         if self.users == 0:
@@ -62,19 +62,21 @@ class _Session:
                 pass
 
 
-_SESSIONS: dict[str, _Session] = {}
+_SESSIONS: dict[tuple[str, bool], Session] = {}
 
 
-def session(sdk_dir: str | None) -> _Session:
-    """The session of the SDK in `sdk_dir` (loaded once per process)."""
+def session(sdk_dir: str | None, api: bool = False) -> Session:
+    """The session of the SDK in `sdk_dir` (loaded once per process): the comm layer's for RS-485, the command
+    layer's (InitAPI) for the high-level API."""
     sdk = B.load(sdk_dir)
-    s = _SESSIONS.get(sdk.command_path)
+    key = (sdk.command_path, api)
+    s = _SESSIONS.get(key)
     if s is None:
-        s = _SESSIONS[sdk.command_path] = _Session(sdk)
+        s = _SESSIONS[key] = Session(sdk, api)
     return s
 
 
-def select(s: _Session, serial: str) -> B.KinovaDevice:
+def select(s: Session, serial: str) -> B.KinovaDevice:
     """Make the arm with `serial` the active device; NoDevice naming the serials seen when it is not there."""
     devices = s.sdk.devices()
     for d in devices:

@@ -235,7 +235,18 @@ class FakeKinova:
         if op is Op.TORQUE_ZERO:
             d.zeroed.append(n)
             return B.SUCCESS
-        return 2100  # torque mode through the API is not simulated
+        if op is Op.SWITCH_TORQUE:
+            arm.set_mode("torque" if n else "velocity")
+            return B.SUCCESS
+        if op is Op.TORQUE_COMMAND:
+            if arm.mode != "torque":
+                return 2100
+            tq = ctypes.cast(buf, ctypes.POINTER(ctypes.c_float))
+            for j in range(6):
+                arm.set_torque_command(j, float(tq[j]))
+            arm.step()
+            return B.SUCCESS
+        return 2100
 
 
 def to_frame(m: B.RS485_Message) -> can.Message:
