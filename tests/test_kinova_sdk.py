@@ -14,7 +14,7 @@ from kinova_bcil.drivers.kinova_sdk import binding as B
 from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, Fault, build, fake_sdk, find_compiler, sdk_dir_of
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.config import SimConfig
-from kinova_bcil.errors import TransportError
+from kinova_bcil.errors import SafetyError, TransportError
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup, run_teleop
@@ -215,3 +215,103 @@ def test_an_arm_unplugged_mid_run_stops_the_run_and_its_watchdog_brakes_it(fk: F
     assert arm.watchdog_trips >= 1 and np.abs(arm.qvel).max() < 0.05 / 10  # commanded 0.05 rad/s
     with pytest.raises(B.NoDevice):  # and it stays gone until it is plugged in again
         B.load(sdk_dir_of(fk)).call("InitAPI")
+
+
+# ------------------------------------------------------------------------------------------ the high-level API
+
+
+def api(serial: str, fk: FakeKinova, **kw: object) -> TransportConfig:
+    return TransportConfig(interface="kinova-api", channel=serial, kwargs={"sdk_dir": sdk_dir_of(fk), **kw})
+
+
+def _setup10() -> ControlSetup:
+    from kinova_bcil.config import LoopConfig, default_path, load_yaml
+
+    return ControlSetup(paper_gains(), paper_calibration(), load_yaml(default_path("loop_api_10ms.yaml"), LoopConfig),
+                        default_arm())
+
+
+def _teleop10(master: TransportConfig, slave: TransportConfig, duration: float = 6.0) -> tuple[object, Last]:
+    op = OperatorConfig(approach_time=2.0, settle_time=0.5, n_strokes=1, stroke_period=3.0)
+    w = build_world(0.50, op, control_period=0.01)
+    log = Last()
+    try:
+        r = run_teleop(master, slave, _setup10(), duration, listeners=[log], extras=w.extras)
+    finally:
+        w.release()
+    return r, log
+
+
+def test_teleop_through_the_api_face_matches_kinova_sim_at_10ms(fk: FakeKinova) -> None:
+    """Both paths carry float32 degrees: the sim bus packs them into frames, the fake into AngularPosition and
+    TrajectoryPoint; the velocity getter's half (the firmware's) times the checked factor 2 is exact in binary. So
+    the run is the same to the bit: the API face adds no error of its own."""
+    ref_r, ref = _teleop10(TransportConfig(channel="master"), TransportConfig(channel="slave"))
+    fk.add_device("FAKE-M", "master")
+    fk.add_device("FAKE-S", "slave")
+    r, got = _teleop10(api("FAKE-M", fk), api("FAKE-S", fk))
+    assert r.completed and ref_r.completed  # type: ignore[attr-defined]
+    assert len(got.samples) == len(ref.samples) == 600
+    for a, b in zip(ref.samples, got.samples, strict=True):
+        for arm_a, arm_b in ((a.master, b.master), (a.slave, b.slave)):
+            np.testing.assert_array_equal(arm_a.state.theta, arm_b.state.theta)
+            np.testing.assert_array_equal(arm_a.state.dtheta, arm_b.state.dtheta)
+            np.testing.assert_array_equal(arm_a.state.tau, arm_b.state.tau)
+            np.testing.assert_array_equal(arm_a.cmd, arm_b.cmd)
+    assert np.abs(got.samples[-1].slave.state.theta - got.samples[0].slave.state.theta).max() > 0.01
+    assert fk.devices[0].trajectory_points >= 600  # one ANGULAR_VELOCITY point a cycle (and the stop's)
+
+
+def _api_jog_run(fk: FakeKinova, factor: float, calls: int = 4, cycles: int = 300, delta: float = 0.5):
+    from kinova_bcil.drivers.kinova_sdk.api_arm import KinovaApiArm
+    from kinova_bcil.runtime.loop import Runner
+    from kinova_bcil.tasks.hw import JogCycle
+
+    registry.create("slave", SimConfig(tool="none", control_period=0.01, substeps=20))
+    fk.add_device("FAKE-S", "slave", velocity_factor=factor)
+    setup = _setup10()
+    a = KinovaApiArm(api("FAKE-S", fk, calls_per_cycle=calls), default_arm(), setup.loop)
+    a.connect()
+    a.enable()
+    try:
+        return Runner([a], JogCycle(1, delta, 0.3), setup.loop).run(max_cycles=cycles), a
+    finally:
+        a.close()
+
+
+def test_the_velocity_factor_is_checked_against_the_positions(fk: FakeKinova) -> None:
+    r, a = _api_jog_run(fk, factor=0.5)  # the common firmware: half the speed; x 2 fits
+    assert r.completed and a.stats.velocity_ratio == pytest.approx(1.0, abs=0.05)
+    fk.reset()
+    with pytest.raises(SafetyError, match="needs velocity_factor 1"):  # a firmware that reports the true speed
+        _api_jog_run(fk, factor=1.0)
+
+
+def test_the_getters_spread_over_cycles_within_the_budget(fk: FakeKinova) -> None:
+    r, a = _api_jog_run(fk, factor=0.5, calls=2, cycles=500, delta=1.0)
+    assert r.completed
+    # each cycle: the position and one more getter, and one trajectory point; connect and stop add a few
+    per_cycle = a.stats.sdk_calls / r.cycles
+    assert 3.0 <= per_cycle < 3.1, per_cycle
+    assert a.stats.velocity_ratio == pytest.approx(1.0, abs=0.1)  # checked on the cycles that read the speed
+
+
+def test_an_api_timeout_is_a_missed_reply_and_a_nack_stops(fk: FakeKinova) -> None:
+    from kinova_bcil.drivers.kinova_sdk.api_arm import KinovaApiArm
+    from kinova_bcil.runtime.loop import Runner
+    from kinova_bcil.tasks.hw import JogCycle
+
+    registry.create("slave", SimConfig(tool="none", control_period=0.01, substeps=20))
+    fk.add_device("FAKE-S", "slave")
+    setup = _setup10()
+    a = KinovaApiArm(api("FAKE-S", fk), default_arm(), setup.loop)
+    a.connect()
+    a.enable()
+    fk.set_fault(Fault.TIMEOUT, after=100, count=1)
+    r = Runner([a], JogCycle(1, 0.3, 0.3), setup.loop).run(max_cycles=100)
+    assert r.completed and r.missed == 1 and a.stats.timeouts == 1
+    a.enable()  # the run's end stopped it
+    fk.set_fault(Fault.NACK, after=50, count=-1)
+    with pytest.raises(TransportError, match="9999"):
+        Runner([a], JogCycle(1, 0.3, 0.3), setup.loop).run(max_cycles=100)
+    a.close()

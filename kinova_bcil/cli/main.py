@@ -27,6 +27,7 @@ _COMMANDS = [
     ("kinova_bcil.cli.train_cmd", "export"),
     ("kinova_bcil.cli.play_cmd", "play"),
     ("kinova_bcil.cli.demo_cmd", "demo"),
+    ("kinova_bcil.cli.hw_cmd", "hw"),
 ]
 
 for _mod, _attr in _COMMANDS:

@@ -58,7 +58,7 @@ class ApiStats:
 
 class KinovaApiArm:
     def __init__(self, transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None,
-                 velocity_factor: float = 2.0, calls_per_cycle: int = 4, velocity_check_samples: int = 200) -> None:
+                 velocity_factor: float = 2.0, calls_per_cycle: int = 4, velocity_check_samples: int = 100) -> None:
         """One arm through the high-level API.
 
         :param transport: interface "kinova-api", channel the arm's serial; kwargs may hold sdk_dir,
@@ -214,6 +214,17 @@ class KinovaApiArm:
             self.stats.clamped += 1
         self.stats.commands += 1
         return out
+
+    def angles_deg(self) -> list[float]:
+        """The six joint angles as the base reports them (deg), outside the cycle."""
+        self._use()
+        return self._get("GetAngularPosition").tolist()
+
+    def zero_torque_sensors(self) -> None:
+        """SetTorqueZero on the six actuators: their present torque becomes zero (do it in the candle pose)."""
+        self._use()
+        for address in B.JOINT_ADDRESSES:
+            self._call("SetTorqueZero", address)
 
     def fault_counts(self) -> dict[str, int]:
         s = self.stats

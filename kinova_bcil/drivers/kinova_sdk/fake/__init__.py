@@ -2,7 +2,7 @@
 compiled with the machine's C compiler, and the Python backend that routes its device transactions into simulated
 arms (`drivers/sim`): RS-485 messages go through a `kinova-sim` bus as the CAN frames the generic mapping makes of
 them (arbitration id = command << 16 | source << 8 | destination, 16 data bytes), and the high-level API's
-getters and trajectory points go to the arm itself, one trajectory point advancing it one control period.
+getters and trajectory points go to the arm itself, each position reading advancing it one control period.
 
 It stands where Kinova's libraries would: the binding loads it by path through the same probing, the
 `kinova-usb` bus and the API arm drive it through the same calls, so a test runs the whole real path on the
@@ -200,6 +200,10 @@ class FakeKinova:
             return B.SUCCESS
         arm = self._arm(d)
         if op in (Op.GET_POSITION, Op.GET_VELOCITY, Op.GET_FORCE, Op.GET_FORCE_GF):
+            if op is Op.GET_POSITION:
+                # the cycle's first reading: one period of the base's loop passes, as a kinova-sim bus advances on
+                # the cyclic state request, so both paths see the same world at the same cycle
+                arm.step()
             theta, dtheta, tau_raw, tau = arm.state()
             vals = {
                 Op.GET_POSITION: theta * _DEG,
@@ -219,7 +223,6 @@ class FakeKinova:
             v = [a.Actuator1, a.Actuator2, a.Actuator3, a.Actuator4, a.Actuator5, a.Actuator6]
             for j in range(6):
                 arm.set_velocity_command(j, v[j] * _RAD)
-            arm.step()  # one point of the base's 100 Hz loop: one control period of the world
             d.trajectory_points += 1
             return B.SUCCESS
         if op is Op.START_CONTROL:
@@ -244,7 +247,6 @@ class FakeKinova:
             tq = ctypes.cast(buf, ctypes.POINTER(ctypes.c_float))
             for j in range(6):
                 arm.set_torque_command(j, float(tq[j]))
-            arm.step()
             return B.SUCCESS
         return 2100
 
