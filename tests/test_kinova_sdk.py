@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ctypes
 import struct
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -23,9 +24,14 @@ from kinova_bcil.types import CycleSample
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler (cc, gcc, clang) to build the fake SDK")
 
 
+@pytest.fixture(scope="module")
+def fake_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
+    return str(build(tmp_path_factory.mktemp("fake-kinova")))
+
+
 @pytest.fixture
-def fk() -> FakeKinova:
-    f = fake_sdk()
+def fk(fake_dir: str) -> Iterator[FakeKinova]:
+    f = fake_sdk(fake_dir)
     yield f
     assert not f.errors, f.errors  # the backend never raised into C
     f.reset()
@@ -315,3 +321,94 @@ def test_an_api_timeout_is_a_missed_reply_and_a_nack_stops(fk: FakeKinova) -> No
     with pytest.raises(TransportError, match="9999"):
         Runner([a], JogCycle(1, 0.3, 0.3), setup.loop).run(max_cycles=100)
     a.close()
+
+
+# ------------------------------------------------------------------------------------------ bcil hw, the CLI
+
+
+def test_hw_probe_lists_the_fake_device_with_its_angles(fk: FakeKinova) -> None:
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+
+    arm = registry.create("slave", SimConfig(tool="none"))
+    fk.add_device("PJ00900006", "slave", model="JACO2 6DOF fake", firmware=(6, 2, 5))
+    r = CliRunner().invoke(cli, ["hw", "probe", "--sdk-dir", sdk_dir_of(fk)])
+    assert r.exit_code == 0, r.output
+    assert "RS-485 calls: USB (OpenRS485_*)" in r.output and "API version: 5.2.0" in r.output
+    row = next(line for line in r.output.splitlines() if "PJ00900006" in line)
+    assert "JACO2 6DOF fake" in row and "6.2.5" in row
+    shown = [float(x) for x in row.split("6.2.5")[1].split()]
+    np.testing.assert_allclose(shown, np.degrees(arm.qpos), atol=0.06)  # printed to 0.1 deg
+
+
+def test_hw_probe_without_an_arm_is_one_line_with_1015(fk: FakeKinova) -> None:
+    import subprocess
+    import sys
+
+    bcil = [sys.executable, "-c", "from kinova_bcil.cli.main import cli; cli()"]
+    p = subprocess.run([*bcil, "hw", "probe", "--sdk-dir", sdk_dir_of(fk)],
+                       capture_output=True, text=True, check=False, timeout=120)
+    assert p.returncode != 0
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "1015" in lines[0] and "no Kinova arm found" in lines[0], p.stderr
+    bad = subprocess.run([*bcil, "hw", "probe", "--sdk-dir", "/no/sdk"],
+                         capture_output=True, text=True, check=False, timeout=120)
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr and "does not exist" in bad.stderr
+
+
+def test_hw_zero_torque_only_in_the_candle_pose_and_after_confirmation(fk: FakeKinova) -> None:
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+
+    registry.create("slave", SimConfig(tool="none"))  # the home pose: joints 2, 3, 4, 5 far from 180 deg
+    fk.add_device("FAKE-S", "slave")
+    args = ["hw", "zero-torque", "--sdk-dir", sdk_dir_of(fk), "--serial", "FAKE-S"]
+    r = CliRunner().invoke(cli, [*args, "--yes"])
+    assert r.exit_code != 0 and "not in the candle pose" in r.output and "joint 2" in r.output
+    assert fk.devices[0].zeroed == []
+    fk.reset()
+    registry.create("slave", SimConfig(tool="none", initial_pose=[np.pi] * 6))
+    fk.add_device("FAKE-S", "slave")
+    r = CliRunner().invoke(cli, args, input="n\n")
+    assert r.exit_code != 0 and fk.devices[0].zeroed == []  # declined
+    r = CliRunner().invoke(cli, args, input="y\n")
+    assert r.exit_code == 0, r.output
+    assert fk.devices[0].zeroed == list(B.JOINT_ADDRESSES)
+
+
+def test_hw_jog_moves_one_joint_by_the_angle_asked(fk: FakeKinova) -> None:
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+
+    arm = registry.create("slave", SimConfig(tool="none", control_period=0.01, substeps=20))
+    fk.add_device("FAKE-S", "slave")
+    q0 = arm.qpos.copy()
+    args = ["hw", "jog", "--sdk-dir", sdk_dir_of(fk), "--serial", "FAKE-S", "--joint", "3", "--angle", "-4",
+            "--speed", "5", "--lockstep"]
+    r = CliRunner().invoke(cli, [*args, "--yes"])
+    assert r.exit_code == 0, r.output
+    moved = np.degrees(arm.qpos - q0)
+    assert moved[2] == pytest.approx(-4.0, abs=0.15) and np.abs(np.delete(moved, 2)).max() < 0.2, moved
+    assert np.abs(arm.qvel).max() < 0.01 and arm.mode == "velocity"  # stopped: zero velocity points, then erase
+    too_far = CliRunner().invoke(cli, [*args[:-5], "--angle", "40", "--yes"])
+    assert too_far.exit_code != 0 and "at most 15 deg" in too_far.output
+
+
+def test_teleop_cli_with_a_kinova_usb_slave_needs_the_confirmation(fk: FakeKinova) -> None:
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+
+    registry.create("master", SimConfig(tool="none"))
+    registry.create("slave", SimConfig(tool="mop"))
+    fk.add_device("FAKE-S", "slave")
+    args = ["teleop", "--slave-interface", "kinova-usb", "--slave-channel", "FAKE-S", "--sdk-dir", sdk_dir_of(fk),
+            "--duration", "0.5", "--quiet"]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code != 0 and "power-cycled" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(cli, [*args, "--confirm-rs485"])
+    assert r.exit_code == 0, r.output
+    assert "500 cycles" in r.output and "faults: none" in r.output

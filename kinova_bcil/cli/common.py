@@ -41,27 +41,63 @@ class BcilGroup(click.Group):
             sys.exit(130)
 
 
+_SDK_META = "kinova_sdk"
+
+
+def _keep_sdk_option(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
+    ctx.meta.setdefault(_SDK_META, {})[param.name] = value
+    return value
+
+
+def _sdk_options(f: F) -> F:
+    """--sdk-dir and --confirm-rs485, once per command, for the arms reached through Kinova's SDK. Kept in the
+    context (not passed to the command), so commands need no new parameters; make_transport reads them."""
+    if any(getattr(p, "name", "") == "sdk_dir" for p in getattr(f, "__click_params__", [])):
+        return f
+    f = click.option("--confirm-rs485", is_flag=True, expose_value=False, callback=_keep_sdk_option,
+                     help="kinova-usb: confirm that activating RS-485 switches the arm's base off (joystick, API, "
+                     "its protections) until the arm is power-cycled")(f)
+    f = click.option("--sdk-dir", type=click.Path(file_okay=False), expose_value=False, callback=_keep_sdk_option,
+                     help="kinova-usb / kinova-api: folder of Kinova's SDK libraries (default: $KINOVA_SDK_DIR, "
+                     "then the loader path)")(f)
+    return f
+
+
 def transport_options(prefix: str = "", default_channel: str = "slave") -> Callable[[F], F]:
-    """--interface/--channel/--bitrate/--fd (optionally prefixed, e.g. --master-interface)."""
+    """--interface/--channel/--bitrate/--fd (optionally prefixed, e.g. --master-interface), and once per command
+    --sdk-dir/--confirm-rs485 for arms reached through Kinova's SDK."""
     p = f"{prefix}-" if prefix else ""
     k = f"{prefix}_" if prefix else ""
 
     def deco(f: F) -> F:
+        f = _sdk_options(f)
         f = click.option(f"--{p}fd/--{p}no-fd", f"{k}fd", default=True, show_default=True,
                          help="CAN FD frames (off: classic CAN, messages split in two frames)")(f)
         f = click.option(f"--{p}bitrate", f"{k}bitrate", type=int, default=1_000_000, show_default=True,
                          help="nominal bitrate (bit/s)")(f)
         f = click.option(f"--{p}channel", f"{k}channel", default=default_channel, show_default=True,
-                         help="interface channel (can0, PCAN_USBBUS1, or the simulated arm's name)")(f)
+                         help="interface channel (can0, PCAN_USBBUS1, the simulated arm's name, or a real Gen2's "
+                         "serial for kinova-usb / kinova-api)")(f)
         f = click.option(f"--{p}interface", f"{k}interface", default="kinova-sim", show_default=True,
-                         help="python-can interface (socketcan, pcan, kvaser, slcan, virtual, kinova-sim)")(f)
+                         help="kinova-sim (simulator), kinova-usb (a Gen2's actuators over the SDK's RS-485, 4 ms), "
+                         "kinova-api (a Gen2's base, velocity API, 10 ms), or a python-can interface")(f)
         return f
 
     return deco
 
 
 def make_transport(interface: str, channel: str, bitrate: int, fd: bool) -> TransportConfig:
-    return TransportConfig(interface=interface, channel=channel, bitrate=bitrate, fd=fd)
+    """The transport of one arm; kinova-usb and kinova-api take --sdk-dir / --confirm-rs485 from the context."""
+    if interface not in ("kinova-usb", "kinova-api"):
+        return TransportConfig(interface=interface, channel=channel, bitrate=bitrate, fd=fd)
+    ctx = click.get_current_context(silent=True)
+    opts = ctx.meta.get(_SDK_META, {}) if ctx is not None else {}
+    kw: dict[str, Any] = {"sdk_dir": opts["sdk_dir"]} if opts.get("sdk_dir") else {}
+    if interface == "kinova-usb":
+        kw["confirm_rs485"] = bool(opts.get("confirm_rs485"))
+    # RS-485 carries 16-byte messages: one command per joint, never a 32-byte group frame
+    return TransportConfig(interface=interface, channel=channel, bitrate=bitrate, fd=True, group_commands=False,
+                           kwargs=kw)
 
 
 def load_or_default(path: str | Path | None, model: type[Any], default: Callable[[], Any]) -> Any:

@@ -16,7 +16,6 @@ import ctypes
 import os
 import shutil
 import subprocess
-import tempfile
 from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
@@ -271,15 +270,12 @@ def from_frame(f: can.Message, m: B.RS485_Message) -> bool:
     return True
 
 
-_CACHE: dict[str, Path] = {}
 _LOADED: dict[str, FakeKinova] = {}
 
 
-def fake_sdk(prefix: str = "OpenRS485_") -> FakeKinova:
-    """The fake of one flavour, compiled once per process into a temporary folder, reset to no device."""
-    if prefix not in _CACHE:
-        _CACHE[prefix] = build(tempfile.mkdtemp(prefix="fake-kinova-"), prefix)
-    path = str(_CACHE[prefix])
+def fake_sdk(sdk_dir: str | os.PathLike[str]) -> FakeKinova:
+    """The fake built into `sdk_dir` (see `build`), loaded once per process, reset to no device and no fault."""
+    path = str(Path(sdk_dir).resolve())
     if path not in _LOADED:
         _LOADED[path] = FakeKinova(path)
     fk = _LOADED[path]
