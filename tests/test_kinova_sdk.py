@@ -148,8 +148,9 @@ def test_teleop_through_the_fake_sdk_matches_kinova_sim(fk: FakeKinova, both: bo
                          TransportConfig(channel="slave", group_commands=False))
     fk.add_device("FAKE-M", "master")
     fk.add_device("FAKE-S", "slave")
-    master = usb("FAKE-M", fk) if both else TransportConfig(channel="master", group_commands=False)
-    r, got = _teleop(master, usb("FAKE-S", fk))
+    # own_process off: both arms in this process, taking turns as the SDK's active device
+    master = usb("FAKE-M", fk, own_process=False) if both else TransportConfig(channel="master", group_commands=False)
+    r, got = _teleop(master, usb("FAKE-S", fk, own_process=False))
     assert r.completed and ref_r.completed, (r.reason, ref_r.reason)  # type: ignore[attr-defined]
     assert len(got.samples) == len(ref.samples) == 3000
     for a, b in zip(ref.samples[::250] + ref.samples[-1:], got.samples[::250] + got.samples[-1:], strict=True):
@@ -255,7 +256,7 @@ def test_teleop_through_the_api_face_matches_kinova_sim_at_10ms(fk: FakeKinova) 
     ref_r, ref = _teleop10(TransportConfig(channel="master"), TransportConfig(channel="slave"))
     fk.add_device("FAKE-M", "master")
     fk.add_device("FAKE-S", "slave")
-    r, got = _teleop10(api("FAKE-M", fk), api("FAKE-S", fk))
+    r, got = _teleop10(api("FAKE-M", fk, own_process=False), api("FAKE-S", fk, own_process=False))
     assert r.completed and ref_r.completed  # type: ignore[attr-defined]
     assert len(got.samples) == len(ref.samples) == 600
     for a, b in zip(ref.samples, got.samples, strict=True):
@@ -412,3 +413,60 @@ def test_teleop_cli_with_a_kinova_usb_slave_needs_the_confirmation(fk: FakeKinov
     r = CliRunner().invoke(cli, [*args, "--confirm-rs485"])
     assert r.exit_code == 0, r.output
     assert "500 cycles" in r.output and "faults: none" in r.output
+
+
+
+# ------------------------------------------------------------------------------------------ two arms, two processes
+
+
+@pytest.mark.parametrize("interface", ["kinova-api", "kinova-usb"])
+def test_two_sdk_arms_run_one_process_each_and_match_one_process_on_kinova_sim(fk: FakeKinova,
+                                                                                 interface: str) -> None:
+    """The SDK holds one active device per process, so `bcil teleop` with two SDK arms runs each in a process of
+    its own exchanging state through shared memory. Here each child loads the fake SDK and simulates its arm; the
+    run must equal the same free-motion teleoperation in one process on kinova-sim, to the bit."""
+    from kinova_bcil.config import LoopConfig, default_path, load_yaml
+    from kinova_bcil.drivers.kinova_sdk.fake import child_world
+    from kinova_bcil.tasks.mopping import sim_timing
+
+    T = 0.01 if interface == "kinova-api" else 0.004
+    loop = load_yaml(default_path("loop_api_10ms.yaml" if T == 0.01 else "loop_rs485_4ms.yaml"), LoopConfig)
+    setup = ControlSetup(paper_gains(), paper_calibration(), loop, default_arm())
+    home = np.array(default_arm().home)
+    sims = {"master": dict(tool="none", initial_pose=(home + 0.02).tolist(), **sim_timing(T)),
+            "slave": dict(tool="mop", **sim_timing(T))}
+    ref = Last()
+    for ch, cfg in sims.items():
+        registry.create(ch, SimConfig(**cfg))
+    r_ref = run_teleop(TransportConfig(channel="master", group_commands=False),
+                       TransportConfig(channel="slave", group_commands=False), setup, 4.0, listeners=[ref])
+    d = sdk_dir_of(fk)
+
+    def t(serial: str, ch: str) -> TransportConfig:
+        kw: dict[str, object] = {"sdk_dir": d, "process_init": (child_world, (d, serial, ch, sims[ch]))}
+        if interface == "kinova-usb":
+            kw["confirm_rs485"] = True
+        return TransportConfig(interface=interface, channel=serial, group_commands=False, kwargs=kw)
+
+    got = Last()
+    r = run_teleop(t("FAKE-M", "master"), t("FAKE-S", "slave"), setup, 4.0, listeners=[got])
+    assert r.completed and r_ref.completed and r.cycles == round(4.0 / T)
+    assert fk.switches == 0  # nothing went through this process's SDK
+    for a, b in zip(ref.samples, got.samples, strict=True):
+        np.testing.assert_array_equal(a.master.state.theta, b.master.state.theta)
+        np.testing.assert_array_equal(a.slave.state.theta, b.slave.state.theta)
+        np.testing.assert_array_equal(a.slave.cmd, b.slave.cmd)
+    err = got.samples[-1].master.state.theta - got.samples[-1].slave.state.theta
+    assert np.abs(err).max() < 0.5 * 0.02  # the coupling pulled the 0.02 rad offset in
+
+
+def test_an_arm_process_that_cannot_open_its_arm_fails_cleanly(fk: FakeKinova) -> None:
+    from kinova_bcil.drivers.kinova_sdk.fake import child_world
+
+    d = sdk_dir_of(fk)
+    bad = TransportConfig(interface="kinova-api", channel="NOPE", kwargs={
+        "sdk_dir": d, "process_init": (child_world, (d, "FAKE-M", "master", {"tool": "none"}))})
+    good = TransportConfig(interface="kinova-api", channel="FAKE-S", kwargs={
+        "sdk_dir": d, "process_init": (child_world, (d, "FAKE-S", "slave", {"tool": "none"}))})
+    with pytest.raises(TransportError, match="no arm with serial NOPE"):
+        run_teleop(good, bad, _setup10(), 1.0)

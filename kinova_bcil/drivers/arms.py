@@ -1,22 +1,60 @@
 """The arm a transport setting names: KinovaGen2 over a python-can bus (kinova-sim, kinova-usb, any CAN
-interface), or the high-level API face for interface "kinova-api". Above drivers/ only this choice is made, by name."""
+interface), or the high-level API face for interface "kinova-api". Above drivers/ only this choice is made, by name.
+
+Kinova's SDK holds one active device per process, so when a run has more than one arm reached through the SDK,
+each of those runs in a process of its own (`kinova_sdk.pair.RemoteArm`). A transport's kwargs may say
+`own_process: false` (keep it in this process: the arms then take turns as the SDK's active device, which the fake
+SDK allows and the real one is not known to) and `process_init: (function, args)` (run first in the child).
+"""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
 from kinova_bcil.drivers.kinova_sdk.api_arm import INTERFACE as API_INTERFACE
 from kinova_bcil.drivers.kinova_sdk.api_arm import KinovaApiArm
+from kinova_bcil.drivers.kinova_sdk.pair import RemoteArm
 
-Arm = KinovaGen2 | KinovaApiArm
+Arm = KinovaGen2 | KinovaApiArm | RemoteArm
+SDK_INTERFACES = frozenset({"kinova-usb", API_INTERFACE})
+_PROCESS_KEYS = ("own_process", "process_init")
 
 
 def make_arm(transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None) -> Arm:
-    """A not yet connected arm for `transport`.
+    """A not yet connected arm for `transport`, in this process.
 
     :param transport: interface "kinova-api" (channel: the arm's serial) or any python-can interface
     :returns: KinovaApiArm or KinovaGen2, both with connect, enable, read, command, stop, close
     """
+    kw = {k: v for k, v in transport.kwargs.items() if k not in _PROCESS_KEYS}
+    if kw != transport.kwargs:
+        transport = transport.model_copy(update={"kwargs": kw})
     if transport.interface == API_INTERFACE:
         return KinovaApiArm(transport, arm, loop)
     return KinovaGen2(transport, arm, loop)
+
+
+def make_arms(transports: Sequence[TransportConfig], arm: ArmConfig | None, loop: LoopConfig | None,
+              mode: str = "velocity") -> list[Arm]:
+    """One arm per transport; with two or more SDK arms, each of those in its own process (connected and enabled
+    there, in `mode`), the others as make_arm's, not yet connected.
+
+    :raises TransportError: an arm process could not open its arm (the ones already started are closed)
+    """
+    sdk = [t for t in transports if t.interface in SDK_INTERFACES and t.kwargs.get("own_process", True)]
+    out: list[Arm] = []
+    try:
+        for t in transports:
+            if len(sdk) > 1 and any(t is s for s in sdk):
+                init = t.kwargs.get("process_init")
+                clean = t.model_copy(update={"kwargs": {k: v for k, v in t.kwargs.items() if k not in _PROCESS_KEYS}})
+                out.append(RemoteArm(clean, arm, loop, mode, init=init))
+            else:
+                out.append(make_arm(t, arm, loop))
+    except BaseException:
+        for a in out:
+            a.close()
+        raise
+    return out

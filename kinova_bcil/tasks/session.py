@@ -15,7 +15,7 @@ import numpy as np
 
 from kinova_bcil.config import ArmConfig, CalibrationConfig, GainsConfig, LoopConfig, TransportConfig
 from kinova_bcil.control.bilateral import BilateralController
-from kinova_bcil.drivers.arms import Arm, make_arm
+from kinova_bcil.drivers.arms import Arm, make_arms
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, Predictor, TeleopCycle
 from kinova_bcil.types import CycleSample
@@ -37,9 +37,8 @@ def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Ite
     """Connect and enable every arm; on the way out (normal, exception, Ctrl-C) stop and close each one."""
     arms: list[Arm] = []
     try:
-        for t in transports:
-            a = make_arm(t, setup.arm, setup.loop)
-            arms.append(a)
+        arms.extend(make_arms(transports, setup.arm, setup.loop, setup.gains.mode))
+        for a in arms:
             a.connect()
         for a in arms:
             a.enable(setup.gains.mode)

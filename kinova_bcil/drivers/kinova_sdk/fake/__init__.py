@@ -285,3 +285,13 @@ def fake_sdk(sdk_dir: str | os.PathLike[str]) -> FakeKinova:
 
 def sdk_dir_of(fk: FakeKinova) -> str:
     return str(Path(fk.path).parent)
+
+
+def child_world(sdk_dir: str, serial: str, channel: str, sim: dict[str, Any]) -> None:
+    """For an arm process (`pair.RemoteArm`'s init): load the fake from `sdk_dir`, create the simulated arm on
+    `channel` from SimConfig fields `sim`, and list it as the device `serial`."""
+    from kinova_bcil.drivers.sim import registry
+    from kinova_bcil.drivers.sim.config import SimConfig
+
+    registry.create(channel, SimConfig(**sim))
+    fake_sdk(sdk_dir).add_device(serial, channel)
