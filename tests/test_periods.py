@@ -77,6 +77,8 @@ def test_free_motion_settles(T: float) -> None:
     assert np.abs(err[0]).max() == pytest.approx(0.02, abs=1e-3)
     assert np.abs(err).max() < 0.021  # no overshoot beyond the initial offset: no ringing up
     assert np.abs(err[-1]).max() < 1e-3, err[-1]
+    print(f"T={T * 1e3:g} ms free motion: |err| start {np.abs(err[0]).max():.4f}, max {np.abs(err).max():.4f}, "
+          f"after 20 s {np.abs(err[-1]).max():.2e} rad")
 
 
 @pytest.mark.parametrize("T", list(LOOPS))
@@ -94,6 +96,9 @@ def test_steady_pressing_balances_forces(T: float) -> None:
     assert loaded[1] and loaded[2]
     assert np.all(np.abs(fsum[loaded]) < 0.02 * np.abs(tau_s[loaded])), (fsum, tau_s)
     assert np.abs(log.err[-1]).max() < 1e-3
+    print(f"T={T * 1e3:g} ms pressing: pad {log.pad[-1]:.2f} N, |tau_m+tau_s|/|tau_s| on loaded joints "
+          f"{np.flatnonzero(loaded).tolist()}: {np.round(np.abs(fsum[loaded]) / np.abs(tau_s[loaded]), 4).tolist()}, "
+          f"|err| {np.abs(log.err[-1]).max():.1e} rad")
 
 
 @pytest.mark.parametrize("T", list(LOOPS))
@@ -110,6 +115,9 @@ def test_a_mopping_run_is_stable_and_mops(T: float) -> None:
                         (op.strokes_start, op.strokes_start + 4 * op.stroke_period))
     assert m.contact_share >= 0.90, m
     assert m.excess_events == 0 and m.stroke_length > 0.06, m
+    print(f"T={T * 1e3:g} ms mopping 60 s, L=0.505 m: max |err| {np.abs(log.err).max():.4f} rad, contact "
+          f"{100 * m.contact_share:.1f}%, force mean {m.force_mean:.1f} N peak {m.force_peak:.1f} N, stroke "
+          f"{m.stroke_length:.3f} m, excess events {m.excess_events}")
 
 
 @pytest.mark.parametrize("T", list(LOOPS))
@@ -131,3 +139,5 @@ def test_record_train_play_at_the_period(T: float, tmp_path: Path) -> None:
     r = run(cli, ["play", str(model), "--duration", "3", "--mop-length", "0.5", "--loop", loop])
     assert r.exit_code == 0, r.output
     assert f"{round(3 / T)} cycles" in r.output
+    print(f"T={T * 1e3:g} ms record/train/play: {len(t)} samples an episode, network step = "
+          f"{round(0.02 / T)} periods; play ran {round(3 / T)} cycles")
