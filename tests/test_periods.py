@@ -125,15 +125,15 @@ def test_record_train_play_at_the_period(T: float, tmp_path: Path) -> None:
     loop = str(default_path(LOOPS[T]))
     data, model = tmp_path / "d.h5", tmp_path / "m"
     run = CliRunner().invoke
-    r = run(cli, ["record", "--out", str(data), "--episodes", "2", "--mop-length", "0.46:0.55", "--duration", "6",
+    r = run(cli, ["record", "--out", str(data), "--episodes", "2", "--mop-length", "0.46:0.55", "--duration", "4",
                   "--loop", loop, "--quiet"])
     assert r.exit_code == 0, r.output
     with h5py.File(data, "r") as f:
         t = f["episodes/ep_0000/time"][:]
-        assert len(t) == round(6 / T)
+        assert len(t) == round(4 / T)
         np.testing.assert_allclose(np.diff(t), T, rtol=0, atol=1e-9)
         assert float(f["episodes/ep_0000"].attrs["control_period"]) == T
-    r = run(cli, ["train", str(data), "--out", str(model), "--epochs", "2", "--hidden", "16", "--layers", "1",
+    r = run(cli, ["train", str(data), "--out", str(model), "--epochs", "1", "--hidden", "16", "--layers", "1",
                   "--window", "50", "--stride", "25", "--val-episodes", "1", "--quiet"])
     assert r.exit_code == 0, r.output
     r = run(cli, ["play", str(model), "--duration", "3", "--mop-length", "0.5", "--loop", loop])

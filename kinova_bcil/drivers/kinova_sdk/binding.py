@@ -108,7 +108,8 @@ _MEANINGS: dict[int, str] = {
     1020: "RS-485 timeout: the actuators did not answer",
     1021: "device not accessible (another process holds it?)",
     1022: "communication timeout",
-    2001: "error while initialising the API", 2002: "error while loading the communication layer",
+    2001: "error while initialising the API",
+    2002: "error while loading the communication layer (is the SDK's folder on LD_LIBRARY_PATH?)",
     2003: "NACK on the first packet", 2004: "communication failed", 2005: "NACK",
     2006: "cannot initialise the communication layer",
     2100: "a parameter is not valid", 2101: "the API is not initialised",
@@ -266,7 +267,7 @@ class Sdk:
         """Call an API function by name and raise its typed error unless it returns success."""
         fn = self.api.get(name) or self.comm.get(name)
         if fn is None:
-            raise SdkError(name, 2007) from None
+            raise LibraryNotFound(f"{self.command_path} has no function {name}")
         code = int(fn(*args))
         raise_for(name, code)
         return code

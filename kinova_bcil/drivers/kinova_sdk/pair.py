@@ -29,7 +29,7 @@ from kinova_bcil.drivers.kinova_gen2 import ReadingRefused
 from kinova_bcil.errors import ReplyTimeout, SafetyError, TransportError
 from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 
-_READ, _COMMAND, _STOP, _CLOSE, _FAULTS = 1, 2, 3, 4, 5
+_READ, _COMMAND, _STOP, _CLOSE, _FAULTS, _ENABLE = 1, 2, 3, 4, 5, 6
 _ERRORS: list[type[Exception]] = [ReplyTimeout, ReadingRefused, SafetyError, TransportError]
 _SLOTS = 5 * N_JOINTS + 1  # cmd/sent, theta, dtheta, tau, tau_raw, stamp
 _MSG = 2048
@@ -83,10 +83,12 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
                     buf[6:12], buf[12:18], buf[18:24], buf[24:30] = s.theta, s.dtheta, s.tau, s.tau_raw
                     buf[30] = s.stamp
                 elif o == _COMMAND:
-                    if not enabled:
-                        arm.enable(mode)
-                        enabled = True
+                    if not enabled:  # stopped (by request or idle): only enable() moves it again
+                        raise SafetyError(f"{arm.name}: command after a stop; enable() first")
                     buf[0:6] = arm.command(buf[0:6].copy())
+                elif o == _ENABLE:
+                    arm.enable(msg.value.decode())
+                    enabled = True
                 elif o == _STOP:
                     arm.stop()
                     enabled = False
@@ -209,12 +211,14 @@ class RemoteArm:
             self._proc.terminate()
             self._proc.join(2.0)
 
-    # RemoteArm is connected and enabled by its child; these keep open_arms' life cycle uniform
     def connect(self) -> None:
-        pass
+        """Nothing to do: the child connected the arm before the constructor returned."""
 
     def enable(self, mode: str = "velocity") -> None:
-        pass
+        """Enter `mode` again (the child stops its arm when requests pause, e.g. while the other arm's process
+        starts)."""
+        self._msg.value = mode.encode()
+        self._call(_ENABLE)
 
     def __enter__(self) -> RemoteArm:
         return self

@@ -44,6 +44,7 @@ class Session:
         self.sdk = sdk
         self.users = 0
         self.active: str | None = None
+        self.known: dict[str, B.KinovaDevice] = {}  # serial -> the SDK's record of it, for SetActiveDevice
         self.init_call = "InitCommunication" if "InitCommunication" in sdk.comm and not api else "InitAPI"
 
     def open(self) -> None:
@@ -56,6 +57,7 @@ class Session:
         if self.users <= 0:
             self.users = 0
             self.active = None
+            self.known = {}
             try:
                 self.sdk.call("CloseCommunication" if self.init_call == "InitCommunication" else "CloseAPI")
             except B.SdkError:
@@ -77,12 +79,20 @@ def session(sdk_dir: str | None, api: bool = False) -> Session:
 
 
 def select(s: Session, serial: str) -> B.KinovaDevice:
-    """Make the arm with `serial` the active device; NoDevice naming the serials seen when it is not there."""
+    """Make the arm with `serial` the active device; NoDevice naming the serials seen when it is not there.
+
+    The device list is asked for once per arm; later switches (two arms in one process) reuse its record."""
+    known = s.known.get(serial)
+    if known is not None:
+        s.sdk.call("SetActiveDevice", known)
+        s.active = serial
+        return known
     devices = s.sdk.devices()
     for d in devices:
         if d.SerialNumber.decode(errors="replace") == serial:
             s.sdk.call("SetActiveDevice", d)
             s.active = serial
+            s.known[serial] = d
             return d
     seen = ", ".join(d.SerialNumber.decode(errors="replace") for d in devices)
     raise B.NoDevice(f"GetDevices (no arm with serial {serial}; seen: {seen})", 1015)
