@@ -470,3 +470,32 @@ def test_an_arm_process_that_cannot_open_its_arm_fails_cleanly(fk: FakeKinova) -
         "sdk_dir": d, "process_init": (child_world, (d, "FAKE-S", "slave", {"tool": "none"}))})
     with pytest.raises(TransportError, match="no arm with serial NOPE"):
         run_teleop(good, bad, _setup10(), 1.0)
+
+
+def test_an_arm_process_stops_its_arm_when_requests_pause_and_a_dead_one_is_a_transport_error(
+        fk: FakeKinova) -> None:
+    import time
+
+    from kinova_bcil.drivers.kinova_sdk.fake import child_world
+    from kinova_bcil.drivers.kinova_sdk.pair import RemoteArm
+
+    d = sdk_dir_of(fk)
+    t = TransportConfig(interface="kinova-api", channel="FAKE-S", kwargs={"sdk_dir": d})
+    a = RemoteArm(t, default_arm(), _setup10().loop, init=(child_world, (d, "FAKE-S", "slave", {"tool": "none"})),
+                  idle_stop=0.2)
+    try:
+        a.enable()
+        a.read()
+        np.testing.assert_allclose(a.command(np.full(6, 0.05)), 0.05)
+        time.sleep(0.6)  # no request: the child stops its arm on its own
+        with pytest.raises(SafetyError, match="command after a stop"):
+            a.command(np.full(6, 0.05))
+        a.enable()
+        a.read()
+        a.command(np.zeros(6))
+        a._proc.kill()  # the arm's process dies
+        a._proc.join(5)
+        with pytest.raises(TransportError, match="died"):
+            a.read()
+    finally:
+        a.close()
