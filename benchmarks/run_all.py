@@ -13,6 +13,7 @@ QUICK = {
     "bench_recording.py": ["--quick"],
     "bench_learning.py": ["--quick"],
     "bench_identify.py": [],
+    "bench_sdk.py": ["--cycles", "1000", "--repeat", "1"],
 }
 
 
