@@ -499,3 +499,23 @@ def test_an_arm_process_stops_its_arm_when_requests_pause_and_a_dead_one_is_a_tr
             a.read()
     finally:
         a.close()
+
+
+def test_identify_through_the_api_face_finds_the_simulated_inertia(fk: FakeKinova, tmp_path: object) -> None:
+    import yaml
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+    from kinova_bcil.config import default_path
+    from kinova_bcil.drivers.sim.config import TABLE_I_INERTIA
+
+    registry.create("slave", SimConfig(tool="none", control_period=0.01, substeps=20))
+    fk.add_device("FAKE-S", "slave")
+    out = f"{tmp_path}/cal.yaml"
+    r = CliRunner().invoke(cli, ["identify", "--interface", "kinova-api", "--channel", "FAKE-S", "--sdk-dir",
+                                 sdk_dir_of(fk), "--joints", "5", "--loop", str(default_path("loop_api_10ms.yaml")), "--out", out,
+                                 "--duration", "10", "--quiet"])
+    assert r.exit_code == 0, r.output
+    with open(out) as f:
+        cal = yaml.safe_load(f)
+    assert cal["inertia"][5] == pytest.approx(TABLE_I_INERTIA[5], rel=0.02)  # the simulator's ground truth

@@ -20,6 +20,7 @@ import numpy.typing as npt
 from kinova_bcil.calibration.excitation import ExcitationPlan, ExcitationSpec, plan_all
 from kinova_bcil.calibration.identify import JointFit, identify_joint
 from kinova_bcil.config import ArmConfig, CalibrationConfig, LoopConfig, TransportConfig
+from kinova_bcil.drivers.arms import make_arm
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
 from kinova_bcil.errors import BcilError, SafetyError
 from kinova_bcil.runtime.clock import Tick
@@ -128,7 +129,7 @@ def run_excitation(
     joints = list(joints)
     if not joints:
         raise SafetyError("excitation refused: no joint selected")
-    driver = KinovaGen2(transport, arm, loop)
+    driver = make_arm(transport, arm, loop)
     arms: list[Any] = [driver]  # KinovaGen2.name is a read-only property, ArmLike's a plain attribute
     wall0 = time.perf_counter()
     try:
@@ -140,7 +141,8 @@ def run_excitation(
             cycle = ExcitationCycle(plan, arm, progress)
             # stop() leaves the idle-mode replies it did not wait for in the queue; enable() would take them
             # for its own confirmation and fail, so they are drained first.
-            driver.transport.drain()
+            if isinstance(driver, KinovaGen2):
+                driver.transport.drain()
             driver.enable("velocity")
             t0 = time.perf_counter()
             result = Runner(arms, cycle, loop, realtime=realtime).run(max_cycles=plan.n)
