@@ -513,8 +513,8 @@ def test_identify_through_the_api_face_finds_the_simulated_inertia(fk: FakeKinov
     fk.add_device("FAKE-S", "slave")
     out = f"{tmp_path}/cal.yaml"
     r = CliRunner().invoke(cli, ["identify", "--interface", "kinova-api", "--channel", "FAKE-S", "--sdk-dir",
-                                 sdk_dir_of(fk), "--joints", "5", "--loop", str(default_path("loop_api_10ms.yaml")), "--out", out,
-                                 "--duration", "10", "--quiet"])
+                                 sdk_dir_of(fk), "--joints", "5", "--loop", str(default_path("loop_api_10ms.yaml")),
+                                 "--out", out, "--duration", "10", "--quiet"])
     assert r.exit_code == 0, r.output
     with open(out) as f:
         cal = yaml.safe_load(f)
