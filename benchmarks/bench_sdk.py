@@ -49,8 +49,8 @@ def main() -> None:
         fk = fake_sdk(build(d))
         fk.add_device("BENCH", "bench")
         paths = {
-            "kinova-sim": TransportConfig(channel="bench", group_commands=False),
-            "kinova-usb (fake SDK)": TransportConfig(interface="kinova-usb", channel="BENCH", group_commands=False,
+            "kinova-sim": TransportConfig(channel="bench"),
+            "kinova-usb (fake SDK)": TransportConfig(interface="kinova-usb", channel="BENCH",
                                                      kwargs={"sdk_dir": d, "confirm_rs485": True}),
             "kinova-api (fake SDK)": TransportConfig(interface="kinova-api", channel="BENCH", kwargs={"sdk_dir": d}),
         }

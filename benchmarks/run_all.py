@@ -14,6 +14,7 @@ QUICK = {
     "bench_learning.py": ["--quick"],
     "bench_identify.py": [],
     "bench_sdk.py": ["--cycles", "1000", "--repeat", "1"],
+    "bench_view.py": ["--seconds", "3", "--realtime-seconds", "3", "--repeat", "1"],
 }
 
 

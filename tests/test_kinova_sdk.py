@@ -38,7 +38,7 @@ def fk(fake_dir: str) -> Iterator[FakeKinova]:
 
 
 def usb(serial: str, fk: FakeKinova, **kw: object) -> TransportConfig:
-    return TransportConfig(interface="kinova-usb", channel=serial, group_commands=False,
+    return TransportConfig(interface="kinova-usb", channel=serial,
                            kwargs={"sdk_dir": sdk_dir_of(fk), "confirm_rs485": True, **kw})
 
 
@@ -102,12 +102,11 @@ def test_the_bus_refuses_without_confirmation_and_names_what_rs485_switches_off(
         KinovaGen2(cfg).connect()
     with pytest.raises(TransportError, match="no arm with serial NOPE; seen: FAKE-S"):
         KinovaGen2(usb("NOPE", fk)).connect()
-    grouped = usb("FAKE-S", fk).model_copy(update={"group_commands": True})
-    with KinovaGen2(grouped) as a:
-        a.enable()
-        a.read()
-        with pytest.raises(TransportError, match="32-byte frame cannot cross RS-485"):
-            a.command(np.zeros(6))
+    classic = usb("FAKE-S", fk).model_copy(update={"fd": False})  # 8-byte halves: no RS485_Message is half a one
+    with pytest.raises(TransportError, match="cannot cross RS-485; use the CAN FD framing"):
+        KinovaGen2(classic).connect()
+    with KinovaGen2(usb("FAKE-S", fk)) as a:  # and the refusals left the arm reachable
+        assert len(a.status()) == 6
 
 
 def test_missing_device_is_kinovas_1015_at_connect(fk: FakeKinova) -> None:
@@ -144,12 +143,12 @@ def _teleop(master: TransportConfig, slave: TransportConfig, duration: float = 3
 def test_teleop_through_the_fake_sdk_matches_kinova_sim(fk: FakeKinova, both: bool) -> None:
     """The RS-485 layer passes the 16 payload bytes through unchanged and keeps the frames' order, so in lock-step
     the run is the same to the bit: the only tolerance the layer needs is none."""
-    ref_r, ref = _teleop(TransportConfig(channel="master", group_commands=False),
-                         TransportConfig(channel="slave", group_commands=False))
+    ref_r, ref = _teleop(TransportConfig(channel="master"),
+                         TransportConfig(channel="slave"))
     fk.add_device("FAKE-M", "master")
     fk.add_device("FAKE-S", "slave")
     # own_process off: both arms in this process, taking turns as the SDK's active device
-    master = usb("FAKE-M", fk, own_process=False) if both else TransportConfig(channel="master", group_commands=False)
+    master = usb("FAKE-M", fk, own_process=False) if both else TransportConfig(channel="master")
     r, got = _teleop(master, usb("FAKE-S", fk, own_process=False))
     assert r.completed and ref_r.completed, (r.reason, ref_r.reason)  # type: ignore[attr-defined]
     assert len(got.samples) == len(ref.samples) == 3000
@@ -212,14 +211,18 @@ def test_a_nack_on_write_stops_the_run_with_kinovas_code(fk: FakeKinova) -> None
         _one_arm_run(fk, Fault.NACK, after=301, count=-1)
 
 
-def test_an_arm_unplugged_mid_run_stops_the_run_and_its_watchdog_brakes_it(fk: FakeKinova) -> None:
+def test_an_arm_unplugged_mid_run_stops_the_run_and_the_arm_rests_within_the_lead(fk: FakeKinova) -> None:
+    from kinova_bcil.drivers.kinova_gen2 import LEAD
+
     with pytest.raises(TransportError, match="1015"):
         _one_arm_run(fk, Fault.UNPLUG, after=200, count=-1)
     arm = registry.get("slave")
     assert arm is not None
-    # the host could not reach it to stop it: the simulated arm's own watchdog must brake it
-    arm.run(100)
-    assert arm.watchdog_trips >= 1 and np.abs(arm.qvel).max() < 0.05 / 10  # commanded 0.05 rad/s
+    q_lost = arm.qpos
+    # the host could not reach it to stop it: the actuators hold their last target, at most LEAD ahead of the arm
+    arm.run(300)
+    assert arm.mode == "position" and np.abs(arm.qvel).max() < 0.05 / 10  # commanded 0.05 rad/s
+    assert 0 < np.abs(arm.qpos - q_lost).max() <= LEAD
     with pytest.raises(B.NoDevice):  # and it stays gone until it is plugged in again
         B.load(sdk_dir_of(fk)).call("InitAPI")
 
@@ -393,7 +396,8 @@ def test_hw_jog_moves_one_joint_by_the_angle_asked(fk: FakeKinova) -> None:
     assert r.exit_code == 0, r.output
     moved = np.degrees(arm.qpos - q0)
     assert moved[2] == pytest.approx(-4.0, abs=0.15) and np.abs(np.delete(moved, 2)).max() < 0.2, moved
-    assert np.abs(arm.qvel).max() < 0.01 and arm.mode == "velocity"  # stopped: zero velocity points, then erase
+    # stopped: a zero velocity point, then erase; the base holds the actuators' position loops where it came to rest
+    assert np.abs(arm.qvel).max() < 0.01 and arm.mode == "position"
     too_far = CliRunner().invoke(cli, [*args[:-5], "--angle", "40", "--yes"])
     assert too_far.exit_code != 0 and "at most 15 deg" in too_far.output
 
@@ -438,15 +442,15 @@ def test_two_sdk_arms_run_one_process_each_and_match_one_process_on_kinova_sim(f
     ref = Last()
     for ch, cfg in sims.items():
         registry.create(ch, SimConfig(**cfg))
-    r_ref = run_teleop(TransportConfig(channel="master", group_commands=False),
-                       TransportConfig(channel="slave", group_commands=False), setup, 4.0, listeners=[ref])
+    r_ref = run_teleop(TransportConfig(channel="master"),
+                       TransportConfig(channel="slave"), setup, 4.0, listeners=[ref])
     d = sdk_dir_of(fk)
 
     def t(serial: str, ch: str) -> TransportConfig:
         kw: dict[str, object] = {"sdk_dir": d, "process_init": (child_world, (d, serial, ch, sims[ch]))}
         if interface == "kinova-usb":
             kw["confirm_rs485"] = True
-        return TransportConfig(interface=interface, channel=serial, group_commands=False, kwargs=kw)
+        return TransportConfig(interface=interface, channel=serial, kwargs=kw)
 
     got = Last()
     r = run_teleop(t("FAKE-M", "master"), t("FAKE-S", "slave"), setup, 4.0, listeners=[got])

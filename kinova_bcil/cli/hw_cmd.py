@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, load_loop, table
+from kinova_bcil.cli.common import bcil_errors, load_loop, stop_arms_on_signals, table
 
 _SDK_DIR = click.option("--sdk-dir", type=click.Path(file_okay=False), default=None,
                         help="folder of Kinova's SDK libraries (default: $KINOVA_SDK_DIR, then the loader path)")
@@ -70,6 +70,7 @@ def zero_torque_cmd(sdk_dir: str | None, serial: str, yes: bool) -> None:
               help="pace to the wall clock (a real arm), or as fast as a simulated one answers")
 @click.option("--yes", is_flag=True, help="do not ask for confirmation")
 @bcil_errors
+@stop_arms_on_signals
 def jog_cmd(sdk_dir: str | None, serial: str, joint: int, angle: float, speed: float, loop_file: str | None,
             realtime: bool, yes: bool) -> None:
     """Move one joint slowly through the high-level API (the base's protections on), then stop: the check before

@@ -2,11 +2,25 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.common import (
+    LONGEST_RUN,
+    bcil_errors,
+    check_duration,
+    check_mop_length,
+    check_number,
+    close_view,
+    live_view,
+    make_transport,
+    stop_arms_on_signals,
+    table,
+    transport_options,
+    viz_options,
+)
 from kinova_bcil.cli.teleop_cmd import is_sim, print_summary, setup_from
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
@@ -26,9 +40,9 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
         raise click.BadParameter(
             f"'{spec}' is not T:L (time s, length m), e.g. 30:0.53", param_hint="--change-length"
         ) from None
-    if t < 0 or ramp < 0 or not 0.3 <= length <= 0.7:
+    if not all(math.isfinite(x) for x in parts) or t < 0 or ramp < 0 or not 0.3 <= length <= 0.7:
         raise click.BadParameter(
-            f"'{spec}': T and RAMP must be >= 0 s and L within 0.3..0.7 m", param_hint="--change-length"
+            f"'{spec}': T and RAMP must be finite and >= 0 s, L within 0.3..0.7 m", param_hint="--change-length"
         )
     return t, length, ramp
 
@@ -38,7 +52,7 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @transport_options("slave", default_channel="slave")
 @click.option("--replay", "replay_file", type=click.Path(exists=True, dir_okay=False),
               help="motion-copying baseline: replay the master response of an episode of this HDF5 file")
-@click.option("--episode", type=int, default=0, show_default=True, help="episode to replay with --replay")
+@click.option("--episode", type=click.IntRange(0), default=0, show_default=True, help="episode to replay with --replay")
 @click.option("--mop-length", type=float, default=0.48, show_default=True, help="simulated mop length (m)")
 @click.option("--change-length", "change", default=None,
               help="T:L[:RAMP], extend/shorten the mop to L m from t = T s over RAMP s (default 3)")
@@ -53,26 +67,38 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), help="calibration YAML")
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
+@viz_options
 @bcil_errors
+@stop_arms_on_signals
 def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
          replay_file: str | None, episode: int, mop_length: float, change: str | None, duration: float,
          record_file: str | None, backend: str, blend_in: float, realtime: bool, gains_file: str | None,
-         calibration_file: str | None, loop_file: str | None, arm_file: str | None) -> None:
+         calibration_file: str | None, loop_file: str | None, arm_file: str | None, video: Path | None = None,
+         view: bool = False, view_save: Path | None = None) -> None:
     """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline)."""
     from kinova_bcil.tasks.experiment import PLAY_EXTRAS, play_run, replay_arrays
     from kinova_bcil.tasks.record import episode_attrs
+    from kinova_bcil.tasks.video import checked_spec
 
     if (model is None) == (replay_file is None):
         raise click.UsageError("give a MODEL to play, or --replay DATA.h5 for the motion-copying baseline")
     ch = parse_change(change)
+    check_mop_length(mop_length)
+    check_duration(duration)
+    check_number(blend_in, "--blend-in", 0.0, LONGEST_RUN, "s")
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    spec = checked_spec(video, realtime, is_sim(slave_interface))
     if record_file:
         try:
             check_writable(Path(record_file))
         except OSError as e:
             raise RecordingError(str(e)) from None
+        if Path(record_file).exists():
+            from kinova_bcil.recording.reader import verify_file
+
+            verify_file(record_file)  # before the arm moves: a file that cannot take the run is refused now
     predictor = None
     replay = None
     label = ""
@@ -95,15 +121,21 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
 
         rec = RecordingFile(record_file, resume=True)
         attrs = episode_attrs(setup, mop_length, label, -1, duration)
+        attrs["kind"] = "play"  # not a demonstration: training leaves it out unless asked (learning.dataset)
         attrs["notes"] = f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else "")
         ep = rec.begin_episode(attrs, extras=list(PLAY_EXTRAS))
         listeners.append(ep)
     report = None
+    lv = live_view(view, view_save, setup.loop.control_period)
     try:
+        if lv is not None:
+            listeners.append(lv)
         report = play_run(setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
                           realtime=realtime, listeners=listeners, label=label,
-                          simulated=is_sim(slave_interface), blend_in=blend_in)
+                          simulated=is_sim(slave_interface), blend_in=blend_in,
+                          video=spec)
     finally:
+        close_view(lv, view_save)
         if ep is not None:
             ep.end(completed=bool(report and report.result.completed))
         if rec is not None:
@@ -117,3 +149,5 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     ]))
     if record_file:
         click.echo(f"recorded the run in {record_file}")
+    if video:
+        click.echo(f"wrote the video to {video}")

@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, make_transport, table, transport_options
+from kinova_bcil.cli.common import (
+    Terminated,
+    bcil_errors,
+    check_duration,
+    check_mop_length,
+    check_two_arms,
+    close_view,
+    live_view,
+    make_transport,
+    stop_arms_on_signals,
+    table,
+    transport_options,
+    viz_options,
+)
 from kinova_bcil.cli.teleop_cmd import is_sim, setup_from
 from kinova_bcil.errors import BcilError, RecordingError
 from kinova_bcil.fileio import check_writable
@@ -36,18 +50,21 @@ from kinova_bcil.fileio import check_writable
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no per-episode lines")
+@viz_options
 @bcil_errors
+@stop_arms_on_signals
 def record(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool, out: str, episodes: int,
            mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int, reach_gap: str,
            slave_push: str, gains_file: str | None, calibration_file: str | None, loop_file: str | None,
-           arm_file: str | None, quiet: bool) -> None:
+           arm_file: str | None, quiet: bool, video: Path | None = None, view: bool = False,
+           view_save: Path | None = None) -> None:
     """Record demonstrations: each episode is a teleoperation run saved in the HDF5 file OUT.
 
     On the simulator a simulated operator demonstrates the mopping strokes, varying stroke length, period and
     pressing force by seed. With real arms the command prompts between episodes.
     """
-    from kinova_bcil.recording.reader import file_attrs
+    from kinova_bcil.recording.reader import verify_file
     from kinova_bcil.tasks.record import RecordPlan, parse_lengths, record_simulated
 
     path = Path(out)
@@ -55,9 +72,15 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         lengths = parse_lengths(mop_length, episodes)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--mop-length") from None
+    for x in {min(lengths), max(lengths)}:
+        check_mop_length(x)
+    check_duration(duration)
     gap = _parse_gap(reach_gap)
     push = _parse_push(slave_push)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    from kinova_bcil.tasks.video import VideoRecorder, checked_spec, phase_text, recording_video
+
+    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     # every check that can fail happens before an arm moves
     try:
         check_writable(path)
@@ -66,15 +89,19 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     if path.exists():
         if not resume:
             raise RecordingError(f"{path}: file exists; pass --resume to append episodes, or choose another --out")
-        file_attrs(path)  # refuses a file of another format or an unknown version
+        verify_file(path)  # refuses a file of another format, an unknown version, links into other files
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
+    check_two_arms(master, slave)
     if not is_sim(master_interface, slave_interface):
         _record_real(path, episodes, lengths, duration or 60.0, resume, realtime, setup, master, slave, quiet)
         return
     plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap, slave_push=push)
 
+    current = [0]
+
     def started(i: int, length: float) -> None:
+        current[0] = i
         if not quiet:
             click.echo(f"episode {i}: mop {length * 1000:.0f} mm ...", err=True)
 
@@ -88,10 +115,33 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         if not quiet:
             click.echo(f"  {r.name}: {r.samples} samples, {r.reason}", err=True)
 
-    reports = record_simulated(plan, setup, master, slave, on_episode=started, on_done=done)
+    films: list[VideoRecorder] = []  # one video of all episodes, bound to each episode's slave in turn
+
+    def filmed(world: Any) -> None:
+        title = f"episode {current[0]}, mop {world.slave.mop_length * 1000:.0f} mm"
+        if not films:
+            film = stack.enter_context(recording_video(spec, world.slave, phase_text(world.operator.cfg), title,
+                                                       realtime))
+            assert film is not None
+            films.append(film)
+        else:
+            films[0].bind(world.slave, title, phase_text(world.operator.cfg))
+
+    listeners = [lambda s: films[0](s)] if spec else []
+    lv = live_view(view, view_save, setup.loop.control_period)
+    if lv is not None:
+        listeners.append(lv)
+    with contextlib.ExitStack() as stack:
+        try:
+            reports = record_simulated(plan, setup, master, slave, listeners, on_episode=started, on_done=done,
+                                       on_world=filmed if spec else None)
+        finally:
+            close_view(lv, view_save)
     click.echo(table(["episode", "mop m", "samples", "completed", "contact %", "rms err rad", "x realtime",
                       "max queue", "queue full"], rows))
     click.echo(f"wrote {len(reports)} episode(s) to {path}")
+    if video:
+        click.echo(f"wrote the video to {video}")
 
 
 def _record_real(path: Path, episodes: int, lengths: list[float], duration: float, resume: bool, realtime: bool,
@@ -120,6 +170,9 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
             try:
                 result = run_teleop(master, slave, setup, duration, True,
                                     [ep, StatusLine(lambda s: click.echo(s, err=True))])
+            except Terminated:
+                ep.end(completed=False)
+                raise
             except KeyboardInterrupt:
                 click.echo("episode ended early", err=True)
             except BcilError:

@@ -9,10 +9,10 @@ SDK allows and the real one is not known to) and `process_init: (function, args)
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
-from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+from kinova_bcil.drivers.kinova_gen2 import GravityModel, KinovaGen2
 from kinova_bcil.drivers.kinova_sdk.api_arm import INTERFACE as API_INTERFACE
 from kinova_bcil.drivers.kinova_sdk.api_arm import KinovaApiArm
 from kinova_bcil.drivers.kinova_sdk.pair import RemoteArm
@@ -22,10 +22,13 @@ SDK_INTERFACES = frozenset({"kinova-usb", API_INTERFACE})
 _PROCESS_KEYS = ("own_process", "process_init")
 
 
-def make_arm(transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None) -> Arm:
+def make_arm(transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None,
+             gravity: GravityModel | None = None) -> Arm:
     """A not yet connected arm for `transport`, in this process.
 
     :param transport: interface "kinova-api" (channel: the arm's serial) or any python-can interface
+    :param gravity: the host's gravity model for KinovaGen2 (theta rad -> Nm; None: the bare arm's); the API face
+        reads the base's gravity-free torque and needs none
     :returns: KinovaApiArm or KinovaGen2, both with connect, enable, read, command, stop, close
     """
     kw = {k: v for k, v in transport.kwargs.items() if k not in _PROCESS_KEYS}
@@ -33,26 +36,29 @@ def make_arm(transport: TransportConfig, arm: ArmConfig | None = None, loop: Loo
         transport = transport.model_copy(update={"kwargs": kw})
     if transport.interface == API_INTERFACE:
         return KinovaApiArm(transport, arm, loop)
-    return KinovaGen2(transport, arm, loop)
+    return KinovaGen2(transport, arm, loop, gravity=gravity)
 
 
 def make_arms(transports: Sequence[TransportConfig], arm: ArmConfig | None, loop: LoopConfig | None,
-              mode: str = "velocity") -> list[Arm]:
+              mode: str = "velocity", gravity: Mapping[str, GravityModel] | None = None) -> list[Arm]:
     """One arm per transport; with two or more SDK arms, each of those in its own process (connected and enabled
     there, in `mode`), the others as make_arm's, not yet connected.
+
+    :param gravity: the host's gravity model of each arm by channel (make_arm's `gravity`; default the bare arm)
 
     :raises TransportError: an arm process could not open its arm (the ones already started are closed)
     """
     sdk = [t for t in transports if t.interface in SDK_INTERFACES and t.kwargs.get("own_process", True)]
+    g = gravity or {}
     out: list[Arm] = []
     try:
         for t in transports:
             if len(sdk) > 1 and any(t is s for s in sdk):
                 init = t.kwargs.get("process_init")
                 clean = t.model_copy(update={"kwargs": {k: v for k, v in t.kwargs.items() if k not in _PROCESS_KEYS}})
-                out.append(RemoteArm(clean, arm, loop, mode, init=init))
+                out.append(RemoteArm(clean, arm, loop, mode, init=init, gravity=g.get(t.channel)))
             else:
-                out.append(make_arm(t, arm, loop))
+                out.append(make_arm(t, arm, loop, g.get(t.channel)))
     except BaseException:
         for a in out:
             a.close()

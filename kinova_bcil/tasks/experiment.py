@@ -7,7 +7,7 @@ trace of what matters for the metrics and the figures, and can record the run in
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,8 @@ from kinova_bcil.tasks.cycles import Predictor
 from kinova_bcil.tasks.metrics import MoppingMetrics, mopping_metrics
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, run_play
+from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_play
+from kinova_bcil.tasks.video import VideoSpec, recording_video, window_phase
 from kinova_bcil.types import CycleSample
 
 Arr = npt.NDArray[np.float64]
@@ -77,6 +78,7 @@ class PlayReport:
     trace: Trace
     refused: int = 0
     clipped: int = 0  # network steps whose input lay beyond the training range and was clipped (policy runs)
+    video: Path | None = None  # the run's video, when one was asked for
 
 
 def stroke_window(op: OperatorConfig | None = None) -> tuple[float, float]:
@@ -99,8 +101,10 @@ def play_run(
     window: tuple[float, float] | None = None,
     simulated: bool = True,
     blend_in: float = 1.0,
+    video: VideoSpec | None = None,
 ) -> PlayReport:
-    """One autonomous run on the slave; on the simulator the mopping world is built for it."""
+    """One autonomous run on the slave; on the simulator the mopping world is built for it (and, with `video`,
+    filmed)."""
     tcfg = slave or TransportConfig(channel="slave")
     world = (build_world(mop_length, with_master=False, slave_channel=tcfg.channel,
                          control_period=setup.loop.control_period) if simulated else None)
@@ -113,10 +117,14 @@ def play_run(
         holder["runner"] = r
 
     try:
-        result = run_play(
-            tcfg, setup, duration, predictor=predictor, replay=replay, realtime=realtime,
-            listeners=[trace, *listeners], extras=world.extras if world else None, on_runner=keep, blend_in=blend_in,
-        )
+        play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
+        phase = window_phase(window or stroke_window())
+        with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
+            result = run_play(
+                tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
+                listeners=[trace, *listeners, *([vid] if vid else [])], extras=world.extras if world else None,
+                on_runner=keep, blend_in=blend_in,
+            )
     finally:
         if world is not None:
             world.release()
@@ -125,7 +133,7 @@ def play_run(
     runner = holder.get("runner")
     refused = int(getattr(runner.cycle, "refused", 0)) if runner is not None else 0
     clipped = int(getattr(predictor, "out_of_range_count", 0))
-    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped)
+    return PlayReport(label, mop_length, change, result, m, tr, refused, clipped, video.path if video else None)
 
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:
@@ -137,7 +145,40 @@ def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]
     if not 0 <= episode < len(eps):
         raise RecordingError(f"{path}: no episode {episode} (the file has {len(eps)})")
     ep = eps[episode]
+    check_motion(str(path), ep.name, ep.master.theta, ep.control_period, ep.attrs.get("arm"))
     return ep.master.theta, ep.master.dtheta, ep.master.tau, float(ep.mop_length)
+
+
+# a recorded step may exceed the speed limit by this factor (a stale cycle's catch-up, measurement noise), no more
+REPLAY_STEP_FACTOR = 2.0
+
+
+def check_motion(path: str, name: str, theta: Arr, period: float, arm: Any) -> None:
+    """Refuse a recorded motion with a step no arm could make: a jump faster than REPLAY_STEP_FACTOR times the
+    speed limit (rows a failed write left as zeros, an edited file), or a non-finite angle. RecordingError."""
+    from kinova_bcil.config import ArmConfig, default_arm
+    from kinova_bcil.errors import RecordingError
+
+    try:
+        limits = ArmConfig.model_validate(arm).arr("velocity_limit") if isinstance(arm, dict) else None
+    except Exception:  # an old or foreign file's arm record: the defaults bound it
+        limits = None
+    vmax = limits if limits is not None else default_arm().arr("velocity_limit")
+    if theta.size == 0:
+        raise RecordingError(f"{path}: episode {name} holds no samples to replay")
+    if not np.isfinite(theta).all():
+        raise RecordingError(f"{path}: episode {name} holds non-finite joint angles; refused for replay")
+    if theta.shape[0] < 2:
+        return
+    speed = np.abs(np.diff(theta, axis=0)) / period
+    over = speed > REPLAY_STEP_FACTOR * vmax
+    if over.any():
+        i, j = np.argwhere(over)[0]
+        raise RecordingError(
+            f"{path}: episode {name} jumps by {abs(theta[i + 1, j] - theta[i, j]):.3f} rad on joint {j} in one "
+            f"sample (row {i + 1}), {speed[i, j]:.1f} rad/s against a {vmax[j]:.2f} rad/s limit: no demonstration "
+            "moves like that; refused for replay"
+        )
 
 
 def amplitude(x: Arr) -> float:

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -21,9 +22,9 @@ from kinova_bcil.config import TransportConfig
 from kinova_bcil.recording.writer import RecordingFile
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
-from kinova_bcil.tasks.mopping import build_world, demo_operators
+from kinova_bcil.tasks.mopping import MoppingWorld, build_world, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, run_teleop
+from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
 
 
 def software_version() -> str:
@@ -50,6 +51,10 @@ def parse_lengths(spec: str, n: int) -> list[float]:
     if r is None:
         raise ValueError(f"mop length '{spec}' is neither a number nor a range LO:HI (m)")
     lo, hi = r
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"mop length '{spec}': give finite lengths (m)")
+    if lo > hi:
+        raise ValueError(f"mop length '{spec}': LO must not exceed HI")
     if ":" not in spec:
         return [lo] * n
     if n == 1:
@@ -117,8 +122,10 @@ def record_simulated(
     listeners: Sequence[Listener] = (),
     on_episode: Callable[[int, float], None] | None = None,
     on_done: Callable[[EpisodeReport], None] | None = None,
+    on_world: Callable[[MoppingWorld], None] | None = None,
 ) -> list[EpisodeReport]:
-    """Record `plan.episodes` demonstrations on the simulator, each with its own operator settings and seed."""
+    """Record `plan.episodes` demonstrations on the simulator, each with its own operator settings and seed;
+    `on_world` sees each episode's world before its run (a video binds to its slave)."""
     ops = (plan.operators if plan.operators is not None
            else demo_operators(plan.episodes, plan.seed, plan.operator, plan.clearance))
     if len(ops) != plan.episodes or len(plan.mop_lengths) != plan.episodes:
@@ -132,17 +139,24 @@ def record_simulated(
                 on_episode(first + i, length)
             world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel,
                                 control_period=setup.loop.control_period)
+            ep_setup = replace(setup, gravity=host_gravity(slave.channel, length, master.channel))
             attrs = episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration)
             if plan.slave_push is not None:
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
                 attrs["slave_push"] = list(plan.slave_push)
+            if on_world:
+                try:
+                    on_world(world)
+                except BaseException:
+                    world.release()
+                    raise
             monitor = TrackingMonitor()
             ep = rec.begin_episode(attrs, extras=[*sorted(world.extras()), "stale"])
             result: RunResult | None = None
             holder: list[Runner] = []
             end_reason = "interrupted"
             try:
-                result = run_teleop(master, slave, setup, duration, plan.realtime, [ep, monitor, *listeners],
+                result = run_teleop(master, slave, ep_setup, duration, plan.realtime, [ep, monitor, *listeners],
                                     extras=world.extras, on_runner=holder.append)
                 end_reason = result.reason
             except BaseException as exc:

@@ -97,6 +97,17 @@ assert UserPosition.Actuators.offset == 32 and UserPosition.HandMode.offset == 6
 assert TrajectoryPoint.LimitationsActive.offset == 76 and TrajectoryPoint.Limitations.offset == 84
 
 RS485Array = RS485_Message * MAX_RS485
+
+
+def fill_message(m: RS485_Message, command: int, src: int, dst: int, data: bytes) -> None:
+    """Write one message's four fields into `m` (`data`: its 16 bytes)."""
+    m.Command, m.SourceAddress, m.DestinationAddress = command, src, dst
+    ctypes.memmove(m.Data.bytes, data, 16)
+
+
+def message_fields(m: RS485_Message) -> tuple[int, int, int, bytes]:
+    """(command, source, destination, the 16 data bytes) of `m`; the command as the 12-bit code."""
+    return m.Command & 0xFFF, m.SourceAddress, m.DestinationAddress, bytes(m.Data.bytes)
 DeviceArray = KinovaDevice * MAX_DEVICES
 
 # --------------------------------------------------------------------------------------------- return codes

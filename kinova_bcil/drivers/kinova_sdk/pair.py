@@ -25,19 +25,20 @@ from typing import Any
 import numpy as np
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
-from kinova_bcil.drivers.kinova_gen2 import ReadingRefused
+from kinova_bcil.drivers.kinova_gen2 import ActuatorError, GravityModel, ReadingRefused
 from kinova_bcil.errors import ReplyTimeout, SafetyError, TransportError
 from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 
 _READ, _COMMAND, _STOP, _CLOSE, _FAULTS, _ENABLE = 1, 2, 3, 4, 5, 6
-_ERRORS: list[type[Exception]] = [ReplyTimeout, ReadingRefused, SafetyError, TransportError]
+_ERRORS: list[type[Exception]] = [ReplyTimeout, ReadingRefused, ActuatorError, SafetyError, TransportError]
 _SLOTS = 5 * N_JOINTS + 1  # cmd/sent, theta, dtheta, tau, tau_raw, stamp
 _MSG = 2048
 Init = tuple[Callable[..., Any], tuple[Any, ...]]
 
 
 def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, Any], mode: str, init: Init | None,
-           data: Any, op: Any, status: Any, msg: Any, req: Any, done: Any, idle_stop: float) -> None:
+           gravity: GravityModel | None, data: Any, op: Any, status: Any, msg: Any, req: Any, done: Any,
+           idle_stop: float) -> None:
     from kinova_bcil.drivers.arms import make_arm
 
     parent = os.getppid()
@@ -54,7 +55,7 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
         if init is not None:
             init[0](*init[1])
         arm = make_arm(TransportConfig.model_validate(tcfg), ArmConfig.model_validate(arm_cfg),
-                       LoopConfig.model_validate(loop_cfg))
+                       LoopConfig.model_validate(loop_cfg), gravity)
         arm.connect()
         arm.enable(mode)
         status.value = 0
@@ -111,11 +112,12 @@ class RemoteArm:
 
     def __init__(self, transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None,
                  mode: str = "velocity", init: Init | None = None, timeout: float = 1.0, start_timeout: float = 120.0,
-                 idle_stop: float = 0.25) -> None:
+                 idle_stop: float = 0.25, gravity: GravityModel | None = None) -> None:
         """
         :param transport: the arm's transport (kinova-usb or kinova-api, or any other the child can open)
         :param mode: command mode the child enables
         :param init: (function, args) the child runs first, e.g. to build a simulated world for the fake SDK
+        :param gravity: the host's gravity model the child's KinovaGen2 subtracts (picklable, as ArmGravity is)
         :param timeout: longest wait for one answer (s)
         :param idle_stop: the child stops its arm after this long without a request (s)
         :raises TransportError: the child could not connect, or did not start in time
@@ -133,7 +135,7 @@ class RemoteArm:
         self._proc = ctx.Process(
             target=_serve, name=f"arm {self._name}", daemon=True,
             args=(transport.model_dump(), (arm or ArmConfig()).model_dump(), (loop or LoopConfig()).model_dump(),
-                  mode, init, self._data, self._op, self._status, self._msg, self._req, self._done, idle_stop),
+                  mode, init, gravity, self._data, self._op, self._status, self._msg, self._req, self._done, idle_stop),
         )
         self._proc.start()
         if not self._done.acquire(timeout=start_timeout):

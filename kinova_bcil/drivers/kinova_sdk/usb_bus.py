@@ -7,9 +7,10 @@ switches the arm's base off until the arm is power-cycled**: the joystick, the h
 protections (its joint, speed and torque limits, its collision checks) no longer act, only the host's do. So the
 bus refuses to open without `confirm_rs485=True` (the CLI's --confirm-rs485).
 
-Frames map to RS485_Message generically, with no knowledge of the message set: arbitration id bits 16-27 are the
-command, 8-15 the source, 0-7 the destination, and the 16 data bytes are the message's payload (a shorter frame is
-zero-padded; a longer one, such as a 32-byte group command, cannot cross RS-485 and is refused).
+A frame maps to an RS485_Message through `protocol.rs485_fields` / `rs485_frame`, the project's one mapping of the
+actuators' message set onto CAN FD frames: the identifier carries command, source and destination, the 16 data
+bytes are the message's. A frame that is not one whole message (a classic-CAN half, a standard identifier) cannot
+cross RS-485 and is refused, so the transport must use the CAN FD framing (TransportConfig.fd, the default).
 
 Batching: the SDK's write takes up to 50 messages a call (one USB packet carries 3), so sends are kept and written
 together: when `batch` of them wait (default 6, one per joint: a cycle's command burst), when the host starts to
@@ -32,7 +33,9 @@ from typing import Any
 
 import can
 
+from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.kinova_sdk import binding as B
+from kinova_bcil.errors import ProtocolError
 
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "interface"}
 
@@ -157,22 +160,11 @@ class KinovaUsbBus(can.BusABC):
 
     # ----------------------------------------------------------------- python-can face
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if not msg.is_extended_id or msg.arbitration_id >> 28:
-            raise can.CanOperationError(
-                f"kinova-usb: frame 0x{msg.arbitration_id:X} is no RS-485 message (29-bit id, bits 16-27 the command)"
-            )
-        data = bytes(msg.data)
-        if len(data) > 16:
-            raise can.CanOperationError(
-                f"kinova-usb: a {len(data)}-byte frame cannot cross RS-485 (16 bytes a message); "
-                "send one command per joint (group_commands off)"
-            )
-        m = self._tx[self._n_tx]
-        aid = msg.arbitration_id
-        m.Command = (aid >> 16) & 0xFFF
-        m.SourceAddress = (aid >> 8) & 0xFF
-        m.DestinationAddress = aid & 0xFF
-        ctypes.memmove(m.Data.bytes, data.ljust(16, b"\0"), 16)
+        try:
+            fields = P.rs485_fields(msg)
+        except ProtocolError as e:
+            raise can.CanOperationError(f"kinova-usb: {e}: cannot cross RS-485; use the CAN FD framing (--fd)") from None
+        B.fill_message(self._tx[self._n_tx], *fields)
         self._n_tx += 1
         if self._n_tx >= self.batch:
             self.flush_tx_buffer()
@@ -219,13 +211,9 @@ class KinovaUsbBus(can.BusABC):
             raise can.CanOperationError(f"kinova-usb arm {self.serial}: {e}") from None
         now = time.monotonic()
         for i in range(max(0, min(got.value, B.MAX_RS485))):
-            m = self._rxbuf[i]
-            self._rx.append(can.Message(
-                timestamp=now,
-                arbitration_id=((m.Command & 0xFFF) << 16) | (m.SourceAddress << 8) | m.DestinationAddress,
-                is_extended_id=True, is_fd=True, bitrate_switch=True, data=bytes(m.Data.bytes),
-                channel=self.serial,
-            ))
+            frame = P.rs485_frame(*B.message_fields(self._rxbuf[i]), timestamp=now)
+            frame.channel = self.serial
+            self._rx.append(frame)
 
     def _activate(self) -> None:
         if self._s.active != self.serial:

@@ -1,8 +1,19 @@
 """The fake SDK: `fake_kinova.c` (a C library of the project's own with the SDK's symbols and struct layouts),
 compiled with the machine's C compiler, and the Python backend that routes its device transactions into simulated
-arms (`drivers/sim`): RS-485 messages go through a `kinova-sim` bus as the CAN frames the generic mapping makes of
-them (arbitration id = command << 16 | source << 8 | destination, 16 data bytes), and the high-level API's
-getters and trajectory points go to the arm itself, each position reading advancing it one control period.
+arms (`drivers/sim`).
+
+RS-485: each message goes to a `kinova-sim` bus as the CAN FD frame `protocol.rs485_frame` makes of it, and the
+bus's answers come back through `protocol.rs485_fields`: the simulated actuators answer the real message set
+(0x01/0x02, 0x14 answered by 0x15-0x17, 0x203/0x204, 0x30, 0x33, ACK/NACK) exactly as they do to `KinovaGen2` on
+`kinova-sim`, and the world advances when all six joints have their 0x14.
+
+The high-level API: the fake plays the base (`FakeBase`). Like a Gen2's base it has no velocity servo of its own in
+the actuators to lean on: the actuators take position targets (the simulated arm's position mode), and the base
+turns each ANGULAR_VELOCITY trajectory point into six targets, moved by v T and kept within the driver's `LEAD` of
+the angles it reads, as `KinovaGen2` does on the host in velocity mode; each trajectory point (or torque command)
+then advances the world one control period, as a cycle's six 0x14 do on `kinova-sim`. When points stop, the
+actuators hold the last targets. The getters read the arm's state through the actuators' float32 words; the
+gravity-free torque is the base's model's (the simulated arm's own, tool included).
 
 It stands where Kinova's libraries would: the binding loads it by path through the same probing, the
 `kinova-usb` bus and the API arm drive it through the same calls, so a test runs the whole real path on the
@@ -13,7 +24,9 @@ device is a fake with no device added.
 from __future__ import annotations
 
 import ctypes
+import math
 import os
+import struct
 import shutil
 import subprocess
 from dataclasses import dataclass, field
@@ -23,12 +36,17 @@ from typing import Any
 
 import can
 
+from kinova_bcil.drivers import protocol as P
+from kinova_bcil.drivers.kinova_gen2 import LEAD, STOP_TIME
 from kinova_bcil.drivers.kinova_sdk import binding as B
+from kinova_bcil.drivers.sim.arm import SimArm
+from kinova_bcil.errors import ProtocolError
 
 SOURCE = Path(__file__).with_name("fake_kinova.c")
 LIBRARY_NAME = B.COMMAND_LAYERS[0]
-_RAD = 3.141592653589793 / 180.0
-_DEG = 180.0 / 3.141592653589793
+_RAD = math.pi / 180.0
+_DEG = 180.0 / math.pi
+_F32X6 = struct.Struct("<6f")
 
 
 class Fault(IntEnum):
@@ -99,6 +117,7 @@ class FakeDevice:
     bus: Any = None  # the kinova-sim bus its RS-485 messages cross, opened when RS-485 is activated
     zeroed: list[int] = field(default_factory=list)  # actuator addresses SetTorqueZero was called for
     trajectory_points: int = 0
+    base: FakeBase | None = None  # the base's velocity mode, made when the control API starts
 
 
 class FakeKinova:
@@ -172,6 +191,12 @@ class FakeKinova:
             raise RuntimeError(f"fake Kinova SDK: no simulated arm on channel '{d.channel}'")
         return arm
 
+    @staticmethod
+    def _base(d: FakeDevice, arm: SimArm) -> FakeBase:
+        if d.base is None or d.base.arm is not arm:
+            d.base = FakeBase(arm)
+        return d.base
+
     def _handle(self, op: Op, d: FakeDevice, buf_or_none: int | None, n: int, out: Any) -> int:
         buf = buf_or_none or 0
         if op is Op.RS485_ACTIVATE:
@@ -183,7 +208,7 @@ class FakeKinova:
         if op is Op.RS485_WRITE:
             msgs = ctypes.cast(buf, ctypes.POINTER(B.RS485_Message))
             for i in range(n):
-                d.bus.send(to_frame(msgs[i]))
+                d.bus.send(P.rs485_frame(*B.message_fields(msgs[i])))
             out[0] = n
             return B.SUCCESS
         if op is Op.RS485_READ:
@@ -193,16 +218,17 @@ class FakeKinova:
                 f = d.bus.recv(0)
                 if f is None:
                     break
-                if from_frame(f, msgs[k]):
-                    k += 1
+                try:
+                    fields = P.rs485_fields(f)
+                except ProtocolError:
+                    continue  # an error frame, say: nothing an RS-485 message carries
+                B.fill_message(msgs[k], *fields)
+                k += 1
             out[0] = k
             return B.SUCCESS
         arm = self._arm(d)
         if op in (Op.GET_POSITION, Op.GET_VELOCITY, Op.GET_FORCE, Op.GET_FORCE_GF):
-            if op is Op.GET_POSITION:
-                # the cycle's first reading: one period of the base's loop passes, as a kinova-sim bus advances on
-                # the cyclic state request, so both paths see the same world at the same cycle
-                arm.step()
+            # a reading does not advance the world: a command does (below), as on kinova-sim
             theta, dtheta, tau_raw, tau = arm.state()
             vals = {
                 Op.GET_POSITION: theta * _DEG,
@@ -219,26 +245,24 @@ class FakeKinova:
             if p.Position.Type != B.ANGULAR_VELOCITY:
                 return 2100
             a = p.Position.Actuators
-            v = [a.Actuator1, a.Actuator2, a.Actuator3, a.Actuator4, a.Actuator5, a.Actuator6]
-            for j in range(6):
-                arm.set_velocity_command(j, v[j] * _RAD)
+            self._base(d, arm).velocity([a.Actuator1, a.Actuator2, a.Actuator3, a.Actuator4, a.Actuator5,
+                                         a.Actuator6])
             d.trajectory_points += 1
             return B.SUCCESS
         if op is Op.START_CONTROL:
-            arm.set_mode("velocity")
+            d.base = FakeBase(arm)
             return B.SUCCESS
-        if op is Op.STOP_CONTROL:
-            arm.set_mode("idle")
-            return B.SUCCESS
-        if op is Op.ERASE:
-            for j in range(6):
-                arm.set_velocity_command(j, 0.0)
+        if op in (Op.STOP_CONTROL, Op.ERASE):
+            self._base(d, arm).hold()  # the base stops the arm where it comes to rest
             return B.SUCCESS
         if op is Op.TORQUE_ZERO:
             d.zeroed.append(n)
             return B.SUCCESS
         if op is Op.SWITCH_TORQUE:
-            arm.set_mode("torque" if n else "velocity")
+            if n:
+                arm.set_mode("torque")
+            else:
+                self._base(d, arm).hold()
             return B.SUCCESS
         if op is Op.TORQUE_COMMAND:
             if arm.mode != "torque":
@@ -246,28 +270,50 @@ class FakeKinova:
             tq = ctypes.cast(buf, ctypes.POINTER(ctypes.c_float))
             for j in range(6):
                 arm.set_torque_command(j, float(tq[j]))
+            arm.step()
             return B.SUCCESS
         return 2100
 
 
-def to_frame(m: B.RS485_Message) -> can.Message:
-    """The CAN frame the generic mapping makes of an RS-485 message."""
-    return can.Message(
-        arbitration_id=((m.Command & 0xFFF) << 16) | (m.SourceAddress << 8) | m.DestinationAddress,
-        is_extended_id=True, is_fd=True, bitrate_switch=True, data=bytes(m.Data.bytes),
-    )
+def _f32(values: list[float]) -> list[float]:
+    """`values` rounded to float32, as the actuators' words carry them."""
+    return list(_F32X6.unpack(_F32X6.pack(*values)))
 
 
-def from_frame(f: can.Message, m: B.RS485_Message) -> bool:
-    """Fill `m` from a frame; False for a frame no RS-485 message can carry (error frames, over 16 bytes)."""
-    if f.is_error_frame or len(f.data) > 16:
-        return False
-    aid = f.arbitration_id
-    m.Command = (aid >> 16) & 0xFFF
-    m.SourceAddress = (aid >> 8) & 0xFF
-    m.DestinationAddress = aid & 0xFF
-    ctypes.memmove(m.Data.bytes, bytes(f.data).ljust(16, b"\0"), 16)
-    return True
+class FakeBase:
+    """The base's velocity mode over the simulated actuators' position loops (see the module's doc)."""
+
+    def __init__(self, arm: SimArm) -> None:
+        self.arm = arm
+        self.target: list[float] = []
+        self.hold()
+
+    def angles(self) -> list[float]:
+        """The angles the base reads from its actuators (rad, through their float32 degrees)."""
+        return [x * _RAD for x in _f32(self.arm.wire_values()[0])]
+
+    def hold(self) -> None:
+        """Position control, the targets where the arm comes to rest: angle + speed x STOP_TIME (KinovaGen2.stop's)."""
+        self.arm.set_mode("position")
+        th, dth, _ = self.arm.wire_values()
+        self.target = [(a + v * STOP_TIME) * _RAD for a, v in zip(_f32(th), _f32(dth), strict=True)]
+        self._send()
+
+    def velocity(self, v_deg: list[float]) -> None:
+        """One ANGULAR_VELOCITY point (deg/s): each target moves by v T within LEAD of its angle, then the world
+        advances one control period."""
+        if self.arm.mode != "position":
+            self.hold()
+        T = self.arm.period
+        self.target = [min(max(o + v * _RAD * T, t - LEAD), t + LEAD)
+                       for o, v, t in zip(self.target, v_deg, self.angles(), strict=True)]
+        self._send()
+        self.arm.step()
+
+    def _send(self) -> None:
+        # the targets as a 0x14 carries them to the actuators: float32 degrees
+        for j, x in enumerate(_f32([x * _DEG for x in self.target])):
+            self.arm.set_position_command(j, x * _RAD)
 
 
 _LOADED: dict[str, FakeKinova] = {}
