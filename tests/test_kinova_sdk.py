@@ -18,7 +18,7 @@ from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import SafetyError, TransportError
 from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, run_teleop
+from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
 from kinova_bcil.types import CycleSample
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler (cc, gcc, clang) to build the fake SDK")
@@ -124,8 +124,10 @@ class Last:
         self.samples.append(s)
 
 
-def _setup() -> ControlSetup:
-    return ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
+def _setup(master: str = "master", slave: str = "slave") -> ControlSetup:
+    """The 1 ms loop, the host's gravity models of the two arms by their transports' channels (a serial on the SDK)."""
+    return ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm(),
+                        host_gravity(slave, 0.50, master))
 
 
 def _teleop(master: TransportConfig, slave: TransportConfig, duration: float = 3.0) -> tuple[object, Last]:
@@ -133,7 +135,8 @@ def _teleop(master: TransportConfig, slave: TransportConfig, duration: float = 3
     w = build_world(0.50, op)
     log = Last()
     try:
-        r = run_teleop(master, slave, _setup(), duration, listeners=[log], extras=w.extras)
+        r = run_teleop(master, slave, _setup(master.channel, slave.channel), duration, listeners=[log],
+                       extras=w.extras)
     finally:
         w.release()
     return r, log
@@ -234,11 +237,13 @@ def api(serial: str, fk: FakeKinova, **kw: object) -> TransportConfig:
     return TransportConfig(interface="kinova-api", channel=serial, kwargs={"sdk_dir": sdk_dir_of(fk), **kw})
 
 
-def _setup10() -> ControlSetup:
+def _setup10(mop_length: float | None = None, master: str = "master", slave: str = "slave") -> ControlSetup:
+    """The 10 ms loop; with `mop_length`, the host's gravity models of the two arms by their transports' channels."""
     from kinova_bcil.config import LoopConfig, default_path, load_yaml
 
+    gravity = {} if mop_length is None else host_gravity(slave, mop_length, master)
     return ControlSetup(paper_gains(), paper_calibration(), load_yaml(default_path("loop_api_10ms.yaml"), LoopConfig),
-                        default_arm())
+                        default_arm(), gravity)
 
 
 def _teleop10(master: TransportConfig, slave: TransportConfig, duration: float = 6.0) -> tuple[object, Last]:
@@ -246,30 +251,67 @@ def _teleop10(master: TransportConfig, slave: TransportConfig, duration: float =
     w = build_world(0.50, op, control_period=0.01)
     log = Last()
     try:
-        r = run_teleop(master, slave, _setup10(), duration, listeners=[log], extras=w.extras)
+        r = run_teleop(master, slave, _setup10(0.50, master.channel, slave.channel), duration, listeners=[log],
+                       extras=w.extras)
     finally:
         w.release()
     return r, log
 
 
 def test_teleop_through_the_api_face_matches_kinova_sim_at_10ms(fk: FakeKinova) -> None:
-    """Both paths carry float32 degrees: the sim bus packs them into frames, the fake into AngularPosition and
-    TrajectoryPoint; the velocity getter's half (the firmware's) times the checked factor 2 is exact in binary. So
-    the run is the same to the bit: the API face adds no error of its own."""
+    """On kinova-sim the host integrates velocity into the actuators' targets (KinovaGen2); on the API the base
+    does the same from ANGULAR_VELOCITY points, which carry float32 deg/s, and its gravity-free torque is rounded to
+    float32 after gravity is taken off. So the two runs start equal to float32 rounding (readings: theta, dtheta and
+    tau_raw to the bit, tau within 2e-6 Nm); a target one float32 step (0.13 urad) apart then costs Kd / T of torque
+    (about 1e-3 Nm at 10 ms), which the force loop carries on. The whole run stays within what that explains."""
     ref_r, ref = _teleop10(TransportConfig(channel="master"), TransportConfig(channel="slave"))
     fk.add_device("FAKE-M", "master")
     fk.add_device("FAKE-S", "slave")
     r, got = _teleop10(api("FAKE-M", fk, own_process=False), api("FAKE-S", fk, own_process=False))
     assert r.completed and ref_r.completed  # type: ignore[attr-defined]
     assert len(got.samples) == len(ref.samples) == 600
+    a0, b0 = ref.samples[0], got.samples[0]
+    for arm_a, arm_b in ((a0.master, b0.master), (a0.slave, b0.slave)):
+        np.testing.assert_array_equal(arm_a.state.theta, arm_b.state.theta)
+        np.testing.assert_array_equal(arm_a.state.dtheta, arm_b.state.dtheta)
+        np.testing.assert_array_equal(arm_a.state.tau_raw, arm_b.state.tau_raw)
+        np.testing.assert_allclose(arm_a.state.tau, arm_b.state.tau, rtol=0, atol=2e-6)
     for a, b in zip(ref.samples, got.samples, strict=True):
         for arm_a, arm_b in ((a.master, b.master), (a.slave, b.slave)):
-            np.testing.assert_array_equal(arm_a.state.theta, arm_b.state.theta)
-            np.testing.assert_array_equal(arm_a.state.dtheta, arm_b.state.dtheta)
-            np.testing.assert_array_equal(arm_a.state.tau, arm_b.state.tau)
-            np.testing.assert_array_equal(arm_a.cmd, arm_b.cmd)
+            np.testing.assert_allclose(arm_a.state.theta, arm_b.state.theta, rtol=0, atol=1e-4)
+            np.testing.assert_allclose(arm_a.state.tau, arm_b.state.tau, rtol=0, atol=0.5)
+            np.testing.assert_allclose(arm_a.cmd, arm_b.cmd, rtol=0, atol=5e-3)
+    assert got.samples[-1].extras["pad_force"] == pytest.approx(ref.samples[-1].extras["pad_force"], abs=0.05)
+    assert got.samples[-1].extras["pad_force"] > 3.0  # the run pressed the pad on the desk: it compares contact
     assert np.abs(got.samples[-1].slave.state.theta - got.samples[0].slave.state.theta).max() > 0.01
     assert fk.devices[0].trajectory_points >= 600  # one ANGULAR_VELOCITY point a cycle (and the stop's)
+
+
+def test_a_trajectory_point_moves_the_targets_as_the_driver_would(fk: FakeKinova) -> None:
+    """The fake base's velocity mode is KinovaGen2's: each target moves by v T (v as its float32 word) within LEAD
+    of the angle, the actuators get it as float32 degrees, and the world advances one period per point."""
+    from kinova_bcil.drivers.kinova_gen2 import LEAD
+    from kinova_bcil.drivers.kinova_sdk.api_arm import KinovaApiArm
+
+    sim = registry.create("slave", SimConfig(tool="none", control_period=0.01, substeps=20))
+    fk.add_device("FAKE-S", "slave")
+    a = KinovaApiArm(api("FAKE-S", fk), default_arm(), _setup10().loop)
+    a.connect()
+    a.enable()
+    try:
+        target = a.read().theta.copy()
+        v = np.array([0.1, -0.2, 0.05, 0.3, -0.3, 0.4])
+        for k in range(5):
+            k0 = sim.step_count
+            theta = a.read().theta
+            sent_v = a.command(v)  # clamped to the speed limits
+            assert sim.step_count == k0 + 1
+            v32 = np.float32(sent_v * np.degrees(1.0)).astype(np.float64) * np.radians(1.0)
+            target = np.clip(target + v32 * 0.01, theta - LEAD, theta + LEAD)
+            sent = np.float32(np.degrees(target)).astype(np.float64) * np.radians(1.0)
+            np.testing.assert_array_equal(np.array(sim.position_targets), sent)
+    finally:
+        a.close()
 
 
 def _api_jog_run(fk: FakeKinova, factor: float, calls: int = 4, cycles: int = 300, delta: float = 0.5):
@@ -428,14 +470,15 @@ def test_two_sdk_arms_run_one_process_each_and_match_one_process_on_kinova_sim(f
                                                                                  interface: str) -> None:
     """The SDK holds one active device per process, so `bcil teleop` with two SDK arms runs each in a process of
     its own exchanging state through shared memory. Here each child loads the fake SDK and simulates its arm; the
-    run must equal the same free-motion teleoperation in one process on kinova-sim, to the bit."""
+    run must equal the same free-motion teleoperation in one process on kinova-sim: to the bit over RS-485, to the
+    float32 rounding of the API's words (test_teleop_through_the_api_face_matches_kinova_sim_at_10ms) on the API."""
     from kinova_bcil.config import LoopConfig, default_path, load_yaml
     from kinova_bcil.drivers.kinova_sdk.fake import child_world
     from kinova_bcil.tasks.mopping import sim_timing
 
     T = 0.01 if interface == "kinova-api" else 0.004
     loop = load_yaml(default_path("loop_api_10ms.yaml" if T == 0.01 else "loop_rs485_4ms.yaml"), LoopConfig)
-    setup = ControlSetup(paper_gains(), paper_calibration(), loop, default_arm())
+    setup = ControlSetup(paper_gains(), paper_calibration(), loop, default_arm(), host_gravity("slave", 0.48, "master"))
     home = np.array(default_arm().home)
     sims = {"master": dict(tool="none", initial_pose=(home + 0.02).tolist(), **sim_timing(T)),
             "slave": dict(tool="mop", **sim_timing(T))}
@@ -453,13 +496,15 @@ def test_two_sdk_arms_run_one_process_each_and_match_one_process_on_kinova_sim(f
         return TransportConfig(interface=interface, channel=serial, kwargs=kw)
 
     got = Last()
+    setup.gravity = host_gravity("FAKE-S", 0.48, "FAKE-M")  # the same models, by the SDK arms' serials
     r = run_teleop(t("FAKE-M", "master"), t("FAKE-S", "slave"), setup, 4.0, listeners=[got])
     assert r.completed and r_ref.completed and r.cycles == round(4.0 / T)
     assert fk.switches == 0  # nothing went through this process's SDK
+    exact = interface == "kinova-usb"
     for a, b in zip(ref.samples, got.samples, strict=True):
-        np.testing.assert_array_equal(a.master.state.theta, b.master.state.theta)
-        np.testing.assert_array_equal(a.slave.state.theta, b.slave.state.theta)
-        np.testing.assert_array_equal(a.slave.cmd, b.slave.cmd)
+        for x, y in ((a.master.state.theta, b.master.state.theta), (a.slave.state.theta, b.slave.state.theta)):
+            np.testing.assert_allclose(x, y, rtol=0, atol=0 if exact else 1e-4)
+        np.testing.assert_allclose(a.slave.cmd, b.slave.cmd, rtol=0, atol=0 if exact else 5e-3)
     err = got.samples[-1].master.state.theta - got.samples[-1].slave.state.theta
     assert np.abs(err).max() < 0.5 * 0.02  # the coupling pulled the 0.02 rad offset in
 

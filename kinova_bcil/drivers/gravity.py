@@ -34,6 +34,10 @@ class ArmGravity:
         self._qpos = self._data.qpos
         self._bias = np.zeros(self._model.nv)
 
+    def __reduce__(self) -> tuple[type[ArmGravity], tuple[str, float]]:
+        # rebuilt from its settings in another process (an SDK arm's own): pickled, _qpos would be a copy, not a view
+        return ArmGravity, (self.tool, self.mop_length)
+
     def __call__(self, theta: Vec6) -> Vec6:
         self._qpos[:N_JOINTS] = theta
         m, d = self._model, self._data

@@ -11,7 +11,7 @@ transport failure exactly as in one process.
 
 Safety across the boundary: the parent waits at most `timeout` for an answer (a dead or hung child is a
 TransportError: the runner stops the other arm); the child stops its arm when no request came for
-`idle_stop` seconds while enabled, or when its parent is gone, and always on its way out.
+`idle_stop` seconds after a command, or when its parent is gone, and always on its way out.
 """
 
 from __future__ import annotations
@@ -67,12 +67,13 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
         return
     done.release()
     enabled = True
+    commanded = False  # enabled and not yet commanded, the arm holds where it is: no stop needed while it waits
     try:
         while True:
             if not req.acquire(timeout=idle_stop):
                 if os.getppid() != parent:
                     break  # the parent is gone: stop the arm and leave
-                if enabled:
+                if enabled and commanded:
                     arm.stop()  # no request for a while: the host side stops too, not only the arm's watchdog
                     enabled = False
                 continue
@@ -87,9 +88,10 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
                     if not enabled:  # stopped (by request or idle): only enable() moves it again
                         raise SafetyError(f"{arm.name}: command after a stop; enable() first")
                     buf[0:6] = arm.command(buf[0:6].copy())
+                    commanded = True
                 elif o == _ENABLE:
                     arm.enable(msg.value.decode())
-                    enabled = True
+                    enabled, commanded = True, False
                 elif o == _STOP:
                     arm.stop()
                     enabled = False

@@ -186,17 +186,23 @@ class KinovaUsbBus(can.BusABC):
             raise can.CanOperationError(f"kinova-usb arm {self.serial}: the SDK wrote {sent.value} of {n} messages")
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        # the acceptance filters are applied here, to the messages of each read, so a frame the host does not take
+        # (ALL_VALUES_2 and _3: two of each joint's three answers) never ends a wait that replies are still behind
         self.flush_tx_buffer()
         deadline = None if timeout is None else time.perf_counter() + timeout
-        while not self._rx:
+        rx = self._rx
+        while True:
+            while rx:
+                m = rx.popleft()
+                if self._matches_filters(m):
+                    return m, True
             self._read_once()
-            if self._rx:
-                break
+            if rx:
+                continue
             now = time.perf_counter()
             if deadline is not None and now >= deadline:
-                return None, False
+                return None, True
             time.sleep(self.poll_interval if deadline is None else min(self.poll_interval, deadline - now))
-        return self._rx.popleft(), False
 
     def _read_once(self) -> None:
         self._activate()

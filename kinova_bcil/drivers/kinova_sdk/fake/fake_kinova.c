@@ -104,7 +104,8 @@ static int transact(int op, void *buf, int n, int *out, int api_call) {
     if (api_call && rs485_on[active]) return COMM_TIMEOUT; /* the base's API is off in RS-485 mode */
     if (!backend) return COMM_TIMEOUT;
     int code = backend(op, active, buf, n, out);
-    if (f == FAULT_SHORT_READ && op == OP_RS485_READ && out && *out > 0) *out -= 1; /* the last one lost */
+    /* a short read: only the first half of the messages waiting come back, the rest are lost */
+    if (f == FAULT_SHORT_READ && op == OP_RS485_READ && out && *out > 0) *out /= 2;
     return code;
 }
 
