@@ -301,7 +301,7 @@ def test_a_trajectory_point_moves_the_targets_as_the_driver_would(fk: FakeKinova
     try:
         target = a.read().theta.copy()
         v = np.array([0.1, -0.2, 0.05, 0.3, -0.3, 0.4])
-        for k in range(5):
+        for _ in range(5):
             k0 = sim.step_count
             theta = a.read().theta
             sent_v = a.command(v)  # clamped to the speed limits

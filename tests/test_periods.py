@@ -29,16 +29,18 @@ from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.tasks.metrics import mopping_metrics
 from kinova_bcil.tasks.mopping import build_world, sim_timing
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, run_teleop
+from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
 from kinova_bcil.types import CycleSample
 
 LOOPS = {0.004: "loop_rs485_4ms.yaml", 0.01: "loop_api_10ms.yaml"}
 
 
-def _setup(T: float) -> ControlSetup:
+def _setup(T: float, mop_length: float) -> ControlSetup:
+    """The period's loop config, and the host's gravity models (the slave with its mop) as `bcil teleop` has them."""
     loop = load_yaml(default_path(LOOPS[T]), LoopConfig)
     assert loop.control_period == T and loop.decimation == round(0.02 / T)
-    return ControlSetup(paper_gains(), paper_calibration(), loop, default_arm())
+    return ControlSetup(paper_gains(), paper_calibration(), loop, default_arm(),
+                        host_gravity("slave", mop_length, "master"))
 
 
 class Log:
@@ -72,7 +74,7 @@ def test_free_motion_settles(T: float) -> None:
     registry.create("master", SimConfig(tool="none", initial_pose=(home + 0.02).tolist(), **sim_timing(T)))
     registry.create("slave", SimConfig(tool="mop", **sim_timing(T)))
     log = Log()
-    _run(_setup(T), 20.0, log)
+    _run(_setup(T, SimConfig().mop_length), 20.0, log)
     err = np.asarray(log.err)
     assert np.abs(err[0]).max() == pytest.approx(0.02, abs=1e-3)
     assert np.abs(err).max() < 0.021  # no overshoot beyond the initial offset: no ringing up
@@ -87,7 +89,7 @@ def test_steady_pressing_balances_forces(T: float) -> None:
     w = build_world(0.50, op, control_period=T)
     log = Log()
     try:
-        _run(_setup(T), op.strokes_start, log, w.extras)
+        _run(_setup(T, 0.50), op.strokes_start, log, w.extras)
     finally:
         w.release()
     assert log.pad[-1] > 3.0
@@ -107,7 +109,7 @@ def test_a_mopping_run_is_stable_and_mops(T: float) -> None:
     w = build_world(0.505, op, control_period=T)
     log = Log()
     try:
-        _run(_setup(T), 60.0, log, w.extras)
+        _run(_setup(T, 0.505), 60.0, log, w.extras)
     finally:
         w.release()
     assert np.all(np.isfinite(log.err)) and np.abs(log.err).max() < 0.05

@@ -163,7 +163,8 @@ class KinovaUsbBus(can.BusABC):
         try:
             fields = P.rs485_fields(msg)
         except ProtocolError as e:
-            raise can.CanOperationError(f"kinova-usb: {e}: cannot cross RS-485; use the CAN FD framing (--fd)") from None
+            raise can.CanOperationError(f"kinova-usb: {e}: cannot cross RS-485; use the CAN FD framing (--fd)") \
+                from None
         B.fill_message(self._tx[self._n_tx], *fields)
         self._n_tx += 1
         if self._n_tx >= self.batch:

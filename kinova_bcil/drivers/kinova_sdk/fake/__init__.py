@@ -26,15 +26,13 @@ from __future__ import annotations
 import ctypes
 import math
 import os
-import struct
 import shutil
+import struct
 import subprocess
 from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
 from typing import Any
-
-import can
 
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.kinova_gen2 import LEAD, STOP_TIME
