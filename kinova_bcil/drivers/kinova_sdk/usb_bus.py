@@ -238,7 +238,7 @@ class KinovaUsbBus(can.BusABC):
         try:
             self.flush_tx_buffer()
         except can.CanError:
-            pass  # the arm's own watchdog brakes it if the last commands never arrive
+            pass  # the actuators hold their last targets, at most the driver's lead from the arm
         finally:
             self._release()
             super().shutdown()
