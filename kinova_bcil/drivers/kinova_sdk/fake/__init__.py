@@ -162,7 +162,13 @@ class FakeKinova:
         self.lib.FakeKinova_SetFault(int(kind), after, count)
 
     def power_cycle(self, index: int) -> None:
+        """Power the arm off and on: RS-485 mode ends, and so does its link to the simulated actuators."""
         self.lib.FakeKinova_PowerCycle(index)
+        d = self.devices[index]
+        if d.bus is not None:
+            d.bus.shutdown()
+            d.bus = None
+        d.base = None
 
     @property
     def transactions(self) -> int:
