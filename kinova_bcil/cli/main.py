@@ -31,6 +31,7 @@ _COMMANDS = [
     ("kinova_bcil.cli.demo_cmd", "demo"),
     ("kinova_bcil.cli.evaluate_cmd", "evaluate"),
     ("kinova_bcil.cli.export_cmd", "export_dataset"),
+    ("kinova_bcil.cli.hw_cmd", "hw"),
 ]
 
 for _mod, _attr in _COMMANDS:

@@ -127,7 +127,8 @@ def record_simulated(
             duration = plan.duration if plan.duration is not None else op.duration
             if on_episode:
                 on_episode(first + i, length)
-            world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel)
+            world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel,
+                                control_period=setup.loop.control_period)
             ep_setup = replace(setup, gravity=host_gravity(slave.channel, length, master.channel))
             attrs = episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration)
             if plan.slave_push is not None:
