@@ -16,8 +16,9 @@ import numpy as np
 
 from kinova_bcil.config import ArmConfig, CalibrationConfig, GainsConfig, LoopConfig, TransportConfig
 from kinova_bcil.control.bilateral import BilateralController
+from kinova_bcil.drivers.arms import Arm, make_arms
 from kinova_bcil.drivers.gravity import ArmGravity
-from kinova_bcil.drivers.kinova_gen2 import GravityModel, KinovaGen2
+from kinova_bcil.drivers.kinova_gen2 import GravityModel
 from kinova_bcil.errors import SafetyError
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
 from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, Predictor, TeleopCycle
@@ -39,13 +40,12 @@ class ControlSetup:
 
 
 @contextlib.contextmanager
-def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Iterator[list[KinovaGen2]]:
+def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Iterator[list[Arm]]:
     """Connect and enable every arm; on the way out (normal, exception, Ctrl-C) stop and close each one."""
-    arms: list[KinovaGen2] = []
+    arms: list[Arm] = []
     try:
-        for t in transports:
-            a = KinovaGen2(t, setup.arm, setup.loop, gravity=setup.gravity.get(t.channel))
-            arms.append(a)
+        arms.extend(make_arms(transports, setup.arm, setup.loop, setup.gains.mode, gravity=setup.gravity))
+        for a in arms:
             a.connect()
         for a in arms:
             a.enable(setup.gains.mode)
