@@ -119,7 +119,7 @@ class ForceGuard:
             self.peak = max(self.peak, f)
             if not self._above:
                 self.events += 1
-                self.emit(f"warning: t={s.t:.2f} s: pad force {f:.0f} N above the safe {SAFE_FORCE:.0f} N "
+                self.emit(f"warning: t={s.t:.2f} s: pad force {f:.1f} N above the safe {SAFE_FORCE:.0f} N "
                           f"(the run stops at {STOP_FORCE:.0f} N)")
         self._above = f > SAFE_FORCE
 
