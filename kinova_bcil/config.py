@@ -403,6 +403,9 @@ class DataConfig(Model):
         return periods_ratio(self.network_period, self.control_period)
 
 
+NoiseScale = Annotated[float, Field(ge=0, le=10)]
+
+
 class TrainConfig(Model):
     """Optimiser and stopping rule. The paper gives the batch of 100 series; the rest are common choices."""
 
@@ -434,6 +437,11 @@ class TrainConfig(Model):
         default=0.0, ge=0, description="std of Gaussian noise added to the normalised training inputs, fresh every "
         "epoch, targets unchanged: the network must not just copy its input, which in play is its own last output "
         "(1); 0: none"
+    )
+    input_noise_scale: tuple[NoiseScale, NoiseScale, NoiseScale] = Field(
+        default=(1.0, 1.0, 1.0), description="input_noise's multiplier on the theta, dtheta and tau channels (1): "
+        "noise on an input the target depends on linearly shrinks its prediction by var / (var + noise^2) "
+        "(regression dilution), and a policy whose predicted velocity is 13% short strokes 13% slow"
     )
     lr_schedule: Literal["constant", "cosine"] = Field(
         default="constant", description="learning rate over the epochs: constant, or cosine decay to lr/20"

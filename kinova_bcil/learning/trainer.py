@@ -230,10 +230,12 @@ def _series_batches(ws: WindowSet, order: np.ndarray, batch_size: int) -> list[t
 
 
 def _noisy(x: np.ndarray, tcfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
-    """Training inputs plus Gaussian noise of std tcfg.input_noise (normalised units) on every channel."""
+    """Training inputs plus Gaussian noise of std tcfg.input_noise times the channel group's
+    tcfg.input_noise_scale (normalised units); x is (..., 18) = theta, dtheta, tau."""
     if tcfg.input_noise <= 0:
         return x
-    return x + rng.normal(0.0, tcfg.input_noise, x.shape)
+    std = tcfg.input_noise * np.repeat(np.asarray(tcfg.input_noise_scale, dtype=np.float64), x.shape[-1] // 3)
+    return x + rng.normal(0.0, 1.0, x.shape) * std
 
 
 def _eval_batches(ws: WindowSet, batch_size: int, stateful: bool) -> Iterator[tuple[np.ndarray, np.ndarray]]:
