@@ -391,6 +391,13 @@ class DataConfig(Model):
         "consecutive windows are fed in order and the LSTM state is carried between them, as in play (on/off)",
     )
     seed: int = Field(default=0, description="seed of the train/validation episode split (1)")
+    target: Literal["absolute", "offset"] = Field(
+        default="absolute",
+        description="what the network predicts of the master's response 20 ms ahead: absolute (the paper), or "
+        "offset: the angle and velocity as differences from the slave's present ones (the torque stays absolute), "
+        "which the policy adds back; the slave's law acts on theta_m - theta_s, which the coupling holds within "
+        "about 1 mrad, far below an absolute prediction's error",
+    )
 
     @model_validator(mode="after")
     def _multiple(self) -> DataConfig:

@@ -136,6 +136,45 @@ def test_phase_shift_augmentation_on_a_ramp() -> None:
     assert np.array_equal(inputs, np.arange(N - factor))
 
 
+def test_offset_targets_round_trip_to_the_master() -> None:
+    """Offset mode: each target plus its own input gives back the master 20 ms later on angle and velocity, and
+    the torque target is the master's own."""
+    from kinova_bcil.learning.dataset import offset_master
+
+    rng = np.random.default_rng(1)
+    s, m, factor = rng.normal(size=(300, 18)), rng.normal(size=(300, 18)), 20
+    for p, (x, y) in enumerate(phase_series(s, offset_master(s, m, factor), factor)):
+        idx = np.arange(p, 300 - factor, factor)
+        np.testing.assert_allclose(y[:, :12] + x[:, :12], m[idx + factor, :12], rtol=0, atol=1e-12)
+        assert np.array_equal(y[:, 12:], m[idx + factor, 12:])
+
+
+def test_offset_policy_learns_the_causal_map_and_adds_the_slave_back(episodes: list[Ep], tmp_path: Path) -> None:
+    """Trained on offsets, the policy still returns the master's absolute response (network output denormalised
+    plus the slave's angle and velocity), its two backends agree, and it predicts the master better than the
+    trivial master(t + 20 ms) = slave(t) does."""
+    dcfg = DCFG.model_copy(update={"target": "offset"})
+    res = train(episodes, tmp_path / "m", SMALL, dcfg, TCFG)
+    ck = load_checkpoint(tmp_path / "m")
+    assert ck.data_cfg.target == "offset"
+    ep = episodes[-1]
+    xs = np.hstack([ep.slave.theta, ep.slave.dtheta, ep.slave.tau])[::20]
+    ms = np.hstack([ep.master.theta, ep.master.dtheta, ep.master.tau])[::20]
+    fast, torch_ = _drive(Policy.load(tmp_path / "m"), xs), _drive(Policy.load(tmp_path / "m", backend="torch"), xs)
+    np.testing.assert_allclose(fast, torch_, atol=1e-4)
+    model = ck.model.eval()
+    with torch.inference_mode():
+        yn, _ = model(torch.from_numpy(ck.x_norm.transform(xs)).float()[None], model.zero_state(1))
+    manual = ck.y_norm.inverse(yn[0].double().numpy())
+    manual[:, :12] += xs[:, :12]
+    np.testing.assert_allclose(fast, manual, atol=1e-4)
+    err = np.mean((fast[:-1] - ms[1:]) ** 2, axis=0)
+    trivial = np.mean((xs[:-1] - ms[1:]) ** 2, axis=0)
+    assert np.all(err[:12] < 0.5 * trivial[:12]), (err[:12], trivial[:12])
+    val = prepare(episodes, dcfg).val
+    assert val is not None and res.best_val < 0.05 * float(np.mean(np.var(val.y, axis=0))), res.best_val
+
+
 def test_windows_never_span_two_series() -> None:
     a = [(np.full((30, 18), i, dtype=float), np.full((30, 18), i, dtype=float)) for i in range(3)]
     ws = make_windows(a, window=10, stride=5)
@@ -386,13 +425,15 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
         "1",
         "--quiet",
     ]
-    r = runner.invoke(train_cmd, [*args, "--input-noise", "0.05", "--snapshot", "1"])
+    r = runner.invoke(train_cmd, [*args, "--input-noise", "0.05", "--input-noise-scale", "1", "0", "0.5",
+                                  "--snapshot", "1"])
     assert r.exit_code == 0, r.output
     assert "best validation MSE" in r.output and (tmp_path / "m" / "best.pt").is_file()
     assert "validation RMS error of best.pt, joints 0-5: theta " in r.output  # quiet still gives the summary
     assert load_checkpoint(tmp_path / "m" / "epoch_001.pt").epoch == 1
     ck = load_checkpoint(tmp_path / "m")
     assert ck.train_cfg.input_noise == 0.05 and ck.train_cfg.snapshot_epochs == [1]
+    assert tuple(ck.train_cfg.input_noise_scale) == (1.0, 0.0, 0.5)
     assert ck.files == [str(data)] and len(ck.fingerprint) == 64
     r = runner.invoke(train_cmd, [*args[:-1], "--epochs", "3", "--resume"])
     assert r.exit_code == 0, r.output
@@ -410,6 +451,8 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
         (train_cmd, [str(empty), "--out", str(tmp_path / "x")], "no episodes"),
         (train_cmd, [str(missing), "--out", str(tmp_path / "x")], "master/tau"),
         (train_cmd, [str(data), "--out", str(tmp_path / "x"), "--input-noise", "-1"], "input_noise"),
+        (train_cmd, [str(data), "--out", str(tmp_path / "x"), "--input-noise-scale", "1", "-1", "1"],
+         "input_noise_scale"),
         (export, [str(other), "--onnx", str(tmp_path / "o.onnx")], "schema is 'not-ours'"),
     ):
         r = runner.invoke(cmd, argv)
@@ -433,6 +476,19 @@ def test_input_noise_is_repeatable_and_only_on_training_inputs(episodes: list[Ep
     assert p.val is not None
     baseline = float(np.mean((p.y_norm.transform(p.x_norm.inverse(p.val.x)) - p.val.y) ** 2))
     assert a.best_val < 0.5 * baseline, (a.best_val, baseline)
+
+
+def test_input_noise_scale_sets_each_channel_groups_std() -> None:
+    """The noise's std is input_noise times its group's scale (theta, dtheta, tau), and the default scale draws the
+    very numbers the unscaled noise drew, so trainings made before the scale existed repeat exactly."""
+    from kinova_bcil.learning.trainer import _noisy
+
+    x = np.zeros((40, 500, 18))
+    t = TrainConfig(input_noise=0.1, input_noise_scale=(1.0, 0.0, 0.5))
+    std = _noisy(x, t, np.random.default_rng(3)).reshape(-1, 3, 6).std(axis=0)
+    np.testing.assert_allclose(std, np.repeat([[0.1], [0.0], [0.05]], 6, axis=1), rtol=0.02, atol=1e-12)
+    plain = np.random.default_rng(3).normal(0.0, 0.1, x.shape)
+    np.testing.assert_array_equal(_noisy(x, TrainConfig(input_noise=0.1), np.random.default_rng(3)), plain)
 
 
 def test_stateful_training_runs_whole_series_from_t0(episodes: list[Ep], tmp_path: Path) -> None:

@@ -41,6 +41,8 @@ from kinova_bcil.errors import BcilError
               help="cosine: decay the learning rate to lr/20 over the epochs")
 @click.option("--input-noise", type=float, default=0.0, show_default=True,
               help="std of Gaussian noise on the normalised training inputs (the demo uses 0.1)")
+@click.option("--input-noise-scale", type=(float, float, float), default=(1.0, 1.0, 1.0), show_default=True,
+              metavar="THETA DTHETA TAU", help="--input-noise's multiplier on the angle, velocity and torque inputs")
 @click.option("--snapshot", "snapshot_epochs", type=int, multiple=True,
               help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
@@ -67,6 +69,7 @@ def train(
     clip_grad: float | None,
     lr_schedule: str,
     input_noise: float,
+    input_noise_scale: tuple[float, float, float],
     snapshot_epochs: tuple[int, ...],
     resume: bool,
     force: bool,
@@ -112,6 +115,7 @@ def train(
                 "clip_grad": clip_grad,
                 "lr_schedule": lr_schedule,
                 "input_noise": input_noise,
+                "input_noise_scale": input_noise_scale,
                 "snapshot_epochs": list(snapshot_epochs),
             },
             "options",
@@ -178,6 +182,7 @@ _FIXED_ON_RESUME = {
     "clip_grad": ("train", "clip_grad"),
     "lr_schedule": ("train", "lr_schedule"),
     "input_noise": ("train", "input_noise"),
+    "input_noise_scale": ("train", "input_noise_scale"),
     "snapshot_epochs": ("train", "snapshot_epochs"),
 }
 

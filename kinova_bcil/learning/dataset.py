@@ -88,6 +88,16 @@ def episode_features(ep: EpisodeLike) -> tuple[FloatArray, FloatArray]:
     return s, m
 
 
+def offset_master(slave: FloatArray, master: FloatArray, factor: int) -> FloatArray:
+    """The master's rows as offset targets: row j >= factor holds master[j] - slave[j - factor] on the angle and
+    velocity channels (0-11), the torque absolute, so that phase_series pairs input i with master[i + factor] -
+    slave[i]. Rows below `factor` are never a target and are left as they are."""
+    out = np.array(master, dtype=np.float64, copy=True)
+    if factor < out.shape[0]:
+        out[factor:, :12] -= slave[: out.shape[0] - factor, :12]
+    return out
+
+
 def phase_series(slave: FloatArray, master: FloatArray, factor: int) -> list[tuple[FloatArray, FloatArray]]:
     """The `factor` phase-shifted series of one episode, offset p = 0..factor-1 in order.
 
@@ -204,8 +214,13 @@ def prepare(episodes: Sequence[EpisodeLike], cfg: DataConfig) -> Prepared:
     feats = [episode_features(ep) for ep in episodes]
     names = [str(getattr(ep, "name", f"#{i}")) for i, ep in enumerate(episodes)]
     tr, va = split_episodes(len(episodes), cfg.val_fraction, cfg.val_episodes, cfg.seed)
+    if cfg.target == "offset":
+        feats = [(s, offset_master(s, m, cfg.factor)) for s, m in feats]
+        skip = cfg.factor  # rows that are never a target do not set the targets' range
+    else:
+        skip = 0
     x_norm = MinMaxNormalizer.fit(np.concatenate([feats[i][0] for i in tr]), cfg.norm_range)
-    y_norm = MinMaxNormalizer.fit(np.concatenate([feats[i][1] for i in tr]), cfg.norm_range)
+    y_norm = MinMaxNormalizer.fit(np.concatenate([feats[i][1][skip:] for i in tr]), cfg.norm_range)
 
     def windows(idx: IntArray, what: str) -> WindowSet:
         series = []

@@ -240,6 +240,7 @@ class Policy:
         self._out_scale = (self.y_norm.hi - self.y_norm.lo) / (yb - ya)
         self._out_offset = self.y_norm.lo - ya * self._out_scale
         self._deferred_fast = deferred and backend == "fast"
+        self._offset = ck.data_cfg.target == "offset"
         if backend == "torch":
             # Process-wide: one thread is fastest for a batch-1 step and keeps the control loop's core free.
             torch.set_num_threads(threads)
@@ -298,6 +299,8 @@ class Policy:
         yn = self._step(self._xn, True) if self._deferred_fast else self._step(self._xn)
         y = yn * self._out_scale
         y += self._out_offset
+        if self._offset:  # the network predicted theta_m - theta_s and dtheta_m - dtheta_s
+            y[0:12] += x[0:12]
         if not np.isfinite(y).all():
             raise LearningError(f"policy output contains NaN or infinity at step {self.steps}")
         self.steps += 1
