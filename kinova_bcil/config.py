@@ -161,6 +161,46 @@ class ArmConfig(Model):
         return self
 
 
+MASS_CEILING = 20.0  # kg: no link of a Gen2 comes near it
+MOMENT_CEILING = 10.0  # kg m
+
+
+class GravityParams(Model):
+    """The links' mass moments that `bcil identify` fitted: the host's gravity model tau_g = Y_g(theta) pi."""
+
+    mass: Six = Field(description="m_i, each link's mass (kg), the hand's without a tool")
+    first_moment: list[tuple[float, float, float]] = Field(
+        description="m_i c_i, each link's mass times its centre of mass in the link's own frame (kg m)"
+    )
+    mass_stderr: SixStat | None = Field(None, description="standard error of m_i (kg)")
+    first_moment_stderr: list[tuple[float, float, float]] | None = Field(
+        None, description="standard error of m_i c_i (kg m)"
+    )
+    sensor_offset: Six | None = Field(None, description="torque sensor offsets fitted beside pi, not applied (Nm)")
+    residual_rms: float | None = Field(None, ge=0, description="RMS of the fit's residual over all joints (Nm)")
+    method: str = Field("least squares", description="how pi was fitted and regularised")
+
+    @field_validator("mass")
+    @classmethod
+    def _mass(cls, v: list[float]) -> list[float]:
+        return _positive("gravity mass", v, MASS_CEILING)
+
+    @field_validator("first_moment", "first_moment_stderr")
+    @classmethod
+    def _moment(cls, v: list[tuple[float, float, float]] | None, info: Any) -> list[tuple[float, float, float]] | None:
+        if v is None:
+            return v
+        if len(v) != N_JOINTS:
+            raise ValueError(f"{info.field_name} needs exactly {N_JOINTS} rows (x, y, z), one per link")
+        if any(abs(x) > MOMENT_CEILING for row in v for x in row):
+            raise ValueError(f"{info.field_name} must lie within +-{MOMENT_CEILING} kg m")
+        return v
+
+    def params(self) -> Vec6:  # (6, 4), not (6,): Vec6 is the float64 array type
+        """pi (6, 4): (m, m c_x, m c_y, m c_z) per link."""
+        return np.column_stack([np.asarray(self.mass), np.asarray(self.first_moment, dtype=np.float64)])
+
+
 class CalibrationConfig(Model):
     """Per-joint dynamic parameters: the paper's Table I, or a user's own from `bcil identify`."""
 
@@ -179,6 +219,9 @@ class CalibrationConfig(Model):
     r2: Six | None = Field(None, description="coefficient of determination of each joint's fit (1)")
     residual_rms: SixStat | None = Field(None, description="RMS of each joint's fit residual (Nm)")
     excitation: dict[str, Any] | None = Field(None, description="the excitation used (amplitudes, frequencies, s)")
+    gravity: GravityParams | None = Field(
+        None, description="the identified gravity model's parameters; absent: the host uses the nominal model"
+    )
 
     @field_validator("inertia")
     @classmethod

@@ -8,10 +8,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from kinova_bcil.drivers.model import D2, forward_kinematics
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import TABLE_I_INERTIA, SimConfig
-from kinova_bcil.drivers.sim.model import D2, forward_kinematics
 
 DEG = math.pi / 180
 

@@ -147,6 +147,23 @@ def _integrated_autocorrelation(r: Array) -> float:
     return float(max(1.0, 1.0 + 2.0 * rho[1:m].sum()))
 
 
+def keep_mask(v: Array, n_trim: int, cutoff: float, period: float, min_speed: float) -> npt.NDArray[np.bool_]:
+    """The samples a fit uses: `n_trim` dropped at both ends (where the filters start), and every sample within
+    the filter's support of one where the moving joint's speed |v| (rad/s) is below `min_speed`."""
+    n = len(v)
+    keep = np.zeros(n, dtype=bool)
+    keep[n_trim : n - n_trim] = True
+    if min_speed > 0:
+        # Near zero speed no Coulomb model is right (a real joint sticks and breaks away; the simulator's
+        # friction is smooth and one period late), and the filter spreads that error over its own support:
+        # drop samples within that support of a slow one.
+        slow = (np.abs(v) < min_speed).astype(np.float64)
+        w = max(1, round(1.0 / (cutoff * period)))
+        near = np.convolve(slow, np.ones(2 * w + 1), mode="same") > 0
+        keep &= ~near
+    return keep
+
+
 def identify_joint(
     theta: npt.ArrayLike,
     dtheta: npt.ArrayLike,
@@ -213,16 +230,7 @@ def identify_joint(
     # over the short arc the joint sweeps; converted back below.
     raw = np.column_stack([v_d, np.sign(v_f), np.cos(th_d - th0), np.sin(th_d - th0), np.ones(n), tau])
     filt = _forward_backward(raw, cutoff, period)
-    keep = np.zeros(n, dtype=bool)
-    keep[n_trim : n - n_trim] = True
-    if min_speed > 0:
-        # Near zero speed no Coulomb model is right (a real joint sticks and breaks away; the simulator's
-        # friction is smooth and one period late), and the filter spreads that error over its own support:
-        # drop samples within that support of a slow one.
-        slow = (np.abs(v) < min_speed).astype(np.float64)
-        w = max(1, round(1.0 / (cutoff * period)))
-        near = np.convolve(slow, np.ones(2 * w + 1), mode="same") > 0
-        keep &= ~near
+    keep = keep_mask(v, n_trim, cutoff, period, min_speed)
     if keep.sum() < 10 * len(PARAMS):
         raise IdentificationError(
             f"joint {joint}: only {int(keep.sum())} samples above {min_speed} rad/s; the run was not exciting"

@@ -18,10 +18,12 @@ import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.calibration.excitation import ExcitationPlan, ExcitationSpec, plan_all
+from kinova_bcil.calibration.gravity_fit import GravityFit, fit_gravity
 from kinova_bcil.calibration.identify import JointFit, identify_joint
-from kinova_bcil.config import ArmConfig, CalibrationConfig, LoopConfig, TransportConfig
+from kinova_bcil.config import ArmConfig, CalibrationConfig, GravityParams, LoopConfig, TransportConfig
 from kinova_bcil.drivers.arms import make_arm
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+from kinova_bcil.drivers.model import nominal_mass_params
 from kinova_bcil.errors import BcilError, SafetyError
 from kinova_bcil.runtime.clock import Tick
 from kinova_bcil.runtime.loop import Runner
@@ -178,20 +180,34 @@ def identify_run(session: SessionResult, cutoff: float = 50.0, sensor_delay: flo
     return fits
 
 
+def identify_gravity(session: SessionResult, fits: Sequence[JointFit], base: CalibrationConfig,
+                     cutoff: float = 50.0, sensor_delay: float = 0.5) -> GravityFit:
+    """Fit the links' mass moments pi to every joint's torque in every run (`gravity_fit.fit_gravity`), toward
+    `base`'s identified gravity if it has one, else the nominal model; held joints' inertia from `fits`, else
+    `base`."""
+    inertia = list(base.inertia)
+    for f in fits:
+        inertia[f.joint] = f.J
+    nominal = base.gravity.params() if base.gravity is not None else nominal_mass_params()
+    return fit_gravity(session.recordings, fits, nominal, inertia, cutoff, sensor_delay)
+
+
 def to_calibration(
     session: SessionResult,
     fits: Sequence[JointFit],
     base: CalibrationConfig,
     arm_name: str,
     extras: dict[str, Any] | None = None,
+    gravity: GravityFit | None = None,
 ) -> CalibrationConfig:
     """The calibration file's content. Joints not identified keep `base`'s values, with an infinite standard
-    error, R^2 0 and an infinite residual RMS, so nobody mistakes them for measured ones."""
+    error, R^2 0 and an infinite residual RMS, so nobody mistakes them for measured ones. `gravity`: the fitted
+    pi, stored as the file's `gravity` (None keeps `base`'s)."""
     inf = float("inf")
     J, D, Fc = list(base.inertia), list(base.viscous), list(base.coulomb)
     se_J, se_D, se_F = [inf] * N_JOINTS, [inf] * N_JOINTS, [inf] * N_JOINTS
     r2, rms = [0.0] * N_JOINTS, [inf] * N_JOINTS
-    gravity: dict[str, Any] = {}
+    joint_gravity: dict[str, Any] = {}
     for f in fits:
         i = f.joint
         if not f.J > 0:
@@ -199,7 +215,7 @@ def to_calibration(
         J[i], D[i], Fc[i] = f.J, f.D, f.Fc
         se_J[i], se_D[i], se_F[i] = f.stderr["J"], f.stderr["D"], f.stderr["Fc"]
         r2[i], rms[i] = f.r2, f.residual_rms
-        gravity[str(i)] = {
+        joint_gravity[str(i)] = {
             "a_cos_Nm": f.a, "b_sin_Nm": f.b, "c_const_Nm": f.c,
             "a_stderr": f.stderr["a"], "b_stderr": f.stderr["b"], "c_stderr": f.stderr["c"],
             "n_samples": f.n_samples, "n_eff": round(f.n_eff, 1),
@@ -212,7 +228,7 @@ def to_calibration(
         "theta0_rad": [float(x) for x in session.theta0],
         "plans": [p.describe() for p in session.plans],
         "model": "tau_raw = J ddtheta + D dtheta + Fc sign(dtheta) + a cos(theta) + b sin(theta) + c",
-        "gravity": gravity,
+        "joint_gravity": joint_gravity,
     }
     if extras:
         excitation.update(extras)
@@ -225,4 +241,14 @@ def to_calibration(
         "inertia": J, "viscous": D, "coulomb": Fc,
         "inertia_stderr": se_J, "viscous_stderr": se_D, "coulomb_stderr": se_F,
         "r2": r2, "residual_rms": rms, "excitation": excitation,
+        "gravity": base.gravity if gravity is None else _gravity_params(gravity),
+    })
+
+
+def _gravity_params(g: GravityFit) -> GravityParams:
+    return GravityParams.model_validate({
+        "mass": g.params[:, 0].tolist(), "first_moment": g.params[:, 1:].tolist(),
+        "mass_stderr": g.stderr[:, 0].tolist(), "first_moment_stderr": g.stderr[:, 1:].tolist(),
+        "sensor_offset": None if g.sensor_offset is None else g.sensor_offset.tolist(),
+        "residual_rms": g.residual_rms, "method": g.method,
     })

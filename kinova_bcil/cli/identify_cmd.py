@@ -1,4 +1,4 @@
-"""`bcil identify`: excite each joint, fit J, D, Fc and gravity, write a calibration YAML."""
+"""`bcil identify`: excite each joint, fit J, D, Fc and the links' gravity parameters, write a calibration YAML."""
 
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     is written only when every joint was fitted.
     """
     from kinova_bcil.calibration.excitation import ExcitationSpec
-    from kinova_bcil.calibration.session import identify_run, run_excitation, to_calibration
+    from kinova_bcil.calibration.session import identify_gravity, identify_run, run_excitation, to_calibration
     from kinova_bcil.config import describe_validation, save_yaml
     from kinova_bcil.fileio import check_writable
 
@@ -128,7 +128,8 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     except BcilError as e:
         raise click.ClickException(f"{e} (arm stopped, nothing written)") from None
     fits = identify_run(session, cutoff)
-    cal = to_calibration(session, fits, nominal, arm.name, extras)
+    gravity = identify_gravity(session, fits, nominal, cutoff)
+    cal = to_calibration(session, fits, nominal, arm.name, extras, gravity)
     try:
         save_yaml(cal, out)
     except OSError as e:  # a full disk, a folder gone read-only during the run
@@ -139,4 +140,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
         rows.append([i, f"{f.J:.4g} ± {f.stderr['J']:.2g}", nominal.inertia[i], f"{f.D:.3g} ± {f.stderr['D']:.2g}",
                      f"{f.Fc:.3g} ± {f.stderr['Fc']:.2g}", f"{f.r2:.5f}", f.residual_rms, f.n_samples])
     click.echo(table(["joint", "J kg m^2", "J nominal", "D Nm s/rad", "Fc Nm", "R^2", "rms Nm", "samples"], rows))
+    masses = ", ".join(f"{m:.3f}" for m in gravity.params[:, 0])
+    click.echo(f"gravity: link masses {masses} kg, residual {gravity.residual_rms:.3f} Nm rms "
+               f"({gravity.n_rows} rows of all joints)")
     click.echo(f"wrote {out} ({sum(r.theta.shape[0] for r in session.recordings)} samples, {session.wall:.1f} s)")

@@ -6,7 +6,8 @@ import math
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, load_arm, make_transport, table, transport_options
+from kinova_bcil.cli.common import bcil_errors, load_arm, load_calibration, make_transport, table, transport_options
+from kinova_bcil.drivers.gravity import ArmGravity, calibration_mass_params
 from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
 
 _DEG = 180.0 / math.pi
@@ -15,12 +16,17 @@ _DEG = 180.0 / math.pi
 @click.command("info")
 @transport_options()
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML (default: data/)")
+@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False),
+              help="calibration YAML whose identified gravity gives tau_gf (default: Table I, the nominal model)")
 @bcil_errors
-def info(interface: str, channel: str, bitrate: int, fd: bool, arm_file: str | None) -> None:
+def info(interface: str, channel: str, bitrate: int, fd: bool, arm_file: str | None,
+         calibration_file: str | None) -> None:
     """Connect to one arm and list its joints with their state and limits."""
     arm_cfg = load_arm(arm_file)
+    cal = load_calibration(calibration_file)
+    pi, source = calibration_mass_params(cal)
     tcfg = make_transport(interface, channel, bitrate, fd)
-    with KinovaGen2(tcfg, arm_cfg) as arm:
+    with KinovaGen2(tcfg, arm_cfg, gravity=ArmGravity(mass_params=pi)) as arm:
         status = arm.status()
         state = arm.read()
         click.echo(f"arm {arm_cfg.name} on interface '{interface}', channel '{channel}' "
@@ -38,3 +44,4 @@ def info(interface: str, channel: str, bitrate: int, fd: bool, arm_file: str | N
             ["joint", "theta deg", "dtheta deg/s", "tau Nm", "tau_gf Nm", "range deg", "vmax deg/s", "tmax Nm",
              "current A"],
             rows))
+        click.echo(f"gravity (tau_gf = tau - gravity, bare hand): {source}")

@@ -23,6 +23,16 @@ def _summary(value: Any, width: int = 70) -> str:
     return text if len(text) <= width else text[: width - 3] + "..."
 
 
+def _gravity_source(calibration: Any) -> str:
+    """Which gravity model the host removed from the torques: the calibration's identified one, or the nominal."""
+    try:
+        cal = json.loads(calibration) if isinstance(calibration, str) else calibration
+    except ValueError:
+        return "unknown (the calibration attribute is not JSON)"
+    g = cal.get("gravity") if isinstance(cal, dict) else None
+    return f"identified ({g.get('method', '?')})" if g else "nominal model (the calibration has no identified gravity)"
+
+
 def episode_metrics(ep: EpisodeData) -> tuple[float, float]:
     """(mean |tau_m + tau_s| over joints and time, Nm; RMS of theta_m - theta_s over joints and time, rad).
 
@@ -59,6 +69,8 @@ def inspect_command(file: Path) -> None:
     for key in ("gains", "calibration", "loop"):
         if first.get(key):
             click.echo(f"{key}: {_summary(first[key])}")
+    if first.get("calibration"):
+        click.echo(f"gravity: {_gravity_source(first['calibration'])}")
     header = (
         f"{'episode':<9} {'samples':>8} {'duration s':>10} {'mop mm':>7} {'complete':>8} "
         f"{'|tau_m+tau_s| Nm':>16} {'rms dtheta rad':>14}  operator"

@@ -53,7 +53,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     check_mop_length(mop_length)
     check_duration(duration)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
-    setup.gravity = host_gravity(slave_channel, mop_length, master_channel)
+    setup.gravity = host_gravity(slave_channel, mop_length, master_channel, setup.calibration)
     spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)

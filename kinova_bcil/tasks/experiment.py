@@ -157,7 +157,7 @@ def play_run(
             world.schedule_length_change(*change)
         trace = Trace(round(duration / setup.loop.control_period) + 1)
         try:
-            play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length))
+            play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length, calibration=setup.calibration))
             phase = window_phase(window or stroke_window())
             with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
                 result = run_play(

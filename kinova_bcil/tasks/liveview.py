@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from kinova_bcil.drivers.sim.model import forward_kinematics
+from kinova_bcil.drivers.model import forward_kinematics
 from kinova_bcil.errors import BcilError
 from kinova_bcil.types import CycleSample
 

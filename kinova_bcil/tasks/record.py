@@ -129,7 +129,7 @@ def record_simulated(
                 on_episode(first + i, length)
             world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel,
                                 control_period=setup.loop.control_period)
-            ep_setup = replace(setup, gravity=host_gravity(slave.channel, length, master.channel))
+            ep_setup = replace(setup, gravity=host_gravity(slave.channel, length, master.channel, setup.calibration))
             attrs = episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration)
             if plan.slave_push is not None:
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)

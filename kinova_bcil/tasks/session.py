@@ -55,12 +55,14 @@ def open_arms(transports: Sequence[TransportConfig], setup: ControlSetup) -> Ite
             a.close()
 
 
-def host_gravity(slave_channel: str, mop_length: float, master_channel: str | None = None) -> dict[str, GravityModel]:
+def host_gravity(slave_channel: str, mop_length: float, master_channel: str | None = None,
+                 calibration: CalibrationConfig | None = None) -> dict[str, GravityModel]:
     """The gravity models the host subtracts from the actuators' torque: the slave holds a mop of `mop_length` (m),
-    the master's hand is bare. For ControlSetup.gravity."""
-    out: dict[str, GravityModel] = {slave_channel: ArmGravity("mop", mop_length)}
+    the master's hand is bare; both arms' links as `calibration`'s identified gravity (nominal without one). For
+    ControlSetup.gravity."""
+    out: dict[str, GravityModel] = {slave_channel: ArmGravity.from_calibration(calibration, "mop", mop_length)}
     if master_channel is not None:
-        out[master_channel] = ArmGravity("none")
+        out[master_channel] = ArmGravity.from_calibration(calibration, "none")
     return out
 
 

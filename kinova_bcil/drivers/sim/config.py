@@ -10,6 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from kinova_bcil.config import MOP_LENGTH_RANGE, ArmConfig, Model, Six
+from kinova_bcil.drivers.model import MOP_MASS, PAD_MASS, PAD_THICKNESS
 
 # Table I of the paper (kg m^2); kept here literally so the simulator does not depend on a calibration file.
 TABLE_I_INERTIA = [0.939, 1.32, 1.32, 0.363, 0.196, 0.246]
@@ -34,6 +35,10 @@ class SimConfig(Model):
         default=TABLE_I_INERTIA,
         description="target diagonal of the joint-space mass matrix at home, Table I (kg m^2); "
         "sets the armature (reflected rotor inertia) and scales the servo gain",
+    )
+    link_mass_scale: Six = Field(
+        default=[1.0] * 6, description="each link's mass as a multiple of the nominal (1): an arm whose masses "
+        "differ from the host's nominal model, for identification",
     )
     min_armature: float = Field(default=0.005, gt=0, description="smallest armature any joint gets (kg m^2)")
     servo_bandwidth: float = Field(
@@ -69,11 +74,11 @@ class SimConfig(Model):
         default=0.48, ge=MOP_LENGTH_RANGE[0], le=MOP_LENGTH_RANGE[1],
         description="grasp point to pad tip along the approach axis (m)",
     )
-    mop_mass: float = Field(default=0.10, gt=0, le=2.0, description="mass of the mop handle (kg)")
-    pad_mass: float = Field(default=0.05, gt=0, le=1.0, description="mass of the mop pad (kg)")
+    mop_mass: float = Field(default=MOP_MASS, gt=0, le=2.0, description="mass of the mop handle (kg)")
+    pad_mass: float = Field(default=PAD_MASS, gt=0, le=1.0, description="mass of the mop pad (kg)")
     handle_radius: float = Field(default=0.012, gt=0, le=0.05, description="radius of the mop handle (m)")
     pad_size: tuple[float, float, float] = Field(
-        default=(0.12, 0.08, 0.02), description="pad box, full length x width x thickness (m)"
+        default=(0.12, 0.08, PAD_THICKNESS), description="pad box, full length x width x thickness (m)"
     )
     pad_stiffness: float = Field(default=3000.0, gt=0, description="stiffness of the sponge pad (N/m)")
     pad_damping: float = Field(default=20.0, ge=0, description="damping of the sponge pad (N s/m)")
@@ -89,6 +94,13 @@ class SimConfig(Model):
     def _pad(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
         if any(x <= 0 for x in v):
             raise ValueError("pad_size must be positive")
+        return v
+
+    @field_validator("link_mass_scale")
+    @classmethod
+    def _scale(cls, v: list[float]) -> list[float]:
+        if any(not 0.5 <= x <= 2.0 for x in v):
+            raise ValueError("link_mass_scale must lie in [0.5, 2] on every link")
         return v
 
     @field_validator("desk_size")

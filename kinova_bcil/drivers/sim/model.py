@@ -27,60 +27,25 @@ height, so strokes along x use joints 1 and 2; joint 0 swings the pad along y.
 
 from __future__ import annotations
 
-import math
-
 import mujoco
 import numpy as np
 import numpy.typing as npt
 
+from kinova_bcil.drivers.model import (
+    DH_SIGN,
+    JOINT_NAMES,
+    LINK_MASS,
+    LINK_RADIUS,
+    forward_kinematics,
+    link_placement,
+    link_segments,
+)
 from kinova_bcil.drivers.sim.config import SimConfig
 
-D1, D2, D3, D4, D5, D6, E2 = 0.2755, 0.41, 0.2073, 0.0741, 0.0741, 0.160, 0.0098
-AA = math.pi / 6
-_K = math.sin(AA) / math.sin(2 * AA)
-D4B = D3 + _K * D4
-D5B = _K * (D4 + D5)
-D6B = _K * D5 + D6
-
-DH_ALPHA = (math.pi / 2, math.pi, math.pi / 2, 2 * AA, 2 * AA, math.pi)
-DH_A = (0.0, D2, 0.0, 0.0, 0.0, 0.0)
-DH_D = (D1, 0.0, -E2, -D4B, -D5B, -D6B)
-DH_SIGN = (-1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
-DH_OFFSET = (0.0, -math.pi / 2, math.pi / 2, 0.0, -math.pi, -math.pi / 2)
-
-LINK_MASS = (0.64, 1.17, 0.67, 0.22, 0.22, 0.70)
-LINK_RADIUS = (0.045, 0.04, 0.035, 0.03, 0.03, 0.04)
-JOINT_NAMES = tuple(f"joint_{i}" for i in range(6))
+__all__ = ["JOINT_NAMES", "build_mjcf", "build_model", "forward_kinematics", "handle_inertial", "handle_span",
+           "pad_centre"]
 
 Mat = npt.NDArray[np.float64]
-
-
-def _rz(t: float) -> Mat:
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rx(t: float) -> Mat:
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def dh_transform(i: int, q: float) -> Mat:
-    """Homogeneous transform of DH frame i+1 in frame i for the Kinova joint angle q (rad)."""
-    T = np.eye(4)
-    th = DH_SIGN[i] * q + DH_OFFSET[i]
-    T[:3, :3] = _rz(th) @ _rx(DH_ALPHA[i])
-    T[:3, 3] = _rz(th) @ np.array([DH_A[i], 0.0, DH_D[i]])
-    return T
-
-
-def forward_kinematics(theta: npt.ArrayLike) -> list[Mat]:
-    """DH frames 0..6 in the base frame (seven 4x4 transforms), straight from the DH table, for tests."""
-    q = np.asarray(theta, dtype=np.float64)
-    frames = [np.eye(4)]
-    for i in range(6):
-        frames.append(frames[-1] @ dh_transform(i, float(q[i])))
-    return frames
 
 
 def _quat(R: Mat) -> tuple[float, float, float, float]:
@@ -90,7 +55,7 @@ def _quat(R: Mat) -> tuple[float, float, float, float]:
 
 
 def _f(v: npt.ArrayLike) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.asarray(v, dtype=np.float64).reshape(-1))
+    return " ".join(f"{float(x):.17g}" for x in np.asarray(v, dtype=np.float64).reshape(-1))
 
 
 def _capsule(name: str, a: Mat, b: Mat, radius: float, mass: float) -> str:
@@ -128,11 +93,11 @@ def build_mjcf(cfg: SimConfig, armature: npt.ArrayLike | None = None) -> str:
     lo, hi = arm.arr("joint_lower"), arm.arr("joint_upper")
     parts: list[str] = []
     closers: list[str] = []
+    segments = link_segments()
+    mass = np.asarray(LINK_MASS) * np.asarray(cfg.link_mass_scale)
     for i in range(6):
-        # Body i is DH frame i turned by joint i; its child sits at the constant rest of the DH transform.
-        c = np.eye(4)
-        c[:3, :3] = _rz(DH_OFFSET[i]) @ _rx(DH_ALPHA[i])
-        c[:3, 3] = _rz(DH_OFFSET[i]) @ np.array([DH_A[i], 0.0, DH_D[i]])
+        # Body i is link i's frame (DH frame i turned by joint i); its child sits at the link's placement.
+        c = link_placement(i)
         if i == 0:
             parts.append('<body name="link_0" pos="0 0 0">')
         limited = lo[i] > -1e8
@@ -141,27 +106,8 @@ def build_mjcf(cfg: SimConfig, armature: npt.ArrayLike | None = None) -> str:
             f'<joint name="{JOINT_NAMES[i]}" type="hinge" axis="0 0 {DH_SIGN[i]:g}" {rng} '
             f'armature="{arma[i]:.9g}" damping="{cfg.viscous[i]:.9g}"/>'
         )
-        o = np.zeros(3)
-        if i == 2:
-            # The forearm tube turns with the elbow and runs on to the first wrist actuator, which lies on
-            # joint 3's axis, so it belongs to this body though the DH table splits it at frame 3.
-            nxt = dh_transform(3, 0.0)
-            end = (c @ nxt)[:3, 3]
-            parts.append(_capsule(f"geom_{i}", o, end, LINK_RADIUS[i], LINK_MASS[i]))
-        elif i == 3:
-            parts.append(_capsule(f"geom_{i}", o, c[:3, 3], LINK_RADIUS[i], LINK_MASS[i]))
-        elif i == 4:
-            # Wrist 2's actuator: the first stretch of the segment along joint 5's axis.
-            axis = c[:3, :3] @ np.array([0.0, 0.0, -1.0])
-            parts.append(_capsule(f"geom_{i}", o, o + 0.06 * axis, LINK_RADIUS[i], LINK_MASS[i]))
-        elif i == 5:
-            # The hand: from wrist 2 to the finger tips beyond the grasp point, on joint 6's axis.
-            start = np.array([0.0, 0.0, -0.06])
-            parts.append(_capsule(f"geom_{i}", start, c[:3, 3] * 1.1, LINK_RADIUS[i], LINK_MASS[i]))
-        elif i == 1:
-            parts.append(_capsule(f"geom_{i}", o, c[:3, 3], LINK_RADIUS[i], LINK_MASS[i]))
-        else:
-            parts.append(_capsule(f"geom_{i}", o, c[:3, 3], LINK_RADIUS[i], LINK_MASS[i]))
+        a, b = segments[i]
+        parts.append(_capsule(f"geom_{i}", a, b, LINK_RADIUS[i], float(mass[i])))
         if i < 5:
             parts.append(f'<body name="link_{i + 1}" pos="{_f(c[:3, 3])}" quat="{_f(_quat(c[:3, :3]))}">')
             closers.append("</body>")
