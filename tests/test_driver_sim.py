@@ -12,7 +12,16 @@ import pytest
 from click.testing import CliRunner
 
 from kinova_bcil.cli.main import cli
-from kinova_bcil.config import DATA_DIR, TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
+from kinova_bcil.config import (
+    DATA_DIR,
+    LoopConfig,
+    TransportConfig,
+    default_arm,
+    default_loop,
+    load_yaml,
+    paper_calibration,
+    paper_gains,
+)
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.kinova_gen2 import LEAD, STOP_TIME, KinovaGen2
 from kinova_bcil.drivers.sim import registry
@@ -132,18 +141,21 @@ def test_the_velocity_target_never_leads_the_arm_by_more_than_the_bound() -> Non
         assert d.stats.lead_clamps == lead_clamps  # free again: the target follows without the clamp
 
 
-def test_the_arm_holds_its_last_target_when_commands_stop() -> None:
-    arm = registry.create("t", SimConfig(tool="none"))
-    with _driver() as d:
+@pytest.mark.parametrize("loop_file", ["loop.yaml", "loop_rs485_4ms.yaml"])
+def test_the_arm_holds_its_last_target_when_commands_stop(loop_file: str) -> None:
+    loop = load_yaml(DATA_DIR / loop_file, LoopConfig)
+    T = loop.control_period
+    arm = registry.create("t", SimConfig(tool="none", control_period=T, substeps=max(2, round(T / 0.0005))))
+    with KinovaGen2(TransportConfig(interface="kinova-sim", channel="t"), loop=loop) as d:
         d.enable()
-        for _ in range(300):
+        for _ in range(round(0.3 / T)):
             s = d.read()
             d.command(np.array([0.3, 0.2, 0, 0.3, 0, 0]))
         assert np.abs(arm.qvel).max() > 0.15
         target = np.array(arm._pos_cmd)
         assert np.abs(target - s.theta).max() <= LEAD
-        # the host goes silent; the world goes on (the actuators' own 1 kHz loops)
-        for _ in range(1500):
+        # the host goes silent; the world goes on (the actuators' own 1 kHz loops), 1.5 s
+        for _ in range(round(1.5 / T)):
             arm.step()
         np.testing.assert_allclose(arm.qpos, target, atol=2e-3)  # at rest on the last target
         assert np.abs(arm.qvel).max() < 1e-3

@@ -321,3 +321,63 @@ def test_an_actuators_step_response_is_its_pid_loops_analytic_response() -> None
     assert np.abs(np.asarray(got) - expected).max() < 0.03 * step  # zero-order hold and coupling: under 3%
     assert arm.saturations[j] == 0
     assert abs(got[-1] - step) < 0.01 * step
+
+
+def _pid_step(period: float, substeps: int, n: int, j: int = 5, step: float = 0.0008) -> tuple[np.ndarray, np.ndarray]:
+    arm = SimArm(SimConfig(tool="none", coulomb=[0.0] * 6, control_period=period, substeps=substeps))
+    arm.set_mode("position")
+    th0 = arm.qpos[j]
+    arm.set_position_command(j, th0 + step)
+    t, got = [], []
+    for _ in range(n):
+        arm.step()
+        t.append(arm.time)
+        got.append(arm.qpos[j] - th0)
+    assert arm.saturations[j] == 0
+    return np.asarray(t), np.asarray(got)
+
+
+def _pid_analytic(t: np.ndarray, J: float, kp: float, kd: float, D: float, step: float, width: float) -> np.ndarray:
+    """J th'' + (Kd + D) th' = Kp (r - th) + Kd rho: r a step, rho (the loop's derivative reference, the target's
+    rate over one host period) a pulse of area `step` and `width` s; the continuous-time response."""
+    p1, p2 = np.roots([1.0, (kd + D) / J, kp / J]).astype(complex)
+
+    def h(tt: np.ndarray) -> np.ndarray:  # unit-step response of 1 / (J s^2 + (Kd + D) s + Kp)
+        u = np.maximum(tt, 0.0)
+        y = 1 / (p1 * p2) + np.exp(p1 * u) / (p1 * (p1 - p2)) + np.exp(p2 * u) / (p2 * (p2 - p1))
+        return np.where(tt > 0, y.real / J, 0.0)
+
+    return step * (kp * h(t) + kd / width * (h(t) - h(t - width)))
+
+
+def test_the_position_loop_ticks_at_1khz_whatever_the_host_period() -> None:
+    # A 4 ms host period (RS-485) holds each target for four ticks of the actuators' 1 kHz loop. The analytic
+    # responses at 1 ms and at 4 ms differ only by the derivative reference (the step's rate over one period: a
+    # 1 ms or a 4 ms pulse of the same area); what the simulator adds to them (the zero-order hold of each tick,
+    # the held joints' coupling) must be the same at both, since both run the same ticks on the same 0.5 ms physics.
+    # Measured: the two residuals agree within 0.17 % of the step; one loop update per 4 ms period gave 6.6 %.
+    cfg = SimConfig(tool="none")
+    j, step = 5, 0.0008
+    J = SimArm(cfg).mass_matrix()[j, j]
+    kd = cfg.servo_bandwidth * cfg.joint_inertia[j]
+    kp = cfg.servo_integral * kd
+    t1, y1 = _pid_step(0.001, 2, 300)
+    t4, y4 = _pid_step(0.004, 8, 75)
+    np.testing.assert_allclose(t4, t1[3::4])
+    a1 = _pid_analytic(t1, J, kp, kd, cfg.viscous[j], step, 0.001)
+    a4 = _pid_analytic(t4, J, kp, kd, cfg.viscous[j], step, 0.004)
+    assert np.abs(y4 - a4).max() < 0.03 * step  # the 1 ms test's bound
+    assert np.abs((y4 - a4) - (y1 - a1)[3::4]).max() < 0.005 * step
+    assert abs(y4[-1] - step) < 0.01 * step
+
+
+@pytest.mark.parametrize("period", [0.001, 0.004])
+def test_the_actuators_hold_their_last_target_when_commands_stop(period: float) -> None:
+    arm = SimArm(SimConfig(tool="none", control_period=period, substeps=max(2, round(period / 0.0005))))
+    arm.set_mode("position")
+    target = arm.qpos + np.array([0.0, 0.02, -0.02, 0.03, 0.0, -0.03])
+    for j in range(6):
+        arm.set_position_command(j, float(target[j]))
+    arm.run(round(1.5 / period))  # no command after the first: 1.5 s of silence
+    np.testing.assert_allclose(arm.qpos, target, atol=2e-4)
+    assert np.abs(arm.qvel).max() < 1e-4

@@ -42,6 +42,7 @@ LINK_MASS = (0.64, 1.17, 0.67, 0.22, 0.22, 0.70)
 LINK_RADIUS = (0.045, 0.04, 0.035, 0.03, 0.03, 0.04)
 JOINT_NAMES = tuple(f"joint_{i}" for i in range(6))
 GRAVITY = 9.81  # m/s^2, along -z of the base frame
+ACTUATOR_PERIOD = 0.001  # s: each Gen2 actuator runs its own position loop at 1 kHz, whatever the host's rate
 N_LINKS = 6
 N_LINK_PARAMS = 4  # m, m c_x, m c_y, m c_z
 

@@ -18,8 +18,8 @@ from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.tasks.operator import OperatorConfig, SimulatedOperator
 
 MOP_RANGE = (0.46, 0.55)  # m, grasp point to pad, as the task asks
-# Physics step of the simulated arms at any control period: the 1 ms default's two substeps, so the actuators'
-# own servo keeps the resolution of its real 1 kHz loop when the host runs at 4 ms (RS-485) or 10 ms (API).
+# Physics step of the simulated arms at any control period: the 1 ms default's two substeps, two per tick of the
+# actuators' own 1 kHz loop when the host runs at 4 ms (RS-485) or 10 ms (API).
 PHYSICS_STEP = 0.0005  # s
 
 

@@ -52,7 +52,12 @@ class SimArm:
         self._gdata = mujoco.MjData(self.model)
         m = self.model
         self.period = c.control_period
-        self._nsub = c.substeps
+        # the actuators' loops tick `_ticks` times a control period (once at the 1 ms default), each tick
+        # `_nsub` physics steps: the loop's own 1 kHz whatever the host's period
+        self._ticks = c.actuator_ticks
+        self._tick_period = c.control_period / self._ticks
+        self._inv_tick = 1.0 / self._tick_period
+        self._nsub = c.tick_substeps
         self._kv = c.servo_bandwidth * np.asarray(c.joint_inertia, dtype=np.float64)
         self._ki = c.servo_integral * self._kv
         # The actuators' position loop (position mode): PID on the angle error, with the target's rate as the
@@ -111,7 +116,7 @@ class SimArm:
         self._pos_prev: list[float] = [0.0] * N_JOINTS  # the target at the last step, for the derivative's reference
         self._pos_integral: list[float] = [0.0] * N_JOINTS
         self._kp_pos_l: list[float] = self._kp_pos.tolist()
-        self._ki_pos_t: list[float] = (self._ki_pos * self.period).tolist()
+        self._ki_pos_t: list[float] = (self._ki_pos * self._tick_period).tolist()
         self.torque_reverts = 0  # times torque mode fell back to holding position after its commands stopped
         self._tau_cmd: list[float] = [0.0] * N_JOINTS
         self._last_cmd: list[float] = [0.0] * N_JOINTS
@@ -120,9 +125,10 @@ class SimArm:
         self._integral: list[float] = [0.0] * N_JOINTS
         # the servo's constants as lists: step() runs its six joints as plain floats (see there)
         self._kv_l: list[float] = self._kv.tolist()
-        self._ki_t: list[float] = (self._ki * self.period).tolist()
+        self._ki_t: list[float] = (self._ki * self._tick_period).tolist()
         self._fc_l: list[float] = self._fc.tolist()
         self._drive = np.zeros(N_JOINTS)
+        self._drive_sum = np.zeros(N_JOINTS)
         self._tau_raw = np.zeros(N_JOINTS)
         self._bias = np.zeros(m.nv)
         self._g = self._bias[:N_JOINTS]
@@ -282,10 +288,35 @@ class SimArm:
             self._braking[:] = _NOT_BRAKING
 
     def step(self) -> None:
-        """Advance exactly one control period: hooks, then the servo, then the physics substeps."""
+        """Advance exactly one control period: hooks, then the actuators' loops and the physics, one loop tick at a
+        time (`actuator_period`, 1 ms: a single tick at the 1 ms default) toward the targets held over the period."""
         if self._hooks:
             for fn in tuple(self._hooks):
                 fn(self)
+        if self._ticks == 1:
+            self._tick()
+        else:
+            self._ticks_of_period()
+        self._k += 1
+
+    def _ticks_of_period(self) -> None:
+        """The period's actuator ticks, as a Gen2 runs its 1 kHz loop between the host's commands. The position
+        loop's derivative reference is the target's rate over the period (its change since the last period's),
+        held for every tick: taken between ticks, a held target's change would be one kick `_ticks` times larger.
+        The torque reported is the drive torque's mean over the period's ticks (see docs/actuators.md)."""
+        pcs, prev = self._pos_cmd, self._pos_prev
+        lead = [(pc - p) / self._ticks for pc, p in zip(pcs, prev, strict=True)]  # rate x tick period
+        mean = self._drive_sum
+        mean[:] = 0.0
+        for _ in range(self._ticks):
+            prev[:] = [pc - d for pc, d in zip(pcs, lead, strict=True)]
+            self._tick()
+            mean += self._drive
+        np.multiply(mean, 1.0 / self._ticks, out=self._drive)
+        self._read_sensor()
+
+    def _tick(self) -> None:
+        """One tick of the actuators' loops (mode, watchdog, servo or position loop) and its physics substeps."""
         t = self._k * self.period
         dq = self._qvel.tolist()
         mode = self._mode
@@ -356,14 +387,14 @@ class SimArm:
         self._apply(u_out, friction)
 
     def _position_loop(self) -> None:
-        """One period of the six actuators' PID position loops (plain floats, as the velocity servo), then the
+        """One tick of the six actuators' PID position loops (plain floats, as the velocity servo), then the
         physics. u = Kd (d target/dt - dtheta) + Kp e + Ki integral(e) + gravity feedforward, saturated at the
         torque limit; the integral does not wind further into a saturation."""
         q_l, dq = self._qpos.tolist(), self._qvel.tolist()
         g = self._g.tolist() if self._ff else _ZEROS
         pcs, prev, integ = self._pos_cmd, self._pos_prev, self._pos_integral
         kp, kd, kit, tl = self._kp_pos_l, self._kv_l, self._ki_pos_t, self._tlim_l
-        inv_t = 1.0 / self.period
+        inv_t = self._inv_tick
         fc, inv_vc, tanh = self._fc_l, self._inv_vc, math.tanh
         u_out = [0.0] * N_JOINTS
         friction = [0.0] * N_JOINTS
@@ -385,14 +416,13 @@ class SimArm:
         self._apply(u_out, friction)
 
     def _apply(self, u_out: list[float], friction: list[float]) -> None:
-        """Hold the drive torques and friction over the period and advance the physics by it."""
+        """Hold the drive torques and friction over the tick and advance the physics by it."""
         self._drive[:] = u_out
         self._ctrl[:] = self._drive
         self._qfrc[:] = friction
         if self._has_fext:
             self._apply_external()
         mujoco.mj_step(self.model, self.data, self._nsub)
-        self._k += 1
         self._update_gravity()
         self._read_sensor()
 
@@ -598,7 +628,8 @@ class SimArm:
 
     @property
     def drive_torque(self) -> Vec6:
-        """Torque the actuators delivered over the last period (Nm), before sensor noise and offset."""
+        """Torque the actuators delivered over the last period (Nm; the mean of its loop ticks), before sensor noise
+        and offset."""
         return self._drive.copy()
 
     @property

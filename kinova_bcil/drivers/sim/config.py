@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from kinova_bcil.config import MOP_LENGTH_RANGE, ArmConfig, Model, Six
-from kinova_bcil.drivers.model import MOP_MASS, PAD_MASS, PAD_THICKNESS
+from kinova_bcil.drivers.model import ACTUATOR_PERIOD, MOP_MASS, PAD_MASS, PAD_THICKNESS
 
 # Table I of the paper (kg m^2); kept here literally so the simulator does not depend on a calibration file.
 TABLE_I_INERTIA = [0.939, 1.32, 1.32, 0.363, 0.196, 0.246]
@@ -30,7 +30,15 @@ class SimConfig(Model):
 
     arm: ArmConfig = Field(default_factory=_default_arm, description="limits of the arm (rad, rad/s, Nm)")
     control_period: float = Field(default=0.001, gt=0, le=0.02, description="control period, one step() (s)")
-    substeps: int = Field(default=2, ge=1, le=50, description="physics substeps per control period (1)")
+    substeps: int = Field(
+        default=2, ge=1, le=50,
+        description="physics substeps per control period (1), at least one per actuator loop tick",
+    )
+    actuator_period: float = Field(
+        default=ACTUATOR_PERIOD, gt=0, le=0.01,
+        description="period of the actuators' own position loop (s): a Gen2 runs it at 1 kHz whatever the host's "
+        "period, so a longer control period is that many ticks toward the held target",
+    )
     joint_inertia: Six = Field(
         default=TABLE_I_INERTIA,
         description="target diagonal of the joint-space mass matrix at home, Table I (kg m^2); "
@@ -117,6 +125,17 @@ class SimConfig(Model):
         return self
 
     @property
+    def actuator_ticks(self) -> int:
+        """Actuator loop ticks per control period: the nearest whole number of actuator periods, at least one
+        (each tick is control_period / ticks long: exactly actuator_period when the period is a multiple of it)."""
+        return max(1, round(self.control_period / self.actuator_period))
+
+    @property
+    def tick_substeps(self) -> int:
+        """Physics substeps per actuator tick: `substeps` spread over the ticks, never fewer than one a tick."""
+        return -(-self.substeps // self.actuator_ticks)
+
+    @property
     def dt(self) -> float:
         """Physics time step (s)."""
-        return self.control_period / self.substeps
+        return self.control_period / (self.actuator_ticks * self.tick_substeps)
