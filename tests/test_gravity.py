@@ -127,3 +127,26 @@ def test_bcil_identify_fits_the_gravity_of_a_heavier_arm(tmp_path: Path) -> None
             assert np.abs(tau).max() < bound, tau
         else:
             assert np.abs(tau).max() > 0.1, tau  # the nominal model leaves the heavier links' gravity in
+
+
+@pytest.mark.parametrize("identified", [False, True])
+def test_bcil_inspect_says_which_gravity_model_a_recording_used(tmp_path: Path, identified: bool) -> None:
+    from kinova_bcil.cli.inspect_cmd import inspect_command
+    from kinova_bcil.recording import RecordingFile
+    from kinova_bcil.types import ArmSample, ArmState, CycleSample
+
+    pi = nominal_mass_params()
+    g = {"mass": pi[:, 0].tolist(), "first_moment": pi[:, 1:].tolist(), "method": "ridge test"}
+    cal = CalibrationConfig.model_validate({"gravity": g} if identified else {})
+    path = tmp_path / "e.h5"
+    z = np.zeros(6)
+    with RecordingFile(path, writer="thread") as rf:
+        rec = rf.begin_episode({"control_period": 0.001, "calibration": cal.model_dump(mode="json")})
+        for k in range(5):
+            a = ArmSample(ArmState(z, z, z, z, k * 0.001), z, z)
+            rec(CycleSample(k, k * 0.001, a, a, {}))
+        rec.end()
+    r = CliRunner().invoke(inspect_command, [str(path)])
+    assert r.exit_code == 0, r.output
+    want = "gravity: identified (ridge test)" if identified else "gravity: nominal model"
+    assert want in r.output, r.output

@@ -7,8 +7,9 @@ when the file has none, plus the tool the user mounts. The torque sensors' offse
 torque, as they would with the base's own model.
 
 Y_g(theta) pi is evaluated by MuJoCo's recursive Newton-Euler at zero velocity on a model of the arm's frames
-whose links carry exactly pi (mass m_i at m_i c_i / m_i): the same linear function, in about 1.6 us a call where
-the regressor in numpy takes tens (docs/performance.md). `regressor_torque` is the reference evaluation.
+whose links carry exactly pi (mass m_i at m_i c_i / m_i): the same linear function for positive masses, in about
+2 us a call where the numpy regressor takes some 200 us for one pose (docs/performance.md). `regressor_torque` is the
+reference evaluation.
 """
 
 from __future__ import annotations
