@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import numpy as np
+import numpy.typing as npt
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -196,7 +197,7 @@ class GravityParams(Model):
             raise ValueError(f"{info.field_name} must lie within +-{MOMENT_CEILING} kg m")
         return v
 
-    def params(self) -> Vec6:  # (6, 4), not (6,): Vec6 is the float64 array type
+    def params(self) -> npt.NDArray[np.float64]:
         """pi (6, 4): (m, m c_x, m c_y, m c_z) per link."""
         return np.column_stack([np.asarray(self.mass), np.asarray(self.first_moment, dtype=np.float64)])
 
