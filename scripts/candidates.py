@@ -1,0 +1,106 @@
+"""Train one candidate recipe on a demo's recordings, choose its epoch as the demo does, play the reported runs.
+
+    python scripts/candidates.py NAME '{"data": {"target": "offset"}, "train": {"input_noise_scale": [1, 0, 1]}}' \
+        --demos REPORT [--out DIR] [--seed 0] [--threads 1]
+
+REPORT is a `bcil demo --out REPORT` folder (its calibration.yaml and demos_*.h5). The JSON updates the demo's
+DataConfig ("data") and TrainConfig ("train"). The candidate trains into DIR/NAME/model, its epochs 20-24 play the
+demo's six selection runs, the chosen one plays 480 mm, 530 mm and 480 -> 530 mm, and DIR/NAME/result.json holds
+every run's strokes (docs/demo.md, "six candidates measured"). With --threads 1 two candidates share 2 cores
+without slowing each other's oneDNN threads (pin each with `taskset -c N`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _num(x: float) -> float | None:
+    return None if math.isnan(x) else round(float(x), 4)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("name")
+    ap.add_argument("updates", help="JSON: {'data': {...}, 'train': {...}}")
+    ap.add_argument("--demos", type=Path, required=True, help="a bcil demo report folder")
+    ap.add_argument("--out", type=Path, default=Path("candidates"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+
+    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
+    from kinova_bcil.learning.dataset import fingerprint, load_episodes
+    from kinova_bcil.learning.trainer import train
+    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.tasks.demo.analysis import DemoResult, meets
+    from kinova_bcil.tasks.demo.config import DemoConfig
+    from kinova_bcil.tasks.demo.pipeline import select
+    from kinova_bcil.tasks.demo.workers import PlayRun, deal, play_shares
+    from kinova_bcil.tasks.experiment import PlayReport, stroke_window
+    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
+    from kinova_bcil.tasks.session import ControlSetup
+
+    upd: dict[str, Any] = json.loads(a.updates)
+    files = sorted(a.demos.glob("demos*.h5"))
+    if not files or not (a.demos / "calibration.yaml").is_file():
+        print(f"{a.demos}: not a demo folder (needs calibration.yaml and demos*.h5)", file=sys.stderr)
+        return 1
+    base = DemoConfig(workers=1, seed=a.seed)
+    cfg = base.model_copy(update={
+        "train": base.train.model_validate({**base.train.model_dump(), **upd.get("train", {})}),
+        "data": base.data.model_validate({**base.data.model_dump(), **upd.get("data", {})}),
+    })
+    out = a.out / a.name
+    out.mkdir(parents=True, exist_ok=True)
+    cal = load_yaml(a.demos / "calibration.yaml", CalibrationConfig)
+    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
+    say = lambda s: print(a.name, s, flush=True)  # noqa: E731
+    t0 = time.perf_counter()
+    tcfg = cfg.train.model_copy(update={"seed": a.seed, "snapshot_epochs": sorted(set(cfg.select_epochs)),
+                                        "threads": a.threads})
+    train(load_episodes(files), out / "model", cfg.model, cfg.data, tcfg, files=[str(f) for f in files],
+          data_fingerprint=fingerprint(files), force=True, progress=say)
+    res = DemoResult(out)
+    window = stroke_window(cfg.operator)
+    eps = [e for f in files for e in read_episodes(f)]
+    res.demo_strokes = [stroke_metrics(e.time, e.extras["pad_force"],
+                                       np.stack([e.extras["pad_x"], e.extras["pad_y"]], 1), window) for e in eps]
+    res.reference = reference_strokes(res.demo_strokes)
+    duration = cfg.operator.duration
+    chosen = select(out / "model", cfg, res, setup, duration, window, say)
+    runs = [PlayRun(f"policy {n}", "policy", L, ch, checkpoint=chosen, condition=n) for n, L, ch in
+            [("480 mm", 0.48, None), ("530 mm", 0.53, None), ("480 -> 530 mm", 0.48, (cfg.change_time, 0.53,
+                                                                                       cfg.change_ramp))]]
+    played = play_shares(deal(len(runs), [None]), runs, setup, a.seed, duration, window, lambda s: None)
+    cond = cfg.condition()
+
+    def entry(p: PlayReport) -> dict[str, Any]:
+        s = p.strokes
+        return {"label": p.label, "meets": bool(meets(p, cond, res.reference)), "strokes": s.count,
+                "period": _num(s.period_mean), "length": _num(s.length_mean), "contact": _num(s.contact_share),
+                "first_contact": _num(s.first_contact), "starts": [round(k.start, 2) for k in s.strokes],
+                "excess": p.metrics.excess_events}
+
+    result = {"name": a.name, "updates": upd, "seed": a.seed, "selected": res.selected,
+              "selection": [{"epoch": c.epoch, "met": c.met, "strokes_mean": c.strokes_mean,
+                             "contact_mean": c.contact_mean} for c in res.selection],
+              "selection_runs": [{"epoch": e, **entry(p)} for e, p in res.selection_runs],
+              "play": [entry(p) for p in played], "wall_s": round(time.perf_counter() - t0, 1)}
+    (out / "result.json").write_text(json.dumps(result, indent=1))
+    for p in result["play"]:
+        say(f"{p['label']}: {p['strokes']} strokes, period {p['period']} s, length {p['length']} m, "
+            f"contact {p['contact']}, starts {p['starts']}, meets {p['meets']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
