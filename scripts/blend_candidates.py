@@ -1,0 +1,80 @@
+"""Play the average of two policies' predictions at the demo's selection and reported conditions.
+
+    python scripts/blend_candidates.py REPORT CHECKPOINT_A CHECKPOINT_B [--weight 0.5]
+
+Both networks step on the same slave response; the master response handed to the slave's law is
+weight * A + (1 - weight) * B (angles, velocities and torques alike). With A an absolute-target policy and B an
+offset-target one this asks whether B's cadence and A's anchoring combine (docs/demo.md, "six candidates
+measured"). REPORT is the `bcil demo` folder whose calibration and demonstrations the condition is taken from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("report", type=Path)
+    ap.add_argument("a", type=Path)
+    ap.add_argument("b", type=Path)
+    ap.add_argument("--weight", type=float, default=0.5, help="share of A (0-1)")
+    args = ap.parse_args()
+
+    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
+    from kinova_bcil.learning.policy import Policy
+    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.tasks.demo.analysis import meets
+    from kinova_bcil.tasks.demo.config import DemoConfig
+    from kinova_bcil.tasks.experiment import play_run, stroke_window
+    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
+    from kinova_bcil.tasks.session import ControlSetup
+
+    w = args.weight
+
+    class Blend:
+        """Two policies stepped together, their predictions averaged with weight w."""
+
+        out_of_range_count = 0
+
+        def __init__(self) -> None:
+            self.a, self.b = Policy.load(args.a), Policy.load(args.b)
+
+        def reset(self) -> None:
+            self.a.reset()
+            self.b.reset()
+
+        def step(self, theta: np.ndarray, dtheta: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, ...]:
+            pa, pb = self.a.step(theta, dtheta, tau), self.b.step(theta, dtheta, tau)
+            return tuple(w * x + (1 - w) * y for x, y in zip(pa, pb, strict=True))
+
+    cal = load_yaml(args.report / "calibration.yaml", CalibrationConfig)
+    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
+    cfg = DemoConfig(workers=1)
+    window = stroke_window(cfg.operator)
+    eps = [e for f in sorted(args.report.glob("demos*.h5")) for e in read_episodes(f)]
+    ref = reference_strokes([stroke_metrics(e.time, e.extras["pad_force"],
+                                            np.stack([e.extras["pad_x"], e.extras["pad_y"]], 1), window)
+                             for e in eps])
+    plan = [(f"select {n}", L, ch) for n, L, ch in cfg.selection_runs()] + [
+        ("480 mm", 0.48, None), ("530 mm", 0.53, None), ("480 -> 530 mm", 0.48, (cfg.change_time, 0.53,
+                                                                                  cfg.change_ramp))]
+    for name, length, change in plan:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            pr = play_run(setup, length, cfg.operator.duration, predictor=Blend(), change=change, window=window)
+        s = pr.strokes
+        print(f"weight {w} {name}: meets {meets(pr, cfg.condition(), ref)}, {s.count} strokes, period "
+              f"{s.period_mean:.1f} s, length {s.length_mean:.3f} m, pad on desk {100 * s.contact_share:.1f}%, "
+              f"{pr.metrics.excess_events} excess-force events, starts {[round(k.start, 1) for k in s.strokes]}",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
