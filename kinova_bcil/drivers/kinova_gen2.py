@@ -135,8 +135,9 @@ class KinovaGen2:
         self._skip_ids = frozenset(
             P.make_id(c, a, P.HOST) for c in (P.Command.ALL_VALUES_2, P.Command.ALL_VALUES_3) for a in P.JOINTS
         )
-        # the physical range of a reading, per joint: current (A), angle (deg), speed (deg/s), torque (Nm)
-        self._wire_limit = np.vstack(
+        # the physical range of a reading, (6, 4) as the replies come (a row a joint): current (A), angle (deg),
+        # speed (deg/s), torque (Nm)
+        self._wire_limit = np.column_stack(
             [
                 np.full(N_JOINTS, _MAX_CURRENT),
                 np.full(N_JOINTS, _MAX_ABS_ANGLE * _DEG),
@@ -144,13 +145,13 @@ class KinovaGen2:
                 _TORQUE_FACTOR * self._tau_limit,
             ]
         )
-        # read()'s one test: the range above, with the angle row narrowed to the joint margins (less 1 nrad, so the
-        # slack only ever makes command() check more often)
-        self._wire_centre = np.zeros((4, N_JOINTS))
-        self._wire_centre[1] = (self._lower + self._upper) / 2 * _DEG
+        # read()'s one test: the range above, with the angle column narrowed to the joint margins (less 1 nrad, so
+        # the slack only ever makes command() check more often)
+        self._wire_centre = np.zeros((N_JOINTS, 4))
+        self._wire_centre[:, 1] = (self._lower + self._upper) / 2 * _DEG
         self._wire_bound = self._wire_limit.copy()
-        self._wire_bound[1] = ((self._upper - self._lower) / 2 - 1e-9) * _DEG
-        self._si_scale = np.array([[1.0], [_RAD], [_RAD], [1.0]])
+        self._wire_bound[:, 1] = ((self._upper - self._lower) / 2 - 1e-9) * _DEG
+        self._si_scale = np.array([1.0, _RAD, _RAD, 1.0])
 
     # ----------------------------------------------------------------- life cycle
     @property
@@ -264,16 +265,17 @@ class KinovaGen2:
                 missing = [j for j in range(N_JOINTS) if rows[j] is None]
                 self.stats.timeouts += 1
                 raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
-        wire = np.array(rows).T  # (4, 6): current, angle, speed, torque
+        # (6, 4) as the rows came, a joint a row: transposed, each numpy call below would cost a tenth more
+        wire = np.array(rows)
         # one test for the two rare cases: a value out of its physical range, or an angle within 1 nrad of a
         # joint margin (written "inside", so it holds for neither)
         self._near_limit = False
         if _count(np.abs(wire - self._wire_centre) <= self._wire_bound) != 4 * N_JOINTS:
             if _count(np.abs(wire) > self._wire_limit):
-                self._refuse_reading(wire)
-            self._near_limit = True  # the other rows share the range's bound: it was an angle
+                self._refuse_reading(wire.T)
+            self._near_limit = True  # the other columns share the range's bound: it was an angle
         si = wire * self._si_scale  # deg -> rad, deg/s -> rad/s; A and Nm stay (x 1.0 is exact)
-        theta, dtheta, tau_raw = si[1], si[2], si[3]
+        theta, dtheta, tau_raw = si[:, 1], si[:, 2], si[:, 3]
         self._last_theta = theta
         self._last_dtheta = dtheta
         self.stats.cycles += 1

@@ -133,6 +133,7 @@ class SimArm:
         self._bias = np.zeros(m.nv)
         self._g = self._bias[:N_JOINTS]
         self._fext = np.zeros(3)
+        self._f6 = np.zeros(6)  # mj_contactForce's output, written whole each call
         self._fext_l: list[float] = [0.0] * 3
         self._ftorque_l: list[float] = [0.0] * 3
         self._has_fext = False
@@ -317,21 +318,23 @@ class SimArm:
 
     def _tick(self) -> None:
         """One tick of the actuators' loops (mode, watchdog, servo or position loop) and its physics substeps."""
-        t = self._k * self.period
-        dq = self._qvel.tolist()
         mode = self._mode
+        if mode == "position":  # the bus's mode, every tick of a teleoperation: nothing else to look at
+            self._position_loop()
+            return
+        t = self._k * self.period
+        if mode == "torque" and t - min(self._last_cmd) > self._torque_revert:
+            # the actuators leave torque mode when its commands stop, and hold where they are
+            self.torque_reverts += 1
+            self._mode = "position"
+            self._hold_here()
+            self._position_loop()
+            return
+        dq = self._qvel.tolist()
         fresh = self._fresh
         # The servo runs on plain floats, joint by joint: on (6,) arrays each numpy call costs about as much as
         # the whole arithmetic of one joint, and this is a large part of a lock-step cycle.
         cmd: list[float]
-        if mode == "torque" and t - min(self._last_cmd) > self._torque_revert:
-            # the actuators leave torque mode when its commands stop, and hold where they are
-            self.torque_reverts += 1
-            self._mode = mode = "position"
-            self._hold_here()
-        if mode == "position":
-            self._position_loop()
-            return
         if mode != "idle":
             last = self._last_cmd
             if mode == "velocity" and t - min(last) > self._timeout:  # some joint's command may have gone stale
@@ -347,9 +350,6 @@ class SimArm:
                 cmd = _ZEROS
         else:
             cmd = _ZEROS
-        if mode == "position":
-            self._position_loop()
-            return
         g = self._g.tolist() if self._ff else _ZEROS
         integ = self._integral
         kv, kit, tl = self._kv_l, self._ki_t, self._tlim_l
@@ -551,43 +551,53 @@ class SimArm:
             raise RuntimeError("this arm has no mop (tool='none')")
         return self.data.site_xpos[self._tip_site].copy()
 
-    def _pad_contacts(self) -> list[int]:
+    def _pad_contacts(self) -> tuple[Any, list[int]]:
+        """The contact list and the indices of the pad's contacts with the desk in it (touching or pressing)."""
         if not self._has_mop:
-            return []
+            return None, []
         d = self.data
         n = d.ncon
         if not n:
-            return []
+            return None, []
+        # each attribute of d.contact is a new array from the bindings: every one is taken once a call
         c = d.contact
-        pair = {self._pad_geom, self._desk_geom}
+        pad, desk = self._pad_geom, self._desk_geom
         g1, g2, dist = c.geom1[:n].tolist(), c.geom2[:n].tolist(), c.dist[:n].tolist()
-        return [i for i in range(n) if dist[i] <= 0.0 and {g1[i], g2[i]} == pair]
+        return c, [i for i in range(n)
+                   if dist[i] <= 0.0 and ((g1[i] == pad and g2[i] == desk) or (g1[i] == desk and g2[i] == pad))]
 
-    def _contact_sum(self) -> tuple[Vec3, Vec3 | None]:
+    def _contact_sum(self, with_point: bool = True) -> tuple[Vec3, Vec3 | None]:
+        """The desk's force on the pad (N, world) and, `with_point`, the contacts' force-weighted point (m)."""
         d = self.data
         total = np.zeros(3)
+        c, idx = self._pad_contacts()
+        if not idx:
+            return total, None
+        frames, g1 = c.frame, c.geom1.tolist()
+        pos = c.pos if with_point else None
         point = np.zeros(3)
         wsum = 0.0
-        f6 = np.zeros(6)
-        for i in self._pad_contacts():
-            mujoco.mj_contactForce(self.model, d, i, f6)
-            frame = d.contact.frame[i].reshape(3, 3)
+        f6, f3, model, pad = self._f6, self._f6[:3], self.model, self._pad_geom
+        for i in idx:
+            mujoco.mj_contactForce(model, d, i, f6)
             # The contact frame's normal points from geom1 to geom2 and the force is the one on geom2.
-            fw = frame.T @ f6[:3]
-            if int(d.contact.geom1[i]) == self._pad_geom:
-                fw = -fw
-            total += fw
-            w = abs(float(f6[0]))
-            point += w * d.contact.pos[i]
-            wsum += w
+            fw = frames[i].reshape(3, 3).T @ f3
+            if g1[i] == pad:
+                total -= fw  # the same to the bit as adding -fw
+            else:
+                total += fw
+            if pos is not None:
+                w = abs(float(f6[0]))
+                point += w * pos[i]
+                wsum += w
         return total, (point / wsum if wsum > 0 else None)
 
     def contact_force(self) -> Vec3:
         """Force of the desk on the pad (N, world), summed over the contact points."""
-        return self._contact_sum()[0]
+        return self._contact_sum(with_point=False)[0]
 
     def in_contact(self) -> bool:
-        return bool(self._pad_contacts())
+        return bool(self._pad_contacts()[1])
 
     def pad_jacobian(self) -> npt.NDArray[np.float64]:
         """Translational Jacobian (3,6) of the pad's contact point (force-weighted, else the tip) wrt theta."""
