@@ -173,7 +173,8 @@ def teleop(
     seconds: float, realtime: bool, on_world: Callable[[MoppingWorld], None] | None = None
 ) -> tuple[dict[str, float], str | None]:
     """The run's statistics, and None, or why and at which cycle the runner stopped it (then the statistics are
-    those of the cycles before the stop). `on_world` sees the world before the run starts."""
+    those of the cycles before the stop). `on_world` sees the world before the run starts. The world's signal is
+    the pad force alone, as `bcil teleop` asks for it: the force guard reads it every cycle."""
     setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm(),
                          host_gravity("slave", 0.50, "master"))
     w = build_world(0.50, OperatorConfig())
@@ -182,7 +183,7 @@ def teleop(
     runners: list[Runner] = []
     try:
         r = run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, seconds,
-                       realtime=realtime, extras=w.extras, on_runner=runners.append)
+                       realtime=realtime, extras=w.pad_force, on_runner=runners.append)
     except SafetyError as e:
         if not runners:
             raise
