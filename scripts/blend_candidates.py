@@ -15,8 +15,6 @@ import sys
 import warnings
 from pathlib import Path
 
-import numpy as np
-
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -32,8 +30,9 @@ def main() -> int:
     from kinova_bcil.tasks.demo.analysis import meets
     from kinova_bcil.tasks.demo.config import DemoConfig
     from kinova_bcil.tasks.experiment import play_run, stroke_window
-    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
+    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
     from kinova_bcil.tasks.session import ControlSetup
+    from kinova_bcil.types import Vec6
 
     w = args.weight
 
@@ -49,21 +48,20 @@ def main() -> int:
             self.a.reset()
             self.b.reset()
 
-        def step(self, theta: np.ndarray, dtheta: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, ...]:
-            pa, pb = self.a.step(theta, dtheta, tau), self.b.step(theta, dtheta, tau)
-            return tuple(w * x + (1 - w) * y for x, y in zip(pa, pb, strict=True))
+        def step(self, theta: Vec6, dtheta: Vec6, tau: Vec6) -> tuple[Vec6, Vec6, Vec6]:
+            (ta, da, ua), (tb, db, ub) = self.a.step(theta, dtheta, tau), self.b.step(theta, dtheta, tau)
+            return w * ta + (1 - w) * tb, w * da + (1 - w) * db, w * ua + (1 - w) * ub
 
     cal = load_yaml(args.report / "calibration.yaml", CalibrationConfig)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
     cfg = DemoConfig(workers=1)
     window = stroke_window(cfg.operator)
     eps = [e for f in sorted(args.report.glob("demos*.h5")) for e in read_episodes(f)]
-    ref = reference_strokes([stroke_metrics(e.time, e.extras["pad_force"],
-                                            np.stack([e.extras["pad_x"], e.extras["pad_y"]], 1), window)
-                             for e in eps])
+    ref = reference_strokes([recorded_strokes(e.time, e.extras, window) for e in eps])
+    short, long_ = cfg.play_lengths
     plan = [(f"select {n}", L, ch) for n, L, ch in cfg.selection_runs()] + [
-        ("480 mm", 0.48, None), ("530 mm", 0.53, None), ("480 -> 530 mm", 0.48, (cfg.change_time, 0.53,
-                                                                                  cfg.change_ramp))]
+        ("480 mm", short, None), ("530 mm", long_, None),
+        ("480 -> 530 mm", short, (cfg.change_time, long_, cfg.change_ramp))]
     for name, length, change in plan:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

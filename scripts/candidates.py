@@ -20,12 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 
 def _num(x: float) -> float | None:
     return None if math.isnan(x) else round(float(x), 4)
-
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -46,7 +43,7 @@ def main() -> int:
     from kinova_bcil.tasks.demo.pipeline import select
     from kinova_bcil.tasks.demo.workers import PlayRun, deal, play_shares
     from kinova_bcil.tasks.experiment import PlayReport, stroke_window
-    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
+    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
     from kinova_bcil.tasks.session import ControlSetup
 
     upd: dict[str, Any] = json.loads(a.updates)
@@ -72,14 +69,14 @@ def main() -> int:
     res = DemoResult(out)
     window = stroke_window(cfg.operator)
     eps = [e for f in files for e in read_episodes(f)]
-    res.demo_strokes = [stroke_metrics(e.time, e.extras["pad_force"],
-                                       np.stack([e.extras["pad_x"], e.extras["pad_y"]], 1), window) for e in eps]
+    res.demo_strokes = [recorded_strokes(e.time, e.extras, window) for e in eps]
     res.reference = reference_strokes(res.demo_strokes)
     duration = cfg.operator.duration
     chosen = select(out / "model", cfg, res, setup, duration, window, say)
+    short, long_ = cfg.play_lengths
     runs = [PlayRun(f"policy {n}", "policy", L, ch, checkpoint=chosen, condition=n) for n, L, ch in
-            [("480 mm", 0.48, None), ("530 mm", 0.53, None), ("480 -> 530 mm", 0.48, (cfg.change_time, 0.53,
-                                                                                       cfg.change_ramp))]]
+            [("480 mm", short, None), ("530 mm", long_, None),
+             ("480 -> 530 mm", short, (cfg.change_time, long_, cfg.change_ramp))]]
     played = play_shares(deal(len(runs), [None]), runs, setup, a.seed, duration, window, lambda s: None)
     cond = cfg.condition()
 
@@ -100,7 +97,6 @@ def main() -> int:
         say(f"{p['label']}: {p['strokes']} strokes, period {p['period']} s, length {p['length']} m, "
             f"contact {p['contact']}, starts {p['starts']}, meets {p['meets']}")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -198,7 +198,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.demo import Candidate
     from kinova_bcil.tasks.experiment import stroke_window
-    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
+    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
 
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
@@ -212,8 +212,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     d = cfg.demo
     window, duration = stroke_window(d.operator), d.play_duration or d.operator.duration
     eps = [ep for f in files for ep in read_episodes(f)]
-    demo_strokes = [stroke_metrics(ep.time, ep.extras["pad_force"],
-                                   np.stack([ep.extras["pad_x"], ep.extras["pad_y"]], axis=1), window) for ep in eps]
+    demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in eps]
     ref = reference_strokes(demo_strokes)
     cond = d.condition()
 

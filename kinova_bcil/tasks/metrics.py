@@ -15,7 +15,7 @@ is the task's pass mark on those figures against the demonstrations'.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -332,6 +332,11 @@ def stroke_metrics(time: Arr, pad_force: Arr, pad_xy: Arr, window: tuple[float, 
                               float(np.mean(touching[seg]))))
     first = float(t[np.argmax(touching)]) if touching.any() else float("nan")
     return StrokeMetrics(strokes, first)
+
+
+def recorded_strokes(time: Arr, extras: Mapping[str, Arr], window: tuple[float, float]) -> StrokeMetrics:
+    """stroke_metrics of a recorded episode, from its extras signals pad_force (N), pad_x and pad_y (m)."""
+    return stroke_metrics(time, extras["pad_force"], np.stack([extras["pad_x"], extras["pad_y"]], axis=1), window)
 
 
 @dataclass(frozen=True, slots=True)

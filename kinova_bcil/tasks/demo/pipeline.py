@@ -111,14 +111,12 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
         res.stage_times["train conventional IL"] = time.perf_counter() - t0
 
     from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.tasks.metrics import reference_strokes, stroke_metrics
+    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
 
     duration = cfg.play_duration or cfg.operator.duration
     window = stroke_window(cfg.operator)
     demo_eps = gather(shares, [read_episodes(f) for f in demo_files])
-    res.demo_strokes = [stroke_metrics(ep.time, ep.extras["pad_force"],
-                                       np.stack([ep.extras["pad_x"], ep.extras["pad_y"]], axis=1), window)
-                        for ep in demo_eps]
+    res.demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in demo_eps]
     res.reference = reference_strokes(res.demo_strokes)
     policy_path = select(model_dir, cfg, res, setup, duration, window, emit)
 
