@@ -1,13 +1,14 @@
 """Train one candidate recipe on a demo's recordings, choose its epoch as the demo does, play the reported runs.
 
     python scripts/candidates.py NAME '{"data": {"target": "offset"}, "train": {"input_noise_scale": [1, 0, 1]}}' \
-        --demos REPORT [--out DIR] [--seed 0] [--threads 1]
+        --demos REPORT [--out DIR] [--seed 0] [--threads 1] [--extra FILE.h5 ...]
 
 REPORT is a `bcil demo --out REPORT` folder (its calibration.yaml and demos_*.h5). The JSON updates the demo's
 DataConfig ("data") and TrainConfig ("train"). The candidate trains into DIR/NAME/model, its epochs 20-24 play the
 demo's six selection runs, the chosen one plays 480 mm, 530 mm and 480 -> 530 mm, and DIR/NAME/result.json holds
-every run's strokes (docs/demo.md, "six candidates measured"). With --threads 1 two candidates share 2 cores
-without slowing each other's oneDNN threads (pin each with `taskset -c N`).
+every run's strokes (docs/demo.md, "six candidates measured"). --extra adds recordings to the training set only
+(DAgger's, from scripts/dagger.py); the demonstrations alone give the reference strokes. With --threads 1 two
+candidates share 2 cores without slowing each other's oneDNN threads (pin each with `taskset -c N`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("candidates"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more recordings to train on (not reference)")
     a = ap.parse_args()
 
     from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
@@ -64,8 +66,13 @@ def main() -> int:
     t0 = time.perf_counter()
     tcfg = cfg.train.model_copy(update={"seed": a.seed, "snapshot_epochs": sorted(set(cfg.select_epochs)),
                                         "threads": a.threads})
-    train(load_episodes(files), out / "model", cfg.model, cfg.data, tcfg, files=[str(f) for f in files],
-          data_fingerprint=fingerprint(files), force=True, progress=say)
+    missing = [f for f in a.extra if not f.is_file()]
+    if missing:
+        print(f"--extra {missing[0]}: no such recording", file=sys.stderr)
+        return 1
+    tfiles = [*files, *a.extra]
+    train(load_episodes(tfiles), out / "model", cfg.model, cfg.data, tcfg, files=[str(f) for f in tfiles],
+          data_fingerprint=fingerprint(tfiles), force=True, progress=say)
     res = DemoResult(out)
     window = stroke_window(cfg.operator)
     eps = [e for f in files for e in read_episodes(f)]
@@ -87,7 +94,8 @@ def main() -> int:
                 "first_contact": _num(s.first_contact), "starts": [round(k.start, 2) for k in s.strokes],
                 "excess": p.metrics.excess_events}
 
-    result = {"name": a.name, "updates": upd, "seed": a.seed, "selected": res.selected,
+    result = {"name": a.name, "updates": upd, "seed": a.seed, "extra": [str(f) for f in a.extra],
+              "selected": res.selected,
               "selection": [{"epoch": c.epoch, "met": c.met, "strokes_mean": c.strokes_mean,
                              "contact_mean": c.contact_mean} for c in res.selection],
               "selection_runs": [{"epoch": e, **entry(p)} for e, p in res.selection_runs],

@@ -243,6 +243,52 @@ def test_controller_step_and_step_slave_share_the_slaves_state() -> None:
     np.testing.assert_array_equal(out_a.cmd_s, b.out_s.step(tau_ref, np.array(x[3]), dth_s))
 
 
+def _pair(seed: int) -> tuple[BilateralController, BilateralController, np.random.Generator]:
+    rng = np.random.default_rng(seed)
+    a, b = BilateralController(GAINS, CAL, T), BilateralController(GAINS, CAL, T)
+    x = rng.normal(size=(6, 6))
+    a.reset(x[0], x[1], x[3], x[4])
+    b.reset(x[0], x[1], x[3], x[4])
+    return a, b, rng
+
+
+def test_step_shared_with_no_share_is_teleoperation_exactly() -> None:
+    a, b, rng = _pair(11)
+    for _ in range(30):
+        x = rng.normal(size=(6, 6))
+        hat = tuple(rng.normal(size=(3, 6)))
+        oa, ob = a.step_shared(*x, hat, 0.0), b.step(*x)
+        for f in ("tau_ref_m", "tau_ref_s", "cmd_m", "cmd_s"):
+            np.testing.assert_array_equal(getattr(oa, f), getattr(ob, f))
+
+
+def test_step_shared_with_the_whole_share_is_plays_law_on_the_slave() -> None:
+    # share 1: the slave's command is eq. (8)'s from the prediction, the master's still teleoperation's
+    a, b, rng = _pair(12)
+    c, _, _ = _pair(12)
+    for _ in range(30):
+        x = rng.normal(size=(6, 6))
+        hat = tuple(rng.normal(size=(3, 6)))
+        oa = a.step_shared(*x, hat, 1.0)
+        ob = b.step_slave(*hat, x[3], x[4], x[5])
+        oc = c.step(*x)
+        np.testing.assert_allclose(oa.tau_ref_s, ob.tau_ref_s, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(oa.cmd_s, ob.cmd_s, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(oa.tau_ref_m, oc.tau_ref_m)
+        np.testing.assert_array_equal(oa.cmd_m, oc.cmd_m)
+
+
+def test_step_shared_mixes_the_slaves_reference_linearly() -> None:
+    # the law is linear in the master's responses: share w gives (1 - w) of teleoperation's plus w of play's
+    x = np.random.default_rng(13).normal(size=(6, 6))
+    hat = tuple(np.random.default_rng(14).normal(size=(3, 6)))
+    outs = []
+    for w in (0.0, 0.3, 1.0):
+        a, _, _ = _pair(15)
+        outs.append(a.step_shared(*x, hat, w).tau_ref_s)
+    np.testing.assert_allclose(outs[1], 0.7 * outs[0] + 0.3 * outs[2], rtol=1e-12, atol=1e-12)
+
+
 # ---------------------------------------------------------------- bilateral law
 
 

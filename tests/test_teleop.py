@@ -191,3 +191,44 @@ def test_position_error_rms_is_the_rms_over_the_window_only() -> None:
     rms = position_error_rms(t, theta_m, theta_s, (5.0, 15.0))
     np.testing.assert_allclose(rms, amp / np.sqrt(2), rtol=1e-3, atol=1e-12)
     assert np.all(np.isnan(position_error_rms(t, theta_m, theta_s, (30.0, 40.0))))
+
+
+class _HoldStill:
+    """A predictor of a master that stays where the slave started, with its forces balanced."""
+
+    def __init__(self) -> None:
+        self.theta0: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.theta0 = None
+
+    def step(self, theta_s: np.ndarray, dtheta_s: np.ndarray, tau_s: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.theta0 is None:
+            self.theta0 = theta_s.copy()
+        return self.theta0.copy(), np.zeros(6), -np.asarray(tau_s)
+
+
+def test_shared_control_moves_the_slave_by_the_policys_share(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # DAgger recording: with share 0 the run is teleoperation's to the bit; with the whole share the slave follows a
+    # policy that holds still while the operator reaches with the master, and the file says who led it
+    import h5py
+
+    from kinova_bcil.tasks.record import RecordPlan, record_simulated
+
+    op = OperatorConfig()
+    moved = {}
+    for name, share in (("teleop", None), ("share0", 0.0), ("share1", 1.0)):
+        plan = RecordPlan(out=tmp_path / f"{name}.h5", episodes=1, mop_lengths=[0.5], duration=4.0,
+                          operators=[op], shared=None if share is None else (_HoldStill(), share, "hold-still"))
+        (rep,) = record_simulated(plan, _setup(), TransportConfig(channel="master"), TransportConfig(channel="slave"))
+        assert rep.completed
+        with h5py.File(tmp_path / f"{name}.h5", "r") as f:
+            ep = f["episodes/ep_0000"]
+            moved[name] = {arm: ep[f"{arm}/theta"][()] for arm in ("master", "slave")}
+            assert ep.attrs.get("policy_share", -1.0) == (-1.0 if share is None else share)
+    for arm in ("master", "slave"):
+        np.testing.assert_array_equal(moved["teleop"][arm], moved["share0"][arm])
+    span = {k: {a: float(np.abs(v[a] - v[a][0]).max()) for a in v} for k, v in moved.items()}
+    assert span["teleop"]["slave"] > 0.5 * span["teleop"]["master"] > 0.005, span
+    assert span["share1"]["slave"] < 0.1 * span["share1"]["master"], span

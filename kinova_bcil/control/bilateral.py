@@ -172,6 +172,45 @@ class BilateralController:
             tau_ref_m, tau_ref_s, cmd[0], cmd[1], Responses(th_m, dth_m, t_m), Responses(th_s, dth_s, t_s)
         )
 
+    def step_shared(
+        self,
+        theta_m: Array,
+        dtheta_m: Array,
+        tau_m: Array,
+        theta_s: Array,
+        dtheta_s: Array,
+        tau_s: Array,
+        hat: tuple[Array, Array, Array],
+        share: float,
+    ) -> BilateralOutput:
+        """One period of teleoperation in which the slave's law sees a mix of the master and a prediction of it.
+
+        The master's law is eq. (2) as in `step`; the slave's, eq. (3) with the master's responses replaced by
+        (1 - share) * master + share * hat: share = 0 is `step` exactly, share = 1 the slave's law of play (eq. (8))
+        while the operator, on the master, still feels the slave. Recording such runs is DAgger's mixed policy
+        (Ross et al. 2011): the slave visits the states a policy leads it to, and the master records the operator's
+        answer to them.
+
+        :param hat: the predicted master response (theta rad, dtheta rad/s, tau Nm), each (6,).
+        :param share: the prediction's share in the slave's reference, 0 to 1.
+        :returns: as `step`; res_m is the real master's response (the label), res_s the slave's.
+        """
+        th = np.array((theta_m, theta_s), dtype=np.float64)
+        t = np.array((tau_m, tau_s), dtype=np.float64)
+        v = self._pd.step(th)
+        dth = v.copy() if self.velocity_source == "pseudo" else np.array((dtheta_m, dtheta_s), dtype=np.float64)
+        th_m, th_s, dth_m, dth_s, t_m, t_s = th[0], th[1], dth[0], dth[1], t[0], t[1]
+        tau_ref = np.empty((2, N_JOINTS))
+        tau_ref[0] = self._law(th_m, dth_m, th_s, dth_s, t_m + t_s)
+        th_r = th_m + share * (hat[0] - th_m)
+        dth_r = dth_m + share * (hat[1] - dth_m)
+        t_r = t_m + share * (hat[2] - t_m)
+        tau_ref[1] = self._law(th_s, dth_s, th_r, dth_r, t_r + t_s)
+        cmd = self._out.step(tau_ref, th, dth)
+        return BilateralOutput(
+            tau_ref[0], tau_ref[1], cmd[0], cmd[1], Responses(th_m, dth_m, t_m), Responses(th_s, dth_s, t_s)
+        )
+
     def step_slave(
         self,
         theta_m_hat: Array,

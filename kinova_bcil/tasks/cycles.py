@@ -67,59 +67,40 @@ class Predictor(Protocol):
     def step(self, theta_s: Vec6, dtheta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]: ...
 
 
-class PlayCycle:
-    """Eq. (8): the slave's unchanged law, with the master's response taken from a predictor every network period.
+class PredictionTrack:
+    """The master's response as a predictor gives it, on the control grid: what play and shared control feed the law.
 
-    The 1 ms controller interpolates linearly between the prediction for the current network step (made one period
-    ago) and the prediction for the next one (made now). The two are predictions of the master's response at
-    those two instants, so the interpolation is the predicted trajectory on the 1 ms grid with no added delay;
-    holding would add a 10 ms mean lag and a 20 ms staircase in theta_m_hat that the Kd term would turn into
-    torque spikes.
+    Every network period (`decimation` control periods) the predictor steps on the slave's response; the 1 ms
+    controller interpolates linearly between the prediction for the current network step (made one period ago) and
+    the prediction for the next one (made now). The two are predictions of the master's response at those two
+    instants, so the interpolation is the predicted trajectory on the 1 ms grid with no added delay; holding would
+    add a 10 ms mean lag and a 20 ms staircase in theta_m_hat that the Kd term would turn into torque spikes.
 
     The prediction is checked before use: outside the arm's joint range, twice its speed limit or twice its torque
     limit, it is refused (SafetyError, the runner stops the arm); within those it is clamped to the limits.
     `replay` (theta, dtheta, tau arrays at the control period) replaces the predictor by a recorded master
-    response, played open loop: the motion-copying baseline. `force_channel=False` drops the law's force term
-    (the predicted torque is replaced by -tau_s, so tau_m_hat + tau_s is exactly 0): the position form in which
-    conventional imitation learning commands the slave with a prediction of its own next response.
+    response, one network period ahead, as a prediction would be.
     """
 
     def __init__(
         self,
-        controller: BilateralController,
         decimation: int,
         predictor: Predictor | None = None,
         replay: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         limits: tuple[Vec6, Vec6, Vec6, Vec6] | None = None,
-        extras: ExtrasFn | None = None,
-        blend_in: float = 0.0,
-        force_channel: bool = True,
     ) -> None:
         if (predictor is None) == (replay is None):
             raise ValueError("give exactly one of predictor or replay")
-        self.controller = controller
         self.decimation = decimation
         self.predictor = predictor
         self.replay = replay
         self.limits = limits  # (lower, upper, velocity limit, torque limit)
-        self.extras = extras
-        # s over which the target moves from the slave's own response to the prediction: the LSTM starts from a
-        # zero state, and its first outputs (least constrained by training) would otherwise kick the arm
-        self.blend_in = blend_in
-        self.force_channel = force_channel
         self._prepare = getattr(predictor, "prepare_next", None) if getattr(predictor, "deferred", False) else None
         self.refused = 0
         self._prev: tuple[Vec6, Vec6, Vec6] | None = None
         self._cur: tuple[Vec6, Vec6, Vec6] | None = None
-        self._hat: tuple[Vec6, Vec6, Vec6] = (np.zeros(6), np.zeros(6), np.zeros(6))
-        self._last_res_dtheta = np.zeros(6)
-        self._last: SlaveOutput | None = None  # the law's last output: tau_ref and the responses it used
 
-    def reset(self, states: Sequence[ArmState]) -> None:
-        (s,) = states
-        self.controller.reset(s.theta, s.dtheta, s.theta, s.dtheta)
-        self._last_res_dtheta = s.dtheta.copy()
-        self._last = None
+    def reset(self) -> None:
         self._prev = self._cur = None
         if self.predictor is not None:
             self.predictor.reset()
@@ -148,20 +129,21 @@ class PlayCycle:
             )
         return np.clip(th, lo, hi), np.clip(dth, -vmax, vmax), np.clip(tau, -tmax, tmax)
 
-    def _predict(self, tick: Tick, s: ArmState) -> tuple[Vec6, Vec6, Vec6]:
+    def _predict(self, tick: Tick, theta_s: Vec6, dtheta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]:
         if self.replay is not None:
             th, dth, tau = self.replay
-            # the recorded master response one network period ahead, as a prediction would be
             i = min(tick.k + self.decimation, len(th) - 1)
             return th[i].copy(), dth[i].copy(), tau[i].copy()
         assert self.predictor is not None
-        return self.predictor.step(s.theta, self._last_res_dtheta, s.tau)
+        return self.predictor.step(theta_s, dtheta_s, tau_s)
 
-    def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
-        (s,) = states
+    def at(self, tick: Tick, theta_s: Vec6, dtheta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]:
+        """The predicted master response for this control period, from the slave's response (rad, rad/s, Nm).
+
+        :raises SafetyError: the prediction is not finite or far outside the arm's range."""
         phase = tick.k % self.decimation
         if phase == 0 or self._cur is None:
-            new = self._check(self._predict(tick, s), tick.t)
+            new = self._check(self._predict(tick, theta_s, dtheta_s, tau_s), tick.t)
             self._prev = self._cur if self._cur is not None else new
             self._cur = new
         elif phase == 1 and self._prepare is not None:
@@ -171,7 +153,87 @@ class PlayCycle:
         assert self._prev is not None
         a = phase / self.decimation
         p, c = self._prev, self._cur
-        self._hat = (p[0] + a * (c[0] - p[0]), p[1] + a * (c[1] - p[1]), p[2] + a * (c[2] - p[2]))
+        return p[0] + a * (c[0] - p[0]), p[1] + a * (c[1] - p[1]), p[2] + a * (c[2] - p[2])
+
+
+class SharedCycle(TeleopCycle):
+    """Teleoperation in which the slave's law follows a mix of the master and a policy's prediction of it.
+
+    Arms are (master, slave). The master's law is the bilateral one, so the operator feels the slave wherever the
+    policy takes it; the slave's reference is (1 - share) master + share prediction
+    (`BilateralController.step_shared`). Recorded, a run is a DAgger demonstration: the slave's responses are the
+    states a policy reaches, the master's are the operator's answer to them, the label play needs.
+    """
+
+    def __init__(self, controller: BilateralController, track: PredictionTrack, share: float,
+                 extras: ExtrasFn | None = None) -> None:
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"the policy's share of the slave's reference must be within 0 to 1, got {share}")
+        super().__init__(controller, extras)
+        self.track = track
+        self.share = float(share)
+        self._last_res_dtheta = np.zeros(6)
+
+    def reset(self, states: Sequence[ArmState]) -> None:
+        super().reset(states)
+        self._last_res_dtheta = states[1].dtheta.copy()
+        self.track.reset()
+
+    def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
+        m, s = states
+        hat = self.track.at(tick, s.theta, self._last_res_dtheta, s.tau)
+        out = self.controller.step_shared(m.theta, m.dtheta, m.tau, s.theta, s.dtheta, s.tau, hat, self.share)
+        self._last_res_dtheta = out.res_s.dtheta
+        self.last = out
+        return [out.cmd_m, out.cmd_s]
+
+
+class PlayCycle:
+    """Eq. (8): the slave's unchanged law, with the master's response taken from a predictor (`PredictionTrack`).
+
+    `replay` (theta, dtheta, tau arrays at the control period) replaces the predictor by a recorded master
+    response, played open loop: the motion-copying baseline. `force_channel=False` drops the law's force term
+    (the predicted torque is replaced by -tau_s, so tau_m_hat + tau_s is exactly 0): the position form in which
+    conventional imitation learning commands the slave with a prediction of its own next response.
+    """
+
+    def __init__(
+        self,
+        controller: BilateralController,
+        decimation: int,
+        predictor: Predictor | None = None,
+        replay: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        limits: tuple[Vec6, Vec6, Vec6, Vec6] | None = None,
+        extras: ExtrasFn | None = None,
+        blend_in: float = 0.0,
+        force_channel: bool = True,
+    ) -> None:
+        self.controller = controller
+        self.track = PredictionTrack(decimation, predictor, replay, limits)
+        self.extras = extras
+        # s over which the target moves from the slave's own response to the prediction: the LSTM starts from a
+        # zero state, and its first outputs (least constrained by training) would otherwise kick the arm
+        self.blend_in = blend_in
+        self.force_channel = force_channel
+        self._hat: tuple[Vec6, Vec6, Vec6] = (np.zeros(6), np.zeros(6), np.zeros(6))
+        self._last_res_dtheta = np.zeros(6)
+        self._last: SlaveOutput | None = None  # the law's last output: tau_ref and the responses it used
+
+    @property
+    def refused(self) -> int:
+        """Predictions refused as unsafe (each stopped the run)."""
+        return self.track.refused
+
+    def reset(self, states: Sequence[ArmState]) -> None:
+        (s,) = states
+        self.controller.reset(s.theta, s.dtheta, s.theta, s.dtheta)
+        self._last_res_dtheta = s.dtheta.copy()
+        self._last = None
+        self.track.reset()
+
+    def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
+        (s,) = states
+        self._hat = self.track.at(tick, s.theta, self._last_res_dtheta, s.tau)
         if self.blend_in > 0 and tick.t < self.blend_in:
             b = tick.t / self.blend_in
             th, dth, tau = self._hat

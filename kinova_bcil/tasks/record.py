@@ -19,6 +19,7 @@ from typing import Any
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.recording.writer import RecordingFile
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
+from kinova_bcil.tasks.cycles import Predictor
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.mopping import MoppingWorld, build_world, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
@@ -81,6 +82,9 @@ class RecordPlan:
     clearance: tuple[float, float] | None = None  # m: the reach gap drawn per episode (see demo_operators)
     # (std N, correlation time s) of a random push on the slave during each episode (MoppingWorld.push_slave)
     slave_push: tuple[float, float] | None = None
+    # (policy, share, name): DAgger demonstrations, the slave following share x the policy's prediction of the
+    # master (tasks.cycles.SharedCycle); name (its checkpoint) goes into each episode's `policy` attribute
+    shared: tuple[Predictor, float, str] | None = None
 
 
 # the push's random stream: the episode's operator seed, offset so that it is not the operator's own (tremor) stream
@@ -134,6 +138,8 @@ def record_simulated(
             if plan.slave_push is not None:
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
                 attrs["slave_push"] = list(plan.slave_push)
+            if plan.shared is not None:
+                attrs["policy"], attrs["policy_share"] = plan.shared[2], plan.shared[1]
             if on_world:
                 try:
                     on_world(world)
@@ -147,7 +153,8 @@ def record_simulated(
             end_reason = "interrupted"
             try:
                 result = run_teleop(master, slave, ep_setup, duration, plan.realtime, [ep, monitor, *listeners],
-                                    extras=world.extras, on_runner=holder.append)
+                                    extras=world.extras, on_runner=holder.append,
+                                    shared=None if plan.shared is None else plan.shared[:2])
                 end_reason = result.reason
             except BaseException as exc:
                 end_reason = f"{type(exc).__name__}: {exc}"

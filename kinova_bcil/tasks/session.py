@@ -21,7 +21,7 @@ from kinova_bcil.drivers.gravity import ArmGravity
 from kinova_bcil.drivers.kinova_gen2 import GravityModel
 from kinova_bcil.errors import SafetyError
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
-from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, Predictor, TeleopCycle
+from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, PredictionTrack, Predictor, SharedCycle, TeleopCycle
 from kinova_bcil.tasks.metrics import SAFE_FORCE
 from kinova_bcil.types import CycleSample
 
@@ -130,6 +130,11 @@ class ForceGuard:
                 "excess_force_peak_N": round(self.peak)}
 
 
+def arm_limits(arm: ArmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(joint lower rad, joint upper rad, velocity limit rad/s, torque limit Nm): what a prediction is checked by."""
+    return arm.arr("joint_lower"), arm.arr("joint_upper"), arm.arr("velocity_limit"), arm.arr("torque_limit")
+
+
 def run_teleop(
     master: TransportConfig,
     slave: TransportConfig,
@@ -139,9 +144,19 @@ def run_teleop(
     listeners: Sequence[Listener] = (),
     extras: ExtrasFn | None = None,
     on_runner: Callable[[Runner], None] | None = None,
+    shared: tuple[Predictor, float] | None = None,
 ) -> RunResult:
+    """Teleoperate the slave from the master for `duration` s; the arms are stopped however the run ends.
+
+    :param shared: (policy, share): the slave's law follows (1 - share) master + share policy prediction, the
+        operator still on the master (`SharedCycle`, DAgger's mixed policy); None: plain teleoperation.
+    :returns: the runner's result.
+    :raises SafetyError: a bound was crossed (the arms are stopped first)."""
     with open_arms([master, slave], setup) as arms:
-        cycle = TeleopCycle(setup.controller(), extras)
+        cycle: TeleopCycle = TeleopCycle(setup.controller(), extras)
+        if shared is not None:
+            track = PredictionTrack(setup.loop.decimation, predictor=shared[0], limits=arm_limits(setup.arm))
+            cycle = SharedCycle(setup.controller(), track, shared[1], extras)
         runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=[ForceGuard(), *listeners])
         if on_runner:
             on_runner(runner)
@@ -161,16 +176,10 @@ def run_play(
     blend_in: float = 0.0,
     force_channel: bool = True,
 ) -> RunResult:
-    arm = setup.arm
-    limits = (
-        arm.arr("joint_lower"),
-        arm.arr("joint_upper"),
-        arm.arr("velocity_limit"),
-        arm.arr("torque_limit"),
-    )
     with open_arms([slave], setup) as arms:
         cycle = PlayCycle(
-            setup.controller(), setup.loop.decimation, predictor=predictor, replay=replay, limits=limits, extras=extras,
+            setup.controller(), setup.loop.decimation, predictor=predictor, replay=replay,
+            limits=arm_limits(setup.arm), extras=extras,
             blend_in=blend_in, force_channel=force_channel,
         )
         runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=[ForceGuard(), *listeners])
