@@ -333,7 +333,7 @@ def test_force_above_the_stop_force_stops_the_run(tmp_path: Path) -> None:
     for t, f in enumerate([10.0, 70.0, 75.0, 10.0, 65.0]):
         g(SimpleNamespace(t=t, extras={"pad_force": f}))  # type: ignore[arg-type]
     assert g.fault_counts() == {"excess_force_events": 2, "excess_force_samples": 3, "excess_force_peak_N": 75}
-    assert len(said) == 2
+    assert len(said) == 2 and "70.0 N, 10.00 N above the safe 60 N" in said[0]
     with pytest.raises(SafetyError, match="stop force"):
         g(SimpleNamespace(t=9, extras={"pad_force": STOP_FORCE + 1}))  # type: ignore[arg-type]
     # a hand strong enough to press the pad past the stop force: the recording run stops there

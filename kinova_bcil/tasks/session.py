@@ -121,8 +121,9 @@ class ForceGuard:
             self.peak = max(self.peak, f)
             if not self._above:
                 self.events += 1
-                self.emit(f"warning: t={s.t:.2f} s: pad force {f:.1f} N above the safe {SAFE_FORCE:.0f} N "
-                          f"(the run stops at {STOP_FORCE:.0f} N)")
+                # the excess in hundredths: a force of 60.04 N read "60.0 N above the safe 60 N"
+                self.emit(f"warning: t={s.t:.2f} s: pad force {f:.1f} N, {f - SAFE_FORCE:.2f} N above the safe "
+                          f"{SAFE_FORCE:.0f} N (the run stops at {STOP_FORCE:.0f} N)")
         self._above = f > SAFE_FORCE
 
     def fault_counts(self) -> dict[str, int]:
