@@ -18,18 +18,18 @@ DT = 0.001
 
 
 def strokes_signal(periods: list[float], lengths: list[float], rest: float = 5.0, hold: float = 3.0,
-                   jitter: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """Pad travel at rest, then one raised-cosine stroke per (period, length) from the rest point and back, then at
-    rest again (as the simulated operator strokes); white jitter of +-`jitter` m on top. Returns time, (N, 2) xy
-    and each stroke's start time."""
-    t = np.arange(0.0, rest + sum(periods) + hold, DT)
+                   jitter: float = 0.0, seed: int = 0, gap: float = 0.0) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Pad travel at rest, then one raised-cosine stroke per (period, length) from the rest point and back, `gap`
+    seconds at rest between strokes, then at rest again (as the simulated operator strokes); white jitter of
+    +-`jitter` m on top. Returns time, (N, 2) xy and each stroke's start time."""
+    t = np.arange(0.0, rest + sum(periods) + gap * len(periods) + hold, DT)
     x = np.zeros_like(t)
     starts, t0 = [], rest
     for T, L in zip(periods, lengths, strict=True):
         sel = (t >= t0) & (t < t0 + T)
         x[sel] = 0.5 * L * (1 - np.cos(2 * np.pi * (t[sel] - t0) / T))
         starts.append(t0)
-        t0 += T
+        t0 += T + gap
     x += np.random.default_rng(seed).uniform(-jitter, jitter, t.size)
     return t, np.stack([0.3 + x, np.full_like(x, -0.1)], axis=1), starts
 
@@ -46,6 +46,17 @@ def test_four_strokes_with_jitter_give_their_count_periods_and_lengths() -> None
     assert np.allclose([k.start for k in m.strokes], starts, atol=0.01)
     assert np.allclose([k.length for k in m.strokes], lengths, atol=0.002)  # jitter is smoothed out
     assert m.contact_share == pytest.approx(1.0) and m.first_contact == 0.0
+
+
+def test_rests_between_strokes_count_in_the_interval_not_the_period() -> None:
+    # a policy that waits 3 s at each turn: strokes of 10 s that start every 13 s
+    t, xy, starts = strokes_signal([10.0] * 3, [0.2] * 3, gap=3.0)
+    m = stroke_metrics(t, np.ones_like(t), xy, (0.0, t[-1]))
+    assert m.count == 3 and m.period_mean == pytest.approx(10.0, abs=0.02)
+    assert np.allclose([k.start for k in m.strokes], starts, atol=0.02)
+    assert m.interval_mean == pytest.approx(13.0, abs=0.02) and m.as_dict()["stroke_interval_mean"] == m.interval_mean
+    t1, xy1, _ = strokes_signal([10.0], [0.2])
+    assert np.isnan(stroke_metrics(t1, np.ones_like(t1), xy1, (0.0, t1[-1])).interval_mean)
 
 
 def test_jitter_alone_and_a_pad_at_rest_make_no_stroke() -> None:

@@ -177,7 +177,8 @@ def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
     """Mean and range over seeds of one condition's runs."""
     rows = list(entries)
     out: dict[str, float] = {"seeds": len(rows), "met": sum(bool(r["meets_condition"]) for r in rows)}
-    for key in ("strokes", "stroke_period_mean", "stroke_length_mean", "stroke_contact_share", "excess_events"):
+    for key in ("strokes", "stroke_period_mean", "stroke_interval_mean", "stroke_length_mean", "stroke_contact_share",
+                "excess_events"):
         v = np.array([np.nan if r.get(key) is None else float(r[key]) for r in rows])
         fin = v[np.isfinite(v)]
         out[f"{key}_mean"] = float(fin.mean()) if fin.size else float("nan")

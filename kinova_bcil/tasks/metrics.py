@@ -251,6 +251,13 @@ class StrokeMetrics:
         return float(np.mean([k.length for k in self.strokes])) if self.strokes else float("nan")
 
     @property
+    def interval_mean(self) -> float:
+        """Mean time from one stroke's start to the next's (s): unlike period_mean, it counts rests at the turns;
+        NaN with fewer than two strokes."""
+        starts = [k.start for k in self.strokes]
+        return float(np.mean(np.diff(starts))) if len(starts) > 1 else float("nan")
+
+    @property
     def contact_share(self) -> float:
         """Share of the strokes' time (all of them together) with the pad on the desk; NaN without a stroke."""
         if not self.strokes:
@@ -262,6 +269,7 @@ class StrokeMetrics:
         return {
             "strokes": self.count,
             "stroke_period_mean": self.period_mean,
+            "stroke_interval_mean": self.interval_mean,
             "stroke_length_mean": self.length_mean,
             "stroke_contact_share": self.contact_share,
             "first_contact": self.first_contact,

@@ -125,7 +125,8 @@ def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
                               kind="play")  # as bcil play records it: training leaves it out unless asked
             m, k = pr.metrics, pr.strokes
             clipped = f", input clipped on {pr.clipped} network steps" if policy is not None else ""
-            emit(f"      {run.label}: {k.count} strokes, period {k.period_mean:.1f} s, length {k.length_mean:.3f} m, "
+            emit(f"      {run.label}: {k.count} strokes, period {k.period_mean:.1f} s (one every "
+                 f"{k.interval_mean:.1f} s), length {k.length_mean:.3f} m, "
                  f"pad on desk {100 * k.contact_share:.1f}% of stroke time, force mean {m.force_mean:.1f} N, peak "
                  f"{m.force_peak:.1f} N, {m.excess_events} excess-force events{clipped}")
             out.append(pr)
