@@ -142,7 +142,15 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     # every run's figures in strict JSON: 2 demonstrations, 2 epochs x 2 selection runs, 3 methods x 3 conditions
     doc = json.loads((out / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     runs = doc["runs"]
-    assert [e["role"] for e in runs] == ["demonstration"] * 2 + ["select"] * 4 + ["play"] * 9
+    # the selection runs of both trainings: the first, and DAgger's round 1 (its recordings led by the policy)
+    assert [e["role"] for e in runs] == ["demonstration"] * 2 + ["select"] * 8 + ["play"] * 9
+    assert [e["round"] for e in runs if e["role"] == "select"] == [0] * 4 + [1] * 4
+    assert doc["model"] == "model_dagger1" and doc["dagger"][0]["episodes"] == 2 and "## DAgger" in text
+    for path in sorted(out.glob("dagger1*.h5")):
+        with h5py.File(path, "r") as f:
+            for e in f["episodes"]:
+                assert f["episodes"][e].attrs["policy_share"] == 0.5
+                assert f["episodes"][e].attrs["policy"] == str(out / "model" / "selected.pt")
     plays = [e for e in runs if e["role"] == "play"]
     assert sorted({e["method"] for e in plays}) == ["conventional IL", "motion copying", "policy"]
     assert all(e["seed"] == 0 and e["mop_length"] in (0.48, 0.53) for e in plays)
@@ -153,8 +161,8 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     assert doc["condition"]["min_strokes"] == 1 and doc["condition"]["reference_period"] > 0
     # the played checkpoint is one of the two snapshots, byte for byte, and the report says which and why
     assert "## Checkpoint selection" in text and "[4/5] play (selected.pt)" in r.output
-    snaps = {e: (out / "model" / f"epoch_{e:03d}.pt").read_bytes() for e in (1, 2)}
-    chosen = (out / "model" / "selected.pt").read_bytes()
+    snaps = {e: (out / "model_dagger1" / f"epoch_{e:03d}.pt").read_bytes() for e in (1, 2)}
+    chosen = (out / "model_dagger1" / "selected.pt").read_bytes()
     picked = [e for e, b in snaps.items() if b == chosen]
     assert len(picked) == 1 and f"Played: **epoch {picked[0]}**" in text
     section = text.split("## Checkpoint selection", 1)[1].split("\n## ", 1)[0]

@@ -45,6 +45,8 @@ class DemoResult:
     reference: tuple[float, float] = (float("nan"), float("nan"))  # demonstrations' mean stroke period s, length m
     demo_strokes: list[StrokeMetrics] = field(default_factory=list)
     selection_runs: list[tuple[int, PlayReport]] = field(default_factory=list)  # (epoch, run)
+    dagger: list[dict[str, Any]] = field(default_factory=list)  # one summary per DAgger round
+    earlier_selection_runs: list[tuple[int, int, PlayReport]] = field(default_factory=list)  # (round, epoch, run)
 
 
 def failures(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> list[str]:

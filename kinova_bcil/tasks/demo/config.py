@@ -78,6 +78,21 @@ class DemoConfig(BaseModel):
         description="train and play the paper's second baseline: the same network trained on the slave's "
         "responses alone, predicting its own next response, played in position form (no force channel)",
     )
+    dagger_rounds: int = Field(
+        default=1, ge=0, le=5,
+        description="rounds of DAgger after the first training: each records dagger_episodes demonstrations in "
+        "which the selected policy leads dagger_share of the slave's reference while the operator keeps the master "
+        "(tasks.cycles.SharedCycle), then trains anew on every recording so far and selects again. The "
+        "demonstrations alone never show a slave that lags at the turns; these show the operator's answer to it "
+        "(figures: docs/demo.md, DAgger) (1)",
+    )
+    dagger_share: float = Field(
+        default=0.5, gt=0, le=1, description="the policy's share of the slave's reference in DAgger's recordings (1)"
+    )
+    dagger_episodes: int | None = Field(
+        default=None, ge=1, description="DAgger demonstrations a round (None: n_demos), at the demonstrations' "
+        "mop lengths, with operators drawn from seed + 100 x round"
+    )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
     change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
     change_ramp: float = Field(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from kinova_bcil.tasks.demo.workers import (
     Emit,
     PlayRun,
     RecordJob,
+    Share,
     Tick,
     deal,
     gather,
@@ -35,6 +37,9 @@ from kinova_bcil.tasks.demo.workers import (
     where,
 )
 from kinova_bcil.tasks.experiment import PlayReport, stroke_window
+from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
+from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.record import EpisodeReport
 from kinova_bcil.tasks.session import ControlSetup
 
 
@@ -61,26 +66,13 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     setup = ControlSetup(paper_gains(), calibration, loop, arm)
 
     # 2. record ------------------------------------------------------------------------------------------------
-    from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
-
     lengths = spread_lengths(cfg.n_demos, *cfg.demo_lengths)
     operators = demo_operators(cfg.n_demos, cfg.seed, cfg.operator, cfg.posture_clearance)
     workers = min(cfg.workers, cfg.n_demos)
-    demo_files = [out / (f"demos_{w}.h5" if workers > 1 else "demos.h5") for w in range(workers)]
-    for f in [*demo_files, out / "demos.h5"]:
-        if f.exists():
-            f.unlink()  # the demo's own output from an earlier run; a user's recordings are never in out/
     emit(f"[2/5] record: {cfg.n_demos} demonstrations, mop {lengths[0]:.3f}-{lengths[-1]:.3f} m, "
          f"{workers} simulator process(es)")
     t0 = time.perf_counter()
-    shares = deal(cfg.n_demos, demo_files)
-    jobs = [RecordJob(path, [lengths[i] for i in share.indices], [operators[i] for i in share.indices], setup,
-                      cfg.seed, cfg.slave_push)
-            for share in shares if (path := share.path) is not None]
-    # each file numbers its episodes from 0: with several files, name the file too
-    named = [[dataclasses.replace(r, name=f"{job.path.stem}/{r.name}") if workers > 1 else r for r in done]
-             for job, done in zip(jobs, map_in_processes(record_job, jobs, emit, "episodes"), strict=True)]
-    reports = gather(shares, named)
+    demo_files, shares, reports = record(out, "demos", lengths, operators, setup, cfg, cfg.slave_push, None, emit)
     res.stage_times["record"] = time.perf_counter() - t0
     teleop_stats = reports[0].stats
 
@@ -119,6 +111,31 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     res.demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in demo_eps]
     res.reference = reference_strokes(res.demo_strokes)
     policy_path = select(model_dir, cfg, res, setup, duration, window, emit)
+    train_files = list(demo_files)
+    for r in range(1, cfg.dagger_rounds + 1):
+        n = cfg.dagger_episodes or cfg.n_demos
+        emit(f"      DAgger round {r}: {n} demonstrations with {policy_path.parent.name}/{policy_path.name} leading "
+             f"{100 * cfg.dagger_share:.0f}% of the slave's reference")
+        t0 = time.perf_counter()
+        dl = spread_lengths(n, *cfg.demo_lengths)
+        dops = demo_operators(n, cfg.seed + 100 * r, cfg.operator, cfg.posture_clearance)
+        files, _, dreports = record(out, f"dagger{r}", dl, dops, setup, cfg, None, (policy_path, cfg.dagger_share),
+                                    emit)
+        res.stage_times[f"DAgger {r}: record"] = time.perf_counter() - t0
+        train_files += files
+        t0 = time.perf_counter()
+        model_dir = out / f"model_dagger{r}"
+        tr = train(load_episodes(train_files), model_dir, cfg.model, cfg.data, tcfg,
+                   files=[str(f) for f in train_files], data_fingerprint=fingerprint(train_files), force=True,
+                   progress=functools.partial(_prefixed, emit, f"      DAgger {r} "), tick=TICK.get())
+        res.stage_times[f"DAgger {r}: train"] = time.perf_counter() - t0
+        res.dagger.append({"round": r, "episodes": n, "share": cfg.dagger_share, "guide": str(policy_path),
+                           "guide_selected": res.selected,
+                           "contact_share_mean": float(np.mean([d.contact_share for d in dreports])),
+                           "rms_error_max_mrad": 1000 * max(d.rms_error_max for d in dreports)})
+        res.earlier_selection_runs += [(r - 1, e, p) for e, p in res.selection_runs]
+        res.selection, res.selection_runs = [], []
+        policy_path = select(model_dir, cfg, res, setup, duration, window, emit)
 
     # 4. play --------------------------------------------------------------------------------------------------
     emit(f"[4/5] play ({policy_path.name}): policy, motion-copying baseline"
@@ -190,6 +207,32 @@ def identify(out: Path, cfg: DemoConfig, emit: Emit) -> CalibrationConfig:
     return cal
 
 
+def _prefixed(emit: Emit, prefix: str, text: str) -> None:
+    emit(prefix + text)
+
+
+def record(out: Path, stem: str, lengths: list[float], operators: list[OperatorConfig], setup: ControlSetup,
+           cfg: DemoConfig, slave_push: tuple[float, float] | None, shared: tuple[Path, float] | None, emit: Emit
+           ) -> tuple[list[Path], list[Share], list[EpisodeReport]]:
+    """Record len(lengths) demonstrations in cfg.workers processes into out/STEM_W.h5 (out/STEM.h5 with one).
+
+    :param shared: DAgger: (policy checkpoint, its share of the slave's reference), or None
+    :returns: the files, how the episodes were dealt to them, and every episode's report in order"""
+    workers = min(cfg.workers, len(lengths))
+    files = [out / (f"{stem}_{w}.h5" if workers > 1 else f"{stem}.h5") for w in range(workers)]
+    for f in [*files, out / f"{stem}.h5"]:
+        if f.exists():
+            f.unlink()  # the demo's own output from an earlier run; a user's recordings are never in out/
+    shares = deal(len(lengths), files)
+    jobs = [RecordJob(path, [lengths[i] for i in share.indices], [operators[i] for i in share.indices], setup,
+                      cfg.seed, slave_push, shared)
+            for share in shares if (path := share.path) is not None]
+    # each file numbers its episodes from 0: with several files, name the file too
+    named = [[dataclasses.replace(r, name=f"{job.path.stem}/{r.name}") if workers > 1 else r for r in done]
+             for job, done in zip(jobs, map_in_processes(record_job, jobs, emit, "episodes"), strict=True)]
+    return files, shares, gather(shares, named)
+
+
 def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
             window: tuple[float, float], emit: Emit) -> Path:
     """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop selection runs (cfg.select_lengths
@@ -228,7 +271,7 @@ def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetu
     chosen = model_dir / "selected.pt"
     atomic_write_bytes(chosen, (model_dir / f"epoch_{best.epoch:03d}.pt").read_bytes())
     res.selected = f"epoch {best.epoch}"
-    res.stage_times["select"] = time.perf_counter() - t0
+    res.stage_times["select"] = res.stage_times.get("select", 0.0) + time.perf_counter() - t0
     emit(f"      selected epoch {best.epoch}: {best.met} of {n} runs meet the play condition, "
          f"{best.strokes_mean:.1f} strokes and the pad on the desk {100 * best.contact_mean:.1f}% of stroke time on "
          f"average, {best.excess} excess-force events")

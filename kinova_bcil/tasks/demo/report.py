@@ -69,6 +69,11 @@ def position_error_lines(res: DemoResult, demo_eps: list[Any], window: tuple[flo
     return out
 
 
+def model_folder(res: DemoResult) -> str:
+    """The folder of the network the demo played: the last DAgger round's, or model/."""
+    return f"model_dagger{res.dagger[-1]['round']}" if res.dagger else "model"
+
+
 def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationConfig, reports: list[Any], tr: Any,
                   teleop_stats: dict[str, float], figures: list[str], demo_eps: list[Any],
                   window: tuple[float, float]) -> None:
@@ -101,7 +106,20 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
               f"{tr.epochs_run} epochs in {tr.precision} (precision "
               f"{cfg.train.precision}), best validation MSE {tr.best_val:.4g} (normalised units) at epoch "
               f"{tr.best_epoch}{', stopped early' if tr.stopped_early else ''}. Metrics per epoch: "
-              "`model/metrics.csv`.", ""]
+              f"`{model_folder(res)}/metrics.csv`.", ""]
+    if res.dagger:
+        lines += ["## DAgger", "",
+                  f"After the first training, {len(res.dagger)} round(s) of DAgger (Ross et al. 2011): the operator "
+                  "demonstrates again while the selected policy leads a share of the slave's reference (the slave's "
+                  "law follows (1 - share) master + share prediction), so the recordings hold the states the policy "
+                  "reaches and the operator's answer to them; then the network trains anew on every recording so "
+                  "far, and its checkpoint is selected again. The figures above and below are the last round's.",
+                  "", "| round | demonstrations | policy's share | led by | pad on desk (% of run) | "
+                  "max RMS theta_m - theta_s (mrad) |", "| --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {d['round']} | {d['episodes']} | {d['share']:.2f} | {Path(d['guide']).parent.name} "
+                  f"({d['guide_selected']}) | {100 * d['contact_share_mean']:.1f} | {d['rms_error_max_mrad']:.1f} |"
+                  for d in res.dagger]
+        lines.append("")
     if tr.val_rms is not None and len(tr.val_rms) == 18:
         r = np.asarray(tr.val_rms)
         lines += ["RMS error of the 20 ms predictions on the validation episodes (best.pt), per channel:", ""]
@@ -189,6 +207,8 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
     lines += [f"- {p.label}: ![{p.video.name}]({p.video.name})" for p in clips if p.video is not None] or [
         prose("no_clips")]
     lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`"
+              + (f", `dagger*.h5` and `model_dagger*/` (DAgger rounds, `{model_folder(res)}/` played)"
+                 if res.dagger else "")
               + (", `model_il/` (conventional IL)" if res.il_plays else "")
               + ", `play*.h5`, `observations.json`, `metrics.json` (every run's figures).", ""]
     atomic_write_text(out / "report.md", "\n".join(lines))
@@ -278,12 +298,13 @@ def write_metrics_json(path: Path, cfg: DemoConfig, res: DemoResult, demo_eps: l
         runs.append({"role": "demonstration", "method": "teleoperation", "label": str(ep.name), "seed": cfg.seed,
                      "mop_length": float(ep.mop_length), "change": None,
                      "meets_condition": not cond.failures(k, 0, res.reference), **k.as_dict()})
-    runs += [run_entry(p, "select", cfg.seed, cond, res.reference, epoch=e) for e, p in res.selection_runs]
+    runs += [run_entry(p, "select", cfg.seed, cond, res.reference, epoch=e, round=r)
+             for r, e, p in [*res.earlier_selection_runs, *((len(res.dagger), e, p) for e, p in res.selection_runs)]]
     played = [p for pair in res.plays for p in pair] + res.il_plays
     runs += [run_entry(p, "play", cfg.seed, cond, res.reference) for p in played]
     doc = {"condition": {"min_strokes": cond.min_strokes, "tolerance": cond.tolerance, "contact": cond.contact,
                          "reference_period": res.reference[0], "reference_length": res.reference[1]},
-           "selected": res.selected, "runs": runs}
+           "selected": res.selected, "model": model_folder(res), "dagger": res.dagger, "runs": runs}
     atomic_write_text(path, json.dumps(finite(doc), indent=2, allow_nan=False))
 
 

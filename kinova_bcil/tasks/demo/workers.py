@@ -53,6 +53,7 @@ class RecordJob:
     setup: ControlSetup
     seed: int
     slave_push: tuple[float, float] | None  # (std N, correlation time s), see DemoConfig.slave_push
+    shared: tuple[Path, float] | None = None  # DAgger: (policy checkpoint, its share of the slave's reference)
 
     def items(self) -> int:
         return len(self.lengths)
@@ -91,16 +92,25 @@ def record_job(job: RecordJob, emit: Emit) -> list[Any]:
     """Record a share of the demonstrations; one line per finished episode."""
     from kinova_bcil.tasks.record import RecordPlan, record_simulated
 
+    shared = None
+    if job.shared is not None:
+        from kinova_bcil.learning.policy import Policy
+
+        ck, share = job.shared
+        shared = (Policy.load(ck, backend="fast", deferred=True), share, str(ck))
     plan = RecordPlan(out=job.path, episodes=len(job.lengths), mop_lengths=job.lengths, duration=None,
                       seed=job.seed, resume=False, realtime=False, operators=job.operators,
-                      slave_push=job.slave_push)
-    return record_simulated(
-        plan, job.setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
-        on_done=lambda r: emit(
-            f"      {job.path.name}/{r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, pad on desk "
-            f"{100 * r.contact_share:.0f}% of the run, {r.stats.get('realtime_factor', 0):.1f}x real time"
-        ),
-    )
+                      slave_push=job.slave_push, shared=shared)
+    with warnings.catch_warnings():
+        # a leading policy warns when its input leaves the training range; DAgger goes there on purpose
+        warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
+        return record_simulated(
+            plan, job.setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
+            on_done=lambda r: emit(
+                f"      {job.path.name}/{r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, pad on desk "
+                f"{100 * r.contact_share:.0f}% of the run, {r.stats.get('realtime_factor', 0):.1f}x real time"
+            ),
+        )
 
 
 def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
@@ -125,8 +135,9 @@ def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
                               kind="play")  # as bcil play records it: training leaves it out unless asked
             m, k = pr.metrics, pr.strokes
             clipped = f", input clipped on {pr.clipped} network steps" if policy is not None else ""
-            emit(f"      {run.label}: {k.count} strokes, period {k.period_mean:.1f} s (one every "
-                 f"{k.interval_mean:.1f} s), length {k.length_mean:.3f} m, "
+            every = f" (one every {k.interval_mean:.1f} s)" if k.count > 1 else ""
+            emit(f"      {run.label}: {k.count} strokes, period {k.period_mean:.1f} s{every}, length "
+                 f"{k.length_mean:.3f} m, "
                  f"pad on desk {100 * k.contact_share:.1f}% of stroke time, force mean {m.force_mean:.1f} N, peak "
                  f"{m.force_peak:.1f} N, {m.excess_events} excess-force events{clipped}")
             out.append(pr)
