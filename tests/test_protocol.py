@@ -145,6 +145,23 @@ def test_fast_encoder_builds_the_same_frame_as_encode() -> None:
         assert (got.dlc, got.channel, got.error_state_indicator) == (ref.dlc, None, False)
 
 
+def test_fast_frames_builds_a_period_of_frames_as_encode_does() -> None:
+    cols = ([0.0, 1.5, -2.25], [10.0, -20.5, 30.25], [0.5, 0.0, -0.125], [1.0, 2.0, 3.0])
+    pairs = [(0x10, P.HOST), (0x13, P.HOST), (0x15, P.HOST)]
+    got = P.fast_frames(P.Command.ALL_VALUES_1, pairs)(*cols, 4.5)
+    assert len(got) == 3
+    for i, ((src, dst), frame) in enumerate(zip(pairs, got, strict=True)):
+        [ref] = P.encode(P.Command.ALL_VALUES_1, src, dst, tuple(c[i] for c in cols))
+        assert frame.equals(ref, timestamp_delta=None), (frame, ref)
+        assert frame.timestamp == 4.5 and isinstance(frame.data, bytearray)
+        assert P.decode(frame).values == tuple(c[i] for c in cols)
+    assert len({id(f) for f in got}) == 3 and len({id(f.data) for f in got}) == 3  # each frame its own
+    with pytest.raises(ValueError):  # a column shorter than the addresses is an error, not a short period
+        P.fast_frames(P.Command.ALL_VALUES_1, pairs)([0.0] * 2, *cols[1:])
+    with pytest.raises(ProtocolError, match="configuration"):
+        P.fast_frames(P.Command.KP_GAIN, pairs)
+
+
 def test_classic_split_needs_both_halves() -> None:
     first, second = P.encode(P.Command.ALL_VALUES_1, 0x11, P.HOST, (1.0, 2.0, 3.0, 4.0), fd=False)
     r = P.Reassembler()

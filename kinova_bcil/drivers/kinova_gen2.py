@@ -41,6 +41,7 @@ _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _count = np.count_nonzero
 _ZEROS = [0.0] * N_JOINTS
+_NO_CONFIG = [0] * N_JOINTS  # 0x14's torque_config word
 # Readings beyond these are not physical for a Gen2 and mark a corrupted or faulty sensor.
 _MAX_ABS_ANGLE = 100.0  # rad (joints turn continuously, so only absurd values are refused)
 _SPEED_FACTOR = 4.0  # x the velocity limit
@@ -125,7 +126,7 @@ class KinovaGen2:
         self._last_dtheta: Vec6 = np.zeros(N_JOINTS)
         self._target_l: list[float] | None = None  # the position targets (rad) the actuators hold
         self._awaiting = False  # a 0x14 was sent: its replies are this cycle's reading
-        self._cmd_enc = [P.fast_encoder(P.Command.POSITION_CMD_ALL, P.HOST, a) for a in P.JOINTS]
+        self._cmd_frames = P.fast_frames(P.Command.POSITION_CMD_ALL, [(P.HOST, a) for a in P.JOINTS])
         self._values = P.LAYOUTS[P.Command.ALL_VALUES_1].struct.unpack  # POSITION has the same four values
         # arbitration id -> joint, for the two replies that carry the values, and the ids read past unseen
         self._value_ids = {
@@ -152,6 +153,11 @@ class KinovaGen2:
         self._wire_bound = self._wire_limit.copy()
         self._wire_bound[:, 1] = ((self._upper - self._lower) / 2 - 1e-9) * _DEG
         self._si_scale = np.array([1.0, _RAD, _RAD, 1.0])
+        # the replies' 16 data bytes as they came, a joint's at 16 j: read() widens them to float64 in one call,
+        # where an array built from six tuples of floats costs five times as much
+        self._wire_bytes = bytearray(N_JOINTS * P.MESSAGE_BYTES)
+        self._wire32 = np.frombuffer(self._wire_bytes, dtype="<f4").reshape(N_JOINTS, 4)
+        self._pack_values = P.LAYOUTS[P.Command.ALL_VALUES_1].struct.pack_into
 
     # ----------------------------------------------------------------- life cycle
     @property
@@ -266,7 +272,7 @@ class KinovaGen2:
                 self.stats.timeouts += 1
                 raise ReplyTimeout(f"{self.name}: joint(s) {', '.join(map(str, missing))} did not answer in time")
         # (6, 4) as the rows came, a joint a row: transposed, each numpy call below would cost a tenth more
-        wire = np.array(rows)
+        wire = self._wire32.astype(np.float64)
         # one test for the two rare cases: a value out of its physical range, or an angle within 1 nrad of a
         # joint margin (written "inside", so it holds for neither)
         self._near_limit = False
@@ -289,11 +295,13 @@ class KinovaGen2:
 
     def _gather(self, reply: P.Command, rows: list[tuple[float, ...] | None]) -> list[tuple[float, ...] | None]:
         """Fill `rows` (joint -> four values) from `reply` frames until every joint has one or the reply timeout
-        passes. Frames that carry no values for this read are passed over; errors are raised."""
+        passes, each row's data bytes into `_wire_bytes`. Frames that carry no values for this read are passed over;
+        errors are raised."""
         t = self.transport
         ids = self._value_ids[reply]
         skip = self._skip_ids
         unpack = self._values
+        wire = self._wire_bytes
         remaining = rows.count(None)
         deadline = time.perf_counter() + self.loop.reply_timeout
         while remaining:
@@ -313,8 +321,10 @@ class KinovaGen2:
                 if m is None or m.command is not reply:
                     continue
                 j, data = m.src - P.JOINT_BASE, m.values
+                raw = None
             else:
-                data = unpack(frame.data)
+                raw = frame.data
+                data = unpack(raw)
             if not math.isfinite(sum(data)):
                 self.stats.protocol_errors += 1  # counted and dropped, never used
                 continue
@@ -322,6 +332,10 @@ class KinovaGen2:
                 self.stats.stale_frames += 1  # a late reply of an earlier cycle: the first of this one stands
                 continue
             rows[j] = data
+            if raw is not None:
+                wire[j << 4:(j + 1) << 4] = raw
+            else:
+                self._pack_values(wire, j << 4, *data)  # float32 values: packed again exactly
             remaining -= 1
         return rows
 
@@ -390,30 +404,33 @@ class KinovaGen2:
     def _velocity_target(self, values: list[float], theta: Vec6) -> tuple[Vec6, bool]:
         """Velocity mode: clamp to the speed limits, keep a joint at its margin from going further, move the
         target by v T within `lead` of the measured angle. Returns the target's rate and whether anything was
-        clamped. On plain floats: a dozen numpy calls on six numbers cost more than the arithmetic."""
-        lims = self._vel_limit_l
-        sent = [lim if v > lim else (-lim if v < -lim else v) for v, lim in zip(values, lims, strict=True)]
-        clamped = sent != values
+        clamped. On plain floats, one pass over the joints: a dozen numpy calls on six numbers cost more than the
+        arithmetic."""
         th = theta.tolist()
-        if self._near_limit:
-            # a joint at its margin may move away from the limit, never further into it
-            lo_m, hi_m = self._lower_l, self._upper_l
-            into = [(t <= lo and v < 0) or (t >= hi and v > 0)
-                    for t, v, lo, hi in zip(th, sent, lo_m, hi_m, strict=True)]
-            if True in into:
-                sent = [0.0 if x else v for v, x in zip(sent, into, strict=True)]
-                self.stats.limit_blocks += 1
         old = self._target_l if self._target_l is not None else th
         T, lead = self._period, self.lead
-        target = []
-        held = False
-        for o, v, t in zip(old, sent, th, strict=True):
+        near = self._near_limit
+        sent: list[float] = []
+        target: list[float] = []
+        clamped = blocked = held = False
+        for v, lim, o, t, lo, hi in zip(values, self._vel_limit_l, old, th, self._lower_l, self._upper_l,
+                                        strict=True):
+            if v > lim:
+                v, clamped = lim, True
+            elif v < -lim:
+                v, clamped = -lim, True
+            # a joint at its margin may move away from the limit, never further into it
+            if near and ((t <= lo and v < 0) or (t >= hi and v > 0)):
+                v, blocked = 0.0, True
             x = o + v * T
             if x > t + lead:
                 x, held = t + lead, True
             elif x < t - lead:
                 x, held = t - lead, True
+            sent.append(v)
             target.append(x)
+        if blocked:
+            self.stats.limit_blocks += 1
         if held:
             sent = [(x - o) / T for x, o in zip(target, old, strict=True)]  # what the arm is really told
             self.stats.lead_clamps += 1
@@ -430,7 +447,7 @@ class KinovaGen2:
         tq = torque if torque is not None else _ZEROS
         t = self.transport
         if t.fd:
-            t.send_all([enc(p, p, q, 0) for enc, p, q in zip(self._cmd_enc, deg, tq, strict=True)])
+            t.send_all(self._cmd_frames(deg, deg, tq, _NO_CONFIG))
         else:
             for j in range(N_JOINTS):
                 self._send(P.Command.POSITION_CMD_ALL, P.JOINT_BASE + j, (deg[j], deg[j], tq[j], 0))

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
@@ -301,44 +301,64 @@ def encode(command: Command, src: int, dst: int, values: tuple[float | int, ...]
 
 
 def fast_encoder(command: Command, src: int, dst: int) -> Callable[..., can.Message]:
-    """A function values -> one CAN FD frame for a fixed (command, src, dst): the hot path of the cyclic messages.
+    """A function values -> one CAN FD frame for a fixed (command, src, dst), for frames sent now and then.
 
-    It skips the generic path's look-ups; values must be finite (the caller has checked them)."""
-    if command in CONFIG_WRITES:
-        raise ProtocolError(f"{command.name} writes an actuator's configuration: never sent")
-    s = _STRUCTS[command]
-    arb = make_id(command, src, dst)
-    pack_ = s.pack
-    msg = can.Message
-    if not _SLOTS_KNOWN:
-        def enc_kw(*values: float | int) -> can.Message:
-            return msg(arbitration_id=arb, is_extended_id=True, is_fd=True, bitrate_switch=True, data=pack_(*values))
-
-        return enc_kw
-    new = msg.__new__
+    Values must be finite (the caller has checked them); `fast_frames` builds a cycle's frames in one call."""
+    frames = fast_frames(command, ((src, dst),))
 
     def enc(*values: float | int) -> can.Message:
-        # every slot of can.Message set directly: the keyword constructor costs three times as much, and this
-        # runs for each of the frames an arm exchanges per period
-        m = new(msg)
-        m.timestamp = 0.0
-        m.arbitration_id = arb
-        m.is_extended_id = True
-        m.is_remote_frame = False
-        m.is_error_frame = False
-        m.channel = None
-        m.dlc = MESSAGE_BYTES
-        m.data = bytearray(pack_(*values))
-        m.is_fd = True
-        m.is_rx = True
-        m.bitrate_switch = True
-        m.error_state_indicator = False
-        return m
+        return frames(*([v] for v in values))[0]
 
     return enc
 
 
-# fast_encoder fills can.Message's slots itself only while they are the ones it knows; a python-can that adds one
+Column = Sequence[float] | Sequence[int]
+
+
+def fast_frames(command: Command, addresses: Sequence[tuple[int, int]]) -> Callable[..., list[can.Message]]:
+    """A function (u0, u1, u2, u3, timestamp) -> one CAN FD frame per (src, dst) of `addresses`, frame i carrying
+    the words u0[i]..u3[i] (each column a sequence as long as `addresses`): the hot path of the cyclic messages, a
+    period's frames of one arm in one call.
+
+    It skips the generic path's look-ups; values must be finite (the caller has checked them)."""
+    if command in CONFIG_WRITES:
+        raise ProtocolError(f"{command.name} writes an actuator's configuration: never sent")
+    arbs = [make_id(command, src, dst) for src, dst in addresses]
+    pack_ = _STRUCTS[command].pack
+    msg = can.Message
+    if not _SLOTS_KNOWN:
+        def frames_kw(u0: Column, u1: Column, u2: Column, u3: Column, timestamp: float = 0.0) -> list[can.Message]:
+            return [msg(timestamp=timestamp, arbitration_id=arb, is_extended_id=True, is_fd=True, bitrate_switch=True,
+                        data=pack_(a, b, c, d)) for arb, a, b, c, d in zip(arbs, u0, u1, u2, u3, strict=True)]
+
+        return frames_kw
+    new = msg.__new__
+
+    def frames(u0: Column, u1: Column, u2: Column, u3: Column, timestamp: float = 0.0) -> list[can.Message]:
+        # every slot of can.Message set directly: the keyword constructor costs three times as much, and this
+        # runs for each of the frames an arm exchanges per period
+        out = []
+        for arb, a, b, c, d in zip(arbs, u0, u1, u2, u3, strict=True):
+            m = new(msg)
+            m.timestamp = timestamp
+            m.arbitration_id = arb
+            m.is_extended_id = True
+            m.is_remote_frame = False
+            m.is_error_frame = False
+            m.channel = None
+            m.dlc = MESSAGE_BYTES
+            m.data = bytearray(pack_(a, b, c, d))
+            m.is_fd = True
+            m.is_rx = True
+            m.bitrate_switch = True
+            m.error_state_indicator = False
+            out.append(m)
+        return out
+
+    return frames
+
+
+# fast_frames fills can.Message's slots itself only while they are the ones it knows; a python-can that adds one
 # gets the keyword constructor instead, so no frame ever lacks an attribute.
 _SLOTS_KNOWN = set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} == {
     "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",

@@ -44,6 +44,7 @@ _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_fil
 TEMPERATURE = 35.0  # what the simulated actuators report (degC)
 _MODE_NAMES = {P.Mode.POSITION: "position", P.Mode.TORQUE: "torque"}
 _NOTHING: list[can.Message] = []  # shared, never appended to: an answer of no frames
+_CURRENT = [0.0] * P.N_JOINTS  # ALL_VALUES_1's motor current: not simulated
 
 
 class KinovaSimBus(can.BusABC):
@@ -66,12 +67,14 @@ class KinovaSimBus(can.BusABC):
         self.arm: SimArm = arm
         if arm.mode == "idle":
             arm.set_mode("position")  # a powered Gen2 actuator holds its position until told otherwise
-        self._reply_enc = [P.fast_encoder(P.Command.ALL_VALUES_1, a, P.HOST) for a in P.JOINTS]
+        to_host = [(a, P.HOST) for a in P.JOINTS]
+        self._reply_frames = P.fast_frames(P.Command.ALL_VALUES_1, to_host)
         self._pos_enc = [P.fast_encoder(P.Command.POSITION, a, P.HOST) for a in P.JOINTS]
         # ALL_VALUES_2 and _3 carry nothing that changes here (the temperature, zeros): one frame each, reused
         temp_word = (round(TEMPERATURE * 100) & 0xFFFF) << 16
-        self._const2 = [P.fast_encoder(P.Command.ALL_VALUES_2, a, P.HOST)(0, 0, 0, temp_word) for a in P.JOINTS]
-        self._const3 = [P.fast_encoder(P.Command.ALL_VALUES_3, a, P.HOST)(0, 0, 0, 0) for a in P.JOINTS]
+        zeros = [0] * P.N_JOINTS
+        self._const2 = P.fast_frames(P.Command.ALL_VALUES_2, to_host)(zeros, zeros, zeros, [temp_word] * P.N_JOINTS)
+        self._const3 = P.fast_frames(P.Command.ALL_VALUES_3, to_host)(zeros, zeros, zeros, zeros)
         self._targets = arm.position_targets
         self._cmd_ids = {P.make_id(P.Command.POSITION_CMD_ALL, P.HOST, a): a - P.JOINT_BASE for a in P.JOINTS}
         self._have = [False] * P.N_JOINTS  # which joints have their command of this period
@@ -228,21 +231,14 @@ class KinovaSimBus(can.BusABC):
                 out += self._out(P.Command.ALL_VALUES_2, None, j, tuple(struct.unpack("<4I", self._const2[j].data)))
                 out += self._out(P.Command.ALL_VALUES_3, None, j, (0, 0, 0, 0))
             return out
-        now = self.arm.time
-        out = []
-        if not self._extra_ok and self.capture is None:  # filtered out anyway: not even built
-            for j, enc in enumerate(self._reply_enc):
-                frame = enc(0.0, th[j], dth[j], tr[j])
-                frame.timestamp = now
-                out.append(frame)
+        frames = self._reply_frames(_CURRENT, th, dth, tr, self.arm.time)
+        if not self._extra_ok and self.capture is None:  # ALL_VALUES_2 and _3 filtered out anyway: not even queued
             if self._reply_ok:
-                self._prefiltered = out  # what the filters let through already: send() need not test it again
-            return out
-        c2, c3 = self._const2, self._const3
-        for j, enc in enumerate(self._reply_enc):
-            frame = enc(0.0, th[j], dth[j], tr[j])
-            frame.timestamp = now
-            out += (frame, c2[j], c3[j])
+                self._prefiltered = frames  # what the filters let through already: send() need not test it again
+            return frames
+        out = []
+        for frame, c2, c3 in zip(frames, self._const2, self._const3, strict=True):
+            out += (frame, c2, c3)
         return out
 
     def _out(self, command: P.Command, enc: Any, j: int, values: tuple[float | int, ...]) -> list[can.Message]:
