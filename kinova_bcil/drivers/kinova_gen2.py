@@ -302,10 +302,11 @@ class KinovaGen2:
         skip = self._skip_ids
         unpack = self._values
         wire = self._wire_bytes
+        poll = t.poll
         remaining = rows.count(None)
         deadline = time.perf_counter() + self.loop.reply_timeout
         while remaining:
-            frame = t.poll()  # replies already waiting are taken without a clock read
+            frame = poll()  # replies already waiting are taken without a clock read
             if frame is None:
                 frame = t.recv(max(0.0, deadline - time.perf_counter()))
                 if frame is None:

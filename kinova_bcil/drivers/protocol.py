@@ -326,7 +326,7 @@ def fast_frames(command: Command, addresses: Sequence[tuple[int, int]]) -> Calla
     arbs = [make_id(command, src, dst) for src, dst in addresses]
     pack_ = _STRUCTS[command].pack
     msg = can.Message
-    if not _SLOTS_KNOWN:
+    if not SLOTS_KNOWN:
         def frames_kw(u0: Column, u1: Column, u2: Column, u3: Column, timestamp: float = 0.0) -> list[can.Message]:
             return [msg(timestamp=timestamp, arbitration_id=arb, is_extended_id=True, is_fd=True, bitrate_switch=True,
                         data=pack_(a, b, c, d)) for arb, a, b, c, d in zip(arbs, u0, u1, u2, u3, strict=True)]
@@ -360,7 +360,7 @@ def fast_frames(command: Command, addresses: Sequence[tuple[int, int]]) -> Calla
 
 # fast_frames fills can.Message's slots itself only while they are the ones it knows; a python-can that adds one
 # gets the keyword constructor instead, so no frame ever lacks an attribute.
-_SLOTS_KNOWN = set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} == {
+SLOTS_KNOWN = set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} == {
     "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
     "is_fd", "is_rx", "bitrate_switch", "error_state_indicator",
 }

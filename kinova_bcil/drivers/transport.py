@@ -128,7 +128,7 @@ class Transport:
     def poll(self) -> can.Message | None:
         """A frame already waiting, or None at once; error frames are counted and skipped."""
         try:
-            msg = self.bus.recv(timeout=0.0)
+            msg = self.bus.recv(0.0)
         except (can.CanError, OSError) as e:
             self.stats.rx_errors += 1
             raise TransportError(f"{self.cfg.interface}/{self.cfg.channel}: receive failed: {e}") from None

@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
+from kinova_bcil.drivers.sim import native
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.drivers.sim.model import (
     JOINT_NAMES,
@@ -128,6 +129,7 @@ class SimArm:
         self._ki_t: list[float] = (self._ki * self._tick_period).tolist()
         self._fc_l: list[float] = self._fc.tolist()
         self._drive = np.zeros(N_JOINTS)
+        self._native_loop = native.position_loop()  # the compiled position loop, or None for the Python one
         self._drive_sum = np.zeros(N_JOINTS)
         self._tau_raw = np.zeros(N_JOINTS)
         self._bias = np.zeros(m.nv)
@@ -389,7 +391,15 @@ class SimArm:
     def _position_loop(self) -> None:
         """One tick of the six actuators' PID position loops (plain floats, as the velocity servo), then the
         physics. u = Kd (d target/dt - dtheta) + Kp e + Ki integral(e) + gravity feedforward, saturated at the
-        torque limit; the integral does not wind further into a saturation."""
+        torque limit; the integral does not wind further into a saturation. The compiled loop (`native`), where
+        there is one, does the same arithmetic to the bit."""
+        fast = self._native_loop
+        if fast is not None:
+            fast(self._qpos, self._qvel, self._g if self._ff else None, self._pos_cmd, self._pos_prev,
+                 self._pos_integral, self._kp_pos_l, self._kv_l, self._ki_pos_t, self._tlim_l, self._fc_l,
+                 self._inv_tick, self._inv_vc, self.saturations, self._drive, self._qfrc)
+            self._advance()
+            return
         q_l, dq = self._qpos.tolist(), self._qvel.tolist()
         g = self._g.tolist() if self._ff else _ZEROS
         pcs, prev, integ = self._pos_cmd, self._pos_prev, self._pos_integral
@@ -418,8 +428,12 @@ class SimArm:
     def _apply(self, u_out: list[float], friction: list[float]) -> None:
         """Hold the drive torques and friction over the tick and advance the physics by it."""
         self._drive[:] = u_out
-        self._ctrl[:] = self._drive
         self._qfrc[:] = friction
+        self._advance()
+
+    def _advance(self) -> None:
+        """The tick's physics, with the drive torques and friction in place."""
+        self._ctrl[:] = self._drive
         if self._has_fext:
             self._apply_external()
         mujoco.mj_step(self.model, self.data, self._nsub)
@@ -449,6 +463,11 @@ class SimArm:
             self._tau_raw.tolist(),
             (self._tau_raw - self._g).tolist(),
         )
+
+    def sensor_arrays(self) -> tuple[Vec6, Vec6, Vec6]:
+        """theta (rad), dtheta (rad/s) and the torque sensor's reading (Nm): the arm's own buffers, not copies,
+        valid until the next step; for the bus, which turns them into frames at once."""
+        return self._qpos, self._qvel, self._tau_raw
 
     def wire_values(self) -> tuple[list[float], list[float], list[float]]:
         """What a Gen2 actuator reports of its state, in its own units: theta (deg), dtheta (deg/s), the torque

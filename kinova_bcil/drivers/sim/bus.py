@@ -33,18 +33,19 @@ import can
 
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.sim import faults as F
-from kinova_bcil.drivers.sim import registry
+from kinova_bcil.drivers.sim import native, registry
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import ProtocolError
 
 _RAD = 3.141592653589793 / 180.0
-_CMD_STRUCT = P.LAYOUTS[P.Command.POSITION_CMD_ALL].struct
+_DEG = 180.0 / 3.141592653589793
+_CMD_UNPACK = P.LAYOUTS[P.Command.POSITION_CMD_ALL].struct.unpack
+_MESSAGE_BYTES = P.MESSAGE_BYTES
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface", "faults"}
 TEMPERATURE = 35.0  # what the simulated actuators report (degC)
 _MODE_NAMES = {P.Mode.POSITION: "position", P.Mode.TORQUE: "torque"}
 _NOTHING: list[can.Message] = []  # shared, never appended to: an answer of no frames
-_CURRENT = [0.0] * P.N_JOINTS  # ALL_VALUES_1's motor current: not simulated
 
 
 class KinovaSimBus(can.BusABC):
@@ -68,7 +69,8 @@ class KinovaSimBus(can.BusABC):
         if arm.mode == "idle":
             arm.set_mode("position")  # a powered Gen2 actuator holds its position until told otherwise
         to_host = [(a, P.HOST) for a in P.JOINTS]
-        self._reply_frames = P.fast_frames(P.Command.ALL_VALUES_1, to_host)
+        # ALL_VALUES_1 (current, angle deg, speed deg/s, torque Nm) from the arm's arrays: compiled when it can be
+        self._reply_frames = native.value_frames(P.Command.ALL_VALUES_1, to_host, (_DEG, _DEG, 1.0))
         self._pos_enc = [P.fast_encoder(P.Command.POSITION, a, P.HOST) for a in P.JOINTS]
         # ALL_VALUES_2 and _3 carry nothing that changes here (the temperature, zeros): one frame each, reused
         temp_word = (round(TEMPERATURE * 100) & 0xFFFF) << 16
@@ -160,9 +162,10 @@ class KinovaSimBus(can.BusABC):
     def _answer(self, msg: can.Message) -> list[can.Message]:
         """What the six actuators answer to one host frame (possibly nothing yet)."""
         j = self._cmd_ids.get(msg.arbitration_id) if msg.is_fd else None
-        if j is not None and len(msg.data) == P.MESSAGE_BYTES:
+        data = msg.data
+        if j is not None and len(data) == _MESSAGE_BYTES:
             # the cyclic command: decoded here without the generic dispatch (same checks)
-            pos, _, torque, _ = _CMD_STRUCT.unpack_from(msg.data)
+            pos, _, torque, _ = _CMD_UNPACK(data)
             if pos - pos != 0.0 or torque - torque != 0.0:  # NaN or inf: a real actuator ignores the frame
                 self.protocol_errors += 1
                 return []
@@ -223,15 +226,15 @@ class KinovaSimBus(can.BusABC):
 
     def _replies(self) -> list[can.Message]:
         """Every joint's three answers to its 0x14, with the state of this instant."""
-        th, dth, tr = self.arm.wire_values()
         if not self.fd:
+            th, dth, tr = self.arm.wire_values()
             out: list[can.Message] = []
             for j in range(P.N_JOINTS):
                 out += self._out(P.Command.ALL_VALUES_1, None, j, (0.0, th[j], dth[j], tr[j]))
                 out += self._out(P.Command.ALL_VALUES_2, None, j, tuple(struct.unpack("<4I", self._const2[j].data)))
                 out += self._out(P.Command.ALL_VALUES_3, None, j, (0, 0, 0, 0))
             return out
-        frames = self._reply_frames(_CURRENT, th, dth, tr, self.arm.time)
+        frames = self._reply_frames(self.arm.time, *self.arm.sensor_arrays())
         if not self._extra_ok and self.capture is None:  # ALL_VALUES_2 and _3 filtered out anyway: not even queued
             if self._reply_ok:
                 self._prefiltered = frames  # what the filters let through already: send() need not test it again

@@ -26,7 +26,6 @@ from __future__ import annotations
 import ctypes
 import math
 import os
-import shutil
 import struct
 import subprocess
 from dataclasses import dataclass, field
@@ -38,6 +37,7 @@ from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.kinova_gen2 import LEAD, STOP_TIME
 from kinova_bcil.drivers.kinova_sdk import binding as B
 from kinova_bcil.drivers.sim.arm import SimArm
+from kinova_bcil.drivers.sim.native import find_compiler
 from kinova_bcil.errors import ProtocolError
 
 SOURCE = Path(__file__).with_name("fake_kinova.c")
@@ -70,14 +70,6 @@ class Op(IntEnum):
     ERASE = 12
     TORQUE_COMMAND = 13
     SWITCH_TORQUE = 14
-
-
-def find_compiler() -> str | None:
-    """$CC, else cc, gcc or clang on the path; None when the machine has none."""
-    for c in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if c and shutil.which(c):
-            return shutil.which(c)
-    return None
 
 
 def build(out_dir: str | os.PathLike[str], prefix: str = "OpenRS485_", compiler: str | None = None) -> Path:

@@ -1,0 +1,109 @@
+"""The simulator's compiled reply frames (drivers/sim/_frames.c) against the pure-Python path they replace."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from kinova_bcil.drivers import protocol as P
+from kinova_bcil.drivers.sim import native
+
+ADDRESSES = [(a, P.HOST) for a in P.JOINTS]
+SCALES = (180.0 / math.pi, 180.0 / math.pi, 1.0)
+needs_compiler = pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler to build the native part")
+
+
+def _columns(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    # strided views, as the arm's buffers are, with values from tiny to large and both zeros
+    block = rng.standard_normal((3, 12)) * np.array([[1e-30], [3.0], [1e4]])
+    block[0, 0], block[1, 2], block[2, 4] = -0.0, 0.0, np.nan
+    return block[0, ::2], block[1, ::2], block[2, ::2]
+
+
+@needs_compiler
+@pytest.mark.parametrize("seed", range(5))
+def test_the_compiled_frames_are_the_python_frames_to_the_bit(seed: int) -> None:
+    compiled = native.value_frames(P.Command.ALL_VALUES_1, ADDRESSES, SCALES, native=True)
+    python = native.value_frames(P.Command.ALL_VALUES_1, ADDRESSES, SCALES, native=False)
+    assert native.status.startswith("compiled"), native.status
+    assert type(compiled).__name__ == "ValueFrames"  # not the fallback
+    cols = _columns(seed)
+    got, want = compiled(2.5, *cols), python(2.5, *cols)
+    assert len(got) == len(want) == P.N_JOINTS
+    for g, w in zip(got, want, strict=True):
+        assert type(g) is can.Message and g.equals(w, timestamp_delta=None)
+        assert bytes(g.data) == bytes(w.data) and isinstance(g.data, bytearray)
+        assert {s: getattr(g, s) for s in can.Message.__slots__ if s != "__weakref__" and s != "data"} == {
+            s: getattr(w, s) for s in can.Message.__slots__ if s != "__weakref__" and s != "data"}
+    # the words are the values scaled and rounded to float32, as struct does it (NaN stays NaN)
+    words = np.array([P.LAYOUTS[P.Command.ALL_VALUES_1].struct.unpack(f.data) for f in got])
+    want_words = np.stack([np.zeros(6), *(c * s for c, s in zip(cols, SCALES, strict=True))], axis=1)
+    np.testing.assert_array_equal(words, want_words.astype(np.float32).astype(np.float64))
+    got[0].data[0] ^= 1  # each frame owns its bytes
+    assert bytes(got[1].data) == bytes(want[1].data)
+
+
+@needs_compiler
+def test_the_compiled_frames_refuse_what_struct_refuses() -> None:
+    compiled = native.value_frames(P.Command.ALL_VALUES_1, ADDRESSES, SCALES, native=True)
+    python = native.value_frames(P.Command.ALL_VALUES_1, ADDRESSES, SCALES, native=False)
+    big = np.full(6, 1e300)
+    for build in (compiled, python):
+        with pytest.raises(OverflowError):
+            build(0.0, np.zeros(6), np.zeros(6), big)
+    with pytest.raises(ValueError, match="6 float64"):
+        compiled(0.0, np.zeros(5), np.zeros(6), np.zeros(6))
+    with pytest.raises(ValueError, match="6 float64"):
+        compiled(0.0, np.zeros(6, dtype=np.float32), np.zeros(6), np.zeros(6))
+
+
+def test_without_a_compiler_the_python_path_serves(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("KINOVA_BCIL_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "find_compiler", lambda: None)
+    assert native.load() is None and "no C compiler" in native.status
+    frames = native.value_frames(P.Command.ALL_VALUES_1, ADDRESSES, SCALES)
+    cols = _columns(0)
+    ref = P.fast_frames(P.Command.ALL_VALUES_1, ADDRESSES)([0.0] * 6, *((c * s).tolist() for c, s in
+                                                                       zip(cols, SCALES, strict=True)), 1.0)
+    assert all(g.equals(w, timestamp_delta=None) for g, w in zip(frames(1.0, *cols), ref, strict=True))
+    assert not list(tmp_path.iterdir())  # nothing half-built left behind
+
+
+def test_the_switch_turns_the_compiled_path_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("KINOVA_BCIL_NATIVE", "0")
+    assert not native.enabled()
+    assert type(native.value_frames(P.Command.ALL_VALUES_1, ADDRESSES, SCALES)).__name__ == "function"
+
+
+def _capture(channel: str) -> list[tuple[int, bytes, float]]:
+    from kinova_bcil.config import TransportConfig
+    from kinova_bcil.drivers.kinova_gen2 import KinovaGen2
+    from kinova_bcil.drivers.sim import registry
+    from kinova_bcil.drivers.sim.config import SimConfig
+
+    registry.create(channel, SimConfig(tool="mop"))
+    cap: list[can.Message] = []
+    with KinovaGen2(TransportConfig(channel=channel, kwargs={"capture": cap})) as d:
+        d.enable()
+        for k in range(50):
+            d.read()
+            d.command(np.full(6, 0.3 * math.sin(0.1 * k)))
+        d.read()
+    registry.release(channel)
+    return [(f.arbitration_id, bytes(f.data), f.timestamp) for f in cap]
+
+
+@pytest.mark.parametrize("path", ["python", pytest.param("compiled", marks=needs_compiler)])
+def test_a_driven_arm_exchanges_the_same_frames_on_either_path(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("KINOVA_BCIL_NATIVE", "1" if path == "compiled" else "0")
+    got = _capture("native-a")
+    monkeypatch.setenv("KINOVA_BCIL_NATIVE", "0")
+    ref = _capture("native-b")
+    assert len(got) == len(ref) > 50 * 6 * 4
+    assert got == ref
+    assert sum(1 for aid, _, _ in got if P.split_id(aid)[0] == P.Command.ALL_VALUES_1) == 51 * 6
