@@ -107,3 +107,50 @@ def test_a_driven_arm_exchanges_the_same_frames_on_either_path(path: str, monkey
     assert len(got) == len(ref) > 50 * 6 * 4
     assert got == ref
     assert sum(1 for aid, _, _ in got if P.split_id(aid)[0] == P.Command.ALL_VALUES_1) == 51 * 6
+
+
+def _run_arm(native_loop: bool, ff: bool) -> tuple[list[bytes], list[int]]:
+    from kinova_bcil.drivers.sim.arm import SimArm
+    from kinova_bcil.drivers.sim.config import SimConfig
+
+    arm = SimArm(SimConfig(tool="mop", gravity_feedforward=ff))
+    if not native_loop:
+        arm._native_loop = None
+    assert (arm._native_loop is not None) == native_loop
+    arm.set_mode("position")
+    targets = arm.position_targets
+    start = list(targets)
+    states = []
+    for k in range(400):
+        # steps large enough to saturate the wrist's torque, then a slow ramp back
+        for j in range(6):
+            targets[j] = start[j] + (0.8 if 50 <= k < 200 else 0.002 * (k % 50)) * (-1) ** j
+        arm.step()
+        states.append(np.concatenate([arm.qpos, arm.qvel, arm._drive, arm._tau_raw, arm._pos_integral]).tobytes())
+    return states, arm.saturations.tolist()
+
+
+@needs_compiler
+@pytest.mark.parametrize("ff", [True, False])
+def test_the_compiled_position_loop_is_the_python_loop_to_the_bit(ff: bool) -> None:
+    got, sat = _run_arm(True, ff)
+    want, sat_ref = _run_arm(False, ff)
+    assert sum(sat_ref) > 0  # the saturation branch ran
+    assert sat == sat_ref
+    assert got == want
+
+
+@needs_compiler
+def test_the_compiled_position_loop_refuses_wrong_arguments() -> None:
+    loop = native.position_loop(native=True)
+    assert loop is not None
+    z = np.zeros(6)
+    lists = [[0.0] * 6 for _ in range(8)]
+    args = [z, z, None, *lists, 1000.0, 1.0, np.zeros(6, dtype=np.int64), np.zeros(6), np.zeros(6)]
+    loop(*args)  # well-formed: runs
+    with pytest.raises(ValueError, match=r"\(6,\)"):
+        loop(*args[:14], np.zeros(5), args[15])
+    with pytest.raises(TypeError, match="list of 6"):
+        loop(*args[:3], (0.0,) * 6, *args[4:])
+    with pytest.raises(TypeError, match="16 arguments"):
+        loop(*args[:15])
