@@ -126,7 +126,9 @@ def _run_arm(native_loop: bool, ff: bool) -> tuple[list[bytes], list[int]]:
         for j in range(6):
             targets[j] = start[j] + (0.8 if 50 <= k < 200 else 0.002 * (k % 50)) * (-1) ** j
         arm.step()
-        states.append(np.concatenate([arm.qpos, arm.qvel, arm._drive, arm._tau_raw, arm._pos_integral]).tobytes())
+        d = arm.data
+        states.append(np.concatenate([arm.qpos, arm.qvel, arm._drive, d.ctrl, d.qfrc_applied, arm._tau_raw,
+                                      arm._pos_integral, arm._pos_prev]).tobytes())
     return states, arm.saturations.tolist()
 
 
@@ -146,11 +148,11 @@ def test_the_compiled_position_loop_refuses_wrong_arguments() -> None:
     assert loop is not None
     z = np.zeros(6)
     lists = [[0.0] * 6 for _ in range(8)]
-    args = [z, z, None, *lists, 1000.0, 1.0, np.zeros(6, dtype=np.int64), np.zeros(6), np.zeros(6)]
+    args = [z, z, None, *lists, 1000.0, 1.0, np.zeros(6, dtype=np.int64), np.zeros(6), np.zeros(6), np.zeros(6)]
     loop(*args)  # well-formed: runs
     with pytest.raises(ValueError, match=r"\(6,\)"):
-        loop(*args[:14], np.zeros(5), args[15])
+        loop(*args[:14], np.zeros(5), *args[15:])
     with pytest.raises(TypeError, match="list of 6"):
         loop(*args[:3], (0.0,) * 6, *args[4:])
-    with pytest.raises(TypeError, match="16 arguments"):
-        loop(*args[:15])
+    with pytest.raises(TypeError, match="17 arguments"):
+        loop(*args[:16])

@@ -206,23 +206,24 @@ static int store(PyObject *list, const double *values) {
 }
 
 /* position_loop(q, dq, g, targets, prev, integral, kp, kd, ki_tick, torque_limit, coulomb, inv_tick, inv_vc,
- *               saturations, drive, friction)
+ *               saturations, drive, ctrl, friction)
  * q, dq: the joints' angles (rad) and speeds (rad/s), float64 (6,); g: the gravity feedforward (Nm) or None;
  * targets, kp, kd, ki_tick, torque_limit, coulomb: lists of 6 floats; prev, integral: lists of 6 floats, updated
- * (the targets held now, the integral after this tick); saturations: int64 (6,), counted up; drive, friction:
- * float64 (6,), written: the saturated drive torque and the Coulomb friction (Nm) to hold over the tick. */
+ * (the targets held now, the integral after this tick); saturations: int64 (6,), counted up; drive, ctrl,
+ * friction: float64 (6,), written: the saturated drive torque (into both) and the Coulomb friction (Nm) to hold
+ * over the tick. */
 static PyObject *position_loop(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 16) {
-        PyErr_SetString(PyExc_TypeError, "position_loop takes 16 arguments");
+    if (nargs != 17) {
+        PyErr_SetString(PyExc_TypeError, "position_loop takes 17 arguments");
         return NULL;
     }
-    static const char *bufs[] = {"q", "dq", "g", "saturations", "drive", "friction"};
-    PyObject *bobj[6] = {args[0], args[1], args[2], args[13], args[14], args[15]};
-    Py_buffer b[6];
+    static const char *bufs[] = {"q", "dq", "g", "saturations", "drive", "ctrl", "friction"};
+    PyObject *bobj[7] = {args[0], args[1], args[2], args[13], args[14], args[15], args[16]};
+    Py_buffer b[7];
     int got = 0, ok = 0;
     double pcs[N_JOINTS], prev[N_JOINTS], integ[N_JOINTS], kp[N_JOINTS], kd[N_JOINTS], kit[N_JOINTS],
         tl[N_JOINTS], fc[N_JOINTS];
-    for (; got < 6; got++) {
+    for (; got < 7; got++) {
         if (got == 2 && bobj[2] == Py_None) {
             b[2].obj = NULL;
             continue;
@@ -258,7 +259,8 @@ static PyObject *position_loop(PyObject *self, PyObject *const *args, Py_ssize_t
         integ[j] += kit[j] * e;
         double fr = -fc[j] * tanh(v * inv_vc);
         memcpy(at(&b[4], j), &u, 8);
-        memcpy(at(&b[5], j), &fr, 8);
+        memcpy(at(&b[5], j), &u, 8);
+        memcpy(at(&b[6], j), &fr, 8);
     }
     if (store(args[4], prev) < 0 || store(args[5], integ) < 0) goto done;
     ok = 1;

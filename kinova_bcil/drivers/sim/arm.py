@@ -397,7 +397,7 @@ class SimArm:
         if fast is not None:
             fast(self._qpos, self._qvel, self._g if self._ff else None, self._pos_cmd, self._pos_prev,
                  self._pos_integral, self._kp_pos_l, self._kv_l, self._ki_pos_t, self._tlim_l, self._fc_l,
-                 self._inv_tick, self._inv_vc, self.saturations, self._drive, self._qfrc)
+                 self._inv_tick, self._inv_vc, self.saturations, self._drive, self._ctrl, self._qfrc)
             self._advance()
             return
         q_l, dq = self._qpos.tolist(), self._qvel.tolist()
@@ -428,12 +428,12 @@ class SimArm:
     def _apply(self, u_out: list[float], friction: list[float]) -> None:
         """Hold the drive torques and friction over the tick and advance the physics by it."""
         self._drive[:] = u_out
+        self._ctrl[:] = self._drive
         self._qfrc[:] = friction
         self._advance()
 
     def _advance(self) -> None:
-        """The tick's physics, with the drive torques and friction in place."""
-        self._ctrl[:] = self._drive
+        """The tick's physics, with the drive torques (`_drive`, `_ctrl`) and friction in place."""
         if self._has_fext:
             self._apply_external()
         mujoco.mj_step(self.model, self.data, self._nsub)
