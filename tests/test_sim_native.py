@@ -156,3 +156,53 @@ def test_the_compiled_position_loop_refuses_wrong_arguments() -> None:
         loop(*args[:3], (0.0,) * 6, *args[4:])
     with pytest.raises(TypeError, match="17 arguments"):
         loop(*args[:16])
+
+
+def _bus_story(channel: str) -> tuple[list[object], bool]:
+    """Odd and ordinary host frames into a simulated arm's bus: what it did with each."""
+    from kinova_bcil.drivers.sim import registry
+    from kinova_bcil.drivers.sim.bus import KinovaSimBus
+    from kinova_bcil.drivers.sim.config import SimConfig
+
+    arm = registry.create(channel, SimConfig(tool="none"))
+    bus = KinovaSimBus(channel=channel, fd=True)
+    cmd = P.fast_frames(P.Command.POSITION_CMD_ALL, [(P.HOST, a) for a in P.JOINTS])
+
+    def period(deg: float, torque: float = 0.0) -> list[can.Message]:
+        return cmd([deg] * 6, [deg] * 6, [torque] * 6, [0] * 6)
+
+    odd = period(1.0)
+    nan = P.rs485_frame(P.Command.POSITION_CMD_ALL, P.HOST, 0x12, P.pack(P.Command.POSITION_CMD_ALL,
+                                                                           (0.0, 0.0, 0.0, 0))[:16])
+    nan.data[0:4] = b"\x00\x00\xc0\x7f"  # NaN angle
+    short = can.Message(arbitration_id=odd[0].arbitration_id, is_extended_id=True, is_fd=True, data=bytes(12))
+    frames = [*period(2.0), *period(3.0)[:3], odd[1], *period(4.0), nan, short, odd[3], odd[3],  # a lost period
+              *P.encode(P.Command.SWITCH_MODE, P.HOST, 0x10, (int(P.Mode.TORQUE), 0, 0, 0)), *period(5.0, 0.5),
+              *P.encode(P.Command.POSITION_CMD_ALL, P.HOST, 0x11, (6.0, 6.0, 0.0, 0), fd=False), *period(7.0)]
+    story: list[object] = []
+    for f in frames:
+        try:
+            bus.send(f)
+        except Exception as e:  # the same refusal either way
+            story.append(repr(e))
+        replies = []
+        while (r := bus.recv(0.0)) is not None:
+            replies.append((r.arbitration_id, bytes(r.data)))
+        story.append((list(arm.position_targets), arm.step_count, bus.protocol_errors, bus.lost_periods,
+                      list(bus._have), bus._missing, arm.mode, replies))
+    compiled = bus._take is not None
+    bus.shutdown()
+    registry.release(channel)
+    return story, compiled
+
+
+@pytest.mark.parametrize("path", ["python", pytest.param("compiled", marks=needs_compiler)])
+def test_odd_commands_meet_the_same_answers_on_either_path(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("KINOVA_BCIL_NATIVE", "1" if path == "compiled" else "0")
+    got, compiled = _bus_story("story-a")
+    monkeypatch.setenv("KINOVA_BCIL_NATIVE", "0")
+    want, python = _bus_story("story-b")
+    assert compiled == (path == "compiled") and not python
+    assert got == want
+    last = want[-1]
+    assert isinstance(last, tuple) and last[2] >= 2 and last[3] >= 1  # NaN and short frames refused, a period lost

@@ -1,7 +1,8 @@
-/* The optional compiled part of the simulator (kinova_bcil/drivers/sim/native.py builds and loads it): two hot
+/* The optional compiled part of the simulator (kinova_bcil/drivers/sim/native.py builds and loads it): three hot
  * pieces of a lock-step period, each with a pure-Python path it must match to the bit (the tests run both).
  *
  * position_loop(...): one tick of the six actuators' PID position loops, SimArm._position_loop's arithmetic.
+ * TargetTaker: the five 0x14 frames of a period that only set a target, as KinovaSimBus._answer takes them.
  *
  * ValueFrames(message_type, arbitration_ids, scales)(timestamp, a, b, c) -> list of can.Message, frame i carrying
  * the four float32 words (0, a[i] * scales[0], b[i] * scales[1], c[i] * scales[2]); a, b, c are float64 buffers
@@ -167,6 +168,155 @@ static PyTypeObject ValueFramesType = {
     .tp_new = PyType_GenericNew,
 };
 
+/* ------------------------------------------------------------------------------------------- a period's targets */
+
+/* TargetTaker(arm, have, targets, first_id, rad).take(bus, msg) -> bool: KinovaSimBus._answer's first branch, for
+ * the frames it answers with nothing: a well-formed, finite POSITION_CMD_ALL (0x14, CAN FD, 16 bytes) from the host
+ * to joint j = arbitration_id - first_id (0..5), not yet had this period (have[j] false), with more than one joint
+ * still missing (bus._missing > 1) and the arm in position mode. Then, as Python does it: targets[j] = angle (deg)
+ * x rad, have[j] = True, bus._missing -= 1, and True. Anything else: False and nothing touched (Python answers). */
+typedef struct {
+    PyObject_HEAD
+    PyObject *arm, *have, *targets, *position, *missing_name, *mode_name, *one;
+    long first_id;
+    double rad;
+} TargetTaker;
+
+static int tt_traverse(TargetTaker *self, visitproc visit, void *arg) {
+    Py_VISIT(self->arm);
+    Py_VISIT(self->have);
+    Py_VISIT(self->targets);
+    return 0;
+}
+
+static int tt_clear(TargetTaker *self) {
+    Py_CLEAR(self->arm);
+    Py_CLEAR(self->have);
+    Py_CLEAR(self->targets);
+    Py_CLEAR(self->position);
+    Py_CLEAR(self->missing_name);
+    Py_CLEAR(self->mode_name);
+    Py_CLEAR(self->one);
+    return 0;
+}
+
+static void tt_dealloc(TargetTaker *self) {
+    PyObject_GC_UnTrack(self);
+    tt_clear(self);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int tt_init(TargetTaker *self, PyObject *args, PyObject *kwds) {
+    PyObject *arm, *have, *targets;
+    if (!PyArg_ParseTuple(args, "OO!O!ld", &arm, &PyList_Type, &have, &PyList_Type, &targets, &self->first_id,
+                          &self->rad))
+        return -1;
+    Py_XSETREF(self->arm, Py_NewRef(arm));
+    Py_XSETREF(self->have, Py_NewRef(have));
+    Py_XSETREF(self->targets, Py_NewRef(targets));
+    Py_XSETREF(self->position, PyUnicode_InternFromString("position"));
+    Py_XSETREF(self->missing_name, PyUnicode_InternFromString("_missing"));
+    Py_XSETREF(self->mode_name, PyUnicode_InternFromString("_mode"));
+    Py_XSETREF(self->one, PyLong_FromLong(1));
+    return self->position && self->missing_name && self->mode_name && self->one ? 0 : -1;
+}
+
+/* 1: taken; 0: not this case (Python answers it); -1: an error */
+static int tt_try(TargetTaker *self, PyObject *bus, PyObject *msg) {
+    static PyObject *s_fd, *s_id, *s_data;
+    if (s_fd == NULL && ((s_fd = PyUnicode_InternFromString("is_fd")) == NULL ||
+                         (s_id = PyUnicode_InternFromString("arbitration_id")) == NULL ||
+                         (s_data = PyUnicode_InternFromString("data")) == NULL))
+        return -1;
+    PyObject *o = PyObject_GetAttr(msg, s_fd);
+    if (o == NULL) return 0;
+    int fd = PyObject_IsTrue(o);
+    Py_DECREF(o);
+    if (fd != 1) return fd < 0 ? -1 : 0;
+    o = PyObject_GetAttr(msg, s_id);
+    if (o == NULL) return 0;
+    long j = PyLong_CheckExact(o) ? PyLong_AsLong(o) - self->first_id : -1;
+    Py_DECREF(o);
+    if (PyErr_Occurred()) { /* an identifier beyond a C long: not a joint's, Python answers it */
+        PyErr_Clear();
+        return 0;
+    }
+    if (j < 0 || j >= N_JOINTS || PyList_GET_SIZE(self->have) != N_JOINTS) return 0;
+    o = PyObject_GetAttr(msg, s_data);
+    if (o == NULL) return 0;
+    Py_buffer v;
+    if (PyObject_GetBuffer(o, &v, PyBUF_SIMPLE) < 0) {
+        Py_DECREF(o);
+        PyErr_Clear();
+        return 0;
+    }
+    float pos32 = 0.0f, torque32 = 0.0f;
+    int sized = v.len == 16;
+    if (sized) {
+        memcpy(&pos32, v.buf, 4);
+        memcpy(&torque32, (char *)v.buf + 8, 4);
+    }
+    PyBuffer_Release(&v);
+    Py_DECREF(o);
+    double pos = pos32, torque = torque32;
+    if (!sized || !isfinite(pos) || !isfinite(torque)) return 0;
+    int had = PyObject_IsTrue(PyList_GET_ITEM(self->have, j));
+    if (had != 0) return had < 0 ? -1 : 0;
+    PyObject *missing = PyObject_GetAttr(bus, self->missing_name);
+    if (missing == NULL) return -1;
+    int more = PyObject_RichCompareBool(missing, self->one, Py_GT);
+    if (more != 1) {
+        Py_DECREF(missing);
+        return more < 0 ? -1 : 0;
+    }
+    PyObject *mode = PyObject_GetAttr(self->arm, self->mode_name);
+    int positional = mode == NULL ? -1 : PyObject_RichCompareBool(mode, self->position, Py_EQ);
+    Py_XDECREF(mode);
+    if (positional != 1) {
+        Py_DECREF(missing);
+        return positional < 0 ? -1 : 0;
+    }
+    PyObject *target = PyFloat_FromDouble(pos * self->rad);
+    PyObject *left = PyNumber_Subtract(missing, self->one);
+    Py_DECREF(missing);
+    int bad = target == NULL || left == NULL || PyList_SetItem(self->targets, j, Py_NewRef(target)) < 0 ||
+              PyList_SetItem(self->have, j, Py_NewRef(Py_True)) < 0 ||
+              PyObject_SetAttr(bus, self->missing_name, left) < 0;
+    Py_XDECREF(target);
+    Py_XDECREF(left);
+    return bad ? -1 : 1;
+}
+
+static PyObject *tt_take(TargetTaker *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "take(bus, msg)");
+        return NULL;
+    }
+    int r = tt_try(self, args[0], args[1]);
+    if (r < 0) return NULL;
+    return PyBool_FromLong(r);
+}
+
+static PyMethodDef tt_methods[] = {
+    {"take", (PyCFunction)(void (*)(void))tt_take, METH_FASTCALL,
+     "take(bus, msg) -> bool: a 0x14 that only sets its joint's target, taken (see the type's comment)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject TargetTakerType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "_native.TargetTaker",
+    .tp_basicsize = sizeof(TargetTaker),
+    .tp_dealloc = (destructor)tt_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "TargetTaker(arm, have, targets, first_id, rad): the period's target-only 0x14 frames, taken",
+    .tp_traverse = (traverseproc)tt_traverse,
+    .tp_clear = (inquiry)tt_clear,
+    .tp_methods = tt_methods,
+    .tp_init = (initproc)tt_init,
+    .tp_new = PyType_GenericNew,
+};
+
 /* ------------------------------------------------------------------------------------------------ position loop */
 
 static int doubles(PyObject *obj, const char *what, Py_buffer *view, int writable) {
@@ -278,15 +428,16 @@ static PyMethodDef native_methods[] = {
 };
 
 static struct PyModuleDef native_module = {
-    PyModuleDef_HEAD_INIT, "_native", "The simulator's compiled part: reply frames and the actuators' loops.", -1,
+    PyModuleDef_HEAD_INIT, "_native", "The simulator's compiled part: reply frames, target commands and the actuators' loops.", -1,
     native_methods,
 };
 
 PyMODINIT_FUNC PyInit__native(void) {
-    if (PyType_Ready(&ValueFramesType) < 0) return NULL;
+    if (PyType_Ready(&ValueFramesType) < 0 || PyType_Ready(&TargetTakerType) < 0) return NULL;
     PyObject *m = PyModule_Create(&native_module);
     if (m == NULL) return NULL;
-    if (PyModule_AddObjectRef(m, "ValueFrames", (PyObject *)&ValueFramesType) < 0) {
+    if (PyModule_AddObjectRef(m, "ValueFrames", (PyObject *)&ValueFramesType) < 0 ||
+        PyModule_AddObjectRef(m, "TargetTaker", (PyObject *)&TargetTakerType) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -46,6 +46,7 @@ _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_fil
 TEMPERATURE = 35.0  # what the simulated actuators report (degC)
 _MODE_NAMES = {P.Mode.POSITION: "position", P.Mode.TORQUE: "torque"}
 _NOTHING: list[can.Message] = []  # shared, never appended to: an answer of no frames
+_NONE_YET = [False] * P.N_JOINTS
 
 
 class KinovaSimBus(can.BusABC):
@@ -79,8 +80,10 @@ class KinovaSimBus(can.BusABC):
         self._const3 = P.fast_frames(P.Command.ALL_VALUES_3, to_host)(zeros, zeros, zeros, zeros)
         self._targets = arm.position_targets
         self._cmd_ids = {P.make_id(P.Command.POSITION_CMD_ALL, P.HOST, a): a - P.JOINT_BASE for a in P.JOINTS}
-        self._have = [False] * P.N_JOINTS  # which joints have their command of this period
+        self._have = [False] * P.N_JOINTS  # which joints have their command of this period (reset in place)
         self._missing = P.N_JOINTS
+        # the compiled first branch of _answer for the five commands of a period that only set a target, or None
+        self._take = native.target_taker(arm, self._have, self._targets, min(self._cmd_ids), _RAD)
         self._rx: collections.deque[can.Message] = collections.deque()
         self._ready = threading.Event()
         self._reasm = P.Reassembler()
@@ -100,7 +103,13 @@ class KinovaSimBus(can.BusABC):
         cap = self.capture
         if cap is not None:
             cap.append(self._stamped(msg, is_rx=False))
-        out = self._answer(msg) if self.faults is None else self._filtered(msg)
+        if self.faults is None:
+            take = self._take
+            if take is not None and take(self, msg):
+                return  # a command that only set its joint's target: nothing to answer yet
+            out = self._answer(msg)
+        else:
+            out = self._filtered(msg)
         if out:
             if cap is not None:
                 for f in out:  # copies: the constant replies are one frame each, reused
@@ -207,7 +216,7 @@ class KinovaSimBus(can.BusABC):
             # a second command of one joint before the period was complete: the host has moved on and a command
             # of the last period was lost. That period passes now, the joint that missed it on its old target;
             # its answers are the ones the lost frame cost.
-            self._have = have = [False] * P.N_JOINTS
+            have[:] = _NONE_YET
             self._missing = P.N_JOINTS
             self.lost_periods += 1
             arm.step()
@@ -219,7 +228,7 @@ class KinovaSimBus(can.BusABC):
         self._missing -= 1
         if self._missing:
             return []
-        self._have = [False] * P.N_JOINTS
+        have[:] = _NONE_YET
         self._missing = P.N_JOINTS
         arm.step()
         return self._replies()

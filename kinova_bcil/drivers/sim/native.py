@@ -125,6 +125,18 @@ def position_loop(native: bool | None = None) -> Callable[..., None] | None:
     return None if module is None else module.position_loop
 
 
+def target_taker(arm: Any, have: list[bool], targets: list[float], first_id: int, rad: float,
+                 native: bool | None = None) -> Callable[[Any, can.Message], bool] | None:
+    """The compiled `take(bus, msg)` for the 0x14 frames of a period that only set a target (see `_native.c`:
+    KinovaSimBus._answer's first branch for them, on the bus's `have` and `_missing`), or None: `_answer` takes
+    them all.
+
+    :param native: True or False to choose; None (default): the compiled one when `enabled()` and it loads
+    """
+    module = load() if (enabled() if native is None else native) else None
+    return None if module is None else module.TargetTaker(arm, have, targets, first_id, rad).take
+
+
 def value_frames(command: P.Command, addresses: Sequence[tuple[int, int]], scales: tuple[float, float, float],
                  native: bool | None = None) -> ValueFrames:
     """A function (timestamp, a, b, c) -> one CAN FD frame of `command` per (src, dst) of `addresses`, frame i with
