@@ -20,6 +20,10 @@ When commands stop, the actuators hold their last target (torque mode falls back
 Pass `capture=[]` to collect every frame that crosses the bus (both directions) for offline decoding. Pass
 `faults=FaultConfig(...)` (or a mapping of its fields) to inject faults (`drivers/sim/faults.py`): they filter
 the frames `_answer` returns; without it the filter is not on the path.
+
+Two hot pieces of a lock-step period have a compiled form (`native.py`, built on first use where a C compiler is):
+the five commands of a period that only set a target, and the six ALL_VALUES_1 replies. The Python code here is
+their reference and the fallback; the two give the same frames and the same run to the bit.
 """
 
 from __future__ import annotations
