@@ -20,6 +20,10 @@ When commands stop, the actuators hold their last target (torque mode falls back
 Pass `capture=[]` to collect every frame that crosses the bus (both directions) for offline decoding. Pass
 `faults=FaultConfig(...)` (or a mapping of its fields) to inject faults (`drivers/sim/faults.py`): they filter
 the frames `_answer` returns; without it the filter is not on the path.
+
+Two hot pieces of a lock-step period have a compiled form (`native.py`, built on first use where a C compiler is):
+the five commands of a period that only set a target, and the six ALL_VALUES_1 replies. The Python code here is
+their reference and the fallback; the two give the same frames and the same run to the bit.
 """
 
 from __future__ import annotations
@@ -33,17 +37,20 @@ import can
 
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.sim import faults as F
-from kinova_bcil.drivers.sim import registry
+from kinova_bcil.drivers.sim import native, registry
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import ProtocolError
 
 _RAD = 3.141592653589793 / 180.0
-_CMD_STRUCT = P.LAYOUTS[P.Command.POSITION_CMD_ALL].struct
+_DEG = 180.0 / 3.141592653589793
+_CMD_UNPACK = P.LAYOUTS[P.Command.POSITION_CMD_ALL].struct.unpack
+_MESSAGE_BYTES = P.MESSAGE_BYTES
 _BUS_KWARGS = {"bitrate", "data_bitrate", "fd", "receive_own_messages", "can_filters", "capture", "interface", "faults"}
 TEMPERATURE = 35.0  # what the simulated actuators report (degC)
 _MODE_NAMES = {P.Mode.POSITION: "position", P.Mode.TORQUE: "torque"}
 _NOTHING: list[can.Message] = []  # shared, never appended to: an answer of no frames
+_NONE_YET = [False] * P.N_JOINTS
 
 
 class KinovaSimBus(can.BusABC):
@@ -66,16 +73,21 @@ class KinovaSimBus(can.BusABC):
         self.arm: SimArm = arm
         if arm.mode == "idle":
             arm.set_mode("position")  # a powered Gen2 actuator holds its position until told otherwise
-        self._reply_enc = [P.fast_encoder(P.Command.ALL_VALUES_1, a, P.HOST) for a in P.JOINTS]
+        to_host = [(a, P.HOST) for a in P.JOINTS]
+        # ALL_VALUES_1 (current, angle deg, speed deg/s, torque Nm) from the arm's arrays: compiled when it can be
+        self._reply_frames = native.value_frames(P.Command.ALL_VALUES_1, to_host, (_DEG, _DEG, 1.0))
         self._pos_enc = [P.fast_encoder(P.Command.POSITION, a, P.HOST) for a in P.JOINTS]
         # ALL_VALUES_2 and _3 carry nothing that changes here (the temperature, zeros): one frame each, reused
         temp_word = (round(TEMPERATURE * 100) & 0xFFFF) << 16
-        self._const2 = [P.fast_encoder(P.Command.ALL_VALUES_2, a, P.HOST)(0, 0, 0, temp_word) for a in P.JOINTS]
-        self._const3 = [P.fast_encoder(P.Command.ALL_VALUES_3, a, P.HOST)(0, 0, 0, 0) for a in P.JOINTS]
+        zeros = [0] * P.N_JOINTS
+        self._const2 = P.fast_frames(P.Command.ALL_VALUES_2, to_host)(zeros, zeros, zeros, [temp_word] * P.N_JOINTS)
+        self._const3 = P.fast_frames(P.Command.ALL_VALUES_3, to_host)(zeros, zeros, zeros, zeros)
         self._targets = arm.position_targets
         self._cmd_ids = {P.make_id(P.Command.POSITION_CMD_ALL, P.HOST, a): a - P.JOINT_BASE for a in P.JOINTS}
-        self._have = [False] * P.N_JOINTS  # which joints have their command of this period
+        self._have = [False] * P.N_JOINTS  # which joints have their command of this period (reset in place)
         self._missing = P.N_JOINTS
+        # the compiled first branch of _answer for the five commands of a period that only set a target, or None
+        self._take = native.target_taker(arm, self._have, self._targets, min(self._cmd_ids), _RAD)
         self._rx: collections.deque[can.Message] = collections.deque()
         self._ready = threading.Event()
         self._reasm = P.Reassembler()
@@ -95,7 +107,13 @@ class KinovaSimBus(can.BusABC):
         cap = self.capture
         if cap is not None:
             cap.append(self._stamped(msg, is_rx=False))
-        out = self._answer(msg) if self.faults is None else self._filtered(msg)
+        if self.faults is None:
+            take = self._take
+            if take is not None and take(self, msg):
+                return  # a command that only set its joint's target: nothing to answer yet
+            out = self._answer(msg)
+        else:
+            out = self._filtered(msg)
         if out:
             if cap is not None:
                 for f in out:  # copies: the constant replies are one frame each, reused
@@ -157,9 +175,10 @@ class KinovaSimBus(can.BusABC):
     def _answer(self, msg: can.Message) -> list[can.Message]:
         """What the six actuators answer to one host frame (possibly nothing yet)."""
         j = self._cmd_ids.get(msg.arbitration_id) if msg.is_fd else None
-        if j is not None and len(msg.data) == P.MESSAGE_BYTES:
+        data = msg.data
+        if j is not None and len(data) == _MESSAGE_BYTES:
             # the cyclic command: decoded here without the generic dispatch (same checks)
-            pos, _, torque, _ = _CMD_STRUCT.unpack_from(msg.data)
+            pos, _, torque, _ = _CMD_UNPACK(data)
             if pos - pos != 0.0 or torque - torque != 0.0:  # NaN or inf: a real actuator ignores the frame
                 self.protocol_errors += 1
                 return []
@@ -201,7 +220,7 @@ class KinovaSimBus(can.BusABC):
             # a second command of one joint before the period was complete: the host has moved on and a command
             # of the last period was lost. That period passes now, the joint that missed it on its old target;
             # its answers are the ones the lost frame cost.
-            self._have = have = [False] * P.N_JOINTS
+            have[:] = _NONE_YET
             self._missing = P.N_JOINTS
             self.lost_periods += 1
             arm.step()
@@ -213,36 +232,29 @@ class KinovaSimBus(can.BusABC):
         self._missing -= 1
         if self._missing:
             return []
-        self._have = [False] * P.N_JOINTS
+        have[:] = _NONE_YET
         self._missing = P.N_JOINTS
         arm.step()
         return self._replies()
 
     def _replies(self) -> list[can.Message]:
         """Every joint's three answers to its 0x14, with the state of this instant."""
-        th, dth, tr = self.arm.wire_values()
         if not self.fd:
+            th, dth, tr = self.arm.wire_values()
             out: list[can.Message] = []
             for j in range(P.N_JOINTS):
                 out += self._out(P.Command.ALL_VALUES_1, None, j, (0.0, th[j], dth[j], tr[j]))
                 out += self._out(P.Command.ALL_VALUES_2, None, j, tuple(struct.unpack("<4I", self._const2[j].data)))
                 out += self._out(P.Command.ALL_VALUES_3, None, j, (0, 0, 0, 0))
             return out
-        now = self.arm.time
-        out = []
-        if not self._extra_ok and self.capture is None:  # filtered out anyway: not even built
-            for j, enc in enumerate(self._reply_enc):
-                frame = enc(0.0, th[j], dth[j], tr[j])
-                frame.timestamp = now
-                out.append(frame)
+        frames = self._reply_frames(self.arm.time, *self.arm.sensor_arrays())
+        if not self._extra_ok and self.capture is None:  # ALL_VALUES_2 and _3 filtered out anyway: not even queued
             if self._reply_ok:
-                self._prefiltered = out  # what the filters let through already: send() need not test it again
-            return out
-        c2, c3 = self._const2, self._const3
-        for j, enc in enumerate(self._reply_enc):
-            frame = enc(0.0, th[j], dth[j], tr[j])
-            frame.timestamp = now
-            out += (frame, c2[j], c3[j])
+                self._prefiltered = frames  # what the filters let through already: send() need not test it again
+            return frames
+        out = []
+        for frame, c2, c3 in zip(frames, self._const2, self._const3, strict=True):
+            out += (frame, c2, c3)
         return out
 
     def _out(self, command: P.Command, enc: Any, j: int, values: tuple[float | int, ...]) -> list[can.Message]:
