@@ -34,6 +34,15 @@ def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path:
     # two seeds are two trainings: different weights from the same demonstrations
     assert (out / "model_seed0" / "best.pt").read_bytes() != (out / "model_seed1" / "best.pt").read_bytes()
     assert (out / "model_il_seed1" / "best.pt").is_file()
+    # each seed's DAgger round: its own policy led its own recordings, and that round's network is what played
+    import h5py
+
+    for seed in (0, 1):
+        with h5py.File(out / f"dagger1_seed{seed}.h5", "r") as f:
+            leader = {f["episodes"][e].attrs["policy"] for e in f["episodes"]}
+        assert leader == {str(out / f"model_seed{seed}" / "best.pt")}
+    assert {x["checkpoint"] for x in runs if x["method"] == "policy"} == {"model_dagger1_seed0/best.pt",
+                                                                          "model_dagger1_seed1/best.pt"}
     assert (out / "evaluate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = (out / "evaluate.md").read_text()
     assert sum(ln.startswith(("| 500 mm |", "| 480 -> 530 mm |", "| 530 -> 480 mm |")) for ln in text.splitlines()) == 9

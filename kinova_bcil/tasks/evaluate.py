@@ -135,6 +135,51 @@ class Pool:
         return out
 
 
+class _Selection:
+    """The demo's checkpoint selection for every seed at once: each candidate epoch plays the selection runs."""
+
+    def __init__(self, pool: Pool, setup: Any, duration: float, window: tuple[float, float],
+                 ref: tuple[float, float], demo: DemoConfig, emit: Emit) -> None:
+        self.pool, self.setup, self.duration, self.window = pool, setup, duration, window
+        self.ref, self.demo, self.emit = ref, demo, emit
+
+    def run(self, dirs: dict[int, Path], selection: dict[int, list[Any]]) -> dict[int, Path]:
+        """The checkpoint each seed plays (its folder's best.pt without a choice); `selection` gets the candidates.
+
+        :param dirs: each seed's model folder"""
+        from kinova_bcil.tasks.demo import Candidate
+
+        d = self.demo
+        plan, epochs = d.selection_runs(), sorted(set(d.select_epochs))
+        if not plan or len(epochs) < 2:
+            return {s: m / "best.pt" for s, m in dirs.items()}
+        sjobs, keys = [], []
+        for s, m in dirs.items():
+            for e in epochs:
+                for name, L, change in plan:
+                    ck = m / f"epoch_{e:03d}.pt"
+                    srun = PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=ck)
+                    sjobs.append((srun, self.setup, s, self.duration, self.window, self.ref, d, {"epoch": e}))
+                    keys.append((s, e))
+        got = self.pool.map(_play_job, sjobs, self.emit, "select")
+        out = {}
+        for s, m in dirs.items():
+            cands = []
+            for e in epochs:
+                mine = [g for g, k in zip(got, keys, strict=True) if k == (s, e)]
+                cands.append(Candidate(
+                    epoch=e, contact_mean=float(np.mean([r["stroke_contact_share"] or 0.0 for r in mine])),
+                    met=sum(r["meets_condition"] for r in mine), runs=len(mine),
+                    excess=int(sum(r["excess_events"] for r in mine)), completed=all(r["completed"] for r in mine),
+                    strokes_mean=float(np.mean([r["strokes"] for r in mine]))))
+            selection[s] = cands
+            best = max(cands, key=Candidate.rank)
+            out[s] = m / f"epoch_{best.epoch:03d}.pt"
+            self.emit(f"      seed {s}: {m.name}/epoch {best.epoch} ({best.met} of {best.runs} selection runs meet "
+                      "the condition)")
+        return out
+
+
 # ---- the pipeline -----------------------------------------------------------------------------------------------
 
 def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit
@@ -197,9 +242,9 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     :raises BcilError: on a bad demos folder, an unknown method or Ray missing
     """
     from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.tasks.demo import Candidate
     from kinova_bcil.tasks.experiment import stroke_window
     from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
+    from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
 
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
@@ -226,37 +271,36 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     pool.map(_train_job, tjobs, emit, "train")
     times["train"] = time.perf_counter() - t0
 
-    # 3. the policy's checkpoint per seed, by the demo's selection runs (never the sweep's conditions)
+    # 3. the policy's checkpoint per seed, by the demo's selection runs (never the sweep's conditions), and the
+    # demo's DAgger rounds per seed: each seed's policy leads its own recordings, then trains anew and is selected
     t0 = time.perf_counter()
     chosen: dict[tuple[str, int], Path] = {(m, s): out / f"{'model' if m == 'policy' else 'model_il'}_seed{s}"
                                            / "best.pt" for m in learned for s in range(cfg.seeds)}
-    selection: dict[int, list[Candidate]] = {}
-    plan = d.selection_runs()
-    epochs = sorted(set(d.select_epochs))
-    if "policy" in learned and plan and len(epochs) > 1:
-        sjobs, keys = [], []
-        for s in range(cfg.seeds):
-            for e in epochs:
-                ck = out / f"model_seed{s}" / f"epoch_{e:03d}.pt"
-                for name, L, change in plan:
-                    srun = PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=ck)
-                    sjobs.append((srun, setup, s, duration, window, ref, d, {"epoch": e}))
-                    keys.append((s, e))
-        emit(f"[3/4] select: {len(sjobs)} runs ({cfg.seeds} seeds x epochs {epochs} x {len(plan)} conditions)")
-        got = pool.map(_play_job, sjobs, emit, "select")
-        for s in range(cfg.seeds):
-            cands = []
-            for e in epochs:
-                mine = [g for g, k in zip(got, keys, strict=True) if k == (s, e)]
-                cands.append(Candidate(
-                    epoch=e, contact_mean=float(np.mean([r["stroke_contact_share"] or 0.0 for r in mine])),
-                    met=sum(r["meets_condition"] for r in mine), runs=len(mine),
-                    excess=int(sum(r["excess_events"] for r in mine)), completed=all(r["completed"] for r in mine),
-                    strokes_mean=float(np.mean([r["strokes"] for r in mine]))))
-            selection[s] = cands
-            best = max(cands, key=Candidate.rank)
-            chosen[("policy", s)] = out / f"model_seed{s}" / f"epoch_{best.epoch:03d}.pt"
-            emit(f"      seed {s}: epoch {best.epoch} ({best.met} of {best.runs} selection runs meet the condition)")
+    selection: dict[int, list[Any]] = {}  # each seed's candidates (tasks.demo.Candidate) of its last selection
+    if "policy" in learned:
+        sel = _Selection(pool, setup, duration, window, ref, d, emit)
+        dirs = {s: out / f"model_seed{s}" for s in range(cfg.seeds)}
+        emit(f"[3/4] select: {cfg.seeds} seeds x epochs {sorted(set(d.select_epochs))} x "
+             f"{len(d.selection_runs())} conditions" + (f", then {d.dagger_rounds} DAgger round(s)"
+                                                       if d.dagger_rounds else ""))
+        picked = sel.run(dirs, selection)
+        seed_files = {s: [str(f) for f in files] for s in range(cfg.seeds)}
+        for r in range(1, d.dagger_rounds + 1):
+            n = d.dagger_episodes or d.n_demos
+            dl = spread_lengths(n, *d.demo_lengths)
+            dops = demo_operators(n, d.seed + 100 * r, d.operator, d.posture_clearance)
+            rjobs = []
+            for s in range(cfg.seeds):
+                path = out / f"dagger{r}_seed{s}.h5"
+                path.unlink(missing_ok=True)  # this command's own output from an earlier run
+                rjobs.append((RecordJob(path, dl, dops, setup, d.seed, None, (picked[s], d.dagger_share)),))
+                seed_files[s].append(str(path))
+            pool.map(_record_job, rjobs, emit, f"DAgger {r} record")
+            dirs = {s: out / f"model_dagger{r}_seed{s}" for s in range(cfg.seeds)}
+            pool.map(_train_job, [("policy", s, seed_files[s], str(dirs[s]), d) for s in range(cfg.seeds)], emit,
+                     f"DAgger {r} train")
+            picked = sel.run(dirs, selection)
+        chosen.update({("policy", s): ck for s, ck in picked.items()})
     times["select"] = time.perf_counter() - t0
 
     # 4. the sweep
@@ -279,7 +323,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
                 else:
                     run = PlayRun(f"{m} {name}", "policy" if m == "policy" else "il", L, change,
                                   checkpoint=chosen[(m, s)])
-                    extra["checkpoint"] = chosen[(m, s)].name
+                    extra["checkpoint"] = f"{chosen[(m, s)].parent.name}/{chosen[(m, s)].name}"
                 pjobs.append((run, setup, s, duration, window, ref, d, extra))
     emit(f"[4/4] play: {len(pjobs)} runs ({len(cfg.methods)} methods x {cfg.seeds} seeds x {len(conds)} conditions)")
     runs = pool.map(_play_job, pjobs, emit, "play")
