@@ -160,7 +160,10 @@ def test_resume_refuses_options_that_contradict_the_checkpoint(data: Path, tmp_p
 def test_ctrl_c_in_train_does_not_speak_of_arms(data: Path, tmp_path: Path) -> None:
     p = subprocess.Popen([sys.executable, "-m", "kinova_bcil.cli.main", "train", str(data), "--out",
                           str(tmp_path / "m"), *TINY[2:], "--epochs", "100000", "--patience", "100000"],
-                         env=_env(), stderr=subprocess.PIPE, text=True)
+                         env=_env(), stderr=subprocess.PIPE, text=True,
+                         # a shell without job control starts background jobs with SIGINT ignored, and Python
+                         # then never raises KeyboardInterrupt: give the child the default a terminal gives
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert p.stderr is not None
     for line in p.stderr:
         if line.startswith("epoch 1/"):
