@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import warnings
 from pathlib import Path
 
 
@@ -29,11 +28,9 @@ def main() -> int:
     ap.add_argument("--seed-offset", type=int, default=100)
     a = ap.parse_args()
 
-    from kinova_bcil.config import CalibrationConfig, TransportConfig, default_arm, default_loop, load_yaml, paper_gains
-    from kinova_bcil.learning.policy import Policy
+    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
     from kinova_bcil.tasks.demo.config import DemoConfig
-    from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
-    from kinova_bcil.tasks.record import RecordPlan, record_simulated
+    from kinova_bcil.tasks.demo.workers import RecordJob, record_job
     from kinova_bcil.tasks.session import ControlSetup
 
     if not (a.demos / "calibration.yaml").is_file():
@@ -48,22 +45,11 @@ def main() -> int:
     cfg = DemoConfig()
     cal = load_yaml(a.demos / "calibration.yaml", CalibrationConfig)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
-    seed = cfg.seed + a.seed_offset
-    ops = demo_operators(a.episodes, seed, cfg.operator, cfg.posture_clearance)
-    lengths = spread_lengths(a.episodes, *cfg.demo_lengths)
-    policy = Policy.load(a.policy, backend="fast", deferred=True)
-    plan = RecordPlan(out=a.out, episodes=a.episodes, mop_lengths=lengths, seed=seed, operators=ops,
-                      shared=(policy, a.share, str(a.policy)))
+    lengths, ops = cfg.demonstrations(a.seed_offset, a.episodes)
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
-        record_simulated(
-            plan, setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
-            on_done=lambda r: print(
-                f"{r.name}: mop {r.mop_length:.3f} m, {r.samples} samples, completed {r.completed}, pad on desk "
-                f"{100 * r.contact_share:.0f}%, |theta_m - theta_s| RMS max {1000 * r.rms_error_max:.1f} mrad, "
-                f"{r.stats.get('realtime_factor', 0):.1f}x real time", flush=True),
-        )
+    # the demo's own DAgger recording, into one file: the same operators, lengths and policy loading
+    record_job(RecordJob(a.out, lengths, ops, setup, cfg.seed + a.seed_offset, None, (a.policy, a.share)),
+               lambda line: print(line, flush=True))
     return 0
 
 

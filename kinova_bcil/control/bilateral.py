@@ -142,6 +142,18 @@ class BilateralController:
         # four_channel() with J Kp, J Kd premultiplied; tau_sum = tau_m + tau_s is shared by both sides.
         return self._jkp * (th_other - th_self) + self._jkd * (dth_other - dth_self) - self.kf * tau_sum
 
+    def _both(self, theta_m: Array, dtheta_m: Array, tau_m: Array, theta_s: Array, dtheta_s: Array, tau_s: Array
+              ) -> tuple[Array, Array, Array]:
+        """Both arms' theta, tau and dtheta as (2, 6) blocks, row 0 the master's, the pseudo-derivative stepped.
+
+        The blocks are fresh each cycle, so the rows handed out may be kept; the pseudo-derivative runs even when
+        the arm's velocity is used, so switching source is bumpless."""
+        th = np.array((theta_m, theta_s), dtype=np.float64)
+        t = np.array((tau_m, tau_s), dtype=np.float64)
+        v = self._pd.step(th)
+        dth = v.copy() if self.velocity_source == "pseudo" else np.array((dtheta_m, dtheta_s), dtype=np.float64)
+        return th, t, dth
+
     def step(
         self,
         theta_m: Array,
@@ -152,11 +164,7 @@ class BilateralController:
         tau_s: Array,
     ) -> BilateralOutput:
         """One control period of teleoperation (eq. (2)-(3) and the output stages), from both arms' responses."""
-        # (2, 6) blocks, row 0 the master: fresh each cycle, so the rows handed out may be kept
-        th = np.array((theta_m, theta_s), dtype=np.float64)
-        t = np.array((tau_m, tau_s), dtype=np.float64)
-        v = self._pd.step(th)  # runs even when the arm's velocity is used, so switching source is bumpless
-        dth = v.copy() if self.velocity_source == "pseudo" else np.array((dtheta_m, dtheta_s), dtype=np.float64)
+        th, t, dth = self._both(theta_m, dtheta_m, tau_m, theta_s, dtheta_s, tau_s)
         th_m, th_s, dth_m, dth_s, t_m, t_s = th[0], th[1], dth[0], dth[1], t[0], t[1]
         # the slave's position and velocity terms are the master's negated, exactly (IEEE negation and rounding
         # are symmetric), so eq. (2)-(3) cost one evaluation of them instead of two
@@ -195,10 +203,7 @@ class BilateralController:
         :param share: the prediction's share in the slave's reference, 0 to 1.
         :returns: as `step`; res_m is the real master's response (the label), res_s the slave's.
         """
-        th = np.array((theta_m, theta_s), dtype=np.float64)
-        t = np.array((tau_m, tau_s), dtype=np.float64)
-        v = self._pd.step(th)
-        dth = v.copy() if self.velocity_source == "pseudo" else np.array((dtheta_m, dtheta_s), dtype=np.float64)
+        th, t, dth = self._both(theta_m, dtheta_m, tau_m, theta_s, dtheta_s, tau_s)
         th_m, th_s, dth_m, dth_s, t_m, t_s = th[0], th[1], dth[0], dth[1], t[0], t[1]
         tau_ref = np.empty((2, N_JOINTS))
         tau_ref[0] = self._law(th_m, dth_m, th_s, dth_s, t_m + t_s)

@@ -197,14 +197,12 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
         emit(f"[1/4] demonstrations: {len(files)} file(s) and the calibration of {demos}")
         return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
     from kinova_bcil.tasks.demo.pipeline import identify
-    from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
 
     d = cfg.demo
     emit(f"[1/4] identify and record {d.n_demos} demonstrations")
     cal = identify(out, d, emit)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
-    lengths = spread_lengths(d.n_demos, *d.demo_lengths)
-    ops = demo_operators(d.n_demos, d.seed, d.operator, d.posture_clearance)
+    lengths, ops = d.demonstrations()
     w = min(cfg.workers, d.n_demos)
     files = [out / f"demos_{k}.h5" for k in range(w)]
     for f in files:
@@ -244,7 +242,6 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.experiment import stroke_window
     from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
-    from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
 
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
@@ -286,9 +283,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
         picked = sel.run(dirs, selection)
         seed_files = {s: [str(f) for f in files] for s in range(cfg.seeds)}
         for r in range(1, d.dagger_rounds + 1):
-            n = d.dagger_episodes or d.n_demos
-            dl = spread_lengths(n, *d.demo_lengths)
-            dops = demo_operators(n, d.seed + 100 * r, d.operator, d.posture_clearance)
+            dl, dops = d.dagger_demonstrations(r)
             rjobs = []
             for s in range(cfg.seeds):
                 path = out / f"dagger{r}_seed{s}.h5"

@@ -154,8 +154,9 @@ def run_teleop(
     :returns: the runner's result.
     :raises SafetyError: a bound was crossed (the arms are stopped first)."""
     with open_arms([master, slave], setup) as arms:
-        cycle: TeleopCycle = TeleopCycle(setup.controller(), extras)
-        if shared is not None:
+        if shared is None:
+            cycle = TeleopCycle(setup.controller(), extras)
+        else:
             track = PredictionTrack(setup.loop.decimation, predictor=shared[0], limits=arm_limits(setup.arm))
             cycle = SharedCycle(setup.controller(), track, shared[1], extras)
         runner = Runner(arms, cycle, setup.loop, realtime=realtime, listeners=[ForceGuard(), *listeners])

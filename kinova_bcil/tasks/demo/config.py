@@ -6,7 +6,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.tasks.metrics import PlayCondition
-from kinova_bcil.tasks.mopping import MOP_RANGE
+from kinova_bcil.tasks.mopping import MOP_RANGE, demo_operators, spread_lengths
 from kinova_bcil.tasks.operator import OperatorConfig
 
 
@@ -103,6 +103,17 @@ class DemoConfig(BaseModel):
         default=2, ge=1, le=8,
         description="simulator processes for the record and play stages: lock-step episodes are independent (1)",
     )
+
+    def demonstrations(self, seed_offset: int = 0, n: int | None = None) -> tuple[list[float], list[OperatorConfig]]:
+        """The mop length (m) and the operator of each of n demonstrations (None: n_demos), spread over demo_lengths
+        and drawn from seed + seed_offset (`tasks.mopping.demo_operators`)."""
+        k = self.n_demos if n is None else n
+        return (spread_lengths(k, *self.demo_lengths),
+                demo_operators(k, self.seed + seed_offset, self.operator, self.posture_clearance))
+
+    def dagger_demonstrations(self, round_: int) -> tuple[list[float], list[OperatorConfig]]:
+        """DAgger round `round_`'s demonstrations: dagger_episodes of them, operators drawn from seed + 100 round."""
+        return self.demonstrations(100 * round_, self.dagger_episodes)
 
     def condition(self) -> PlayCondition:
         """The play condition the selection runs and the reported runs are judged by."""

@@ -37,7 +37,6 @@ from kinova_bcil.tasks.demo.workers import (
     where,
 )
 from kinova_bcil.tasks.experiment import PlayReport, stroke_window
-from kinova_bcil.tasks.mopping import demo_operators, spread_lengths
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.record import EpisodeReport
 from kinova_bcil.tasks.session import ControlSetup
@@ -66,8 +65,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     setup = ControlSetup(paper_gains(), calibration, loop, arm)
 
     # 2. record ------------------------------------------------------------------------------------------------
-    lengths = spread_lengths(cfg.n_demos, *cfg.demo_lengths)
-    operators = demo_operators(cfg.n_demos, cfg.seed, cfg.operator, cfg.posture_clearance)
+    lengths, operators = cfg.demonstrations()
     workers = min(cfg.workers, cfg.n_demos)
     emit(f"[2/5] record: {cfg.n_demos} demonstrations, mop {lengths[0]:.3f}-{lengths[-1]:.3f} m, "
          f"{workers} simulator process(es)")
@@ -113,12 +111,11 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     policy_path = select(model_dir, cfg, res, setup, duration, window, emit)
     train_files = list(demo_files)
     for r in range(1, cfg.dagger_rounds + 1):
-        n = cfg.dagger_episodes or cfg.n_demos
+        dl, dops = cfg.dagger_demonstrations(r)
+        n = len(dl)
         emit(f"      DAgger round {r}: {n} demonstrations with {policy_path.parent.name}/{policy_path.name} leading "
              f"{100 * cfg.dagger_share:.0f}% of the slave's reference")
         t0 = time.perf_counter()
-        dl = spread_lengths(n, *cfg.demo_lengths)
-        dops = demo_operators(n, cfg.seed + 100 * r, cfg.operator, cfg.posture_clearance)
         files, _, dreports = record(out, f"dagger{r}", dl, dops, setup, cfg, None, (policy_path, cfg.dagger_share),
                                     emit)
         res.stage_times[f"DAgger {r}: record"] = time.perf_counter() - t0

@@ -12,7 +12,7 @@ import contextvars
 import multiprocessing as mp
 import queue
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -88,22 +88,33 @@ class PlayJob:
         return len(self.runs)
 
 
+def _policy(checkpoint: Path) -> Any:
+    """A checkpoint as the demo plays it: the fast backend, its recurrent half deferred to the next cycle."""
+    from kinova_bcil.learning.policy import Policy
+
+    return Policy.load(checkpoint, backend="fast", deferred=True)
+
+
+@contextlib.contextmanager
+def _no_range_warnings() -> Iterator[None]:
+    """Without the policy's warning (once a run) that its input left the training range: the runs count it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
+        yield
+
+
 def record_job(job: RecordJob, emit: Emit) -> list[Any]:
     """Record a share of the demonstrations; one line per finished episode."""
     from kinova_bcil.tasks.record import RecordPlan, record_simulated
 
     shared = None
     if job.shared is not None:
-        from kinova_bcil.learning.policy import Policy
-
         ck, share = job.shared
-        shared = (Policy.load(ck, backend="fast", deferred=True), share, str(ck))
+        shared = (_policy(ck), share, str(ck))
     plan = RecordPlan(out=job.path, episodes=len(job.lengths), mop_lengths=job.lengths, duration=None,
                       seed=job.seed, resume=False, realtime=False, operators=job.operators,
                       slave_push=job.slave_push, shared=shared)
-    with warnings.catch_warnings():
-        # a leading policy warns when its input leaves the training range; DAgger goes there on purpose
-        warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
+    with _no_range_warnings():  # DAgger leads the slave where the policy's inputs leave the range on purpose
         return record_simulated(
             plan, job.setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
             on_done=lambda r: emit(
@@ -115,19 +126,15 @@ def record_job(job: RecordJob, emit: Emit) -> list[Any]:
 
 def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
     """Play a share of the runs, each the next episode of job.path; one line per finished run."""
-    from kinova_bcil.learning.policy import Policy
     from kinova_bcil.recording.writer import RecordingFile
 
     out: list[PlayReport] = []
     with contextlib.ExitStack() as stack:
         rec = stack.enter_context(RecordingFile(job.path)) if job.path is not None else None
         for run in job.runs:
-            policy = (Policy.load(run.checkpoint, backend="fast", deferred=True)
-                      if run.checkpoint is not None else None)
-            with warnings.catch_warnings():
-                # the policy warns once per run when its input leaves the training range; the count goes into the
-                # run's line and the report instead of a warning per run on the console
-                warnings.filterwarnings("ignore", message="policy input channel", category=RuntimeWarning)
+            policy = _policy(run.checkpoint) if run.checkpoint is not None else None
+            # the count of out-of-range inputs goes into the run's line and the report instead
+            with _no_range_warnings():
                 pr = play_run(job.setup, run.mop_length, job.duration, predictor=policy, replay=run.replay,
                               change=run.change, label=run.label, window=job.window,
                               video=clip(job.path, run.label, job.window, run.change, job.duration),
