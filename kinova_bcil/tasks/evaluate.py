@@ -3,10 +3,11 @@
 On one set of demonstrations it trains K seeds of the policy and of the conventional-IL baseline, chooses each
 policy's checkpoint by the demo's closed-loop selection runs, then plays every method and seed at a sweep of mop
 lengths and at length changes both ways; motion copying replays, per "seed", another demonstration made at a
-different length. Every training and every run is an independent job, run on a standard process pool
-(concurrent.futures) or, with `ray_address`, on a Ray cluster. The result: evaluate.json (every run's figures, as
-the demo's metrics.json), evaluate.md (per condition and method, mean and range over seeds) and a figure of success
-against mop length.
+different length. Every training and every run is a job, run on a standard process pool (concurrent.futures) or,
+with `ray_address`, on a Ray cluster; the jobs that depend on each other (a seed's training, its selection, its
+DAgger rounds, its runs) form a chain, and the chains run side by side (`tasks.schedule`). The result:
+evaluate.json (every run's figures, as the demo's metrics.json), evaluate.md (per condition and method, mean and
+range over seeds) and a figure of success against mop length.
 """
 
 from __future__ import annotations
@@ -14,8 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Generator, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ from kinova_bcil.errors import BcilError
 from kinova_bcil.fileio import atomic_write_text
 from kinova_bcil.tasks.demo import DemoConfig
 from kinova_bcil.tasks.demo.workers import PlayRun, RecordJob, record_job
+from kinova_bcil.tasks.schedule import Chain, Pool, Step
 
 Emit = Callable[[str], None]
 METHODS = ("policy", "motion copying", "conventional IL")
@@ -93,91 +94,52 @@ def _play_job(run: PlayRun, setup: Any, seed: int, duration: float, window: tupl
     return run_entry(pr, "evaluate", seed, demo.condition(), ref, **extra)
 
 
-class Pool:
-    """Independent jobs on a local process pool or on a Ray cluster; results in submission order."""
-
-    def __init__(self, workers: int, ray_address: str | None = None) -> None:
-        self.ray = None
-        self.workers = workers
-        if ray_address is not None:
-            try:
-                import ray
-            except ImportError:
-                raise BcilError("--ray needs Ray: pip install 'kinova-bcil[ray]'") from None
-            ray.init(address=ray_address, ignore_reinit_error=True)
-            self.ray = ray
-
-    def map(self, fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], emit: Emit, what: str) -> list[Any]:
-        t0 = time.perf_counter()
-        out: list[Any] = [None] * len(jobs)
-        if self.ray is not None:
-            remote = self.ray.remote(fn)
-            refs = [remote.remote(*j) for j in jobs]
-            pending = list(refs)
-            while pending:
-                done, pending = self.ray.wait(pending, num_returns=1)
-                out[refs.index(done[0])] = self.ray.get(done[0])
-                emit(f"      {what}: {len(jobs) - len(pending)} of {len(jobs)} ({time.perf_counter() - t0:.0f} s)")
-            return out
-        import multiprocessing as mp
-
-        # spawned: each simulator process starts with a fresh registry and no inherited locks
-        from concurrent.futures.process import BrokenProcessPool
-
-        try:
-            with ProcessPoolExecutor(min(self.workers, len(jobs)) or 1, mp_context=mp.get_context("spawn")) as ex:
-                futs = {ex.submit(fn, *j): i for i, j in enumerate(jobs)}
-                for n, f in enumerate(as_completed(futs), 1):
-                    out[futs[f]] = f.result()
-                    emit(f"      {what}: {n} of {len(jobs)} ({time.perf_counter() - t0:.0f} s)")
-        except BrokenProcessPool:
-            raise BcilError(f"{what}: a worker process died (killed, or out of memory)") from None
-        return out
+# estimated seconds of one job on one core (a 4 x 200 training on the demo's 15 demonstrations, a 58 s run, one
+# recorded episode): only the order in which ready jobs start depends on them
+TRAIN_COST, PLAY_COST, RECORD_COST = 500.0, 8.0, 15.0
 
 
 class _Selection:
-    """The demo's checkpoint selection for every seed at once: each candidate epoch plays the selection runs."""
+    """The demo's checkpoint selection for one seed: each candidate epoch plays the selection runs."""
 
-    def __init__(self, pool: Pool, setup: Any, duration: float, window: tuple[float, float],
-                 ref: tuple[float, float], demo: DemoConfig, emit: Emit) -> None:
-        self.pool, self.setup, self.duration, self.window = pool, setup, duration, window
-        self.ref, self.demo, self.emit = ref, demo, emit
+    def __init__(self, setup: Any, duration: float, window: tuple[float, float], ref: tuple[float, float],
+                 demo: DemoConfig, emit: Emit) -> None:
+        self.setup, self.duration, self.window, self.ref = setup, duration, window, ref
+        self.demo, self.emit = demo, emit
+        self.candidates: dict[int, list[Any]] = {}  # each seed's candidates (tasks.demo.Candidate), last selection
 
-    def run(self, dirs: dict[int, Path], selection: dict[int, list[Any]]) -> dict[int, Path]:
-        """The checkpoint each seed plays (its folder's best.pt without a choice); `selection` gets the candidates.
+    def select(self, s: int, m: Path, rest: float) -> Generator[Step, list[Any], Path]:
+        """The checkpoint seed s plays from model folder m (its best.pt without a choice to make).
 
-        :param dirs: each seed's model folder"""
+        :param rest: estimated seconds of the seed's work after the selection"""
         from kinova_bcil.tasks.demo import Candidate
+        from kinova_bcil.tasks.demo.analysis import nan0
 
         d = self.demo
         plan, epochs = d.selection_runs(), sorted(set(d.select_epochs))
         if not plan or len(epochs) < 2:
-            return {s: m / "best.pt" for s, m in dirs.items()}
-        sjobs, keys = [], []
-        for s, m in dirs.items():
-            for e in epochs:
-                for name, L, change in plan:
-                    ck = m / f"epoch_{e:03d}.pt"
-                    srun = PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=ck)
-                    sjobs.append((srun, self.setup, s, self.duration, self.window, self.ref, d, {"epoch": e}))
-                    keys.append((s, e))
-        got = self.pool.map(_play_job, sjobs, self.emit, "select")
-        out = {}
-        for s, m in dirs.items():
-            cands = []
-            for e in epochs:
-                mine = [g for g, k in zip(got, keys, strict=True) if k == (s, e)]
-                cands.append(Candidate(
-                    epoch=e, contact_mean=float(np.mean([r["stroke_contact_share"] or 0.0 for r in mine])),
-                    met=sum(r["meets_condition"] for r in mine), runs=len(mine),
-                    excess=int(sum(r["excess_events"] for r in mine)), completed=all(r["completed"] for r in mine),
-                    strokes_mean=float(np.mean([r["strokes"] for r in mine]))))
-            selection[s] = cands
-            best = max(cands, key=Candidate.rank)
-            out[s] = m / f"epoch_{best.epoch:03d}.pt"
-            self.emit(f"      seed {s}: {m.name}/epoch {best.epoch} ({best.met} of {best.runs} selection runs meet "
-                      "the condition)")
-        return out
+            return m / "best.pt"
+        jobs, keys = [], []
+        for e in epochs:
+            for name, L, change in plan:
+                srun = PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=m / f"epoch_{e:03d}.pt")
+                jobs.append((srun, self.setup, s, self.duration, self.window, self.ref, d, {"epoch": e}))
+                keys.append(e)
+        got = yield Step(_play_job, jobs, f"seed {s}: select {m.name}", "select", PLAY_COST, rest)
+        cands = []
+        for e in epochs:
+            mine = [g for g, k in zip(got, keys, strict=True) if k == e]
+            cands.append(Candidate(
+                # a run without a stroke has no contact share; it counts as 0, as in the demo's selection
+                epoch=e, contact_mean=float(np.mean([nan0(r["stroke_contact_share"]) for r in mine])),
+                met=sum(r["meets_condition"] for r in mine), runs=len(mine),
+                excess=int(sum(r["excess_events"] for r in mine)), completed=all(r["completed"] for r in mine),
+                strokes_mean=float(np.mean([r["strokes"] for r in mine]))))
+        self.candidates[s] = cands
+        best = max(cands, key=Candidate.rank)
+        self.emit(f"      seed {s}: {m.name}/epoch {best.epoch} ({best.met} of {best.runs} selection runs meet the "
+                  "condition)")
+        return m / f"epoch_{best.epoch:03d}.pt"
 
 
 # ---- the pipeline -----------------------------------------------------------------------------------------------
@@ -194,12 +156,12 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
         if not files or not cal_file.is_file():
             raise BcilError(f"{demos}: not a demo report folder (needs calibration.yaml and demos*.h5)")
         cal = load_yaml(cal_file, CalibrationConfig)
-        emit(f"[1/4] demonstrations: {len(files)} file(s) and the calibration of {demos}")
+        emit(f"[1/3] demonstrations: {len(files)} file(s) and the calibration of {demos}")
         return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
     from kinova_bcil.tasks.demo.pipeline import identify
 
     d = cfg.demo
-    emit(f"[1/4] identify and record {d.n_demos} demonstrations")
+    emit(f"[1/3] identify and record {d.n_demos} demonstrations")
     cal = identify(out, d, emit)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
     lengths, ops = d.demonstrations()
@@ -234,20 +196,27 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
                  emit: Emit = print) -> dict[str, Any]:
     """Train cfg.seeds seeds, play every method, seed and condition, write evaluate.json / .md / .png into out.
 
+    Each seed's policy is a chain of jobs (train, select, the DAgger rounds' record, train and select, play), as is
+    each seed's conventional IL (train, play) and motion copying (play); the chains run side by side.
+
     :param demos: a `bcil demo` report folder whose calibration and demonstrations to use; None records anew
     :param ray_address: a Ray cluster to run the jobs on (the `ray` extra); None: a local process pool
     :returns: the document written to evaluate.json
     :raises BcilError: on a bad demos folder, an unknown method or Ray missing
     """
-    from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.tasks.experiment import stroke_window
-    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
-
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
         raise BcilError(f"unknown method(s) {bad}: choose from {list(METHODS)}")
     out.mkdir(parents=True, exist_ok=True)
-    pool = Pool(cfg.workers, ray_address)
+    with Pool(cfg.workers, ray_address) as pool:
+        return _evaluate(out, cfg, demos, pool, emit)
+
+
+def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit) -> dict[str, Any]:
+    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.tasks.experiment import stroke_window
+    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
+
     t_all = time.perf_counter()
     times: dict[str, float] = {}
     setup, files = _demonstrations(out, cfg, demos, pool, emit)
@@ -258,83 +227,93 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in eps]
     ref = reference_strokes(demo_strokes)
     cond = d.condition()
-
-    # 2. train K seeds of each learned method
-    t0 = time.perf_counter()
-    learned = [m for m in cfg.methods if m != "motion copying"]
-    tjobs = [(m, s, [str(f) for f in files], str(out / f"{'model' if m == 'policy' else 'model_il'}_seed{s}"), d)
-             for m in learned for s in range(cfg.seeds)]
-    emit(f"[2/4] train: {len(tjobs)} networks ({', '.join(learned)} x {cfg.seeds} seeds)")
-    pool.map(_train_job, tjobs, emit, "train")
-    times["train"] = time.perf_counter() - t0
-
-    # 3. the policy's checkpoint per seed, by the demo's selection runs (never the sweep's conditions), and the
-    # demo's DAgger rounds per seed: each seed's policy leads its own recordings, then trains anew and is selected
-    t0 = time.perf_counter()
-    chosen: dict[tuple[str, int], Path] = {(m, s): out / f"{'model' if m == 'policy' else 'model_il'}_seed{s}"
-                                           / "best.pt" for m in learned for s in range(cfg.seeds)}
-    selection: dict[int, list[Any]] = {}  # each seed's candidates (tasks.demo.Candidate) of its last selection
-    if "policy" in learned:
-        sel = _Selection(pool, setup, duration, window, ref, d, emit)
-        dirs = {s: out / f"model_seed{s}" for s in range(cfg.seeds)}
-        emit(f"[3/4] select: {cfg.seeds} seeds x epochs {sorted(set(d.select_epochs))} x "
-             f"{len(d.selection_runs())} conditions" + (f", then {d.dagger_rounds} DAgger round(s)"
-                                                       if d.dagger_rounds else ""))
-        picked = sel.run(dirs, selection)
-        seed_files = {s: [str(f) for f in files] for s in range(cfg.seeds)}
-        for r in range(1, d.dagger_rounds + 1):
-            dl, dops = d.dagger_demonstrations(r)
-            rjobs = []
-            for s in range(cfg.seeds):
-                path = out / f"dagger{r}_seed{s}.h5"
-                path.unlink(missing_ok=True)  # this command's own output from an earlier run
-                rjobs.append((RecordJob(path, dl, dops, setup, d.seed, None, (picked[s], d.dagger_share)),))
-                seed_files[s].append(str(path))
-            pool.map(_record_job, rjobs, emit, f"DAgger {r} record")
-            dirs = {s: out / f"model_dagger{r}_seed{s}" for s in range(cfg.seeds)}
-            pool.map(_train_job, [("policy", s, seed_files[s], str(dirs[s]), d) for s in range(cfg.seeds)], emit,
-                     f"DAgger {r} train")
-            picked = sel.run(dirs, selection)
-        chosen.update({("policy", s): ck for s, ck in picked.items()})
-    times["select"] = time.perf_counter() - t0
-
-    # 4. the sweep
-    t0 = time.perf_counter()
     conds = _conditions(cfg)
     demo_lengths = [float(ep.mop_length) for ep in eps]
-    pjobs = []
-    for m in cfg.methods:
-        for s in range(cfg.seeds):
-            for name, L, change in conds:
-                extra: dict[str, Any] = {"condition": name}
-                run: PlayRun
-                if m == "motion copying":
-                    k = _other_demo(demo_lengths, L, s)
-                    ep = eps[k]
-                    label = f"motion copying {name} (replays a demonstration at {1000 * demo_lengths[k]:.0f} mm)"
-                    run = PlayRun(label, "baseline", L, change,
-                                  replay=(ep.master.theta, ep.master.dtheta, ep.master.tau))
-                    extra["replays"] = demo_lengths[k]
-                else:
-                    run = PlayRun(f"{m} {name}", "policy" if m == "policy" else "il", L, change,
-                                  checkpoint=chosen[(m, s)])
-                    extra["checkpoint"] = f"{chosen[(m, s)].parent.name}/{chosen[(m, s)].name}"
-                pjobs.append((run, setup, s, duration, window, ref, d, extra))
-    emit(f"[4/4] play: {len(pjobs)} runs ({len(cfg.methods)} methods x {cfg.seeds} seeds x {len(conds)} conditions)")
-    runs = pool.map(_play_job, pjobs, emit, "play")
-    times["play"] = time.perf_counter() - t0
+    names = [str(f) for f in files]
+
+    def sweep(m: str, s: int, checkpoint: Path | None) -> list[tuple[Any, ...]]:
+        jobs = []
+        for name, L, change in conds:
+            extra: dict[str, Any] = {"condition": name}
+            run: PlayRun
+            if m == "motion copying":
+                k = _other_demo(demo_lengths, L, s)
+                ep = eps[k]
+                label = f"motion copying {name} (replays a demonstration at {1000 * demo_lengths[k]:.0f} mm)"
+                run = PlayRun(label, "baseline", L, change, replay=(ep.master.theta, ep.master.dtheta, ep.master.tau))
+                extra["replays"] = demo_lengths[k]
+            else:
+                assert checkpoint is not None
+                run = PlayRun(f"{m} {name}", "policy" if m == "policy" else "il", L, change, checkpoint=checkpoint)
+                extra["checkpoint"] = f"{checkpoint.parent.name}/{checkpoint.name}"
+            jobs.append((run, setup, s, duration, window, ref, d, extra))
+        return jobs
+
+    sel = _Selection(setup, duration, window, ref, d, emit)
+
+    def policy(s: int) -> Chain:
+        # the demo's selection (never on the sweep's conditions), then its DAgger rounds: this seed's policy leads
+        # its own recordings, the network trains anew on everything and is selected again
+        rounds = range(1, d.dagger_rounds + 1)
+        dl, dops = d.dagger_demonstrations(1) if d.dagger_rounds else ([], [])
+        costs = [TRAIN_COST, PLAY_COST]
+        for r in rounds:
+            costs += [RECORD_COST * len(dl), TRAIN_COST * (1 + r * len(dl) / max(d.n_demos, 1)), PLAY_COST]
+        costs.append(PLAY_COST)
+        rest = [sum(costs[i + 1:]) for i in range(len(costs))]
+        m = out / f"model_seed{s}"
+        yield Step(_train_job, [("policy", s, names, str(m), d)], f"seed {s}: train policy", "train", costs[0],
+                   rest[0])
+        picked = yield from sel.select(s, m, rest[1])
+        mine = list(names)
+        for r in rounds:
+            dl, dops = d.dagger_demonstrations(r)
+            path = out / f"dagger{r}_seed{s}.h5"
+            path.unlink(missing_ok=True)  # this command's own output from an earlier run
+            i = 3 * r - 1
+            yield Step(_record_job, [(RecordJob(path, dl, dops, setup, d.seed, None, (picked, d.dagger_share)),)],
+                       f"seed {s}: DAgger {r} record", "DAgger record", costs[i], rest[i])
+            mine.append(str(path))
+            m = out / f"model_dagger{r}_seed{s}"
+            yield Step(_train_job, [("policy", s, list(mine), str(m), d)], f"seed {s}: DAgger {r} train",
+                       "DAgger train", costs[i + 1], rest[i + 1])
+            picked = yield from sel.select(s, m, rest[i + 2])
+        return picked, (yield Step(_play_job, sweep("policy", s, picked), f"seed {s}: play policy", "play",
+                                   PLAY_COST))
+
+    def il(s: int) -> Chain:
+        m = out / f"model_il_seed{s}"
+        yield Step(_train_job, [("conventional IL", s, names, str(m), d)], f"seed {s}: train conventional IL",
+                   "train", TRAIN_COST, PLAY_COST)
+        return m / "best.pt", (yield Step(_play_job, sweep("conventional IL", s, m / "best.pt"),
+                                          f"seed {s}: play conventional IL", "play", PLAY_COST))
+
+    def copying(s: int) -> Chain:
+        return None, (yield Step(_play_job, sweep("motion copying", s, None), f"seed {s}: play motion copying",
+                                 "play", PLAY_COST))
+
+    make = {"policy": policy, "conventional IL": il, "motion copying": copying}
+    emit(f"[2/3] train, select and play: {', '.join(cfg.methods)} x {cfg.seeds} seeds"
+         + (f", the policy with {d.dagger_rounds} DAgger round(s)" if d.dagger_rounds and "policy" in cfg.methods
+            else "") + f"; {len(conds)} conditions each")
+    t0 = time.perf_counter()
+    got = pool.run({(m, s): make[m](s) for m in cfg.methods for s in range(cfg.seeds)}, emit)
+    times["train, select and play"] = time.perf_counter() - t0
     times["total"] = time.perf_counter() - t_all
+    runs = [r for m in cfg.methods for s in range(cfg.seeds) for r in got[(m, s)][1]]
 
     summary = {m: {name: _summaries(r for r in runs if r["method"] == m and r["condition"] == name)
                    for name, _, _ in conds} for m in cfg.methods}
     doc = {"condition": {"min_strokes": cond.min_strokes, "tolerance": cond.tolerance, "contact": cond.contact,
                          "reference_period": ref[0], "reference_length": ref[1]},
            "seeds": cfg.seeds, "methods": cfg.methods, "conditions": [n for n, _, _ in conds],
-           "demonstrations": [str(f) for f in files], "stage_times": times,
-           "selection": {str(s): [c.__dict__ | {"rank": list(c.rank())} for c in cs] for s, cs in selection.items()},
+           "demonstrations": names, "stage_times": times, "job_seconds": dict(pool.work),
+           "selection": {str(s): [c.__dict__ | {"rank": list(c.rank())} for c in cs]
+                         for s, cs in sorted(sel.candidates.items())},
            "summary": summary, "runs": runs}
     from kinova_bcil.tasks.demo.analysis import finite
 
+    emit("[3/3] report")
     atomic_write_text(out / "evaluate.json", json.dumps(finite(doc), indent=2, allow_nan=False, default=str))
     _figure(out / "evaluate.png", cfg, runs)
     atomic_write_text(out / "evaluate.md", _markdown(cfg, doc))
@@ -420,7 +399,8 @@ def _markdown(cfg: EvaluateConfig, doc: dict[str, Any]) -> str:
         if mine:
             lines.append(f"| {s} | {mine[0].get('checkpoint', '')} | {sum(r['meets_condition'] for r in mine)} of "
                          f"{len(mine)} |")
-    t = doc["stage_times"]
-    lines += ["", "Wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items()), "",
+    t, w = doc["stage_times"], doc.get("job_seconds", {})
+    lines += ["", "Wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items()),
+              "", "Run time of the jobs, summed by kind (s): " + ", ".join(f"{k} {v:.0f}" for k, v in w.items()), "",
               "![evaluate.png](evaluate.png)", "", "Every run: `evaluate.json`.", ""]
     return "\n".join(lines)
