@@ -29,6 +29,8 @@ def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path:
             assert s["met"] == sum(x["meets_condition"] for x in mine) and s["seeds"] == 2
             k = [x["strokes"] for x in mine]  # the summary is the runs' own mean and range
             assert (s["strokes_mean"], s["strokes_min"], s["strokes_max"]) == (np.mean(k), min(k), max(k))
+            first = [x["stroke_starts"][0] for x in mine if x["stroke_starts"]]  # null in JSON without a stroke
+            assert s["first_stroke_start_mean"] == (float(np.mean(first)) if first else None)
     changes = {tuple(x["change"]) for x in runs if x["change"]}
     assert changes == {(6.0, 0.53, 3.0), (6.0, 0.48, 3.0)}  # extended and shortened mid-run
     # two seeds are two trainings: different weights from the same demonstrations

@@ -180,10 +180,11 @@ def _record_job(job: RecordJob) -> int:
 
 def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
     """Mean and range over seeds of one condition's runs."""
-    rows = list(entries)
+    # with when the first stroke in the window starts (s): a late one leaves no room for the last
+    rows = [{**r, "first_stroke_start": (r.get("stroke_starts") or [None])[0]} for r in entries]
     out: dict[str, float] = {"seeds": len(rows), "met": sum(bool(r["meets_condition"]) for r in rows)}
     for key in ("strokes", "stroke_period_mean", "stroke_interval_mean", "stroke_length_mean", "stroke_contact_share",
-                "excess_events"):
+                "excess_events", "first_stroke_start"):
         v = np.array([np.nan if r.get(key) is None else float(r[key]) for r in rows])
         fin = v[np.isfinite(v)]
         out[f"{key}_mean"] = float(fin.mean()) if fin.size else float("nan")
@@ -384,13 +385,15 @@ def _markdown(cfg: EvaluateConfig, doc: dict[str, Any]) -> str:
              "excess-force event. Each cell: mean over seeds (range). Motion copying's seeds replay different "
              "demonstrations made about 50 mm away.", "",
              "| condition | method | seeds meeting | strokes | period (s) | length (m) | pad on desk (% of stroke "
-             "time) | excess-force events |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "time) | excess-force events | first stroke starts (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name in doc["conditions"]:
         for m in cfg.methods:
             s = doc["summary"][m][name]
             lines.append(f"| {name} | {m} | {s['met']} of {s['seeds']} | {_rng(s, 'strokes', '.1f')} | "
                          f"{_rng(s, 'stroke_period_mean', '.2f')} | {_rng(s, 'stroke_length_mean', '.3f')} | "
-                         f"{_rng(s, 'stroke_contact_share', '.1f', 100)} | {_rng(s, 'excess_events', '.1f')} |")
+                         f"{_rng(s, 'stroke_contact_share', '.1f', 100)} | {_rng(s, 'excess_events', '.1f')} | "
+                         f"{_rng(s, 'first_stroke_start', '.1f')} |")
     lines += ["", "Per seed (policy): the condition met at how many of the conditions, and the checkpoint played.", "",
               "| seed | checkpoint | conditions met |", "| --- | --- | --- |"]
     pol = [r for r in doc["runs"] if r["method"] == "policy"]
