@@ -1,7 +1,7 @@
 """Record DAgger demonstrations: the simulated operator teleoperates while a policy shares the slave's reference.
 
     python scripts/dagger.py REPORT --policy REPORT/model/selected.pt --share 0.5 --out DIR/dagger.h5 \
-        [--episodes 15] [--seed-offset 100]
+        [--reach-share 1.0] [--episodes 15] [--seed-offset 100]
 
 REPORT is a `bcil demo --out REPORT` folder (its calibration.yaml). Each episode is a demonstration as the demo
 records them (operators and mop lengths drawn the same way, from the demo's seed plus --seed-offset, so not the
@@ -24,6 +24,8 @@ def main() -> int:
     ap.add_argument("--policy", type=Path, required=True, help="the checkpoint that shares the slave's reference")
     ap.add_argument("--share", type=float, default=0.5, help="the policy's share of the slave's reference, 0-1")
     ap.add_argument("--out", type=Path, required=True, help="the HDF5 file to record into (must not exist)")
+    ap.add_argument("--reach-share", type=float, default=None,
+                    help="the policy's share while the arm reaches the desk (then ramping to --share over 2 s)")
     ap.add_argument("--episodes", type=int, default=15)
     ap.add_argument("--seed-offset", type=int, default=100)
     a = ap.parse_args()
@@ -39,16 +41,17 @@ def main() -> int:
     if a.out.exists():
         print(f"{a.out} exists: give a new file, recordings are never replaced", file=sys.stderr)
         return 1
-    if not 0.0 <= a.share <= 1.0:
-        print(f"--share {a.share}: give the policy's share within 0 to 1", file=sys.stderr)
-        return 1
-    cfg = DemoConfig()
+    for flag, v in (("--share", a.share), ("--reach-share", a.reach_share)):
+        if v is not None and not 0.0 <= v <= 1.0:
+            print(f"{flag} {v}: give the policy's share within 0 to 1", file=sys.stderr)
+            return 1
+    cfg = DemoConfig(dagger_share=a.share, dagger_reach_share=a.reach_share)
     cal = load_yaml(a.demos / "calibration.yaml", CalibrationConfig)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
     lengths, ops = cfg.demonstrations(a.seed_offset, a.episodes)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     # the demo's own DAgger recording, into one file: the same operators, lengths and policy loading
-    record_job(RecordJob(a.out, lengths, ops, setup, cfg.seed + a.seed_offset, None, (a.policy, a.share)),
+    record_job(RecordJob(a.out, lengths, ops, setup, cfg.seed + a.seed_offset, None, (a.policy, cfg.dagger_schedule())),
                lambda line: print(line, flush=True))
     return 0
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -214,11 +215,15 @@ def test_shared_control_moves_the_slave_by_the_policys_share(tmp_path) -> None: 
     # policy that holds still while the operator reaches with the master, and the file says who led it
     import h5py
 
+    from kinova_bcil.tasks.cycles import ShareSchedule
     from kinova_bcil.tasks.record import RecordPlan, record_simulated
 
     op = OperatorConfig()
     moved = {}
-    for name, share in (("teleop", None), ("share0", 0.0), ("share1", 1.0)):
+    # "reach": the policy's whole share for 2 s (the reach), then a 0.5 s ramp to none of it
+    runs: tuple[tuple[str, float | ShareSchedule | None], ...] = (
+        ("teleop", None), ("share0", 0.0), ("share1", 1.0), ("reach", ShareSchedule(0.0, 1.0, 2.0, 0.5)))
+    for name, share in runs:
         plan = RecordPlan(out=tmp_path / f"{name}.h5", episodes=1, mop_lengths=[0.5], duration=4.0,
                           operators=[op], shared=None if share is None else (_HoldStill(), share, "hold-still"))
         (rep,) = record_simulated(plan, _setup(), TransportConfig(channel="master"), TransportConfig(channel="slave"))
@@ -226,9 +231,28 @@ def test_shared_control_moves_the_slave_by_the_policys_share(tmp_path) -> None: 
         with h5py.File(tmp_path / f"{name}.h5", "r") as f:
             ep = f["episodes/ep_0000"]
             moved[name] = {arm: ep[f"{arm}/theta"][()] for arm in ("master", "slave")}
-            assert ep.attrs.get("policy_share", -1.0) == (-1.0 if share is None else share)
+            steady = share.steady if isinstance(share, ShareSchedule) else share
+            assert ep.attrs.get("policy_share", -1.0) == (-1.0 if steady is None else steady)
+            reach = ep.attrs.get("policy_share_reach")  # a list attribute is stored as JSON text
+            assert (None if reach is None else json.loads(reach)) == ([1.0, 2.0, 0.5] if name == "reach" else None)
     for arm in ("master", "slave"):
         np.testing.assert_array_equal(moved["teleop"][arm], moved["share0"][arm])
+        # while reaching, the scheduled run is the whole-share run to the bit
+        np.testing.assert_array_equal(moved["reach"][arm][:1990], moved["share1"][arm][:1990])
     span = {k: {a: float(np.abs(v[a] - v[a][0]).max()) for a in v} for k, v in moved.items()}
     assert span["teleop"]["slave"] > 0.5 * span["teleop"]["master"] > 0.005, span
     assert span["share1"]["slave"] < 0.1 * span["share1"]["master"], span
+    # after the ramp the operator leads again: the slave closes on the master, where the whole-share one does not
+    gap = {k: float(np.abs(v["master"][-1] - v["slave"][-1]).max()) for k, v in moved.items()}
+    assert gap["reach"] < 0.5 * gap["share1"], gap
+
+
+def test_share_schedule_holds_ramps_and_refuses_bad_shares() -> None:
+    from kinova_bcil.tasks.cycles import ShareSchedule
+
+    s = ShareSchedule(0.5, 1.0, 12.0, 2.0)
+    assert [s.at(t) for t in (0.0, 12.0, 13.0, 14.0, 50.0)] == [1.0, 1.0, 0.75, 0.5, 0.5]
+    assert ShareSchedule(0.3).at(0.0) == ShareSchedule(0.3).at(99.0) == 0.3
+    for bad in ((1.5,), (0.5, -0.1), (0.5, 1.0, -1.0), (0.5, 1.0, 1.0, 0.0)):
+        with pytest.raises(ValueError, match=r"share|ramp"):
+            ShareSchedule(*bad)

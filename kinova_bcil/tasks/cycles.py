@@ -8,6 +8,7 @@ law used: theta, the (pseudo-differentiated) dtheta and the gravity-free tau.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -156,6 +157,44 @@ class PredictionTrack:
         return p[0] + a * (c[0] - p[0]), p[1] + a * (c[1] - p[1]), p[2] + a * (c[2] - p[2])
 
 
+@dataclass(frozen=True)
+class ShareSchedule:
+    """The policy's share of the slave's reference over a shared run (DAgger's mixing weight, per period).
+
+    `reach` while the arm reaches the desk (t < reach_end s), then a linear ramp over `ramp` s to `steady`: a
+    policy that leads its own reach shows the operator the reach it makes, and the slave's reference does not jump
+    when the share changes. Without `reach`, `steady` throughout.
+    """
+
+    steady: float
+    reach: float | None = None
+    reach_end: float = 0.0  # s
+    ramp: float = 2.0  # s
+
+    def __post_init__(self) -> None:
+        for name, v in (("steady", self.steady), ("reach", self.reach)):
+            if v is not None and not 0.0 <= v <= 1.0:
+                raise ValueError(f"the policy's share of the slave's reference ({name}) must be within 0 to 1, "
+                                 f"got {v}")
+        if not (self.reach_end >= 0.0 and self.ramp > 0.0):
+            raise ValueError(f"reach_end must be >= 0 s and ramp > 0 s, got {self.reach_end} and {self.ramp}")
+
+    def at(self, t: float) -> float:
+        """The share at loop time t (s)."""
+        if self.reach is None or t >= self.reach_end + self.ramp:
+            return self.steady
+        if t <= self.reach_end:
+            return self.reach
+        return self.reach + (self.steady - self.reach) * (t - self.reach_end) / self.ramp
+
+    def attrs(self) -> dict[str, object]:
+        """The episode attributes that say how the run was shared (docs/data-format.md)."""
+        out: dict[str, object] = {"policy_share": self.steady}
+        if self.reach is not None:
+            out["policy_share_reach"] = [self.reach, self.reach_end, self.ramp]
+        return out
+
+
 class SharedCycle(TeleopCycle):
     """Teleoperation in which the slave's law follows a mix of the master and a policy's prediction of it.
 
@@ -165,13 +204,11 @@ class SharedCycle(TeleopCycle):
     states a policy reaches, the master's are the operator's answer to them, the label play needs.
     """
 
-    def __init__(self, controller: BilateralController, track: PredictionTrack, share: float,
+    def __init__(self, controller: BilateralController, track: PredictionTrack, share: float | ShareSchedule,
                  extras: ExtrasFn | None = None) -> None:
-        if not 0.0 <= share <= 1.0:
-            raise ValueError(f"the policy's share of the slave's reference must be within 0 to 1, got {share}")
+        self.schedule = share if isinstance(share, ShareSchedule) else ShareSchedule(float(share))
         super().__init__(controller, extras)
         self.track = track
-        self.share = float(share)
         self._last_res_dtheta = np.zeros(6)
 
     def reset(self, states: Sequence[ArmState]) -> None:
@@ -182,7 +219,8 @@ class SharedCycle(TeleopCycle):
     def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
         m, s = states
         hat = self.track.at(tick, s.theta, self._last_res_dtheta, s.tau)
-        out = self.controller.step_shared(m.theta, m.dtheta, m.tau, s.theta, s.dtheta, s.tau, hat, self.share)
+        share = self.schedule.at(tick.t)
+        out = self.controller.step_shared(m.theta, m.dtheta, m.tau, s.theta, s.dtheta, s.tau, hat, share)
         self._last_res_dtheta = out.res_s.dtheta
         self.last = out
         return [out.cmd_m, out.cmd_s]

@@ -272,7 +272,7 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
             path = out / f"dagger{r}_seed{s}.h5"
             path.unlink(missing_ok=True)  # this command's own output from an earlier run
             i = 3 * r - 1
-            yield Step(_record_job, [(RecordJob(path, dl, dops, setup, d.seed, None, (picked, d.dagger_share)),)],
+            yield Step(_record_job, [(RecordJob(path, dl, dops, setup, d.seed, None, (picked, d.dagger_schedule())),)],
                        f"seed {s}: DAgger {r} record", "DAgger record", costs[i], rest[i])
             mine.append(str(path))
             m = out / f"model_dagger{r}_seed{s}"

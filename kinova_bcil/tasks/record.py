@@ -19,7 +19,7 @@ from typing import Any
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.recording.writer import RecordingFile
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
-from kinova_bcil.tasks.cycles import Predictor
+from kinova_bcil.tasks.cycles import Predictor, ShareSchedule
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.mopping import MoppingWorld, build_world, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
@@ -84,7 +84,7 @@ class RecordPlan:
     slave_push: tuple[float, float] | None = None
     # (policy, share, name): DAgger demonstrations, the slave following share x the policy's prediction of the
     # master (tasks.cycles.SharedCycle); name (its checkpoint) goes into each episode's `policy` attribute
-    shared: tuple[Predictor, float, str] | None = None
+    shared: tuple[Predictor, float | ShareSchedule, str] | None = None
 
 
 # the push's random stream: the episode's operator seed, offset so that it is not the operator's own (tremor) stream
@@ -139,7 +139,9 @@ def record_simulated(
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
                 attrs["slave_push"] = list(plan.slave_push)
             if plan.shared is not None:
-                attrs["policy"], attrs["policy_share"] = plan.shared[2], plan.shared[1]
+                sch = plan.shared[1]
+                attrs["policy"] = plan.shared[2]
+                attrs.update((sch if isinstance(sch, ShareSchedule) else ShareSchedule(sch)).attrs())
             if on_world:
                 try:
                     on_world(world)

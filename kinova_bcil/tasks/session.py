@@ -21,7 +21,15 @@ from kinova_bcil.drivers.gravity import ArmGravity
 from kinova_bcil.drivers.kinova_gen2 import GravityModel
 from kinova_bcil.errors import SafetyError
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
-from kinova_bcil.tasks.cycles import ExtrasFn, PlayCycle, PredictionTrack, Predictor, SharedCycle, TeleopCycle
+from kinova_bcil.tasks.cycles import (
+    ExtrasFn,
+    PlayCycle,
+    PredictionTrack,
+    Predictor,
+    SharedCycle,
+    ShareSchedule,
+    TeleopCycle,
+)
 from kinova_bcil.tasks.metrics import SAFE_FORCE
 from kinova_bcil.types import CycleSample
 
@@ -145,12 +153,13 @@ def run_teleop(
     listeners: Sequence[Listener] = (),
     extras: ExtrasFn | None = None,
     on_runner: Callable[[Runner], None] | None = None,
-    shared: tuple[Predictor, float] | None = None,
+    shared: tuple[Predictor, float | ShareSchedule] | None = None,
 ) -> RunResult:
     """Teleoperate the slave from the master for `duration` s; the arms are stopped however the run ends.
 
     :param shared: (policy, share): the slave's law follows (1 - share) master + share policy prediction, the
-        operator still on the master (`SharedCycle`, DAgger's mixed policy); None: plain teleoperation.
+        operator still on the master (`SharedCycle`, DAgger's mixed policy), share constant or a `ShareSchedule`
+        over the run; None: plain teleoperation.
     :returns: the runner's result.
     :raises SafetyError: a bound was crossed (the arms are stopped first)."""
     with open_arms([master, slave], setup) as arms:

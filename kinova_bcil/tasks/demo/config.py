@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
+from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.metrics import PlayCondition
 from kinova_bcil.tasks.mopping import MOP_RANGE, demo_operators, spread_lengths
 from kinova_bcil.tasks.operator import OperatorConfig
@@ -89,6 +90,12 @@ class DemoConfig(BaseModel):
     dagger_share: float = Field(
         default=0.5, gt=0, le=1, description="the policy's share of the slave's reference in DAgger's recordings (1)"
     )
+    dagger_reach_share: float | None = Field(
+        default=None, ge=0, le=1, description="the policy's share while the arm reaches the desk (the operator's "
+        "approach_time), ramping to dagger_share over 2 s after it: the reach is where play leaves the data, and "
+        "at dagger_share the shared runs never make the policy's reach (docs/demo.md); None: dagger_share "
+        "throughout (1)"
+    )
     dagger_episodes: int | None = Field(
         default=None, ge=1, description="DAgger demonstrations a round (None: n_demos), at the demonstrations' "
         "mop lengths, with operators drawn from seed + 100 x round"
@@ -114,6 +121,10 @@ class DemoConfig(BaseModel):
     def dagger_demonstrations(self, round_: int) -> tuple[list[float], list[OperatorConfig]]:
         """DAgger round `round_`'s demonstrations: dagger_episodes of them, operators drawn from seed + 100 round."""
         return self.demonstrations(100 * round_, self.dagger_episodes)
+
+    def dagger_schedule(self) -> ShareSchedule:
+        """The policy's share of the slave's reference over a DAgger recording."""
+        return ShareSchedule(self.dagger_share, self.dagger_reach_share, self.operator.approach_time)
 
     def condition(self) -> PlayCondition:
         """The play condition the selection runs and the reported runs are judged by."""

@@ -19,6 +19,7 @@ from kinova_bcil.config import (
     save_yaml,
 )
 from kinova_bcil.fileio import atomic_write_bytes
+from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.demo.analysis import Candidate, DemoResult, closest, meets, nan0, observations
 from kinova_bcil.tasks.demo.config import DemoConfig
 from kinova_bcil.tasks.demo.report import figures, write_report
@@ -114,9 +115,10 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
         dl, dops = cfg.dagger_demonstrations(r)
         n = len(dl)
         emit(f"      DAgger round {r}: {n} demonstrations with {policy_path.parent.name}/{policy_path.name} leading "
-             f"{100 * cfg.dagger_share:.0f}% of the slave's reference")
+             f"{100 * cfg.dagger_share:.0f}% of the slave's reference"
+             + (f" ({100 * cfg.dagger_reach_share:.0f}% while reaching)" if cfg.dagger_reach_share is not None else ""))
         t0 = time.perf_counter()
-        files, _, dreports = record(out, f"dagger{r}", dl, dops, setup, cfg, None, (policy_path, cfg.dagger_share),
+        files, _, dreports = record(out, f"dagger{r}", dl, dops, setup, cfg, None, (policy_path, cfg.dagger_schedule()),
                                     emit)
         res.stage_times[f"DAgger {r}: record"] = time.perf_counter() - t0
         train_files += files
@@ -126,7 +128,8 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
                    files=[str(f) for f in train_files], data_fingerprint=fingerprint(train_files), force=True,
                    progress=functools.partial(_prefixed, emit, f"      DAgger {r} "), tick=TICK.get())
         res.stage_times[f"DAgger {r}: train"] = time.perf_counter() - t0
-        res.dagger.append({"round": r, "episodes": n, "share": cfg.dagger_share, "guide": str(policy_path),
+        res.dagger.append({"round": r, "episodes": n, "share": cfg.dagger_share,
+                           "reach_share": cfg.dagger_reach_share, "guide": str(policy_path),
                            "guide_selected": res.selected,
                            "contact_share_mean": float(np.mean([d.contact_share for d in dreports])),
                            "rms_error_max_mrad": 1000 * max(d.rms_error_max for d in dreports)})
@@ -209,7 +212,8 @@ def _prefixed(emit: Emit, prefix: str, text: str) -> None:
 
 
 def record(out: Path, stem: str, lengths: list[float], operators: list[OperatorConfig], setup: ControlSetup,
-           cfg: DemoConfig, slave_push: tuple[float, float] | None, shared: tuple[Path, float] | None, emit: Emit
+           cfg: DemoConfig, slave_push: tuple[float, float] | None,
+           shared: tuple[Path, float | ShareSchedule] | None, emit: Emit
            ) -> tuple[list[Path], list[Share], list[EpisodeReport]]:
     """Record len(lengths) demonstrations in cfg.workers processes into out/STEM_W.h5 (out/STEM.h5 with one).
 

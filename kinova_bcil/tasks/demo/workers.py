@@ -21,6 +21,7 @@ from typing import Any, Literal, Protocol, TypeVar
 
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.errors import BcilError
+from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.experiment import PlayReport, play_run
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup
@@ -53,7 +54,8 @@ class RecordJob:
     setup: ControlSetup
     seed: int
     slave_push: tuple[float, float] | None  # (std N, correlation time s), see DemoConfig.slave_push
-    shared: tuple[Path, float] | None = None  # DAgger: (policy checkpoint, its share of the slave's reference)
+    # DAgger: (policy checkpoint, its share of the slave's reference, constant or over the run)
+    shared: tuple[Path, float | ShareSchedule] | None = None
 
     def items(self) -> int:
         return len(self.lengths)
