@@ -1,12 +1,13 @@
 """How each recorded run of a demo report reaches the desk: the approach, before the first stroke.
 
-    python scripts/reach.py REPORT
+    python scripts/reach.py REPORT [MORE.h5 ...]
 
 REPORT is a `bcil demo --out REPORT` folder. For every episode of its demos_*.h5, dagger*_*.h5 and play_*.h5
-(the policy's runs; the baselines are left out), one line: the pad's largest forward travel along the stroke axis
-during the reach (m, from where it started), the largest excursion of each wrist joint 3-5 from its start (rad),
-when the pad first touches the desk and where it is along the axis then, and when the first stroke in the window
-starts (s). The reach is the operator's approach time (the first `approach_time` seconds, 12 s by default).
+(the policy's runs; the baselines are left out), and of any more recordings named (scripts/dagger.py's), one
+line: the pad's largest forward travel along the stroke axis during the reach (m, from where it started), the
+largest excursion of each wrist joint 3-5 from its start (rad), when the pad first touches the desk and where it
+is along the axis then, and when the first stroke in the window starts (s). The reach is the operator's approach
+time (the first `approach_time` seconds, 12 s by default).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("report", type=Path, help="a bcil demo report folder")
+    ap.add_argument("more", type=Path, nargs="*", help="more recordings to show (scripts/dagger.py's)")
     a = ap.parse_args()
 
     from kinova_bcil.recording.reader import read_episodes
@@ -29,6 +31,11 @@ def main() -> int:
     from kinova_bcil.tasks.metrics import CONTACT_FORCE, recorded_strokes
 
     files = [f for pat in ("demos_*.h5", "dagger*_*.h5", "play_*.h5") for f in sorted(a.report.glob(pat))]
+    missing = [f for f in a.more if not f.is_file()]
+    if missing:
+        print(f"{missing[0]}: no such recording", file=sys.stderr)
+        return 1
+    files += a.more
     if not files:
         print(f"{a.report}: no demos_*.h5, dagger*_*.h5 or play_*.h5 here; give a bcil demo report folder",
               file=sys.stderr)
