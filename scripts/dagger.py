@@ -30,6 +30,8 @@ def main() -> int:
     ap.add_argument("--seed-offset", type=int, default=100)
     a = ap.parse_args()
 
+    from pydantic import ValidationError
+
     from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
     from kinova_bcil.tasks.demo.config import DemoConfig
     from kinova_bcil.tasks.demo.workers import RecordJob, record_job
@@ -45,7 +47,11 @@ def main() -> int:
         if v is not None and not 0.0 <= v <= 1.0:
             print(f"{flag} {v}: give the policy's share within 0 to 1", file=sys.stderr)
             return 1
-    cfg = DemoConfig(dagger_share=a.share, dagger_reach_share=a.reach_share)
+    try:
+        cfg = DemoConfig(dagger_share=a.share, dagger_reach_share=a.reach_share)
+    except ValidationError as e:  # e.g. --share 0: a round the policy has no part in
+        print(f"--share {a.share} / --reach-share {a.reach_share}: {e.errors()[0]['msg']}", file=sys.stderr)
+        return 1
     cal = load_yaml(a.demos / "calibration.yaml", CalibrationConfig)
     setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
     lengths, ops = cfg.demonstrations(a.seed_offset, a.episodes)

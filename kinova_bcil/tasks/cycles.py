@@ -179,6 +179,11 @@ class ShareSchedule:
         if not (self.reach_end >= 0.0 and self.ramp > 0.0):
             raise ValueError(f"reach_end must be >= 0 s and ramp > 0 s, got {self.reach_end} and {self.ramp}")
 
+    @staticmethod
+    def of(share: float | ShareSchedule) -> ShareSchedule:
+        """A constant share as a schedule; a schedule as it is."""
+        return share if isinstance(share, ShareSchedule) else ShareSchedule(float(share))
+
     def at(self, t: float) -> float:
         """The share at loop time t (s)."""
         if self.reach is None or t >= self.reach_end + self.ramp:
@@ -206,7 +211,7 @@ class SharedCycle(TeleopCycle):
 
     def __init__(self, controller: BilateralController, track: PredictionTrack, share: float | ShareSchedule,
                  extras: ExtrasFn | None = None) -> None:
-        self.schedule = share if isinstance(share, ShareSchedule) else ShareSchedule(float(share))
+        self.schedule = ShareSchedule.of(share)
         super().__init__(controller, extras)
         self.track = track
         self._last_res_dtheta = np.zeros(6)

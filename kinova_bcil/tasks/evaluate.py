@@ -256,10 +256,10 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
         # the demo's selection (never on the sweep's conditions), then its DAgger rounds: this seed's policy leads
         # its own recordings, the network trains anew on everything and is selected again
         rounds = range(1, d.dagger_rounds + 1)
-        dl, dops = d.dagger_demonstrations(1) if d.dagger_rounds else ([], [])
+        n = len(d.dagger_demonstrations(1)[0]) if d.dagger_rounds else 0  # recordings a round
         costs = [TRAIN_COST, PLAY_COST]
         for r in rounds:
-            costs += [RECORD_COST * len(dl), TRAIN_COST * (1 + r * len(dl) / max(d.n_demos, 1)), PLAY_COST]
+            costs += [RECORD_COST * n, TRAIN_COST * (1 + r * n / max(d.n_demos, 1)), PLAY_COST]
         costs.append(PLAY_COST)
         rest = [sum(costs[i + 1:]) for i in range(len(costs))]
         m = out / f"model_seed{s}"

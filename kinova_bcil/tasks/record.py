@@ -139,9 +139,8 @@ def record_simulated(
                 world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
                 attrs["slave_push"] = list(plan.slave_push)
             if plan.shared is not None:
-                sch = plan.shared[1]
                 attrs["policy"] = plan.shared[2]
-                attrs.update((sch if isinstance(sch, ShareSchedule) else ShareSchedule(sch)).attrs())
+                attrs.update(ShareSchedule.of(plan.shared[1]).attrs())
             if on_world:
                 try:
                     on_world(world)
