@@ -22,10 +22,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("demos", type=Path, help="a bcil demo report folder")
     ap.add_argument("--policy", type=Path, required=True, help="the checkpoint that shares the slave's reference")
-    ap.add_argument("--share", type=float, default=0.5, help="the policy's share of the slave's reference, 0-1")
+    ap.add_argument("--share", type=float, default=None,
+                    help="the policy's share of the slave's reference, 0-1 (default: the demo's, 0.3)")
     ap.add_argument("--out", type=Path, required=True, help="the HDF5 file to record into (must not exist)")
     ap.add_argument("--reach-share", type=float, default=None,
-                    help="the policy's share while the arm reaches the desk (then ramping to --share over 2 s)")
+                    help="the policy's share while the arm reaches the desk, then ramping to --share over 2 s "
+                    "(default: the demo's, 0; the --share value itself gives one share throughout)")
     ap.add_argument("--episodes", type=int, default=15)
     ap.add_argument("--seed-offset", type=int, default=100)
     a = ap.parse_args()
@@ -48,7 +50,8 @@ def main() -> int:
             print(f"{flag} {v}: give the policy's share within 0 to 1", file=sys.stderr)
             return 1
     try:
-        cfg = DemoConfig(dagger_share=a.share, dagger_reach_share=a.reach_share)
+        given = {"dagger_share": a.share, "dagger_reach_share": a.reach_share}
+        cfg = DemoConfig(**{k: v for k, v in given.items() if v is not None})
     except ValidationError as e:  # e.g. --share 0: a round the policy has no part in
         print(f"--share {a.share} / --reach-share {a.reach_share}: {e.errors()[0]['msg']}", file=sys.stderr)
         return 1

@@ -49,6 +49,48 @@ def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path:
     text = (out / "evaluate.md").read_text()
     assert sum(ln.startswith(("| 500 mm |", "| 480 -> 530 mm |", "| 530 -> 480 mm |")) for ln in text.splitlines()) == 9
     assert "meets the condition in" in r.output
+    _resume_keeps_what_matches(out)
+
+
+def _resume_keeps_what_matches(out: Path) -> None:
+    """A second evaluation into the same folder: refused unasked; --resume keeps the matching trainings."""
+    import dataclasses
+
+    from kinova_bcil.learning.dataset import fingerprint
+    from kinova_bcil.learning.trainer import load_checkpoint
+    from kinova_bcil.tasks.evaluate import EvaluateConfig, reuse
+
+    before = {p: p.read_bytes() for p in sorted(out.glob("model_*/*.pt"))}
+    report = (out / "evaluate.json").read_bytes()
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out)])
+    assert r.exit_code != 0 and "Traceback" not in r.output and "--resume keeps" in r.output, r.output
+    assert (out / "evaluate.json").read_bytes() == report  # refused before anything was touched
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--force"])
+    assert r.exit_code != 0 and "give one" in r.output, r.output
+
+    # the decision itself, against the checkpoint the first run wrote
+    d = EvaluateConfig.quick().demo
+    ck = load_checkpoint(out / "model_seed0" / "last.pt")
+    tcfg = d.train.model_copy(update={"seed": 0, "snapshot_epochs": sorted(set(d.select_epochs))})
+    fp = fingerprint(sorted(str(f) for f in out.glob("demos*.h5")))
+    assert fp == ck.fingerprint and ck.epoch == tcfg.max_epochs
+    assert reuse(ck, fp, d, tcfg) == "keep"
+    assert reuse(ck, fp, d, tcfg.model_copy(update={"threads": 3, "device": "cpu"})) == "keep"  # speed, not model
+    assert reuse(dataclasses.replace(ck, epoch=ck.epoch - 1), fp, d, tcfg) == "continue"
+    assert reuse(ck, "0" * 64, d, tcfg) == "retrain"  # other data
+    assert reuse(ck, fp, d, tcfg.model_copy(update={"seed": 1})) == "retrain"
+    assert reuse(ck, fp, d, tcfg.model_copy(update={"max_epochs": ck.epoch + 1})) == "retrain"
+
+    # one seed again: its policy and IL trainings are kept to the byte; its DAgger round is recorded anew
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--seeds", "1"])
+    assert r.exit_code == 0, r.output
+    assert "kept the 2 recorded in" in r.output  # its own demonstrations, so the same data
+    assert "seed 0: model_seed0: kept the finished training" in r.output
+    assert "seed 0: model_il_seed0: kept the finished training" in r.output
+    for p, data in before.items():
+        if p.parent.name in ("model_seed0", "model_il_seed0", "model_seed1", "model_il_seed1", "model_dagger1_seed1"):
+            assert p.read_bytes() == data, p
+    assert json.loads((out / "evaluate.json").read_text())["seeds"] == 1
 
 
 def test_evaluate_refuses_bad_input_in_one_line(tmp_path: Path) -> None:

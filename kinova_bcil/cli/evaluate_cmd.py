@@ -23,7 +23,8 @@ def _lengths(text: str) -> list[float]:
 
 @click.command("evaluate")
 @click.option("--out", default="evaluation", show_default=True, type=click.Path(file_okay=False),
-              help="folder for evaluate.md, evaluate.json, evaluate.png, the models (its own files are replaced)")
+              help="folder for evaluate.md, evaluate.json, evaluate.png, the recordings and models (its reports and "
+              "recordings are replaced; its models only with --resume or --force)")
 @click.option("--seeds", type=click.IntRange(1, 50), default=None, help="training seeds K  [default: 3]")
 @click.option("--lengths", "lengths_text", default=None, metavar="LO:HI:STEP",
               help="mop lengths of the sweep (m)  [default: 0.44:0.58:0.01]")
@@ -34,9 +35,13 @@ def _lengths(text: str) -> list[float]:
 @click.option("--ray", "ray_address", default=None, metavar="ADDRESS",
               help="run the jobs on this Ray cluster (needs the ray extra; the folders must be shared)")
 @click.option("--quick", is_flag=True, help="a small version (tiny model, two seeds, one length, a change each way)")
+@click.option("--resume", is_flag=True,
+              help="keep the models --out holds that were trained on the same data and settings, continue the "
+              "interrupted ones, retrain the others")
+@click.option("--force", is_flag=True, help="retrain every model --out holds")
 @bcil_errors
 def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,
-             ray_address: str | None, quick: bool) -> None:
+             ray_address: str | None, quick: bool, resume: bool, force: bool) -> None:
     """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
     sweep of mop lengths and at length changes both ways; per condition, mean and range over seeds."""
     from kinova_bcil.tasks.evaluate import EvaluateConfig, run_evaluate
@@ -48,7 +53,8 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
     if lengths_text is not None:
         update["lengths"] = _lengths(lengths_text)
     cfg = cfg.model_copy(update=update)
-    doc = run_evaluate(Path(out), cfg, demos, ray_address, emit=lambda s: click.echo(s, err=True))
+    doc = run_evaluate(Path(out), cfg, demos, ray_address, emit=lambda s: click.echo(s, err=True), resume=resume,
+                       force=force)
     click.echo(f"evaluation: {Path(out) / 'evaluate.md'}")
     for m in cfg.methods:
         met = sum(s["met"] for s in doc["summary"][m].values())

@@ -67,22 +67,46 @@ def _conditions(cfg: EvaluateConfig) -> list[tuple[str, float, tuple[float, ...]
 
 # ---- jobs: top-level functions of picklable arguments, the same on a local pool and on Ray ----------------------
 
-def _train_job(method: str, seed: int, files: list[str], out_dir: str, demo: DemoConfig) -> str:
+def reuse(ck: Any, data_fingerprint: str, demo: DemoConfig, tcfg: Any) -> str:
+    """What `--resume` does with the checkpoint ck (last.pt) found in a training's folder: "keep" a finished
+    training of the same data and settings, "continue" an interrupted one, "retrain" one of other data or settings.
+
+    The settings are the model, the data preparation and the training's (all but device and CPU threads, which
+    change the speed, not the model); code changes between the two runs are not seen.
+    """
+    def same_train(a: Any) -> bool:
+        return bool(a.model_dump(exclude={"device", "threads"}) == tcfg.model_dump(exclude={"device", "threads"}))
+
+    if (ck.fingerprint != data_fingerprint or ck.model_cfg != demo.model or ck.data_cfg != demo.data
+            or not same_train(ck.train_cfg)):
+        return "retrain"
+    return "keep" if ck.epoch >= tcfg.max_epochs or ck.bad_epochs >= tcfg.patience else "continue"
+
+
+def _train_job(method: str, seed: int, files: list[str], out_dir: str, demo: DemoConfig, resume: bool
+               ) -> tuple[str, str]:
+    """Train one model into out_dir; with resume, keep or continue the training already there (`reuse`).
+
+    :returns: out_dir and what became of an earlier training there ("" without one)"""
     import torch
 
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
-    from kinova_bcil.learning.trainer import train
+    from kinova_bcil.learning.trainer import load_checkpoint, train
     from kinova_bcil.tasks.baselines import slave_only
 
     torch.set_num_threads(1)  # the pool runs one job per core
+    snaps = [] if method == "conventional IL" else sorted(set(demo.select_epochs))
+    tcfg = demo.train.model_copy(update={"seed": seed, "snapshot_epochs": snaps})
+    fp, last = fingerprint(files), Path(out_dir) / "last.pt"
+    what = reuse(load_checkpoint(last), fp, demo, tcfg) if resume and last.is_file() else ""
+    if what == "keep":
+        return out_dir, what
     eps = load_episodes(files)
     if method == "conventional IL":
-        eps, snaps = slave_only(eps), []
-    else:
-        snaps = sorted(set(demo.select_epochs))
-    tcfg = demo.train.model_copy(update={"seed": seed, "snapshot_epochs": snaps})
-    train(eps, out_dir, demo.model, demo.data, tcfg, files=files, data_fingerprint=fingerprint(files))
-    return out_dir
+        eps = slave_only(eps)
+    train(eps, out_dir, demo.model, demo.data, tcfg, files=files, data_fingerprint=fp,
+          resume=what == "continue", force=what != "continue")
+    return out_dir, what
 
 
 def _play_job(run: PlayRun, setup: Any, seed: int, duration: float, window: tuple[float, float],
@@ -144,9 +168,10 @@ class _Selection:
 
 # ---- the pipeline -----------------------------------------------------------------------------------------------
 
-def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit
+def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit, resume: bool
                     ) -> tuple[Any, list[Path]]:
-    """The calibration and the demonstration files: a demo report folder's, or identified and recorded here."""
+    """The calibration and the demonstration files: a demo report folder's, or identified and recorded here (with
+    resume, those an earlier evaluation recorded here in full)."""
     from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
     from kinova_bcil.tasks.session import ControlSetup
 
@@ -158,15 +183,23 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
         cal = load_yaml(cal_file, CalibrationConfig)
         emit(f"[1/3] demonstrations: {len(files)} file(s) and the calibration of {demos}")
         return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
+    from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.demo.pipeline import identify
 
     d = cfg.demo
-    emit(f"[1/3] identify and record {d.n_demos} demonstrations")
-    cal = identify(out, d, emit)
-    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
     lengths, ops = d.demonstrations()
     w = min(cfg.workers, d.n_demos)
     files = [out / f"demos_{k}.h5" for k in range(w)]
+    if resume and (out / "calibration.yaml").is_file() and all(f.is_file() for f in files):
+        # each file's episodes as this run would record them: every one completed, at the lengths planned
+        got = [[float(ep.mop_length) for ep in read_episodes(f)] for f in files]
+        if all(np.allclose(g, lengths[k::w]) if len(g) == len(lengths[k::w]) else False for k, g in enumerate(got)):
+            emit(f"[1/3] demonstrations: kept the {d.n_demos} recorded in {out} and its calibration")
+            cal = load_yaml(out / "calibration.yaml", CalibrationConfig)
+            return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
+    emit(f"[1/3] identify and record {d.n_demos} demonstrations")
+    cal = identify(out, d, emit)
+    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
     for f in files:
         f.unlink(missing_ok=True)  # this command's own output from an earlier run
     jobs = [(RecordJob(files[k], lengths[k::w], ops[k::w], setup, d.seed, d.slave_push),) for k in range(w)]
@@ -194,7 +227,7 @@ def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
 
 
 def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_address: str | None = None,
-                 emit: Emit = print) -> dict[str, Any]:
+                 emit: Emit = print, resume: bool = False, force: bool = False) -> dict[str, Any]:
     """Train cfg.seeds seeds, play every method, seed and condition, write evaluate.json / .md / .png into out.
 
     Each seed's policy is a chain of jobs (train, select, the DAgger rounds' record, train and select, play), as is
@@ -202,25 +235,41 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
 
     :param demos: a `bcil demo` report folder whose calibration and demonstrations to use; None records anew
     :param ray_address: a Ray cluster to run the jobs on (the `ray` extra); None: a local process pool
+    :param resume: keep the trainings out already holds that match their data and settings, continue the
+        interrupted ones, retrain the rest (`reuse`); recordings and runs are made anew
+    :param force: retrain every model out already holds
     :returns: the document written to evaluate.json
-    :raises BcilError: on a bad demos folder, an unknown method or Ray missing
+    :raises BcilError: on a bad demos folder, an unknown method, Ray missing, or models in out without resume or
+        force
     """
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
         raise BcilError(f"unknown method(s) {bad}: choose from {list(METHODS)}")
+    if resume and force:
+        raise BcilError("--resume keeps earlier trainings and --force replaces them: give one")
+    held = sorted(p.name for p in out.glob("model_*") if p.is_dir() and any(p.iterdir())) if out.is_dir() else []
+    if held and not (resume or force):  # nothing trained is replaced unasked
+        raise BcilError(f"{out} holds an earlier evaluation's models ({', '.join(held[:3])}"
+                        f"{', ...' if len(held) > 3 else ''}): --resume keeps those trained on the same data and "
+                        "settings, --force retrains them, or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     with Pool(cfg.workers, ray_address) as pool:
-        return _evaluate(out, cfg, demos, pool, emit)
+        return _evaluate(out, cfg, demos, pool, emit, resume)
 
 
-def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit) -> dict[str, Any]:
+_REUSED = {"keep": "kept the finished training already there", "continue": "continued the interrupted training",
+           "retrain": "retrained: the model there was trained on other data or settings"}
+
+
+def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit, resume: bool
+              ) -> dict[str, Any]:
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.experiment import stroke_window
     from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
 
     t_all = time.perf_counter()
     times: dict[str, float] = {}
-    setup, files = _demonstrations(out, cfg, demos, pool, emit)
+    setup, files = _demonstrations(out, cfg, demos, pool, emit, resume)
     times["demonstrations"] = time.perf_counter() - t_all
     d = cfg.demo
     window, duration = stroke_window(d.operator), d.play_duration or d.operator.duration
@@ -252,6 +301,11 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
 
     sel = _Selection(setup, duration, window, ref, d, emit)
 
+    def trained(s: int, got: list[tuple[str, str]]) -> None:
+        (m, what), = got
+        if what:
+            emit(f"      seed {s}: {Path(m).name}: {_REUSED[what]}")
+
     def policy(s: int) -> Chain:
         # the demo's selection (never on the sweep's conditions), then its DAgger rounds: this seed's policy leads
         # its own recordings, the network trains anew on everything and is selected again
@@ -263,8 +317,8 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
         costs.append(PLAY_COST)
         rest = [sum(costs[i + 1:]) for i in range(len(costs))]
         m = out / f"model_seed{s}"
-        yield Step(_train_job, [("policy", s, names, str(m), d)], f"seed {s}: train policy", "train", costs[0],
-                   rest[0])
+        trained(s, (yield Step(_train_job, [("policy", s, names, str(m), d, resume)], f"seed {s}: train policy",
+                               "train", costs[0], rest[0])))
         picked = yield from sel.select(s, m, rest[1])
         mine = list(names)
         for r in rounds:
@@ -276,16 +330,16 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
                        f"seed {s}: DAgger {r} record", "DAgger record", costs[i], rest[i])
             mine.append(str(path))
             m = out / f"model_dagger{r}_seed{s}"
-            yield Step(_train_job, [("policy", s, list(mine), str(m), d)], f"seed {s}: DAgger {r} train",
-                       "DAgger train", costs[i + 1], rest[i + 1])
+            trained(s, (yield Step(_train_job, [("policy", s, list(mine), str(m), d, resume)],
+                                   f"seed {s}: DAgger {r} train", "DAgger train", costs[i + 1], rest[i + 1])))
             picked = yield from sel.select(s, m, rest[i + 2])
         return picked, (yield Step(_play_job, sweep("policy", s, picked), f"seed {s}: play policy", "play",
                                    PLAY_COST))
 
     def il(s: int) -> Chain:
         m = out / f"model_il_seed{s}"
-        yield Step(_train_job, [("conventional IL", s, names, str(m), d)], f"seed {s}: train conventional IL",
-                   "train", TRAIN_COST, PLAY_COST)
+        trained(s, (yield Step(_train_job, [("conventional IL", s, names, str(m), d, resume)],
+                               f"seed {s}: train conventional IL", "train", TRAIN_COST, PLAY_COST)))
         return m / "best.pt", (yield Step(_play_job, sweep("conventional IL", s, m / "best.pt"),
                                           f"seed {s}: play conventional IL", "play", PLAY_COST))
 

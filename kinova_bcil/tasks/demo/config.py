@@ -88,13 +88,14 @@ class DemoConfig(BaseModel):
         "(figures: docs/demo.md, DAgger) (1)",
     )
     dagger_share: float = Field(
-        default=0.5, gt=0, le=1, description="the policy's share of the slave's reference in DAgger's recordings (1)"
+        default=0.3, gt=0, le=1, description="the policy's share of the slave's reference in DAgger's recordings "
+        "after the reach: at 0.5 the master's lead at the wrist lifts the pad at long mops (docs/demo.md) (1)"
     )
     dagger_reach_share: float | None = Field(
-        default=None, ge=0, le=1, description="the policy's share while the arm reaches the desk (the operator's "
-        "approach_time), ramping to dagger_share over 2 s after it: the reach is where play leaves the data, and "
-        "at dagger_share the shared runs never make the policy's reach (docs/demo.md); None: dagger_share "
-        "throughout (1)"
+        default=0.0, ge=0, le=1, description="the policy's share while the arm reaches the desk (the operator's "
+        "approach_time), ramping to dagger_share over 2 s after it: with a share while reaching the master leads "
+        "the slave there, and a network trained on that lead runs away in its reach (docs/demo.md); None: "
+        "dagger_share throughout (1)"
     )
     dagger_episodes: int | None = Field(
         default=None, ge=1, description="DAgger demonstrations a round (None: n_demos), at the demonstrations' "
