@@ -20,6 +20,7 @@ from kinova_bcil.config import (
     paper_calibration,
     paper_gains,
 )
+from kinova_bcil.tasks.demo import DemoConfig
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.record import RecordPlan, record_simulated
 from kinova_bcil.tasks.session import ControlSetup
@@ -149,7 +150,11 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     for path in sorted(out.glob("dagger1*.h5")):
         with h5py.File(path, "r") as f:
             for e in f["episodes"]:
-                assert f["episodes"][e].attrs["policy_share"] == 0.5
+                # the policy's share: none while reaching, ramping to the round's share after it
+                d = DemoConfig.quick()
+                assert f["episodes"][e].attrs["policy_share"] == d.dagger_share == 0.3
+                assert json.loads(f["episodes"][e].attrs["policy_share_reach"]) == [0.0, d.operator.approach_time,
+                                                                                   2.0]
                 assert f["episodes"][e].attrs["policy"] == str(out / "model" / "selected.pt")
     plays = [e for e in runs if e["role"] == "play"]
     assert sorted({e["method"] for e in plays}) == ["conventional IL", "motion copying", "policy"]
@@ -177,6 +182,11 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     err = text.split("theta_m - theta_s, RMS over the stroke phase (mrad):", 1)[1].split("\n\n", 2)[1]
     rows = [ln for ln in err.splitlines() if ln.startswith(("| demonstrations", "| play "))]
     assert len(rows) == 4 and all(len(ln.strip("|").split("|")) == 7 for ln in rows)
+    # a second demo into the same folder replaces its own files, the baseline's model too
+    il_before = (out / "model_il" / "best.pt").stat().st_mtime_ns
+    r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert (out / "model_il" / "best.pt").stat().st_mtime_ns != il_before and (out / "report.md").is_file()
 
 
 def test_demo_operators_spread_the_reach_gap_and_keep_the_other_draws() -> None:

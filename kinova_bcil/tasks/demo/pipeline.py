@@ -96,7 +96,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
         t0 = time.perf_counter()
         il_dir = out / "model_il"
         train(slave_only(eps), il_dir, cfg.model, cfg.data, tcfg.model_copy(update={"snapshot_epochs": []}),
-              files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files),
+              files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files), force=True,
               progress=lambda s: emit("      IL " + s))
         il_path = il_dir / "best.pt"
         res.stage_times["train conventional IL"] = time.perf_counter() - t0
