@@ -315,26 +315,26 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
         for r in rounds:
             costs += [RECORD_COST * n, TRAIN_COST * (1 + r * n / max(d.n_demos, 1)), PLAY_COST]
         costs.append(PLAY_COST)
-        rest = [sum(costs[i + 1:]) for i in range(len(costs))]
+        # each step's own cost and the chain's after it, taken in the order the steps come below
+        plan = iter([(c, sum(costs[i + 1:])) for i, c in enumerate(costs)])
         m = out / f"model_seed{s}"
         trained(s, (yield Step(_train_job, [("policy", s, names, str(m), d, resume)], f"seed {s}: train policy",
-                               "train", costs[0], rest[0])))
-        picked = yield from sel.select(s, m, rest[1])
+                               "train", *next(plan))))
+        picked = yield from sel.select(s, m, next(plan)[1])
         mine = list(names)
         for r in rounds:
             dl, dops = d.dagger_demonstrations(r)
             path = out / f"dagger{r}_seed{s}.h5"
             path.unlink(missing_ok=True)  # this command's own output from an earlier run
-            i = 3 * r - 1
             yield Step(_record_job, [(RecordJob(path, dl, dops, setup, d.seed, None, (picked, d.dagger_schedule())),)],
-                       f"seed {s}: DAgger {r} record", "DAgger record", costs[i], rest[i])
+                       f"seed {s}: DAgger {r} record", "DAgger record", *next(plan))
             mine.append(str(path))
             m = out / f"model_dagger{r}_seed{s}"
             trained(s, (yield Step(_train_job, [("policy", s, list(mine), str(m), d, resume)],
-                                   f"seed {s}: DAgger {r} train", "DAgger train", costs[i + 1], rest[i + 1])))
-            picked = yield from sel.select(s, m, rest[i + 2])
+                                   f"seed {s}: DAgger {r} train", "DAgger train", *next(plan))))
+            picked = yield from sel.select(s, m, next(plan)[1])
         return picked, (yield Step(_play_job, sweep("policy", s, picked), f"seed {s}: play policy", "play",
-                                   PLAY_COST))
+                                   *next(plan)))
 
     def il(s: int) -> Chain:
         m = out / f"model_il_seed{s}"
