@@ -537,7 +537,7 @@ def test_an_arm_process_stops_its_arm_when_requests_pause_and_a_dead_one_is_a_tr
         a.read()
         np.testing.assert_allclose(a.command(np.full(6, 0.05)), 0.05)
         time.sleep(0.6)  # no request: the child stops its arm on its own
-        with pytest.raises(SafetyError, match="command after a stop"):
+        with pytest.raises(SafetyError, match=r"command after a stop \(no request from the host for 0.2 s\)"):
             a.command(np.full(6, 0.05))
         a.enable()
         a.read()

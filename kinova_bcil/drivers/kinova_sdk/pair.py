@@ -68,6 +68,7 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
     done.release()
     enabled = True
     commanded = False  # enabled and not yet commanded, the arm holds where it is: no stop needed while it waits
+    stopped_by = ""  # why the arm last stopped, for the refusal of the next command
     try:
         while True:
             if not req.acquire(timeout=idle_stop):
@@ -75,7 +76,7 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
                     break  # the parent is gone: stop the arm and leave
                 if enabled and commanded:
                     arm.stop()  # no request for a while: the host side stops too, not only the arm's watchdog
-                    enabled = False
+                    enabled, stopped_by = False, f"no request from the host for {idle_stop:g} s"
                 continue
             status.value = 0
             o = op.value
@@ -86,7 +87,7 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
                     buf[30] = s.stamp
                 elif o == _COMMAND:
                     if not enabled:  # stopped (by request or idle): only enable() moves it again
-                        raise SafetyError(f"{arm.name}: command after a stop; enable() first")
+                        raise SafetyError(f"{arm.name}: command after a stop ({stopped_by}); enable() first")
                     buf[0:6] = arm.command(buf[0:6].copy())
                     commanded = True
                 elif o == _ENABLE:
@@ -94,7 +95,7 @@ def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, An
                     enabled, commanded = True, False
                 elif o == _STOP:
                     arm.stop()
-                    enabled = False
+                    enabled, stopped_by = False, "the host stopped it"
                 elif o == _FAULTS:
                     msg.value = json.dumps(arm.fault_counts()).encode()
                 elif o == _CLOSE:
