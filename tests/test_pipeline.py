@@ -147,11 +147,11 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     assert [e["role"] for e in runs] == ["demonstration"] * 2 + ["select"] * 8 + ["play"] * 9
     assert [e["round"] for e in runs if e["role"] == "select"] == [0] * 4 + [1] * 4
     assert doc["model"] == "model_dagger1" and doc["dagger"][0]["episodes"] == 2 and "## DAgger" in text
+    d = DemoConfig.quick()
     for path in sorted(out.glob("dagger1*.h5")):
         with h5py.File(path, "r") as f:
             for e in f["episodes"]:
                 # the policy's share: none while reaching, ramping to the round's share after it
-                d = DemoConfig.quick()
                 assert f["episodes"][e].attrs["policy_share"] == d.dagger_share == 0.3
                 assert json.loads(f["episodes"][e].attrs["policy_share_reach"]) == [0.0, d.operator.approach_time,
                                                                                    2.0]

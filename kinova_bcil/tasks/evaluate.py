@@ -17,7 +17,7 @@ import math
 import time
 from collections.abc import Callable, Generator, Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -27,6 +27,10 @@ from kinova_bcil.fileio import atomic_write_text
 from kinova_bcil.tasks.demo import DemoConfig
 from kinova_bcil.tasks.demo.workers import PlayRun, RecordJob, record_job
 from kinova_bcil.tasks.schedule import Chain, Pool, Step
+
+if TYPE_CHECKING:  # torch is imported in the jobs, not at start-up
+    from kinova_bcil.config import TrainConfig
+    from kinova_bcil.learning.trainer import Checkpoint
 
 Emit = Callable[[str], None]
 METHODS = ("policy", "motion copying", "conventional IL")
@@ -67,14 +71,14 @@ def _conditions(cfg: EvaluateConfig) -> list[tuple[str, float, tuple[float, ...]
 
 # ---- jobs: top-level functions of picklable arguments, the same on a local pool and on Ray ----------------------
 
-def reuse(ck: Any, data_fingerprint: str, demo: DemoConfig, tcfg: Any) -> str:
+def reuse(ck: Checkpoint, data_fingerprint: str, demo: DemoConfig, tcfg: TrainConfig) -> str:
     """What `--resume` does with the checkpoint ck (last.pt) found in a training's folder: "keep" a finished
     training of the same data and settings, "continue" an interrupted one, "retrain" one of other data or settings.
 
     The settings are the model, the data preparation and the training's (all but device and CPU threads, which
     change the speed, not the model); code changes between the two runs are not seen.
     """
-    def same_train(a: Any) -> bool:
+    def same_train(a: TrainConfig) -> bool:
         return bool(a.model_dump(exclude={"device", "threads"}) == tcfg.model_dump(exclude={"device", "threads"}))
 
     if (ck.fingerprint != data_fingerprint or ck.model_cfg != demo.model or ck.data_cfg != demo.data
@@ -175,14 +179,17 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
     from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
     from kinova_bcil.tasks.session import ControlSetup
 
+    def setup_of(cal: CalibrationConfig) -> ControlSetup:  # the demo's gains, loop and arm with this calibration
+        return ControlSetup(paper_gains(), cal, default_loop(), default_arm())
+
     if demos is not None:
         files = sorted(demos.glob("demos*.h5"))
         cal_file = demos / "calibration.yaml"
         if not files or not cal_file.is_file():
             raise BcilError(f"{demos}: not a demo report folder (needs calibration.yaml and demos*.h5)")
-        cal = load_yaml(cal_file, CalibrationConfig)
+        setup = setup_of(load_yaml(cal_file, CalibrationConfig))
         emit(f"[1/3] demonstrations: {len(files)} file(s) and the calibration of {demos}")
-        return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
+        return setup, files
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.demo.pipeline import identify
 
@@ -193,13 +200,11 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
     if resume and (out / "calibration.yaml").is_file() and all(f.is_file() for f in files):
         # each file's episodes as this run would record them: every one completed, at the lengths planned
         got = [[float(ep.mop_length) for ep in read_episodes(f)] for f in files]
-        if all(np.allclose(g, lengths[k::w]) if len(g) == len(lengths[k::w]) else False for k, g in enumerate(got)):
+        if all(len(g) == len(lengths[k::w]) and np.allclose(g, lengths[k::w]) for k, g in enumerate(got)):
             emit(f"[1/3] demonstrations: kept the {d.n_demos} recorded in {out} and its calibration")
-            cal = load_yaml(out / "calibration.yaml", CalibrationConfig)
-            return ControlSetup(paper_gains(), cal, default_loop(), default_arm()), files
+            return setup_of(load_yaml(out / "calibration.yaml", CalibrationConfig)), files
     emit(f"[1/3] identify and record {d.n_demos} demonstrations")
-    cal = identify(out, d, emit)
-    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
+    setup = setup_of(identify(out, d, emit))
     for f in files:
         f.unlink(missing_ok=True)  # this command's own output from an earlier run
     jobs = [(RecordJob(files[k], lengths[k::w], ops[k::w], setup, d.seed, d.slave_push),) for k in range(w)]
