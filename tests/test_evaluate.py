@@ -81,15 +81,30 @@ def _resume_keeps_what_matches(out: Path) -> None:
     assert reuse(ck, fp, d, tcfg.model_copy(update={"seed": 1})) == "retrain"
     assert reuse(ck, fp, d, tcfg.model_copy(update={"max_epochs": ck.epoch + 1})) == "retrain"
 
-    # one seed again: its policy and IL trainings are kept to the byte; its DAgger round is recorded anew
+    # which DAgger recording a resumed round keeps: the one its own leader's bytes made, with its operators and share
+    from kinova_bcil.tasks.cycles import ShareSchedule
+    from kinova_bcil.tasks.evaluate import led_by
+
+    dl, dops = d.dagger_demonstrations(1)
+    rec, leader = out / "dagger1_seed0.h5", out / "model_seed0" / "best.pt"
+    assert led_by(rec, leader, dl, dops, d.dagger_schedule())
+    assert not led_by(rec, out / "model_seed1" / "best.pt", dl, dops, d.dagger_schedule())  # other weights
+    assert not led_by(rec, leader, dl, dops, ShareSchedule(0.5))  # another share
+    assert not led_by(rec, leader, dl[:-1], dops[:-1], d.dagger_schedule())  # not the planned episodes
+    assert not led_by(rec, leader, dl, d.dagger_demonstrations(2)[1], d.dagger_schedule())  # other operators
+    assert not led_by(out / "dagger9_seed0.h5", leader, dl, dops, d.dagger_schedule())
+
+    # one seed again: its trainings, its DAgger recording and so its DAgger training are kept to the byte
+    dagger = (out / "dagger1_seed0.h5").read_bytes()
     r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--seeds", "1"])
     assert r.exit_code == 0, r.output
     assert "kept the 2 recorded in" in r.output  # its own demonstrations, so the same data
-    assert "seed 0: model_seed0: kept the finished training" in r.output
-    assert "seed 0: model_il_seed0: kept the finished training" in r.output
+    for name in ("model_seed0", "model_il_seed0", "model_dagger1_seed0"):
+        assert f"seed 0: {name}: kept the finished training" in r.output, r.output
+    assert "seed 0: dagger1_seed0.h5: kept the recording already there" in r.output
+    assert (out / "dagger1_seed0.h5").read_bytes() == dagger
     for p, data in before.items():
-        if p.parent.name in ("model_seed0", "model_il_seed0", "model_seed1", "model_il_seed1", "model_dagger1_seed1"):
-            assert p.read_bytes() == data, p
+        assert p.read_bytes() == data, p  # seed 1's models are not touched either
     assert json.loads((out / "evaluate.json").read_text())["seeds"] == 1
 
 

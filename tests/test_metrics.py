@@ -134,3 +134,31 @@ def test_phase_resampling_aligns_strokes_of_different_periods() -> None:
         np.testing.assert_allclose(shape, 0.12 * (1 - np.cos(2 * np.pi * (when - t0) / T)), atol=2e-4)
     two = phase_resample(np.stack([xy[:, 0], -xy[:, 0]], axis=1), segs, n=10)
     assert two.shape == (2, 10, 2) and np.allclose(two[..., 0], -two[..., 1])
+
+
+def test_a_candidate_is_judged_alike_from_its_runs_in_memory_and_read_back_from_json() -> None:
+    import json
+
+    from kinova_bcil.tasks.demo.analysis import Candidate, finite
+
+    cond = PlayCondition()
+    t, xy, _ = strokes_signal([10.0] * 4, [0.24] * 4)
+    strokes = stroke_metrics(t, np.full_like(t, 10.0), xy, (5.0, 45.0))
+    ref = reference_strokes([strokes])
+    still = stroke_metrics(t, np.full_like(t, 10.0), xy * 0, (5.0, 45.0))  # presses without moving: no stroke
+
+    def entry(k: object, excess: int = 0) -> dict[str, object]:
+        assert hasattr(k, "count")
+        return {"stroke_contact_share": k.contact_share, "meets_condition": not cond.failures(k, excess, ref),
+                "excess_events": excess, "completed": True, "strokes": k.count}
+
+    runs = [entry(strokes), entry(still)]
+    a = Candidate.of(3, runs)
+    # the run without a stroke has no contact share (NaN in memory, null in metrics.json) and counts as 0
+    assert a.met == 1 and a.runs == 2 and a.contact_mean == pytest.approx(0.5) and a.strokes_mean == 2.0
+    assert Candidate.of(3, json.loads(json.dumps(finite(runs)))) == a
+    pressing = Candidate.of(4, [entry(still), entry(still)])  # later epoch, never strokes
+    unsafe = Candidate.of(5, [entry(strokes, excess=1), entry(strokes, excess=1)])
+    assert max([pressing, unsafe, a], key=Candidate.rank) is a
+    with pytest.raises(ValueError, match="epoch 6"):
+        Candidate.of(6, [])

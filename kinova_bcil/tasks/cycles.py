@@ -100,11 +100,19 @@ class PredictionTrack:
         self.refused = 0
         self._prev: tuple[Vec6, Vec6, Vec6] | None = None
         self._cur: tuple[Vec6, Vec6, Vec6] | None = None
+        self._res_dtheta = np.zeros(6)
 
-    def reset(self) -> None:
+    def reset(self, dtheta_s: Vec6) -> None:
+        """Start a run from the slave's state: its velocity (rad/s) stands in for the law's first response."""
         self._prev = self._cur = None
+        self._res_dtheta = np.array(dtheta_s, dtype=np.float64)
         if self.predictor is not None:
             self.predictor.reset()
+
+    def responded(self, res_s: Responses) -> None:
+        """The slave law's responses this cycle: its pseudo-differentiated velocity is the predictor's next input,
+        as training saw it (the law's response, not the raw encoder rate, which the law has not filtered yet)."""
+        self._res_dtheta = res_s.dtheta
 
     def _check(self, hat: tuple[Vec6, Vec6, Vec6], t: float) -> tuple[Vec6, Vec6, Vec6]:
         from kinova_bcil.errors import SafetyError
@@ -138,13 +146,14 @@ class PredictionTrack:
         assert self.predictor is not None
         return self.predictor.step(theta_s, dtheta_s, tau_s)
 
-    def at(self, tick: Tick, theta_s: Vec6, dtheta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]:
-        """The predicted master response for this control period, from the slave's response (rad, rad/s, Nm).
+    def at(self, tick: Tick, theta_s: Vec6, tau_s: Vec6) -> tuple[Vec6, Vec6, Vec6]:
+        """The predicted master response for this control period, from the slave's angle (rad) and torque (Nm)
+        now and its last response velocity (`responded`, rad/s).
 
         :raises SafetyError: the prediction is not finite or far outside the arm's range."""
         phase = tick.k % self.decimation
         if phase == 0 or self._cur is None:
-            new = self._check(self._predict(tick, theta_s, dtheta_s, tau_s), tick.t)
+            new = self._check(self._predict(tick, theta_s, self._res_dtheta, tau_s), tick.t)
             self._prev = self._cur if self._cur is not None else new
             self._cur = new
         elif phase == 1 and self._prepare is not None:
@@ -214,19 +223,17 @@ class SharedCycle(TeleopCycle):
         self.schedule = ShareSchedule.of(share)
         super().__init__(controller, extras)
         self.track = track
-        self._last_res_dtheta = np.zeros(6)
 
     def reset(self, states: Sequence[ArmState]) -> None:
         super().reset(states)
-        self._last_res_dtheta = states[1].dtheta.copy()
-        self.track.reset()
+        self.track.reset(states[1].dtheta)
 
     def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
         m, s = states
-        hat = self.track.at(tick, s.theta, self._last_res_dtheta, s.tau)
+        hat = self.track.at(tick, s.theta, s.tau)
         share = self.schedule.at(tick.t)
         out = self.controller.step_shared(m.theta, m.dtheta, m.tau, s.theta, s.dtheta, s.tau, hat, share)
-        self._last_res_dtheta = out.res_s.dtheta
+        self.track.responded(out.res_s)
         self.last = out
         return [out.cmd_m, out.cmd_s]
 
@@ -259,7 +266,6 @@ class PlayCycle:
         self.blend_in = blend_in
         self.force_channel = force_channel
         self._hat: tuple[Vec6, Vec6, Vec6] = (np.zeros(6), np.zeros(6), np.zeros(6))
-        self._last_res_dtheta = np.zeros(6)
         self._last: SlaveOutput | None = None  # the law's last output: tau_ref and the responses it used
 
     @property
@@ -270,13 +276,12 @@ class PlayCycle:
     def reset(self, states: Sequence[ArmState]) -> None:
         (s,) = states
         self.controller.reset(s.theta, s.dtheta, s.theta, s.dtheta)
-        self._last_res_dtheta = s.dtheta.copy()
         self._last = None
-        self.track.reset()
+        self.track.reset(s.dtheta)
 
     def compute(self, tick: Tick, states: Sequence[ArmState]) -> list[Vec6]:
         (s,) = states
-        self._hat = self.track.at(tick, s.theta, self._last_res_dtheta, s.tau)
+        self._hat = self.track.at(tick, s.theta, s.tau)
         if self.blend_in > 0 and tick.t < self.blend_in:
             b = tick.t / self.blend_in
             th, dth, tau = self._hat
@@ -285,7 +290,7 @@ class PlayCycle:
         if not self.force_channel:
             self._hat = (self._hat[0], self._hat[1], -np.asarray(s.tau, dtype=np.float64))
         out = self.controller.step_slave(self._hat[0], self._hat[1], self._hat[2], s.theta, s.dtheta, s.tau)
-        self._last_res_dtheta = out.res_s.dtheta
+        self.track.responded(out.res_s)
         self._last = out
         return [out.cmd_s]
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Generator, Iterable
+from collections.abc import Callable, Generator, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +31,8 @@ from kinova_bcil.tasks.schedule import Chain, Pool, Step
 if TYPE_CHECKING:  # torch is imported in the jobs, not at start-up
     from kinova_bcil.config import TrainConfig
     from kinova_bcil.learning.trainer import Checkpoint
+    from kinova_bcil.tasks.cycles import ShareSchedule
+    from kinova_bcil.tasks.operator import OperatorConfig
 
 Emit = Callable[[str], None]
 METHODS = ("policy", "motion copying", "conventional IL")
@@ -141,7 +143,6 @@ class _Selection:
 
         :param rest: estimated seconds of the seed's work after the selection"""
         from kinova_bcil.tasks.demo import Candidate
-        from kinova_bcil.tasks.demo.analysis import nan0
 
         d = self.demo
         plan, epochs = d.selection_runs(), sorted(set(d.select_epochs))
@@ -154,15 +155,7 @@ class _Selection:
                 jobs.append((srun, self.setup, s, self.duration, self.window, self.ref, d, {"epoch": e}))
                 keys.append(e)
         got = yield Step(_play_job, jobs, f"seed {s}: select {m.name}", "select", PLAY_COST, rest)
-        cands = []
-        for e in epochs:
-            mine = [g for g, k in zip(got, keys, strict=True) if k == e]
-            cands.append(Candidate(
-                # a run without a stroke has no contact share; it counts as 0, as in the demo's selection
-                epoch=e, contact_mean=float(np.mean([nan0(r["stroke_contact_share"]) for r in mine])),
-                met=sum(r["meets_condition"] for r in mine), runs=len(mine),
-                excess=int(sum(r["excess_events"] for r in mine)), completed=all(r["completed"] for r in mine),
-                strokes_mean=float(np.mean([r["strokes"] for r in mine]))))
+        cands = [Candidate.of(e, [g for g, k in zip(got, keys, strict=True) if k == e]) for e in epochs]
         self.candidates[s] = cands
         best = max(cands, key=Candidate.rank)
         self.emit(f"      seed {s}: {m.name}/epoch {best.epoch} ({best.met} of {best.runs} selection runs meet the "
@@ -210,6 +203,36 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
     jobs = [(RecordJob(files[k], lengths[k::w], ops[k::w], setup, d.seed, d.slave_push),) for k in range(w)]
     pool.map(_record_job, jobs, emit, "record")
     return setup, files
+
+
+def led_by(path: Path, leader: Path, lengths: Sequence[float], operators: Sequence[OperatorConfig],
+           schedule: ShareSchedule) -> bool:
+    """Whether path holds a DAgger round as this run would record it: every planned episode completed, at its mop
+    length and with its operator, led by the bytes of checkpoint `leader` (policy_sha256) at this share schedule.
+
+    Lock-step recording is deterministic, so such a file is the one the round would make, and its bytes (the next
+    training's fingerprint) stay those the kept training was trained on."""
+    from kinova_bcil.errors import RecordingError
+    from kinova_bcil.learning.dataset import fingerprint
+    from kinova_bcil.recording.reader import read_episodes
+
+    if not path.is_file() or not leader.is_file():
+        return False
+    try:
+        eps = read_episodes(path, include_incomplete=True)
+    except RecordingError:
+        return False
+    keys = ("policy_sha256", "policy_share", "policy_share_reach")
+    want = {"policy_share_reach": None, "policy_sha256": fingerprint([leader]), **schedule.attrs()}
+
+    def operator(ep: Any) -> Any:
+        op = ep.attrs.get("operator")
+        return json.loads(op) if isinstance(op, str) else op
+
+    return len(eps) == len(lengths) and all(
+        ep.completed and bool(np.isclose(ep.mop_length, L)) and operator(ep) == op.model_dump(mode="json")
+        and {k: ep.attrs.get(k) for k in keys} == want
+        for ep, L, op in zip(eps, lengths, operators, strict=True))
 
 
 def _record_job(job: RecordJob) -> int:
@@ -330,9 +353,15 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
         for r in rounds:
             dl, dops = d.dagger_demonstrations(r)
             path = out / f"dagger{r}_seed{s}.h5"
-            path.unlink(missing_ok=True)  # this command's own output from an earlier run
-            yield Step(_record_job, [(RecordJob(path, dl, dops, setup, d.seed, None, (picked, d.dagger_schedule())),)],
-                       f"seed {s}: DAgger {r} record", "DAgger record", *next(plan))
+            step = next(plan)
+            if resume and led_by(path, picked, dl, dops, d.dagger_schedule()):
+                emit(f"      seed {s}: {path.name}: kept the recording already there (the same leader, "
+                     "operators and share)")
+            else:
+                path.unlink(missing_ok=True)  # this command's own output from an earlier run
+                yield Step(_record_job, [(RecordJob(path, dl, dops, setup, d.seed, None,
+                                                    (picked, d.dagger_schedule())),)],
+                           f"seed {s}: DAgger {r} record", "DAgger record", *step)
             mine.append(str(path))
             m = out / f"model_dagger{r}_seed{s}"
             trained(s, (yield Step(_train_job, [("policy", s, list(mine), str(m), d, resume)],

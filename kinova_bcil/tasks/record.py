@@ -85,6 +85,9 @@ class RecordPlan:
     # (policy, share, name): DAgger demonstrations, the slave following share x the policy's prediction of the
     # master (tasks.cycles.SharedCycle); name (its checkpoint) goes into each episode's `policy` attribute
     shared: tuple[Predictor, float | ShareSchedule, str] | None = None
+    # sha256 of the shared policy's checkpoint file, into each episode's `policy_sha256`: which weights led it,
+    # whatever the file's name (a retrained model keeps its name)
+    shared_sha256: str | None = None
 
 
 # the push's random stream: the episode's operator seed, offset so that it is not the operator's own (tremor) stream
@@ -140,6 +143,8 @@ def record_simulated(
                 attrs["slave_push"] = list(plan.slave_push)
             if plan.shared is not None:
                 attrs["policy"] = plan.shared[2]
+                if plan.shared_sha256 is not None:
+                    attrs["policy_sha256"] = plan.shared_sha256
                 attrs.update(ShareSchedule.of(plan.shared[1]).attrs())
             if on_world:
                 try:

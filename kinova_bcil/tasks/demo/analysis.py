@@ -4,6 +4,7 @@ every run as metrics.json holds it."""
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,25 @@ class Candidate:
     excess: int  # excess-force events over the runs
     completed: bool  # every run ran to its end (no stop)
     strokes_mean: float = 0.0  # mean count of complete strokes in the stroke window over the runs
+
+    @classmethod
+    def of(cls, epoch: int, runs: Sequence[Mapping[str, Any]]) -> Candidate:
+        """A checkpoint's candidate from its selection runs, each as run_entry gives it (metrics.json's form).
+
+        :raises ValueError: without a run
+        """
+        if not runs:
+            raise ValueError(f"epoch {epoch}: no selection run to judge it by")
+        return cls(
+            epoch=epoch,
+            # a run without a stroke has no contact share: it counts as 0, so that not stroking never wins
+            contact_mean=float(np.mean([nan0(_float(r["stroke_contact_share"])) for r in runs])),
+            met=sum(bool(r["meets_condition"]) for r in runs),
+            runs=len(runs),
+            excess=int(sum(r["excess_events"] for r in runs)),
+            completed=all(r["completed"] for r in runs),
+            strokes_mean=float(np.mean([r["strokes"] for r in runs])),
+        )
 
     def rank(self) -> tuple[bool, int, float, float, int]:
         """Safe and complete first, then the most runs meeting the condition, the most strokes (so that pressing
@@ -57,6 +77,11 @@ def failures(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> li
 
 def meets(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> bool:
     return not failures(p, cond, ref)
+
+
+def _float(x: float | None) -> float:
+    """A figure of a run entry as a float: JSON's null (from metrics.json) is NaN."""
+    return float("nan") if x is None else float(x)
 
 
 def nan0(x: float) -> float:

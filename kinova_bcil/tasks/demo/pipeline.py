@@ -20,7 +20,7 @@ from kinova_bcil.config import (
 )
 from kinova_bcil.fileio import atomic_write_bytes
 from kinova_bcil.tasks.cycles import ShareSchedule
-from kinova_bcil.tasks.demo.analysis import Candidate, DemoResult, closest, meets, nan0, observations
+from kinova_bcil.tasks.demo.analysis import Candidate, DemoResult, closest, observations, run_entry
 from kinova_bcil.tasks.demo.config import DemoConfig
 from kinova_bcil.tasks.demo.report import figures, write_report
 from kinova_bcil.tasks.demo.workers import (
@@ -259,15 +259,7 @@ def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetu
     for e, _ in cands:
         mine = [p for r, p in played if r.epoch == e]
         res.selection_runs += [(e, p) for p in mine]
-        res.selection.append(Candidate(
-            epoch=e,
-            contact_mean=float(np.nanmean([nan0(p.strokes.contact_share) for p in mine])),
-            met=sum(meets(p, cond, res.reference) for p in mine),
-            runs=n,
-            excess=int(sum(p.metrics.excess_events for p in mine)),
-            completed=all(p.result.completed for p in mine),
-            strokes_mean=float(np.mean([p.strokes.count for p in mine])),
-        ))
+        res.selection.append(Candidate.of(e, [run_entry(p, "selection", cfg.seed, cond, res.reference) for p in mine]))
     best = max(res.selection, key=Candidate.rank)
     chosen = model_dir / "selected.pt"
     atomic_write_bytes(chosen, (model_dir / f"epoch_{best.epoch:03d}.pt").read_bytes())

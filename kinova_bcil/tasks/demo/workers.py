@@ -107,15 +107,16 @@ def _no_range_warnings() -> Iterator[None]:
 
 def record_job(job: RecordJob, emit: Emit) -> list[Any]:
     """Record a share of the demonstrations; one line per finished episode."""
+    from kinova_bcil.learning.dataset import fingerprint
     from kinova_bcil.tasks.record import RecordPlan, record_simulated
 
-    shared = None
+    shared, digest = None, None
     if job.shared is not None:
         ck, share = job.shared
-        shared = (_policy(ck), share, str(ck))
+        shared, digest = (_policy(ck), share, str(ck)), fingerprint([ck])
     plan = RecordPlan(out=job.path, episodes=len(job.lengths), mop_lengths=job.lengths, duration=None,
                       seed=job.seed, resume=False, realtime=False, operators=job.operators,
-                      slave_push=job.slave_push, shared=shared)
+                      slave_push=job.slave_push, shared=shared, shared_sha256=digest)
     with _no_range_warnings():  # DAgger leads the slave where the policy's inputs leave the range on purpose
         return record_simulated(
             plan, job.setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
