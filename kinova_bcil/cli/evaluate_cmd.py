@@ -36,8 +36,8 @@ def _lengths(text: str) -> list[float]:
               help="run the jobs on this Ray cluster (needs the ray extra; the folders must be shared)")
 @click.option("--quick", is_flag=True, help="a small version (tiny model, two seeds, one length, a change each way)")
 @click.option("--resume", is_flag=True,
-              help="keep the models --out holds that were trained on the same data and settings, continue the "
-              "interrupted ones, retrain the others")
+              help="keep the models --out holds that were trained on the same data and settings (and the DAgger "
+              "recordings their own leader made), continue the interrupted ones, retrain the others")
 @click.option("--force", is_flag=True, help="retrain every model --out holds")
 @bcil_errors
 def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,

@@ -264,7 +264,8 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     :param demos: a `bcil demo` report folder whose calibration and demonstrations to use; None records anew
     :param ray_address: a Ray cluster to run the jobs on (the `ray` extra); None: a local process pool
     :param resume: keep the trainings out already holds that match their data and settings, continue the
-        interrupted ones, retrain the rest (`reuse`); recordings and runs are made anew
+        interrupted ones, retrain the rest (`reuse`); keep the recordings it holds that this run would make (every
+        demonstration planned; a DAgger round led by the same checkpoint bytes, `led_by`); runs are made anew
     :param force: retrain every model out already holds
     :returns: the document written to evaluate.json
     :raises BcilError: on a bad demos folder, an unknown method, Ray missing, or models in out without resume or
