@@ -1,6 +1,7 @@
 """What the play run's length costs: an evaluation's DAgger models re-selected and replayed in longer runs.
 
     python scripts/longer_runs.py EVALUATION DEMO_FOLDER --out FILE.json [--run 74] [--window-end 71.3]
+    python scripts/longer_runs.py - REPORT --checkpoint REPORT/model_dagger1/selected.pt --out FILE.json
 
 EVALUATION is a `bcil evaluate --out` folder (its model_dagger<R>_seed<S>/ folders, the last round's), DEMO_FOLDER
 the `bcil demo` folder whose calibration and demonstrations it used. Every run lasts --run seconds and is scored
@@ -10,7 +11,8 @@ three ways, each with the play condition as it is (4 strokes, period and length 
   - "window": the whole run, in a window to --window-end (default: four strokes at the slowest tempo the period
     bound allows, 16 + 4 x 1.25 x the demonstrations' period).
 Each seed's epoch is picked on the demo's selection runs as the demo picks it (Candidate.rank), once per scoring,
-and each pick plays the sweep (bcil evaluate's lengths and changes). Nothing in the package changes: this measures
+and each pick plays the sweep (bcil evaluate's lengths and changes). With --checkpoint, that one checkpoint (a demo
+report's played model) plays the paper's three conditions instead. Nothing in the package changes: this measures
 what a longer run would give, for the decision on the run's length; docs/demo.md has the figures.
 """
 
@@ -64,6 +66,8 @@ def main() -> int:
     ap.add_argument("--run", type=float, default=74.0, help="run length (s)")
     ap.add_argument("--window-end", type=float, default=None, help="end of the longer stroke window (s)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="play only this checkpoint at 480 mm, 530 mm and 480 -> 530 mm (EVALUATION is not read)")
     a = ap.parse_args()
 
     from kinova_bcil.recording.reader import read_episodes
@@ -75,8 +79,11 @@ def main() -> int:
     cfg = EvaluateConfig()
     d = cfg.demo
     files = sorted(a.demos.glob("demos*.h5"))
-    rounds = sorted(a.evaluation.glob(f"model_dagger{d.dagger_rounds}_seed*"))
-    if not files or not rounds:
+    rounds = [] if a.checkpoint else sorted(a.evaluation.glob(f"model_dagger{d.dagger_rounds}_seed*"))
+    if a.checkpoint is not None and not a.checkpoint.is_file():
+        print(f"{a.checkpoint}: no such checkpoint", file=sys.stderr)
+        return 1
+    if not files or not (rounds or a.checkpoint):
         print(f"{a.demos} needs demos*.h5 and {a.evaluation} model_dagger{d.dagger_rounds}_seed*/", file=sys.stderr)
         return 1
     if a.out.exists():
@@ -98,6 +105,14 @@ def main() -> int:
         return list(pool.map(_score, jobs))
 
     doc: dict[str, Any] = {"run_s": a.run, "windows": windows, "now_s": now_s, "reference": ref, "seeds": {}}
+    if a.checkpoint is not None:
+        (l480, l530), change = d.play_lengths, (d.change_time, d.play_lengths[1], d.change_ramp)
+        paper = [("480 mm", l480, None), ("530 mm", l530, None), ("480 -> 530 mm", l480, change)]
+        doc["paper"] = play([str(a.checkpoint)], paper, d.seed)
+        for r in doc["paper"]:
+            print(f"{r['condition']}: " + "; ".join(
+                f"{k} {r[k]['strokes']} strokes, {100 * r[k]['contact']:.1f}%, "
+                + ("meets" if not r[k]["misses"] else ", ".join(r[k]["misses"])) for k in SCORES), flush=True)
     for folder in rounds:
         seed = int(folder.name.rsplit("seed", 1)[1])
         cks = [str(folder / f"epoch_{e:03d}.pt") for e in sorted(set(d.select_epochs))]
