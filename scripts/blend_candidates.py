@@ -24,7 +24,7 @@ def main() -> int:
     ap.add_argument("--weight", type=float, default=0.5, help="share of A (0-1)")
     args = ap.parse_args()
 
-    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
+    from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.learning.policy import Policy
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.demo.analysis import meets
@@ -53,7 +53,7 @@ def main() -> int:
             return w * ta + (1 - w) * tb, w * da + (1 - w) * db, w * ua + (1 - w) * ub
 
     cal = load_yaml(args.report / "calibration.yaml", CalibrationConfig)
-    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
+    setup = ControlSetup.demo(cal)
     cfg = DemoConfig(workers=1)
     window = stroke_window(cfg.operator)
     eps = [e for f in sorted(args.report.glob("demos*.h5")) for e in read_episodes(f)]

@@ -36,7 +36,7 @@ def main() -> int:
     ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more recordings to train on (not reference)")
     a = ap.parse_args()
 
-    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
+    from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
     from kinova_bcil.learning.trainer import train
     from kinova_bcil.recording.reader import read_episodes
@@ -61,7 +61,7 @@ def main() -> int:
     out = a.out / a.name
     out.mkdir(parents=True, exist_ok=True)
     cal = load_yaml(a.demos / "calibration.yaml", CalibrationConfig)
-    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
+    setup = ControlSetup.demo(cal)
     say = lambda s: print(a.name, s, flush=True)  # noqa: E731
     t0 = time.perf_counter()
     tcfg = cfg.train.model_copy(update={"seed": a.seed, "snapshot_epochs": sorted(set(cfg.select_epochs)),

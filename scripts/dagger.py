@@ -34,7 +34,7 @@ def main() -> int:
 
     from pydantic import ValidationError
 
-    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
+    from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.tasks.demo.config import DemoConfig
     from kinova_bcil.tasks.demo.workers import RecordJob, record_job
     from kinova_bcil.tasks.session import ControlSetup
@@ -56,7 +56,7 @@ def main() -> int:
         print(f"--share {a.share} / --reach-share {a.reach_share}: {e.errors()[0]['msg']}", file=sys.stderr)
         return 1
     cal = load_yaml(a.demos / "calibration.yaml", CalibrationConfig)
-    setup = ControlSetup(paper_gains(), cal, default_loop(), default_arm())
+    setup = ControlSetup.demo(cal)
     lengths, ops = cfg.demonstrations(a.seed_offset, a.episodes)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     # the demo's own DAgger recording, into one file: the same operators, lengths and policy loading

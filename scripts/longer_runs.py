@@ -35,15 +35,14 @@ def _score(job: tuple[Any, ...]) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
+    from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.tasks.demo.workers import PlayJob, PlayRun, play_job
     from kinova_bcil.tasks.metrics import PlayCondition, mopping_metrics, stroke_metrics
     from kinova_bcil.tasks.session import ControlSetup
 
     demos, ck, seed, name, L, change, run_s, windows, now_s, ref = job
     torch.set_num_threads(1)  # one run a core
-    setup = ControlSetup(paper_gains(), load_yaml(Path(demos) / "calibration.yaml", CalibrationConfig),
-                         default_loop(), default_arm())
+    setup = ControlSetup.demo(load_yaml(Path(demos) / "calibration.yaml", CalibrationConfig))
     run = PlayRun(f"policy {name}", "policy", L, change, checkpoint=Path(ck))
     (pr,) = play_job(PlayJob(None, [run], setup, seed, run_s, windows["now"]), lambda _t: None)
     tr, out = pr.trace, {"checkpoint": ck, "seed": seed, "condition": name, "completed": bool(pr.result.completed)}

@@ -169,18 +169,15 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
                     ) -> tuple[Any, list[Path]]:
     """The calibration and the demonstration files: a demo report folder's, or identified and recorded here (with
     resume, those an earlier evaluation recorded here in full)."""
-    from kinova_bcil.config import CalibrationConfig, default_arm, default_loop, load_yaml, paper_gains
+    from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.tasks.session import ControlSetup
-
-    def setup_of(cal: CalibrationConfig) -> ControlSetup:  # the demo's gains, loop and arm with this calibration
-        return ControlSetup(paper_gains(), cal, default_loop(), default_arm())
 
     if demos is not None:
         files = sorted(demos.glob("demos*.h5"))
         cal_file = demos / "calibration.yaml"
         if not files or not cal_file.is_file():
             raise BcilError(f"{demos}: not a demo report folder (needs calibration.yaml and demos*.h5)")
-        setup = setup_of(load_yaml(cal_file, CalibrationConfig))
+        setup = ControlSetup.demo(load_yaml(cal_file, CalibrationConfig))
         emit(f"[1/3] demonstrations: {len(files)} file(s) and the calibration of {demos}")
         return setup, files
     from kinova_bcil.recording.reader import read_episodes
@@ -195,9 +192,9 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
         got = [[float(ep.mop_length) for ep in read_episodes(f)] for f in files]
         if all(len(g) == len(lengths[k::w]) and np.allclose(g, lengths[k::w]) for k, g in enumerate(got)):
             emit(f"[1/3] demonstrations: kept the {d.n_demos} recorded in {out} and its calibration")
-            return setup_of(load_yaml(out / "calibration.yaml", CalibrationConfig)), files
+            return ControlSetup.demo(load_yaml(out / "calibration.yaml", CalibrationConfig)), files
     emit(f"[1/3] identify and record {d.n_demos} demonstrations")
-    setup = setup_of(identify(out, d, emit))
+    setup = ControlSetup.demo(identify(out, d, emit))
     for f in files:
         f.unlink(missing_ok=True)  # this command's own output from an earlier run
     jobs = [(RecordJob(files[k], lengths[k::w], ops[k::w], setup, d.seed, d.slave_push),) for k in range(w)]

@@ -14,7 +14,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinova_bcil.config import ArmConfig, CalibrationConfig, GainsConfig, LoopConfig, TransportConfig
+from kinova_bcil.config import (
+    ArmConfig,
+    CalibrationConfig,
+    GainsConfig,
+    LoopConfig,
+    TransportConfig,
+    default_arm,
+    default_loop,
+    paper_gains,
+)
 from kinova_bcil.control.bilateral import BilateralController
 from kinova_bcil.drivers.arms import Arm, make_arms
 from kinova_bcil.drivers.gravity import ArmGravity
@@ -42,6 +51,11 @@ class ControlSetup:
     arm: ArmConfig
     # the host's gravity model of each arm with its tool, by channel (default: the bare arm); see host_gravity
     gravity: dict[str, GravityModel] = field(default_factory=dict)
+
+    @classmethod
+    def demo(cls, calibration: CalibrationConfig) -> ControlSetup:
+        """The demo's setup with this calibration: Table II's gains, the default loop (1 ms) and arm limits."""
+        return cls(paper_gains(), calibration, default_loop(), default_arm())
 
     def controller(self) -> BilateralController:
         return BilateralController(self.gains, self.calibration, self.loop.control_period)

@@ -38,7 +38,7 @@ class Candidate:
         return cls(
             epoch=epoch,
             # a run without a stroke has no contact share: it counts as 0, so that not stroking never wins
-            contact_mean=float(np.mean([nan0(_float(r["stroke_contact_share"])) for r in runs])),
+            contact_mean=float(np.mean([nan0(r["stroke_contact_share"]) for r in runs])),
             met=sum(bool(r["meets_condition"]) for r in runs),
             runs=len(runs),
             excess=int(sum(r["excess_events"] for r in runs)),
@@ -79,14 +79,9 @@ def meets(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> bool:
     return not failures(p, cond, ref)
 
 
-def _float(x: float | None) -> float:
-    """A figure of a run entry as a float: JSON's null (from metrics.json) is NaN."""
-    return float("nan") if x is None else float(x)
-
-
-def nan0(x: float) -> float:
-    """A share that is NaN for want of a stroke counts as 0."""
-    return x if math.isfinite(x) else 0.0
+def nan0(x: float | None) -> float:
+    """A share that is NaN for want of a stroke (null once in metrics.json) counts as 0."""
+    return float(x) if x is not None and math.isfinite(x) else 0.0
 
 
 def closest(lengths: list[float], target: float) -> int:

@@ -12,10 +12,7 @@ import numpy as np
 from kinova_bcil.config import (
     CalibrationConfig,
     TransportConfig,
-    default_arm,
-    default_loop,
     paper_calibration,
-    paper_gains,
     save_yaml,
 )
 from kinova_bcil.fileio import atomic_write_bytes
@@ -55,7 +52,6 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None =
 def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     out.mkdir(parents=True, exist_ok=True)
     res = DemoResult(out)
-    loop, arm = default_loop(), default_arm()
     t_all = time.perf_counter()
 
     # 1. identify ----------------------------------------------------------------------------------------------
@@ -63,7 +59,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     t0 = time.perf_counter()
     calibration = identify(out, cfg, emit)
     res.stage_times["identify"] = time.perf_counter() - t0
-    setup = ControlSetup(paper_gains(), calibration, loop, arm)
+    setup = ControlSetup.demo(calibration)
 
     # 2. record ------------------------------------------------------------------------------------------------
     lengths, operators = cfg.demonstrations()
