@@ -34,6 +34,10 @@ class RecordingError(BcilError):
     """An HDF5 episode file cannot be written or read."""
 
 
+class RecordingWarning(UserWarning):
+    """Something in an episode file was skipped (a half-made episode): the rest is read, the user is told."""
+
+
 class LearningError(BcilError):
     """A data set or a checkpoint cannot be used."""
 

@@ -267,6 +267,16 @@ def config_file_options(f: F) -> F:
     return f
 
 
+SEED_MAX = 2**32 - 1  # every seed (numpy's legacy one too) is a uint32; the recording stores it as int64
+
+
+def seed_option(help: str) -> Callable[[F], F]:
+    """--seed, range-checked before anything moves: a seed HDF5 cannot store would fail only at the episode's
+    write, after the arms ran."""
+    return click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True,
+                        help=f"{help} (0 to {SEED_MAX})")
+
+
 mop_length_option = click.option("--mop-length", type=float, default=0.48, show_default=True,
                                  help="simulated mop length, grasp point to pad (m)")
 realtime_option = click.option("--realtime/--lockstep", default=False, show_default=True,

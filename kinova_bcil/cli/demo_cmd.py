@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import ProgressBars, bcil_errors, set_stage, stop_arms_on_signals
+from kinova_bcil.cli.common import ProgressBars, bcil_errors, seed_option, set_stage, stop_arms_on_signals
 from kinova_bcil.errors import ConfigError
 
 
@@ -14,7 +14,7 @@ from kinova_bcil.errors import ConfigError
 @click.option("--out", default="report", show_default=True, type=click.Path(file_okay=False),
               help="report folder (its demo files are replaced)")
 @click.option("--quick", is_flag=True, help="a small version (seconds, tiny model) for tests and a first look")
-@click.option("--seed", type=int, default=0, show_default=True)
+@seed_option("seed of the simulated operators, the split, init and batch order")
 @click.option("--epochs", type=click.IntRange(1, 100_000), default=None,
               help="override the number of training epochs (selection candidates past it are dropped)")
 @click.option("--demos", "n_demos", type=click.IntRange(2, 1000), default=None,

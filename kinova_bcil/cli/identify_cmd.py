@@ -17,6 +17,7 @@ from kinova_bcil.cli.common import (
     load_calibration,
     load_loop,
     make_transport,
+    seed_option,
     stop_arms_on_signals,
     table,
     transport_options,
@@ -49,7 +50,7 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--speed-fraction", type=float, default=0.8, show_default=True,
               help="peak excitation speed as a fraction of the speed limit (1)")
 @click.option("--out", "out_file", type=click.Path(dir_okay=False), required=True, help="calibration YAML to write")
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated sensor noise")
+@seed_option("seed of the simulated sensor noise")
 @click.option("--noise", type=float, default=DEFAULT_NOISE, show_default=True,
               help="simulated torque-sensor noise std (Nm); kinova-sim only")
 @click.option("--cutoff", type=float, default=50.0, show_default=True,

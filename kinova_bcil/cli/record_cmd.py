@@ -21,6 +21,7 @@ from kinova_bcil.cli.common import (
     live_view,
     make_transport,
     realtime_option,
+    seed_option,
     setup_from,
     stop_arms_on_signals,
     table,
@@ -41,7 +42,7 @@ from kinova_bcil.fileio import check_writable
 @click.option("--duration", type=float, default=None, help="episode length (s); default: the operator's script")
 @click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
 @realtime_option
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operators")
+@seed_option("seed of the simulated operators")
 @click.option("--reach-gap", default="0.005:0.04", show_default=True,
               help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
               "or LO:HI drawn per episode; it then presses down until it feels the desk, as the policy must")

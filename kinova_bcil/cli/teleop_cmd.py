@@ -19,6 +19,7 @@ from kinova_bcil.cli.common import (
     live_view,
     make_transport,
     print_summary,
+    seed_option,
     setup_from,
     stop_arms_on_signals,
     transport_options,
@@ -32,7 +33,7 @@ from kinova_bcil.tasks.operator import OperatorConfig
 @transport_options("master", default_channel="master")
 @transport_options("slave", default_channel="slave")
 @common_run_options
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operator")
+@seed_option("seed of the simulated operator")
 @viz_options
 @bcil_errors
 @stop_arms_on_signals

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import ProgressBars
+from kinova_bcil.cli.common import ProgressBars, seed_option
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.errors import BcilError
 
@@ -25,7 +25,7 @@ from kinova_bcil.errors import BcilError
 @click.option("--layers", type=int, default=4, show_default=True, help="LSTM layers")
 @click.option("--lr", type=float, default=1e-3, show_default=True, help="Adam learning rate")
 @click.option("--patience", type=int, default=10, show_default=True, help="epochs without improvement to stop")
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of split, init and batch order")
+@seed_option("seed of split, init and batch order")
 @click.option("--val-episodes", type=int, default=None, help="episodes held out for validation")
 @click.option("--val-fraction", type=float, default=0.2, show_default=True, help="fraction held out, if no count")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)

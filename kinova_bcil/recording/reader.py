@@ -10,6 +10,7 @@ import json
 import math
 import os
 import stat
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ import h5py
 import numpy as np
 import numpy.typing as npt
 
-from kinova_bcil.errors import RecordingError, first_line
+from kinova_bcil.errors import RecordingError, RecordingWarning, first_line
 from kinova_bcil.recording import schema
 from kinova_bcil.types import N_JOINTS
 
@@ -132,13 +133,31 @@ def decode_attrs(raw: h5py.AttributeManager, where: str) -> dict[str, Any]:
     return attrs
 
 
+def half_made(g: h5py.Group) -> bool:
+    """True for an episode whose write failed as it began: it lacks an attribute every begun episode has."""
+    return any(key not in g.attrs for key in schema.REQUIRED_EPISODE_ATTRS)
+
+
+def _half_made_line(path: str, name: str) -> str:
+    return (f"{path}: episode {name} was never fully begun (its write failed before its attributes were stored); "
+            "every reader skips it")
+
+
 def _episode_names(f: h5py.File) -> list[str]:
+    """The file's episodes in recording order; a half-made one is left out with one warning, so that one failed
+    write never costs the episodes beside it."""
     root = f[schema.EPISODES_GROUP]
     for n in root:
         if not isinstance(root.get(n, getlink=True), h5py.HardLink):
             raise RecordingError(f"{f.filename}: /{schema.EPISODES_GROUP}/{n} is a link, not an episode; refused")
-    names = [n for n in root if schema.episode_index(n) >= 0]
-    return sorted(names, key=schema.episode_index)
+    names = []
+    for n in sorted((n for n in root if schema.episode_index(n) >= 0), key=schema.episode_index):
+        g = root[n]
+        if isinstance(g, h5py.Group) and half_made(g):
+            warnings.warn(_half_made_line(f.filename, n), RecordingWarning, stacklevel=3)
+            continue
+        names.append(n)
+    return names
 
 
 def _info(path: str, g: h5py.Group) -> EpisodeInfo:
@@ -326,4 +345,6 @@ def read_episode(path: str | os.PathLike[str], episode: int | str) -> EpisodeDat
             have = _episode_names(f)
             span = f"{have[0]}..{have[-1]}" if have else "none"
             raise RecordingError(f"{p}: no episode {name} (episodes: {span})")
+        if isinstance(root[name], h5py.Group) and half_made(root[name]):
+            raise RecordingError(_half_made_line(p, name))
         return _read(p, root[name])

@@ -110,6 +110,10 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"cannot store {type(value).__name__} as JSON")
 
 
+INT64_MIN: Final = -(2**63)
+INT64_MAX: Final = 2**63 - 1
+
+
 def encode_attrs(attrs: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
     """User attributes to HDF5-storable values: dicts, lists and pydantic models become JSON text.
 
@@ -121,6 +125,9 @@ def encode_attrs(attrs: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
     for key, value in attrs.items():
         if value is None:
             continue
+        if isinstance(value, int) and not isinstance(value, bool) and not INT64_MIN <= value <= INT64_MAX:
+            # HDF5 stores a Python int as int64 at most; a larger one fails only once the episode has begun
+            raise TypeError(f"attribute {key!r}: {value} does not fit a 64-bit integer")
         if isinstance(value, bool | int | float | str):
             out[key] = value
         elif isinstance(value, dict | list | tuple) or hasattr(value, "model_dump"):

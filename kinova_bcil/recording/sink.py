@@ -247,9 +247,16 @@ class _FileSink:
         if name in self.root:
             raise RecordingError(f"{self.path}: episode {name} already exists")
         g = self.root.create_group(name)
-        for key, value in attrs.items():
-            g.attrs[key] = value
-        self.episodes[name] = _EpisodeSink(g, str(attrs.get("cmd_unit", "rad/s")))
+        try:
+            for key, value in attrs.items():
+                g.attrs[key] = value
+            self.episodes[name] = _EpisodeSink(g, str(attrs.get("cmd_unit", "rad/s")))
+        except BaseException:
+            # a group without its attributes would make every reader refuse the file: take it back; where even
+            # that fails (a full disk), the readers skip a group that lacks them (reader.half_made)
+            with contextlib.suppress(Exception):
+                del self.root[name]
+            raise
         self.flush()
 
     def block(self, name: str, data: F64, extras_names: Sequence[str]) -> None:
