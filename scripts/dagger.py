@@ -8,7 +8,7 @@ records them (operators and mop lengths drawn the same way, from the demo's seed
 same draws), except that the slave's law follows (1 - share) x the master + share x the policy's prediction of
 it (tasks.cycles.SharedCycle): the slave goes where the policy leads it, and the master records what the operator
 does about it. Train on the demonstrations and these together (`scripts/candidates.py --extra`), the aggregation
-step of DAgger (Ross et al. 2011); docs/demo.md gives the figures.
+step of DAgger (Ross et al. 2011); docs/findings.md gives the figures.
 """
 
 from __future__ import annotations

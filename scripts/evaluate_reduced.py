@@ -1,4 +1,4 @@
-"""The reduced `bcil evaluate` of docs/demo.md: 2 seeds of a 2 x 100 LSTM trained 12 epochs (no selection) on a
+"""The reduced `bcil evaluate` of docs/findings.md: 2 seeds of a 2 x 100 LSTM trained 12 epochs (no selection) on a
 demo folder's 15 demonstrations, played at 460-550 mm and at 480 <-> 530 mm.
 
     python scripts/evaluate_reduced.py OUT DEMO_FOLDER

@@ -13,7 +13,7 @@ three ways, each with the play condition as it is (4 strokes, period and length 
 Each seed's epoch is picked on the demo's selection runs as the demo picks it (Candidate.rank), once per scoring,
 and each pick plays the sweep (bcil evaluate's lengths and changes). With --checkpoint, that one checkpoint (a demo
 report's played model) plays the paper's three conditions instead. Nothing in the package changes: this measures
-what a longer run would give, for the decision on the run's length; docs/demo.md has the figures.
+what a longer run would give, for the decision on the run's length; docs/findings.md has the figures.
 """
 
 from __future__ import annotations

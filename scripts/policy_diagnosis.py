@@ -7,7 +7,7 @@
    var / (var + noise^2) of the normalised input channel (what regression dilution predicts for that noise).
 2. For the demonstration and, with --play, a play run: seconds of the stroke window the pad spends within 20 mm
    of either end of its travel, and the RMS and extremes of theta_m - theta_s on joints 1-2 (mrad).
-The figures of docs/demo.md ("six candidates measured") come from this script.
+The figures of docs/findings.md ("Targets: absolute, offsets, and a blend") come from this script.
 """
 
 from __future__ import annotations

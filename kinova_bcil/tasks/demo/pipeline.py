@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import time
 from pathlib import Path
 
@@ -125,7 +126,8 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
                    progress=functools.partial(_prefixed, emit, f"      DAgger {r} "), tick=TICK.get())
         res.stage_times[f"DAgger {r}: train"] = time.perf_counter() - t0
         res.dagger.append({"round": r, "episodes": n, "share": cfg.dagger_share,
-                           "reach_share": cfg.dagger_reach_share, "guide": str(policy_path),
+                           "reach_share": cfg.dagger_reach_share,
+                           "guide": Path(os.path.relpath(policy_path, out)).as_posix(),  # the report moves whole
                            "guide_selected": res.selected,
                            "contact_share_mean": float(np.mean([d.contact_share for d in dreports])),
                            "rms_error_max_mrad": 1000 * max(d.rms_error_max for d in dreports)})
