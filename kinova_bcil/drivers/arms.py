@@ -1,5 +1,5 @@
-"""The arm a transport setting names: KinovaGen2 over a python-can bus (kinova-sim, kinova-usb, any CAN
-interface), or the high-level API face for interface "kinova-api". Above drivers/ only this choice is made, by name.
+"""The arms of a run, each as its transport setting names it (`make_arm`: KinovaGen2 over a python-can bus, or the
+high-level API face for interface "kinova-api"). Above drivers/ only this choice is made, by name.
 
 Kinova's SDK holds one active device per process, so when a run has more than one arm reached through the SDK,
 each of those runs in a process of its own (`kinova_sdk.pair.RemoteArm`). A transport's kwargs may say
@@ -12,31 +12,15 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
-from kinova_bcil.drivers.kinova_gen2 import GravityModel, KinovaGen2
+from kinova_bcil.drivers.kinova_gen2 import GravityModel
 from kinova_bcil.drivers.kinova_sdk.api_arm import INTERFACE as API_INTERFACE
-from kinova_bcil.drivers.kinova_sdk.api_arm import KinovaApiArm
 from kinova_bcil.drivers.kinova_sdk.pair import RemoteArm
+from kinova_bcil.drivers.local_arm import LocalArm, make_arm, without_process_keys
 
-Arm = KinovaGen2 | KinovaApiArm | RemoteArm
+__all__ = ["SDK_INTERFACES", "Arm", "make_arm", "make_arms"]
+
+Arm = LocalArm | RemoteArm
 SDK_INTERFACES = frozenset({"kinova-usb", API_INTERFACE})
-_PROCESS_KEYS = ("own_process", "process_init")
-
-
-def make_arm(transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None,
-             gravity: GravityModel | None = None) -> Arm:
-    """A not yet connected arm for `transport`, in this process.
-
-    :param transport: interface "kinova-api" (channel: the arm's serial) or any python-can interface
-    :param gravity: the host's gravity model for KinovaGen2 (theta rad -> Nm; None: the bare arm's); the API face
-        reads the base's gravity-free torque and needs none
-    :returns: KinovaApiArm or KinovaGen2, both with connect, enable, read, command, stop, close
-    """
-    kw = {k: v for k, v in transport.kwargs.items() if k not in _PROCESS_KEYS}
-    if kw != transport.kwargs:
-        transport = transport.model_copy(update={"kwargs": kw})
-    if transport.interface == API_INTERFACE:
-        return KinovaApiArm(transport, arm, loop)
-    return KinovaGen2(transport, arm, loop, gravity=gravity)
 
 
 def make_arms(transports: Sequence[TransportConfig], arm: ArmConfig | None, loop: LoopConfig | None,
@@ -55,8 +39,7 @@ def make_arms(transports: Sequence[TransportConfig], arm: ArmConfig | None, loop
         for t in transports:
             if len(sdk) > 1 and any(t is s for s in sdk):
                 init = t.kwargs.get("process_init")
-                clean = t.model_copy(update={"kwargs": {k: v for k, v in t.kwargs.items() if k not in _PROCESS_KEYS}})
-                out.append(RemoteArm(clean, arm, loop, mode, init=init, gravity=g.get(t.channel)))
+                out.append(RemoteArm(without_process_keys(t), arm, loop, mode, init=init, gravity=g.get(t.channel)))
             else:
                 out.append(make_arm(t, arm, loop, g.get(t.channel)))
     except BaseException:

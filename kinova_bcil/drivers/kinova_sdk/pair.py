@@ -26,6 +26,7 @@ import numpy as np
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
 from kinova_bcil.drivers.kinova_gen2 import ActuatorError, GravityModel, ReadingRefused
+from kinova_bcil.drivers.local_arm import make_arm
 from kinova_bcil.errors import ReplyTimeout, SafetyError, TransportError
 from kinova_bcil.types import N_JOINTS, ArmState, Vec6
 
@@ -39,8 +40,6 @@ Init = tuple[Callable[..., Any], tuple[Any, ...]]
 def _serve(tcfg: dict[str, Any], arm_cfg: dict[str, Any], loop_cfg: dict[str, Any], mode: str, init: Init | None,
            gravity: GravityModel | None, data: Any, op: Any, status: Any, msg: Any, req: Any, done: Any,
            idle_stop: float) -> None:
-    from kinova_bcil.drivers.arms import make_arm
-
     parent = os.getppid()
     buf = np.frombuffer(data, dtype=np.float64)
 
