@@ -394,6 +394,7 @@ def paper_gains() -> GainsConfig:
 
 
 def paper_calibration() -> CalibrationConfig:
+    """The paper's Table I (data/calibration_paper.yaml): the calibration to use before `bcil identify` made one."""
     return load_yaml(default_path("calibration_paper.yaml"), CalibrationConfig)
 
 
