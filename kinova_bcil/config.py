@@ -473,10 +473,10 @@ class TrainConfig(Model):
     device: Literal["auto", "cpu", "cuda"] = Field(default="auto", description="auto: cuda when available, else cpu")
     threads: int | None = Field(default=None, gt=0, description="CPU threads; None keeps torch's default (1)")
     precision: Literal["auto", "float32", "bf16"] = Field(
-        default="float32",
-        description="arithmetic of forward/backward: float32, or bf16 autocast (about 2x faster on CPUs with AMX; "
-        "weights and the optimiser stay float32), or auto: bf16 where a probe at start shows the device runs a bf16 "
-        "LSTM, else float32",
+        default="auto",
+        description="arithmetic of forward/backward: auto (bf16 where a probe at start shows the device runs a bf16 "
+        "LSTM, else float32), float32, or bf16 autocast (about 2x faster on CPUs with AMX; weights and the optimiser "
+        "stay float32)",
     )
     clip_grad: float | None = Field(
         default=None, gt=0, description="clip the gradient's global norm to this (1); None: no clipping"

@@ -9,9 +9,10 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar, get_args, get_origin
 
 import click
+from pydantic import BaseModel
 
 from kinova_bcil.config import (
     MOP_LENGTH_RANGE,
@@ -170,14 +171,14 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
 
     def deco(f: F) -> F:
         f = _sdk_options(f)
-        f = click.option(f"--{p}fd/--{p}no-fd", f"{k}fd", default=True, show_default=True,
+        f = field_option(f"--{p}fd/--{p}no-fd", f"{k}fd", model=TransportConfig, field="fd",
                          help="CAN FD frames (off: classic CAN, messages split in two frames)")(f)
-        f = click.option(f"--{p}bitrate", f"{k}bitrate", type=click.IntRange(1, 10_000_000), default=1_000_000,
-                         show_default=True, help="nominal bitrate (bit/s)")(f)
+        f = field_option(f"--{p}bitrate", f"{k}bitrate", model=TransportConfig, field="bitrate",
+                         type=click.IntRange(1, 10_000_000))(f)
         f = click.option(f"--{p}channel", f"{k}channel", default=default_channel, show_default=True,
                          help="interface channel (can0, PCAN_USBBUS1, the simulated arm's name, or a real Gen2's "
                          "serial for kinova-usb / kinova-api)")(f)
-        f = click.option(f"--{p}interface", f"{k}interface", default="kinova-sim", show_default=True,
+        f = field_option(f"--{p}interface", f"{k}interface", model=TransportConfig, field="interface",
                          help="kinova-sim (simulator), kinova-usb (a Gen2's actuators over the SDK's RS-485, 4 ms), "
                          "kinova-api (a Gen2's base, velocity API, 10 ms), or a python-can interface")(f)
         return f
@@ -187,6 +188,28 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
 
 LONGEST_RUN = 3600.0  # s: the longest teleop, record or play run one command takes
 SHORTEST_RUN = 0.01  # s: ten 1 ms cycles; below it a run (an episode) would hold no sample
+
+
+def field_option(*param_decls: str, model: type[BaseModel], field: str, as_text: Callable[[Any], str] | None = None,
+                 **attrs: Any) -> Callable[[F], F]:
+    """A click option mirroring `model`'s `field`: the field's default (shown in --help) and, unless `help` is given,
+    its description, so a command and the config it fills cannot drift apart. A Literal field is a click.Choice.
+
+    :param as_text: for an option the command parses itself (e.g. "LO:HI"): the field's default as that text
+    :param attrs: click.option's other arguments (type, metavar, multiple, ...); `default` is refused: it is the
+        field's
+    """
+    if "default" in attrs:
+        raise TypeError(f"field_option {param_decls}: the default is {model.__name__}.{field}'s, give none")
+    info = model.model_fields[field]
+    attrs["default"] = info.get_default(call_default_factory=True)
+    if as_text is not None:
+        attrs["default"] = as_text(attrs["default"])
+    attrs.setdefault("help", info.description)
+    attrs.setdefault("show_default", attrs["default"] is not None)
+    if "type" not in attrs and get_origin(info.annotation) is Literal:
+        attrs["type"] = click.Choice([str(a) for a in get_args(info.annotation)])
+    return click.option(*param_decls, **attrs)
 
 
 def check_number(value: float, option: str, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:

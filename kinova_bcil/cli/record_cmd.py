@@ -17,6 +17,7 @@ from kinova_bcil.cli.common import (
     check_two_arms,
     close_view,
     config_file_options,
+    field_option,
     is_sim,
     live_view,
     make_transport,
@@ -29,6 +30,13 @@ from kinova_bcil.cli.common import (
 )
 from kinova_bcil.errors import BcilError, RecordingError
 from kinova_bcil.fileio import check_writable
+from kinova_bcil.tasks.demo.config import DemoConfig
+
+
+def _range_text(r: tuple[float, float] | None) -> str:
+    """A (LO, HI) pair as --reach-gap / --slave-push take it; None (none at all) as 0."""
+    return "0" if r is None else f"{r[0]:g}:{r[1]:g}"
+
 
 
 @click.command("record")
@@ -42,10 +50,10 @@ from kinova_bcil.fileio import check_writable
 @click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
 @realtime_option
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operators")
-@click.option("--reach-gap", default="0.005:0.04", show_default=True,
+@field_option("--reach-gap", model=DemoConfig, field="posture_clearance", as_text=_range_text,
               help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
               "or LO:HI drawn per episode; it then presses down until it feels the desk, as the policy must")
-@click.option("--slave-push", default="12:1", show_default=True,
+@field_option("--slave-push", model=DemoConfig, field="slave_push", as_text=_range_text,
               help="simulator: a random push on the slave's grasp point during each episode, STD:TIME (N per axis, "
               "correlation time s), or 0 for none. The operator then pulls a slave pushed off its path back, "
               "which the demonstrations must show for a policy to recover in play")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import ProgressBars
+from kinova_bcil.cli.common import ProgressBars, field_option
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.errors import BcilError
 
@@ -14,37 +14,29 @@ from kinova_bcil.errors import BcilError
 @click.command("train")
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", "out_arg", required=True, help="model folder to write")
-@click.option("--epochs", type=int, default=100, show_default=True, help="most epochs to run")
-@click.option("--batch-size", type=int, default=100, show_default=True, help="series per mini-batch")
-@click.option("--window", type=int, default=200, show_default=True, help="window length (20 ms steps)")
-@click.option("--stride", type=int, default=50, show_default=True, help="window stride (20 ms steps)")
-@click.option("--stateful/--windows", default=False, show_default=True,
-              help="whole series from t=0 with the LSTM state carried across windows (as in play), or independent "
-              "windows from a zero state")
-@click.option("--hidden", type=int, default=200, show_default=True, help="units per LSTM layer")
-@click.option("--layers", type=int, default=4, show_default=True, help="LSTM layers")
-@click.option("--lr", type=float, default=1e-3, show_default=True, help="Adam learning rate")
-@click.option("--patience", type=int, default=10, show_default=True, help="epochs without improvement to stop")
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of split, init and batch order")
-@click.option("--val-episodes", type=int, default=None, help="episodes held out for validation")
-@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="fraction held out, if no count")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-@click.option(
-    "--precision",
-    type=click.Choice(["auto", "float32", "bf16"]),
-    default="float32",
-    show_default=True,
-    help="bf16 autocast trains about 2x faster on CPUs with AMX; auto: bf16 where a probe shows it runs, else float32",
-)
-@click.option("--clip-grad", type=float, default=None, help="clip the gradient's global norm (off by default)")
-@click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant", show_default=True,
-              help="cosine: decay the learning rate to lr/20 over the epochs")
-@click.option("--input-noise", type=float, default=0.0, show_default=True,
-              help="std of Gaussian noise on the normalised training inputs (the demo uses 0.1)")
-@click.option("--input-noise-scale", type=(float, float, float), default=(1.0, 1.0, 1.0), show_default=True,
-              metavar="THETA DTHETA TAU", help="--input-noise's multiplier on the angle, velocity and torque inputs")
-@click.option("--snapshot", "snapshot_epochs", type=int, multiple=True,
-              help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
+@field_option("--epochs", model=TrainConfig, field="max_epochs", type=int)
+@field_option("--batch-size", model=TrainConfig, field="batch_size", type=int)
+@field_option("--window", model=DataConfig, field="window", type=int)
+@field_option("--stride", model=DataConfig, field="stride", type=int)
+@field_option("--stateful/--windows", model=DataConfig, field="stateful")
+@field_option("--hidden", model=ModelConfig, field="hidden_size", type=int)
+@field_option("--layers", model=ModelConfig, field="num_layers", type=int)
+@field_option("--lr", model=TrainConfig, field="lr", type=float)
+@field_option("--patience", model=TrainConfig, field="patience", type=int)
+# one option for both seeds (the data's split, the trainer's init and batch order): their defaults are one, tested
+@field_option("--seed", model=TrainConfig, field="seed", type=int, help="seed of split, init and batch order (1)")
+@field_option("--val-episodes", model=DataConfig, field="val_episodes", type=int)
+@field_option("--val-fraction", model=DataConfig, field="val_fraction", type=float)
+@field_option("--device", model=TrainConfig, field="device")
+@field_option("--precision", model=TrainConfig, field="precision")
+@field_option("--clip-grad", model=TrainConfig, field="clip_grad", type=float,
+              help="clip the gradient's global norm to this (1); off when not given")
+@field_option("--lr-schedule", model=TrainConfig, field="lr_schedule")
+@field_option("--input-noise", model=TrainConfig, field="input_noise", type=float)
+@field_option("--input-noise-scale", model=TrainConfig, field="input_noise_scale", type=(float, float, float),
+              metavar="THETA DTHETA TAU")
+@field_option("--snapshot", "snapshot_epochs", model=TrainConfig, field="snapshot_epochs", type=int, multiple=True,
+              show_default=False, help="also keep this epoch's checkpoint as epoch_NNN.pt (repeatable)")
 @click.option("--resume", is_flag=True, help="continue from MODEL_DIR/last.pt")
 @click.option("--force", is_flag=True, help="replace the model in an occupied --out folder")
 @click.option("--quiet", is_flag=True, help="print only the summary")
