@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
 import signal
 import sys
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
@@ -77,11 +79,35 @@ def unexpected_error_line(e: BaseException, command: str | None, stage: str | No
             "to report")
 
 
+@contextlib.contextmanager
+def cli_warnings(enabled: bool = True) -> Iterator[None]:
+    """Python warnings raised while a command runs, in the CLI's voice: `warning: <message>` on stderr, once per
+    distinct message, without the source path and line (they name the package's insides, not what the user gave).
+    The warning filters stay as they are (-W, PYTHONWARNINGS); `enabled` False leaves Python's own display."""
+    if not enabled:
+        yield
+        return
+    seen: set[str] = set()
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None,
+             line: str | None = None) -> None:
+        text = str(message).strip()
+        if text not in seen:
+            seen.add(text)
+            click.echo(f"warning: {text}", err=True)
+
+    with warnings.catch_warnings():  # restores showwarning on the way out, and forgets what was shown before
+        warnings.showwarning = show
+        yield
+
+
 class BcilGroup(click.Group):
     """Turns every project error into one line and a non-zero exit, any other exception into one line naming the
-    command and its stage (the traceback with --debug), and Ctrl-C into exit code 130."""
+    command and its stage (the traceback with --debug), Ctrl-C into exit code 130, and warnings into
+    `warning: ...` lines (cli_warnings; Python's own with --debug)."""
 
     def invoke(self, ctx: click.Context) -> Any:
+        ctx.with_resource(cli_warnings(enabled=not debug_enabled(ctx)))  # until the command's context closes
         try:
             return super().invoke(ctx)
         except BcilError as e:
