@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
 import signal
 import sys
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar, get_args, get_origin
 
 import click
+from pydantic import BaseModel
 
 from kinova_bcil.config import (
     MOP_LENGTH_RANGE,
@@ -76,11 +79,35 @@ def unexpected_error_line(e: BaseException, command: str | None, stage: str | No
             "to report")
 
 
+@contextlib.contextmanager
+def cli_warnings(enabled: bool = True) -> Iterator[None]:
+    """Python warnings raised while a command runs, in the CLI's voice: `warning: <message>` on stderr, once per
+    distinct message, without the source path and line (they name the package's insides, not what the user gave).
+    The warning filters stay as they are (-W, PYTHONWARNINGS); `enabled` False leaves Python's own display."""
+    if not enabled:
+        yield
+        return
+    seen: set[str] = set()
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None,
+             line: str | None = None) -> None:
+        text = str(message).strip()
+        if text not in seen:
+            seen.add(text)
+            click.echo(f"warning: {text}", err=True)
+
+    with warnings.catch_warnings():  # restores showwarning on the way out, and forgets what was shown before
+        warnings.showwarning = show
+        yield
+
+
 class BcilGroup(click.Group):
     """Turns every project error into one line and a non-zero exit, any other exception into one line naming the
-    command and its stage (the traceback with --debug), and Ctrl-C into exit code 130."""
+    command and its stage (the traceback with --debug), Ctrl-C into exit code 130, and warnings into
+    `warning: ...` lines (cli_warnings; Python's own with --debug)."""
 
     def invoke(self, ctx: click.Context) -> Any:
+        ctx.with_resource(cli_warnings(enabled=not debug_enabled(ctx)))  # until the command's context closes
         try:
             return super().invoke(ctx)
         except BcilError as e:
@@ -170,14 +197,14 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
 
     def deco(f: F) -> F:
         f = _sdk_options(f)
-        f = click.option(f"--{p}fd/--{p}no-fd", f"{k}fd", default=True, show_default=True,
+        f = field_option(f"--{p}fd/--{p}no-fd", f"{k}fd", model=TransportConfig, field="fd",
                          help="CAN FD frames (off: classic CAN, messages split in two frames)")(f)
-        f = click.option(f"--{p}bitrate", f"{k}bitrate", type=click.IntRange(1, 10_000_000), default=1_000_000,
-                         show_default=True, help="nominal bitrate (bit/s)")(f)
+        f = field_option(f"--{p}bitrate", f"{k}bitrate", model=TransportConfig, field="bitrate",
+                         type=click.IntRange(1, 10_000_000))(f)
         f = click.option(f"--{p}channel", f"{k}channel", default=default_channel, show_default=True,
                          help="interface channel (can0, PCAN_USBBUS1, the simulated arm's name, or a real Gen2's "
                          "serial for kinova-usb / kinova-api)")(f)
-        f = click.option(f"--{p}interface", f"{k}interface", default="kinova-sim", show_default=True,
+        f = field_option(f"--{p}interface", f"{k}interface", model=TransportConfig, field="interface",
                          help="kinova-sim (simulator), kinova-usb (a Gen2's actuators over the SDK's RS-485, 4 ms), "
                          "kinova-api (a Gen2's base, velocity API, 10 ms), or a python-can interface")(f)
         return f
@@ -187,6 +214,28 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
 
 LONGEST_RUN = 3600.0  # s: the longest teleop, record or play run one command takes
 SHORTEST_RUN = 0.01  # s: ten 1 ms cycles; below it a run (an episode) would hold no sample
+
+
+def field_option(*param_decls: str, model: type[BaseModel], field: str, as_text: Callable[[Any], str] | None = None,
+                 **attrs: Any) -> Callable[[F], F]:
+    """A click option mirroring `model`'s `field`: the field's default (shown in --help) and, unless `help` is given,
+    its description, so a command and the config it fills cannot drift apart. A Literal field is a click.Choice.
+
+    :param as_text: for an option the command parses itself (e.g. "LO:HI"): the field's default as that text
+    :param attrs: click.option's other arguments (type, metavar, multiple, ...); `default` is refused: it is the
+        field's
+    """
+    if "default" in attrs:
+        raise TypeError(f"field_option {param_decls}: the default is {model.__name__}.{field}'s, give none")
+    info = model.model_fields[field]
+    attrs["default"] = info.get_default(call_default_factory=True)
+    if as_text is not None:
+        attrs["default"] = as_text(attrs["default"])
+    attrs.setdefault("help", info.description)
+    attrs.setdefault("show_default", attrs["default"] is not None)
+    if "type" not in attrs and get_origin(info.annotation) is Literal:
+        attrs["type"] = click.Choice([str(a) for a in get_args(info.annotation)])
+    return click.option(*param_decls, **attrs)
 
 
 def check_number(value: float, option: str, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
