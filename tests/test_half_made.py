@@ -72,10 +72,12 @@ def test_every_reader_skips_a_half_made_episode_with_one_warning(damaged: Path, 
 def test_the_cli_readers_take_the_good_episodes_of_a_damaged_file(damaged: Path, tmp_path: Path) -> None:
     code, out = invoke("inspect", str(damaged))
     assert code == 0 and "ep_0000" in out and "ep_0001" in out and HALF in out, out
-    code, out = invoke("play", "--replay", str(damaged), "--episode", "1", "--duration", "0.1", "--quiet")
+    code, out = invoke("play", "--replay", str(damaged), "--episode", "1", "--duration", "0.1")
     assert code == 0, out
-    code, out = invoke("play", "--replay", str(damaged), "--episode", "2", "--duration", "0.1", "--quiet")
-    assert code != 0 and HALF in out.strip().splitlines()[-1] and "Traceback" not in out, out
+    code, out = invoke("play", "--replay", str(damaged), "--episode", "2", "--duration", "0.1")
+    last = out.strip().splitlines()[-1]
+    assert code != 0 and last.startswith("Error:") and "no episode 2" in last and HALF in out, out
+    assert "Traceback" not in out and out.count(HALF) == 1, out  # the warning once, in the CLI's voice
     pytest.importorskip("pyarrow")
     code, out = invoke("export-dataset", str(damaged), "--out", str(tmp_path / "ds"))
     assert code == 0 and "wrote 2 episode(s)" in out, out
