@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from kinova_bcil.cli.main import cli
 
 
+@pytest.mark.slow
 def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path: Path) -> None:
     out = tmp_path / "ev"
     r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out)])

@@ -125,6 +125,7 @@ SHORT_OP = OperatorConfig(approach_time=0.8, settle_time=0.2, n_strokes=1, strok
 
 
 # --------------------------------------------------------------------------------------------------- drops, 60 s
+@pytest.mark.slow
 def test_one_percent_drops_on_both_arms_for_60_s() -> None:
     build_world(0.48, OperatorConfig(seed=1))
     cm, cs = FrameCheck(), FrameCheck()

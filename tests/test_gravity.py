@@ -95,6 +95,7 @@ def test_old_calibration_files_load_and_use_the_nominal_model(tmp_path: Path) ->
     assert "nominal model (the calibration has no identified gravity)" in r.output
 
 
+@pytest.mark.slow
 def test_bcil_identify_fits_the_gravity_of_a_heavier_arm(tmp_path: Path) -> None:
     registry.create(CH, SimConfig(tool="none", link_mass_scale=SCALE, sensor_noise=[0.05] * 6))
     out = tmp_path / "cal.yaml"

@@ -39,6 +39,7 @@ def runs() -> tuple[tuple[list[JointFit], np.ndarray, SimConfig], tuple[list[Joi
     return _run(0), _run(1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("joint", range(6))
 def test_inertia_within_5_percent_of_mujoco(runs, joint: int) -> None:  # type: ignore[no-untyped-def]
     fits, Mdiag, _ = runs[0]
@@ -47,6 +48,7 @@ def test_inertia_within_5_percent_of_mujoco(runs, joint: int) -> None:  # type: 
     assert f.r2 > 0.99
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("joint", range(6))
 def test_viscous_within_10_percent(runs, joint: int) -> None:  # type: ignore[no-untyped-def]
     fits, _, cfg = runs[0]
@@ -54,6 +56,7 @@ def test_viscous_within_10_percent(runs, joint: int) -> None:  # type: ignore[no
     assert abs(f.D / cfg.viscous[joint] - 1) < 0.10, (f.D, cfg.viscous[joint], f.stderr["D"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("joint", range(6))
 def test_two_seeds_agree_within_standard_errors(runs, joint: int) -> None:  # type: ignore[no-untyped-def]
     a, b = runs[0][0][joint], runs[1][0][joint]

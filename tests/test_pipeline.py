@@ -41,6 +41,7 @@ class Copy:
         self.cmd_s.append(s.slave.cmd.copy())
 
 
+@pytest.mark.slow
 def test_recorded_values_are_exactly_what_the_loop_saw(tmp_path: Path) -> None:
     out = tmp_path / "demo.h5"
     seen = Copy()
@@ -63,6 +64,7 @@ def test_recorded_values_are_exactly_what_the_loop_saw(tmp_path: Path) -> None:
         assert bool(ep.attrs["completed"]) and float(ep.attrs["mop_length"]) == 0.5
 
 
+@pytest.mark.slow
 def test_record_cli_resume_and_refusals(tmp_path: Path) -> None:
     out = tmp_path / "d.h5"
     r = CliRunner().invoke(cli, ["record", "--out", str(out), "--episodes", "2", "--mop-length", "0.46:0.55",
@@ -86,6 +88,7 @@ def test_record_cli_resume_and_refusals(tmp_path: Path) -> None:
     assert insp.exit_code == 0 and "ep_0002" in insp.output
 
 
+@pytest.mark.slow
 def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
     data = tmp_path / "d.h5"
     r = CliRunner().invoke(cli, ["record", "--out", str(data), "--episodes", "2", "--duration", "3", "--quiet"])
@@ -112,6 +115,7 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
     assert none.exit_code != 0 and "MODEL" in none.output
 
 
+@pytest.mark.slow
 def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     out = tmp_path / "report"
     r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(out)])
@@ -201,6 +205,7 @@ def test_demo_operators_spread_the_reach_gap_and_keep_the_other_draws() -> None:
     assert gapped == demo_operators(6, seed=3, clearance=(0.005, 0.04))
 
 
+@pytest.mark.slow
 def test_an_operator_stopping_40_mm_short_finds_the_desk_before_the_strokes() -> None:
     """The widest reach gap of the demo, with the shortest mop: the operator presses down until the pad touches,
     before the strokes begin (the simulator's pad force is the truth; with a 5 mm gap it touches at 12.8 s, with
@@ -226,6 +231,7 @@ def test_an_operator_stopping_40_mm_short_finds_the_desk_before_the_strokes() ->
     assert f.max() < 60.0
 
 
+@pytest.mark.slow
 def test_record_cli_reach_gap_reaches_the_operators_and_refuses_nonsense(tmp_path: Path) -> None:
     out = tmp_path / "gap.h5"
     r = CliRunner().invoke(cli, ["record", "--out", str(out), "--episodes", "2", "--duration", "1",
@@ -269,6 +275,7 @@ def test_push_slave_is_a_random_force_of_the_asked_size_and_memory() -> None:
         world.push_slave(-1.0, 1.0, seed=0)
 
 
+@pytest.mark.slow
 def test_record_cli_slave_push_reaches_the_episode_and_moves_the_slave(tmp_path: Path) -> None:
     """Recorded with and without the push, from the same operator: the slave's path differs (the push acts), the
     coupling still holds master and slave together, and each episode says how it was pushed (h5py reads it)."""

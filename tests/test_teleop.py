@@ -78,6 +78,7 @@ def _run(setup: ControlSetup, duration: float, log: Log, extras: object = None) 
     assert r.completed, r.reason
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["velocity", "position", "torque"])
 def test_free_motion_position_error_settles(mode: str) -> None:
     home = np.array(ArmConfig().home)
@@ -114,6 +115,7 @@ def _independent_error_model(log: Log, setup: ControlSetup) -> np.ndarray:
     return np.asarray(out)
 
 
+@pytest.mark.slow
 def test_stroke_position_error_follows_the_linear_model_and_force_is_felt() -> None:
     op = OperatorConfig(approach_time=6.0, settle_time=3.0, n_strokes=2, stroke_period=8.0)
     w = build_world(0.50, op)
@@ -141,6 +143,7 @@ def test_stroke_position_error_follows_the_linear_model_and_force_is_felt() -> N
     print("rms of tau_m + tau_s during strokes per joint (Nm):", np.round(rms_sum, 3))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["velocity", "position", "torque"])
 def test_steady_pressing_balances_forces_and_positions(mode: str) -> None:
     # The operator reaches its posture (pad 5 mm above the desk) in 12 s, as in a demonstration, then presses; with
@@ -157,6 +160,7 @@ def test_steady_pressing_balances_forces_and_positions(mode: str) -> None:
     assert np.abs((log.a("th_m") - log.a("th_s"))[-1]).max() < 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("length", [0.46, 0.505, 0.55])
 def test_every_mop_length_is_stable_and_mops(length: float) -> None:
     op = OperatorConfig()
@@ -210,6 +214,7 @@ class _HoldStill:
         return self.theta0.copy(), np.zeros(6), -np.asarray(tau_s)
 
 
+@pytest.mark.slow
 def test_shared_control_moves_the_slave_by_the_policys_share(tmp_path) -> None:  # type: ignore[no-untyped-def]
     # DAgger recording: with share 0 the run is teleoperation's to the bit; with the whole share the slave follows a
     # policy that holds still while the operator reaches with the master, and the file says who led it

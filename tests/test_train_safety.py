@@ -60,6 +60,7 @@ def test_precision_auto_records_what_ran(data: Path, tmp_path: Path) -> None:
     assert ck.precision == expect and ck.train_cfg.precision == "auto"
 
 
+@pytest.mark.slow
 def test_without_bf16_auto_falls_back_and_explicit_bf16_is_refused(data: Path, tmp_path: Path) -> None:
     """ONEDNN_MAX_CPU_ISA=AVX2 (read when oneDNN starts, hence a new process) imitates a CPU without AVX-512 bf16
     or AMX: oneDNN's bf16 LSTM then fails, as on the AMD EPYC of issue 16."""
@@ -157,6 +158,7 @@ def test_resume_refuses_options_that_contradict_the_checkpoint(data: Path, tmp_p
     assert load_checkpoint(Path(out) / "last.pt").epoch == 2
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_train_does_not_speak_of_arms(data: Path, tmp_path: Path) -> None:
     p = subprocess.Popen([sys.executable, "-m", "kinova_bcil.cli.main", "train", str(data), "--out",
                           str(tmp_path / "m"), *TINY[2:], "--epochs", "100000", "--patience", "100000"],
@@ -186,6 +188,7 @@ def _mount_namespace() -> bool:
 needs_mounts = pytest.mark.skipif(not _mount_namespace(), reason="needs unshare -m and mount (root in a container)")
 
 
+@pytest.mark.slow
 @needs_mounts
 @pytest.mark.parametrize(("opts", "why"), [("ro,size=1m", "Read-only file system"),
                                            ("size=4k", "No space left on device")])
@@ -222,6 +225,7 @@ def test_an_unexpected_exception_is_one_line_and_debug_shows_the_traceback(monke
         cli.commands.pop("boom")
 
 
+@pytest.mark.slow
 def test_the_demo_names_its_stage_in_an_unexpected_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A torch failure in the train stage (the oneDNN error of issue 16 had this shape) is one line naming it."""
     import kinova_bcil.learning.trainer as trainer
@@ -261,6 +265,7 @@ def test_progress_bars_on_a_terminal_plain_lines_otherwise(data: Path, tmp_path:
 
 
 # --- torchrun ------------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_torchrun_two_processes_train_as_one(data: Path, tmp_path: Path) -> None:
     """Two gloo ranks, each with its shard of every batch (25 series: shards of 13 and 12, then 3 and 2), end one
     epoch (and Adam) with the weights of a single process on the same global batches."""
