@@ -354,24 +354,71 @@ def validate(model: type[M_], data: Any, source: str = "<config>") -> M_:
         raise ConfigError(_format_error(source, e)) from None
 
 
+# a config is a few kB; parsing a file of tens of MB takes PyYAML tens of seconds before any field is checked
+MAX_CONFIG_BYTES = 2**20
+
+
+class DuplicateKeyError(yaml.YAMLError):
+    """A mapping names one key twice: YAML would keep the last silently, so a typo'd edit would never show."""
+
+    def __init__(self, key: Any, first: int, second: int) -> None:
+        super().__init__(f"key {key!r} given twice (lines {first} and {second})")
+        self.key, self.first, self.second = key, first, second
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """safe_load's loader, refusing a key given twice in one mapping (merge keys `<<` may still be overridden)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, int] = {}  # key -> line of its first appearance
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            line = key_node.start_mark.line + 1
+            try:
+                if key in seen:
+                    raise DuplicateKeyError(key, seen[key], line)
+                seen[key] = line
+            except TypeError:  # an unhashable key: the base constructor refuses it with its own message
+                continue
+        return super().construct_mapping(node, deep=deep)
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """YAML text to Python data as yaml.safe_load does, but a key given twice is refused; ConfigError naming
+    `source`, the line and (for a duplicate) the key."""
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: no Python object is ever built
+    except DuplicateKeyError as e:
+        key = " ".join(repr(e.key).split())
+        key = key if len(key) <= 60 else key[:57] + "..."
+        where = f"lines {e.first} and {e.second}" if e.first != e.second else f"line {e.first}"
+        raise ConfigError(f"{source}: key {key} given twice ({where}); keep one") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{source}: not valid YAML{where}") from None
+
+
 def load_yaml(path: Path | str, model: type[M_]) -> M_:
     """Load and validate a YAML file; every failure is a ConfigError naming the file."""
     p = Path(path)
     if p.exists() and not p.is_file():  # a folder, or a FIFO whose read would wait for a writer forever
         raise ConfigError(f"{p}: not a regular file")
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)  # never more: a file that grows while read is refused the same
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(
+                f"{p}: larger than {MAX_CONFIG_BYTES // 2**20} MiB; a config file is a few kB: is it the right file?"
+            )
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: cannot read: {e}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{where}") from None
-    return validate(model, data, str(p))
+    return validate(model, parse_yaml(text, str(p)), str(p))
 
 
 def dump_yaml(model: BaseModel) -> str:

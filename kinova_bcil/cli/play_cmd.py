@@ -84,6 +84,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline)."""
     from kinova_bcil.tasks.experiment import play_run, replay_arrays
+    from kinova_bcil.tasks.mopping import check_change_time
     from kinova_bcil.tasks.video import checked_spec
 
     if (model is None) == (replay_file is None):
@@ -91,6 +92,12 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     ch = parse_change(change)
     check_mop_length(mop_length)
     check_duration(duration)
+    if ch is not None:
+        try:
+            check_change_time(ch[0], duration)
+        except ValueError as e:
+            raise click.BadParameter(f"'{change}': {e}; give a T below --duration", param_hint="--change-length"
+                                     ) from None
     check_number(blend_in, "--blend-in", 0.0, LONGEST_RUN, "s")
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     spec = checked_spec(video, realtime, is_sim(slave_interface))

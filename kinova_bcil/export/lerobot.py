@@ -37,6 +37,7 @@ import numpy.typing as npt
 from kinova_bcil.errors import BcilError
 from kinova_bcil.export.resample import frame_indices
 from kinova_bcil.recording import schema
+from kinova_bcil.recording.admit import Intake
 from kinova_bcil.recording.reader import ArmTrace, EpisodeData, list_episodes, open_episode_file, read_episode
 from kinova_bcil.types import N_JOINTS
 
@@ -96,8 +97,11 @@ def task_of(ep: EpisodeData) -> str:
     return f"mop the desk with a {ep.mop_length * 1000:.0f} mm mop"
 
 
-def _state(arm: ArmTrace, idx: npt.NDArray[np.int64]) -> F32:
-    return np.concatenate([arm.theta[idx], arm.dtheta[idx], arm.tau[idx]], axis=1).astype(np.float32)
+def _state(arm: ArmTrace, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+    return np.concatenate([arm.theta[idx], arm.dtheta[idx], arm.tau[idx]], axis=1)
+
+
+F32_MAX = float(np.finfo(np.float32).max)
 
 
 def episode_frames(ep: EpisodeData, fps: int, extras: Sequence[str]) -> dict[str, np.ndarray]:
@@ -107,25 +111,45 @@ def episode_frames(ep: EpisodeData, fps: int, extras: Sequence[str]) -> dict[str
     :param fps: frames per second; must divide the episode's own rate, so that every frame falls on a sample.
     :param extras: names of the episode's extras to export, in order.
     :returns: feature name -> (M, dim) float32 array; `timestamp` (M,) float32 in s from the episode's start.
-    :raises ExportError: for an fps that does not divide the episode's rate.
+    :raises ExportError: for an fps that does not divide the episode's rate, or a value that is not finite (or
+        beyond float32's range, where it would become infinite): the statistics would not be JSON.
     """
     rate = 1.0 / ep.control_period
     if abs(rate / fps - round(rate / fps)) > 1e-6:
-        raise ExportError(f"{ep.name}: --fps {fps} does not divide the episode's rate of {rate:g} samples/s")
+        raise ExportError(f"episode {ep.name}: --fps {fps} does not divide the episode's rate of {rate:g} samples/s")
     try:
         idx = frame_indices(ep.time, fps, ep.control_period)
     except ValueError as e:
-        raise ExportError(f"{ep.name}: {e}") from None
-    out: dict[str, np.ndarray] = {
+        raise ExportError(f"episode {ep.name}: {e}") from None
+    cols: dict[str, np.ndarray] = {
         "observation.state": _state(ep.slave, idx),
         "action": _state(ep.master, idx),
     }
     for key, arm, fld in ARM_EXTRAS:
-        out[key] = getattr(getattr(ep, arm), fld)[idx].astype(np.float32)
+        cols[key] = getattr(getattr(ep, arm), fld)[idx]
     if extras:
-        out["extras"] = np.stack([ep.extras[name][idx] for name in extras], axis=1).astype(np.float32)
-    out["timestamp"] = (np.arange(idx.shape[0]) / fps).astype(np.float32)
+        cols["extras"] = np.stack([ep.extras[name][idx] for name in extras], axis=1)
+    cols["timestamp"] = np.arange(idx.shape[0]) / fps
+    out: dict[str, np.ndarray] = {}
+    for key, v in cols.items():
+        bad = ~(np.abs(v) <= F32_MAX)  # NaN compares false: caught here too
+        if bad.any():
+            rows = bad.reshape(bad.shape[0], -1).any(axis=1)
+            what = f"extras/{extras[int(np.argmax(bad.any(axis=0)))]}" if key == "extras" else key
+            raise ExportError(f"episode {ep.name}: {what} holds NaN, infinity or a value beyond float32's range "
+                              f"(frame {int(np.argmax(rows))}, {int(rows.sum())} frame(s) in all)")
+        out[key] = v.astype(np.float32)
     return out
+
+
+def admitted_frames(intake: Intake, path: Path, ep: EpisodeData, fps: int, extras: Sequence[str]
+                    ) -> dict[str, np.ndarray]:
+    """`episode_frames` of an episode the intake admits (refusing what training refuses), errors naming `path`."""
+    intake.episode(path, ep)
+    try:
+        return episode_frames(ep, fps, extras)
+    except ExportError as e:
+        raise ExportError(f"{path}: {e}") from None
 
 
 def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
@@ -209,20 +233,29 @@ def _staging(out: Path) -> Iterator[Path]:
 
 def _json(path: Path, obj: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=4) + "\n", encoding="utf-8")
+    try:  # NaN and Infinity are not JSON: a reader of the data set would fail on the file, or read garbage
+        text = json.dumps(obj, indent=4, allow_nan=False)
+    except ValueError:
+        raise ExportError(f"{path.name}: a statistic is NaN or infinite, which JSON cannot hold; nothing was written"
+                          ) from None
+    path.write_text(text + "\n", encoding="utf-8")
 
 
 def _stats_json(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, list[float]]]:
     return {key: {name: s[name].tolist() for name in STAT_NAMES} for key, s in stats.items()}
 
 
-def completed_episodes(inputs: Sequence[Path]) -> tuple[list[tuple[Path, str]], int, list[str]]:
+def completed_episodes(inputs: Sequence[Path], intake: Intake | None = None
+                       ) -> tuple[list[tuple[Path, str]], int, list[str]]:
     """The completed episodes of every input as (file, name), the count of incomplete ones left out, and the
-    extras present in every one of those episodes (sorted; the runner's `stale` flag left out)."""
+    extras present in every one of those episodes (sorted; the runner's `stale` flag left out). `intake` refuses
+    a file given twice, as training does."""
     chosen: list[tuple[Path, str]] = []
     skipped = 0
     common: set[str] | None = None
     for path in inputs:
+        if intake is not None:
+            intake.file(path)
         infos = list_episodes(path)
         with open_episode_file(path) as f:
             root = f[schema.EPISODES_GROUP]
@@ -248,12 +281,14 @@ def export_lerobot(inputs: Sequence[Path], out: Path, fps: int = 1000,
     :returns: what was written.
     :raises ExportError: no completed episode, a bad fps, an existing --out, or pyarrow missing.
     :raises RecordingError: an input that is not a readable episode file.
+    :raises LearningError: what training refuses too: a file or an episode given twice, NaN or infinity.
     """
     pa = _pa()
     import pyarrow.parquet as pq
 
     out = Path(out)
-    chosen, skipped, extras = completed_episodes(inputs)
+    intake = Intake()  # what training refuses, export refuses: the same checks (recording.admit)
+    chosen, skipped, extras = completed_episodes(inputs, intake)
     if not chosen:
         raise ExportError("no completed episode in " + ", ".join(str(p) for p in inputs))
     features = feature_spec(extras)
@@ -284,7 +319,7 @@ def export_lerobot(inputs: Sequence[Path], out: Path, fps: int = 1000,
 
         for e, (path, name) in enumerate(chosen):
             ep = read_episode(path, name)
-            frames = episode_frames(ep, fps, extras)
+            frames = admitted_frames(intake, path, ep, fps, extras)
             m = int(frames["timestamp"].shape[0])
             if m == 0:
                 raise ExportError(f"{path}: episode {name} is completed but empty")

@@ -18,8 +18,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from kinova_bcil.export.lerobot import ExportError, ExportSummary, completed_episodes, episode_frames, task_of
+from kinova_bcil.export.lerobot import ExportError, ExportSummary, admitted_frames, completed_episodes, task_of
 from kinova_bcil.fileio import atomic_path
+from kinova_bcil.recording.admit import Intake
 from kinova_bcil.recording.reader import read_episode
 
 
@@ -31,11 +32,13 @@ def export_robomimic(inputs: Sequence[Path], out: Path, fps: int = 1000) -> Expo
     :param fps: frames per second (1/s); must divide every episode's rate.
     :returns: what was written.
     :raises ExportError: no completed episode, a bad fps, or an existing out.
+    :raises LearningError: what training refuses too: a file or an episode given twice, NaN or infinity.
     """
     out = Path(out)
     if out.exists():
         raise ExportError(f"{out}: exists; choose another --out")
-    chosen, skipped, extras = completed_episodes(inputs)
+    intake = Intake()  # what training refuses, export refuses: the same checks (recording.admit)
+    chosen, skipped, extras = completed_episodes(inputs, intake)
     if not chosen:
         raise ExportError("no completed episode in " + ", ".join(str(p) for p in inputs))
     total = 0
@@ -44,7 +47,7 @@ def export_robomimic(inputs: Sequence[Path], out: Path, fps: int = 1000) -> Expo
         data = f.create_group("data")
         for e, (path, name) in enumerate(chosen):
             ep = read_episode(path, name)
-            fr = episode_frames(ep, fps, extras)
+            fr = admitted_frames(intake, path, ep, fps, extras)
             n = int(fr["timestamp"].shape[0])
             g = data.create_group(f"demo_{e}")
             g.attrs.update({"num_samples": n, "source_file": str(path), "source_episode": name,

@@ -14,11 +14,10 @@ Everything here is arrays in, arrays out; `load_episodes` is the only function t
 from __future__ import annotations
 
 import hashlib
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -26,66 +25,17 @@ import numpy.typing as npt
 from kinova_bcil.config import DataConfig
 from kinova_bcil.errors import LearningError, first_line
 
+# the checks every data set's episodes pass (export-dataset's too), kept in one place
+from kinova_bcil.recording.admit import ArmTraceLike as ArmTraceLike
+from kinova_bcil.recording.admit import EpisodeLike as EpisodeLike
+from kinova_bcil.recording.admit import Intake
+from kinova_bcil.recording.admit import arm_features as arm_features
+from kinova_bcil.recording.admit import episode_features as episode_features
+
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
 N_FEATURES = 18
-
-
-class ArmTraceLike(Protocol):
-    @property
-    def theta(self) -> FloatArray: ...  # (N, 6) rad
-    @property
-    def dtheta(self) -> FloatArray: ...  # (N, 6) rad/s
-    @property
-    def tau(self) -> FloatArray: ...  # (N, 6) Nm, gravity-free
-
-
-class EpisodeLike(Protocol):
-    """What the dataset needs of a recorded episode (recording.reader.EpisodeData has this shape)."""
-
-    @property
-    def name(self) -> str: ...
-    @property
-    def time(self) -> FloatArray: ...  # (N,) s
-    @property
-    def master(self) -> ArmTraceLike: ...
-    @property
-    def slave(self) -> ArmTraceLike: ...
-
-
-def arm_features(arm: ArmTraceLike, who: str = "arm") -> FloatArray:
-    """(N, 18) = [theta (6), dtheta (6), tau (6)], in that order (the paper's order)."""
-    parts = []
-    for field in ("theta", "dtheta", "tau"):
-        try:
-            a = np.asarray(getattr(arm, field), dtype=np.float64)
-        except AttributeError:
-            raise LearningError(f"{who} has no field '{field}'") from None
-        if a.ndim != 2 or a.shape[1] != 6:
-            raise LearningError(f"{who}.{field} has shape {a.shape}, expected (N, 6)")
-        parts.append(a)
-    n = {p.shape[0] for p in parts}
-    if len(n) != 1:
-        raise LearningError(f"{who}: theta, dtheta and tau have different lengths {sorted(n)}")
-    out = np.concatenate(parts, axis=1)
-    if not np.all(np.isfinite(out)):
-        raise LearningError(f"{who} contains NaN or infinity")
-    return out
-
-
-def episode_features(ep: EpisodeLike) -> tuple[FloatArray, FloatArray]:
-    """(slave (N, 18), master (N, 18)) of one episode, checked for shape and finiteness."""
-    name = getattr(ep, "name", "?")
-    try:
-        s_arm, m_arm = ep.slave, ep.master
-    except AttributeError as e:
-        raise LearningError(f"episode {name}: missing arm ({e})") from None
-    s = arm_features(s_arm, f"episode {name} slave")
-    m = arm_features(m_arm, f"episode {name} master")
-    if s.shape[0] != m.shape[0]:
-        raise LearningError(f"episode {name}: master has {m.shape[0]} samples, slave {s.shape[0]}")
-    return s, m
 
 
 def offset_master(slave: FloatArray, master: FloatArray, factor: int) -> FloatArray:
@@ -265,16 +215,10 @@ def load_episodes(paths: Sequence[Path | str], include_play: bool = False) -> li
     except ImportError as e:
         raise LearningError(f"the episode reader is not available: {e}") from None
     out: list[EpisodeLike] = []
-    seen_files: dict[tuple[int, int], Path | str] = {}
-    seen_eps: dict[str, str] = {}
+    intake = Intake()
     skipped = 0
     for p in paths:
-        if not Path(p).is_file():
-            raise LearningError(f"{p}: no such file")
-        st = os.stat(p)
-        if (st.st_dev, st.st_ino) in seen_files:
-            raise LearningError(f"{p}: given twice (also as {seen_files[(st.st_dev, st.st_ino)]}); give each file once")
-        seen_files[(st.st_dev, st.st_ino)] = p
+        intake.file(p)
         try:
             eps = read_episodes(p)
         except LearningError:
@@ -285,15 +229,7 @@ def load_episodes(paths: Sequence[Path | str], include_play: bool = False) -> li
             if (getattr(ep, "attrs", None) or {}).get("kind") == "play" and not include_play:
                 skipped += 1
                 continue
-            try:
-                episode_features(ep)  # fail now, naming the file, when a field is missing or malformed
-            except LearningError as e:
-                raise LearningError(f"{p}: {e}") from None
-            key = hashlib.sha256(np.ascontiguousarray(ep.master.theta).tobytes()).hexdigest()
-            where = f"{p}:{getattr(ep, 'name', '?')}"
-            if key in seen_eps:
-                raise LearningError(f"{where} holds the same samples as {seen_eps[key]}; give each episode once")
-            seen_eps[key] = where
+            intake.episode(p, ep)  # fail now, naming the file, when a field is malformed or an episode repeats
             out.append(ep)
     if not out:
         left = f" ({skipped} play run(s) left out; --include-play takes them)" if skipped else ""

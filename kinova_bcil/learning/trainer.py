@@ -20,6 +20,7 @@ import math
 import os
 import shutil
 import time
+import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,6 +99,59 @@ def save_checkpoint(path: Path, ck: Checkpoint, optimizer: torch.optim.Optimizer
         raise LearningError(f"cannot write {path}: {e.strerror or e}") from None
 
 
+# torch.save's format before 1.6 (no zip): a pickle that opens with this magic number; torch.load still reads it
+LEGACY_TORCH_MAGIC = b"\x80\x02\x8a\x0a\x6c\xfc\x9c\x46\xf9\x20\x6a\xa8\x50\x19"
+
+
+def not_torch_file(path: Path) -> str | None:
+    """Why `path` is no file torch.save wrote (a zip archive with its data.pkl, or the legacy pickle), or None.
+
+    Asked before torch.load, whose words for any other bytes are the unpickler's ("weights only load failed",
+    "invalid load key") and would send a user looking for Python objects in a file that is just not a checkpoint."""
+    with open(path, "rb") as f:
+        head = f.read(len(LEGACY_TORCH_MAGIC))
+    if head.startswith(LEGACY_TORCH_MAGIC):
+        return None
+    if not head:
+        return "an empty file"
+    if not head.startswith(b"PK\x03\x04"):
+        return "not the zip archive torch.save writes"
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return "a zip archive cut short or damaged"
+    if not any(n.endswith("/data.pkl") for n in names):
+        return "a zip archive without torch's data.pkl"
+    return None
+
+
+def state_mismatch(model: torch.nn.Module, state: Any) -> str | None:
+    """What of `state` does not fit `model`'s own state_dict, in one line (the first key of each kind and the counts),
+    or None when load_state_dict would take it: torch's own message spans a line per key."""
+    if not isinstance(state, dict):
+        return f"model_state is a {type(state).__name__}, not a mapping of tensors"
+    want = model.state_dict()
+    missing = [k for k in want if k not in state]
+    extra = [k for k in state if k not in want]
+    wrong = [k for k in want if k in state and (
+        not isinstance(state[k], torch.Tensor) or tuple(state[k].shape) != tuple(want[k].shape))]
+    if not (missing or extra or wrong):
+        return None
+    parts = []
+    if wrong:
+        got = state[wrong[0]]
+        has = f"shape {tuple(got.shape)}" if isinstance(got, torch.Tensor) else f"a {type(got).__name__}"
+        parts.append(f"{wrong[0]} has {has}, the model needs {tuple(want[wrong[0]].shape)}")
+    if missing:
+        parts.append(f"{missing[0]} is missing")
+    if extra:
+        parts.append(f"{extra[0]} is not in the model")
+    counts = ", ".join(f"{n} {what}" for n, what in ((len(wrong), "of the wrong shape"), (len(missing), "missing"),
+                                                      (len(extra), "not in the model")) if n)
+    return f"{'; '.join(parts)} ({counts}, of the {len(want)} tensors the model holds)"
+
+
 def load_checkpoint(path: Path | str) -> Checkpoint:
     """Load a checkpoint; a missing file, another schema or version, or a malformed one is one LearningError line."""
     p = Path(path)
@@ -105,6 +159,12 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
         p = p / "best.pt"
     if not p.is_file():
         raise LearningError(f"{p}: no such checkpoint")
+    try:
+        why = not_torch_file(p)
+    except OSError as e:
+        raise LearningError(f"{p}: cannot read: {e.strerror or e}") from None
+    if why is not None:
+        raise LearningError(f"{p}: not a torch checkpoint ({why})")
     try:
         blob = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:
@@ -123,6 +183,10 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     try:
         mcfg = ModelConfig.model_validate(blob["model_config"])
         model = BcilLSTM(mcfg)
+        mismatch = state_mismatch(model, blob["model_state"])
+        if mismatch is not None:
+            raise LearningError(f"the weights do not fit the model of its model_config ({mcfg.num_layers} x "
+                                f"{mcfg.hidden_size} LSTM): {mismatch}")
         model.load_state_dict(blob["model_state"])
         return Checkpoint(
             model=model.eval(),

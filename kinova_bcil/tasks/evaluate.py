@@ -298,7 +298,7 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
     setup, files = _demonstrations(out, cfg, demos, pool, emit, resume)
     times["demonstrations"] = time.perf_counter() - t_all
     d = cfg.demo
-    window, duration = stroke_window(d.operator), d.play_duration or d.operator.duration
+    window, duration = stroke_window(d.operator), d.play_run_length
     eps = [ep for f in files for ep in read_episodes(f)]
     demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in eps]
     ref = reference_strokes(demo_strokes)

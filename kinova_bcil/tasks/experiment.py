@@ -15,11 +15,12 @@ import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.config import TransportConfig
+from kinova_bcil.errors import ConfigError
 from kinova_bcil.recording.writer import RecordingFile
 from kinova_bcil.runtime.loop import Listener, RunResult
 from kinova_bcil.tasks.cycles import Predictor
 from kinova_bcil.tasks.metrics import MoppingMetrics, StrokeMetrics, mopping_metrics, stroke_metrics
-from kinova_bcil.tasks.mopping import build_world
+from kinova_bcil.tasks.mopping import build_world, check_change_time
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.record import episode_attrs
 from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_play
@@ -137,9 +138,15 @@ def play_run(
     :param notes: the recorded episode's `notes` attribute.
     :param kind: the recorded episode's `kind` attribute; None keeps the writer's default.
     :returns: the run's PlayReport (result, task metrics, trace).
+    :raises ConfigError: a change that starts at or after the run's end.
     :raises RecordingError: the episode could not be begun or finished; the run's own errors pass through, and
         the episode then ends incomplete.
     """
+    if change is not None:
+        try:
+            check_change_time(change[0], duration)
+        except ValueError as e:
+            raise ConfigError(f"{label or 'play'}: {e}") from None
     ep = None
     if record is not None:
         attrs = episode_attrs(setup, mop_length, label, seed, duration)

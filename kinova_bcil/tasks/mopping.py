@@ -116,6 +116,14 @@ class MoppingWorld:
             registry.release(self.master_channel)
 
 
+def check_change_time(t: float, duration: float) -> None:
+    """ValueError unless a length change at loop time t (s) starts before the run of `duration` s ends: one set at
+    or after the end never happens, and the run would still be reported as one with a change."""
+    if not t < duration:
+        raise ValueError(f"the length change at t = {t:g} s starts at or after the run's end at {duration:g} s, "
+                         "so it would never happen")
+
+
 def build_world(
     mop_length: float = 0.48,
     operator: OperatorConfig | None = None,

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.metrics import PlayCondition
-from kinova_bcil.tasks.mopping import MOP_RANGE, demo_operators, spread_lengths
+from kinova_bcil.tasks.mopping import MOP_RANGE, check_change_time, demo_operators, spread_lengths
 from kinova_bcil.tasks.operator import OperatorConfig
 
 
@@ -111,6 +111,17 @@ class DemoConfig(BaseModel):
         default=2, ge=1, le=8,
         description="simulator processes for the record and play stages: lock-step episodes are independent (1)",
     )
+
+    @model_validator(mode="after")
+    def _change_within_play(self) -> DemoConfig:
+        # change_time applies to the play runs, which last play_duration or, when None, the operator's script
+        check_change_time(self.change_time, self.play_run_length)
+        return self
+
+    @property
+    def play_run_length(self) -> float:
+        """Length of each play and selection run (s): play_duration, or the operator's script when None."""
+        return self.play_duration or self.operator.duration
 
     def demonstrations(self, seed_offset: int = 0, n: int | None = None) -> tuple[list[float], list[OperatorConfig]]:
         """The mop length (m) and the operator of each of n demonstrations (None: n_demos), spread over demo_lengths

@@ -100,7 +100,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
 
-    duration = cfg.play_duration or cfg.operator.duration
+    duration = cfg.play_run_length
     window = stroke_window(cfg.operator)
     demo_eps = gather(shares, [read_episodes(f) for f in demo_files])
     res.demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in demo_eps]

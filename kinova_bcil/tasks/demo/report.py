@@ -173,7 +173,7 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
                   f"their strokes); over the window, travel {np.nanmean([m.stroke_length for m in demo_m]):.3f} m "
                   f"peak to peak at {np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz."]
     lines += position_error_lines(res, demo_eps, window, cal)
-    steps = round((cfg.play_duration or cfg.operator.duration) / default_loop().network_period)
+    steps = round(cfg.play_run_length / default_loop().network_period)
     lines += ["", "Network steps whose input lay more than 0.5 (normalised) beyond the training range, and was "
               "clipped: " + ", ".join(f"{p.label.removeprefix('policy ')} {p.clipped}" for p, _ in res.plays)
               + f" (of about {steps} per run)."]
