@@ -317,8 +317,8 @@ def test_checkpoint_of_another_schema_is_one_line(trained: tuple[Path, Any], tmp
         assert "\n" not in str(ei.value)
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(LearningError, match="not a readable checkpoint"):
-        load_checkpoint(junk)
+    with pytest.raises(LearningError, match=r"not a torch checkpoint \(not the zip archive torch.save writes\)"):
+        load_checkpoint(junk)  # the unpickler's words (weights only, invalid load key) would mislead
     with pytest.raises(LearningError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "missing")
 
