@@ -145,6 +145,19 @@ def test_export_refuses_a_non_finite_column_of_its_own(clean: Path, tmp_path: Pa
         refused(code, out, "master.tau_raw", "beyond float32's range", "frame 3")
 
 
+def test_replay_refuses_a_non_finite_master_before_the_arm_moves(tmp_path: Path) -> None:
+    """--replay is data entering too: a NaN torque 0.3 s in stopped the arm mid-run; now the same check as train's
+    refuses the file before anything moves or is recorded."""
+    still = write_episodes(tmp_path / "still.h5", n_eps=1, n=700, still=True)
+    with h5py.File(still, "r+") as f:
+        f["episodes/ep_0000/master/tau"][300, 1] = float("nan")
+    played = tmp_path / "p.h5"
+    refused(*run("play", "--replay", str(still), "--duration", "0.5", "--record", str(played)),
+            f"{still}: episode ep_0000 master contains NaN or infinity (tau of joint 2 at sample 300",
+            "refused for replay")
+    assert not played.exists()
+
+
 # --- YAML: a key given twice, a file far too large -----------------------------------------------------------
 
 DUPLICATES = [

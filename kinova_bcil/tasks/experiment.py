@@ -188,13 +188,18 @@ def play_run(
 
 def replay_arrays(path: Path | str, episode: int) -> tuple[Arr, Arr, Arr, float]:
     """The recorded master response (theta, dtheta, tau) of one episode, and its mop length."""
-    from kinova_bcil.errors import RecordingError
+    from kinova_bcil.errors import LearningError, RecordingError
+    from kinova_bcil.recording.admit import arm_features
     from kinova_bcil.recording.reader import read_episodes
 
     eps = read_episodes(path, include_incomplete=True)
     if not 0 <= episode < len(eps):
         raise RecordingError(f"{path}: no episode {episode} (the file has {len(eps)})")
     ep = eps[episode]
+    try:  # the check every data set's episodes pass: a NaN torque would otherwise stop the arm mid-run
+        arm_features(ep.master, f"episode {ep.name} master")
+    except LearningError as e:
+        raise RecordingError(f"{path}: {e}; refused for replay") from None
     check_motion(str(path), ep.name, ep.master.theta, ep.control_period, ep.attrs.get("arm"))
     return ep.master.theta, ep.master.dtheta, ep.master.tau, float(ep.mop_length)
 
