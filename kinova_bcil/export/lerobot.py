@@ -52,8 +52,6 @@ INDEX_COLUMNS = ("frame_index", "episode_index", "index", "task_index")
 STAT_NAMES = ("min", "max", "mean", "std", "count")
 ROBOT_TYPE = "kinova_j2n6s300"
 
-F32 = npt.NDArray[np.float32]
-
 
 class ExportError(BcilError):
     """The demonstrations cannot be exported as asked."""
