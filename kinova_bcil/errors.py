@@ -38,6 +38,10 @@ class LearningError(BcilError):
     """A data set or a checkpoint cannot be used."""
 
 
+class OutputError(BcilError):
+    """An output path a command must not write: one of its inputs, a file of another kind, a place with no disk."""
+
+
 def first_line(exc: BaseException) -> str:
     """The first non-blank line of an exception's message, or its type's name when it has none: the one line a
     user is shown when a library (h5py, onnx) raises a long, multi-line message."""

@@ -22,6 +22,13 @@ from kinova_bcil.cli.common import bcil_errors
 def export_dataset(demos: tuple[Path, ...], fmt: str, out: Path, fps: int) -> None:
     """Export the completed episodes of the HDF5 files DEMOS: observation.state is the slave's (theta, dtheta,
     tau), action the master's, with both arms' commands, torque references and task signals beside them."""
+    from kinova_bcil.fileio import HDF5, check_output, check_output_folder
+
+    inputs = [("one of the demonstration files it exports", d) for d in demos]
+    if fmt == "lerobot":
+        check_output_folder(out, "--out")  # an existing folder must be empty (export_lerobot): no input is in it
+    else:
+        check_output(out, HDF5, "--out", inputs)
     if fmt == "lerobot":
         from kinova_bcil.export.lerobot import export_lerobot
 

@@ -36,6 +36,7 @@ import numpy.typing as npt
 
 from kinova_bcil.errors import BcilError
 from kinova_bcil.export.resample import frame_indices
+from kinova_bcil.fileio import check_writable, write_error
 from kinova_bcil.recording import schema
 from kinova_bcil.recording.reader import ArmTrace, EpisodeData, list_episodes, open_episode_file, read_episode
 from kinova_bcil.types import N_JOINTS
@@ -188,10 +189,10 @@ def _staging(out: Path) -> Iterator[Path]:
     parent = out.parent if str(out.parent) else Path(".")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ExportError(f"{out}: exists and is not an empty folder; choose another --out")
-    if not parent.is_dir():
-        raise ExportError(f"{out}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise ExportError(f"{out}: folder {parent} is not writable")
+    try:
+        check_writable(out)
+    except OSError as e:
+        raise ExportError(str(e)) from None
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
     try:
         yield tmp
@@ -246,13 +247,20 @@ def export_lerobot(inputs: Sequence[Path], out: Path, fps: int = 1000,
     :param fps: frames per second (1/s); must divide every episode's rate (1000 keeps each 1 ms sample).
     :param data_file_mb: bound on one data file's uncompressed size (MB); episodes are never split.
     :returns: what was written.
-    :raises ExportError: no completed episode, a bad fps, an existing --out, or pyarrow missing.
+    :raises ExportError: no completed episode, a bad fps, an existing --out, pyarrow missing, or a write that
+        failed (a full disk): then nothing is left behind.
     :raises RecordingError: an input that is not a readable episode file.
     """
+    try:
+        return _export_lerobot(inputs, Path(out), fps, data_file_mb)
+    except OSError as e:  # pyarrow's and json's writes alike; _staging has removed the half-written folder
+        raise ExportError(f"{out}: cannot write the dataset: {write_error(e)}") from None
+
+
+def _export_lerobot(inputs: Sequence[Path], out: Path, fps: int, data_file_mb: float) -> ExportSummary:
     pa = _pa()
     import pyarrow.parquet as pq
 
-    out = Path(out)
     chosen, skipped, extras = completed_episodes(inputs)
     if not chosen:
         raise ExportError("no completed episode in " + ", ".join(str(p) for p in inputs))
