@@ -17,6 +17,7 @@ import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from kinova_bcil.errors import ConfigError
+from kinova_bcil.fileio import FileKind
 from kinova_bcil.types import N_JOINTS, Vec6
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
@@ -376,6 +377,20 @@ def load_yaml(path: Path | str, model: type[M_]) -> M_:
 
 def dump_yaml(model: BaseModel) -> str:
     return yaml.safe_dump(model.model_dump(mode="json"), sort_keys=False)
+
+
+def yaml_kind(model: type[BaseModel], what: str) -> FileKind:
+    """The kind of a YAML file of `model` for fileio.check_output: a mapping whose keys are all fields of `model`
+    (an earlier run's file, edited or not, is of the kind; another config, a recording or a text is not)."""
+
+    def test(path: Path, head: bytes) -> bool:
+        try:
+            data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            return False
+        return isinstance(data, dict) and bool(data) and set(data) <= set(model.model_fields)
+
+    return FileKind(what, test)
 
 
 def save_yaml(model: BaseModel, path: Path | str) -> None:

@@ -203,7 +203,7 @@ def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
         return os.path.realpath(a) == os.path.realpath(b)
 
 
-Inputs = Iterable[tuple[str, "str | os.PathLike[str] | None"]]
+Inputs = Iterable[tuple[str, str | os.PathLike[str] | None]]
 
 
 def check_output(target: str | os.PathLike[str], kind: FileKind, option: str, inputs: Inputs = (),
@@ -219,7 +219,9 @@ def check_output(target: str | os.PathLike[str], kind: FileKind, option: str, in
     p = Path(target)
     for what, src in inputs:
         if src is not None and same_file(p, src):
-            raise OutputError(f"{option} {p} is {what}: writing there would destroy it; choose another name")
+            named = "" if os.fspath(src) == os.fspath(p) else f" ({os.fspath(src)})"
+            raise OutputError(f"{option} {p} is {what}{named}: a command never writes into its own input; "
+                              "choose another name")
     try:
         check_writable(p)
     except OSError as e:
@@ -240,7 +242,7 @@ def check_output(target: str | os.PathLike[str], kind: FileKind, option: str, in
     return p
 
 
-def check_outputs_differ(outputs: Iterable[tuple[str, "str | os.PathLike[str] | None"]]) -> None:
+def check_outputs_differ(outputs: Inputs) -> None:
     """Refuse two outputs of one command at the same path ((option, path) pairs; None skipped): one would
     overwrite the other."""
     seen: list[tuple[str, str | os.PathLike[str]]] = []

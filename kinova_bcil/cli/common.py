@@ -366,6 +366,30 @@ def viz_options(f: F) -> F:
     return f
 
 
+OutputPaths = Sequence[tuple[str, str | os.PathLike[str] | None]]
+
+
+def config_inputs(gains_file: str | None, calibration_file: str | None, loop_file: str | None,
+                  arm_file: str | None) -> list[tuple[str, str | None]]:
+    """The config files of config_file_options as inputs for fileio.check_output: no output may be written there."""
+    return [("the --gains file", gains_file), ("the --calibration file", calibration_file),
+            ("the --loop file", loop_file), ("the --arm file", arm_file)]
+
+
+def check_viz_outputs(video: Path | None, view_save: Path | None, inputs: OutputPaths,
+                      others: OutputPaths = ()) -> None:
+    """--video and --view-save checked as every output is (fileio.check_output), before the run: neither one of
+    its `inputs`, nor a file of another kind (no --force: a run's side files never replace one), nor one of its
+    `others` outputs ((option, path) pairs)."""
+    from kinova_bcil.fileio import GIF, MP4, RRD, check_output, check_outputs_differ
+
+    check_outputs_differ([*others, ("--video", video), ("--view-save", view_save)])
+    if video is not None:
+        check_output(video, GIF if video.suffix.lower() == ".gif" else MP4, "--video", inputs)
+    if view_save is not None:
+        check_output(view_save, RRD, "--view-save", inputs)
+
+
 def live_view(view: bool, view_save: Path | None, period: float) -> Any:
     """The LiveView listener the options ask for, or None."""
     if not view and view_save is None:

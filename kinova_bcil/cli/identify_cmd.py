@@ -61,11 +61,13 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no progress bar")
+@click.option("--force", is_flag=True, help="replace an existing file at --out that is not a calibration YAML")
 @bcil_errors
 @stop_arms_on_signals
 def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, duration: float,
              speed_fraction: float, out_file: str, seed: int, noise: float, cutoff: float, realtime: bool,
-             calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool) -> None:
+             calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool,
+             force: bool = False) -> None:
     """Identify each joint's inertia J, viscous and Coulomb friction and gravity from an excitation run.
 
     Each selected joint in turn follows a smooth multi-sine velocity trajectory from the current pose while the
@@ -74,14 +76,14 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     """
     from kinova_bcil.calibration.excitation import ExcitationSpec
     from kinova_bcil.calibration.session import identify_gravity, identify_run, run_excitation, to_calibration
-    from kinova_bcil.config import describe_validation, save_yaml
-    from kinova_bcil.fileio import check_writable
+    from kinova_bcil.config import CalibrationConfig, describe_validation, save_yaml, yaml_kind
+    from kinova_bcil.fileio import check_output
 
     out = Path(out_file)
-    try:
-        check_writable(out)  # before the arm moves: a run that cannot be saved is not started
-    except OSError as e:
-        raise click.ClickException(f"cannot write the calibration: {e}") from None
+    # before the arm moves: a run that cannot be saved, or would be saved over an input, is not started
+    check_output(out, yaml_kind(CalibrationConfig, "a calibration YAML"), "--out",
+                 [("the --calibration it starts from", calibration_file), ("the --loop file", loop_file),
+                  ("the --arm file", arm_file)], force)
     ids = parse_joints(joints)
     arm = load_arm(arm_file)
     loop = load_loop(loop_file)

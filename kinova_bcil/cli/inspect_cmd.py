@@ -101,12 +101,15 @@ def inspect_command(file: Path) -> None:
     show_default=True,
     help=f"comma-separated quantities, from {','.join(schema.ARM_FIELDS)}",
 )
-def plot_command(file: Path, episode: int, out: Path, what: str) -> None:
+@click.option("--force", is_flag=True, help="replace an existing file at --out that is not a PNG image")
+def plot_command(file: Path, episode: int, out: Path, what: str, force: bool) -> None:
     """Plot one episode of FILE: one subplot per joint, master and slave overlaid (the paper's Figs. 5-8)."""
+    from kinova_bcil.fileio import PNG, check_output
     from kinova_bcil.recording.plot import plot_episode  # matplotlib only when plotting
 
     fields = tuple(w.strip() for w in what.split(",") if w.strip())
     try:
+        check_output(out, PNG, "--out", [("the recording it plots", file)], force)
         ep = read_episode(file, episode)
         plot_episode(ep, out, what=fields)
     except BcilError as exc:

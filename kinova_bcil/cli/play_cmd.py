@@ -14,8 +14,10 @@ from kinova_bcil.cli.common import (
     check_duration,
     check_mop_length,
     check_number,
+    check_viz_outputs,
     close_view,
     config_file_options,
+    config_inputs,
     is_sim,
     live_view,
     make_transport,
@@ -29,8 +31,7 @@ from kinova_bcil.cli.common import (
     viz_options,
 )
 from kinova_bcil.config import MOP_LENGTH_RANGE
-from kinova_bcil.errors import RecordingError
-from kinova_bcil.fileio import check_writable
+from kinova_bcil.fileio import HDF5, check_output
 
 
 def parse_change(spec: str | None) -> tuple[float, float, float] | None:
@@ -94,11 +95,12 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     check_number(blend_in, "--blend-in", 0.0, LONGEST_RUN, "s")
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     spec = checked_spec(video, realtime, is_sim(slave_interface))
+    read = None if model is None else Path(model) / "best.pt" if Path(model).is_dir() else model
+    inputs = [("the checkpoint it plays", read), ("the --replay file", replay_file),
+              *config_inputs(gains_file, calibration_file, loop_file, arm_file)]
+    check_viz_outputs(video, view_save, inputs, [("--record", record_file)])
     if record_file:
-        try:
-            check_writable(Path(record_file))
-        except OSError as e:
-            raise RecordingError(str(e)) from None
+        check_output(record_file, HDF5, "--record", inputs)
         if Path(record_file).exists():
             from kinova_bcil.recording.reader import verify_file
 

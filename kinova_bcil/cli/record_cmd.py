@@ -15,8 +15,10 @@ from kinova_bcil.cli.common import (
     check_duration,
     check_mop_length,
     check_two_arms,
+    check_viz_outputs,
     close_view,
     config_file_options,
+    config_inputs,
     is_sim,
     live_view,
     make_transport,
@@ -28,7 +30,7 @@ from kinova_bcil.cli.common import (
     viz_options,
 )
 from kinova_bcil.errors import BcilError, RecordingError
-from kinova_bcil.fileio import check_writable
+from kinova_bcil.fileio import HDF5, check_output
 
 
 @click.command("record")
@@ -83,10 +85,9 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
 
     spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     # every check that can fail happens before an arm moves
-    try:
-        check_writable(path)
-    except OSError as e:
-        raise RecordingError(str(e)) from None
+    inputs = config_inputs(gains_file, calibration_file, loop_file, arm_file)
+    check_output(path, HDF5, "--out", inputs)
+    check_viz_outputs(video, view_save, inputs, [("--out", path)])
     if path.exists():
         if not resume:
             raise RecordingError(f"{path}: file exists; pass --resume to append episodes, or choose another --out")

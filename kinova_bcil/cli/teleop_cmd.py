@@ -13,8 +13,10 @@ from kinova_bcil.cli.common import (
     check_duration,
     check_mop_length,
     check_two_arms,
+    check_viz_outputs,
     close_view,
     common_run_options,
+    config_inputs,
     is_sim,
     live_view,
     make_transport,
@@ -55,6 +57,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     setup.gravity = host_gravity(slave_channel, mop_length, master_channel, setup.calibration)
     spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
+    check_viz_outputs(video, view_save, config_inputs(gains_file, calibration_file, loop_file, arm_file))
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
     check_two_arms(master, slave)

@@ -214,11 +214,15 @@ def _refuse_contradictions(ctx: click.Context, out_dir: Path, *cfgs: object) -> 
 @click.command("export")
 @click.argument("model", type=click.Path(path_type=Path))
 @click.option("--onnx", "onnx_path", required=True, type=click.Path(path_type=Path), help="ONNX file to write")
-def export(model: Path, onnx_path: Path) -> None:
+@click.option("--force", is_flag=True, help="replace an existing file at --onnx that is not an ONNX model")
+def export(model: Path, onnx_path: Path, force: bool) -> None:
     """Export MODEL (a checkpoint or a model folder) as a single-step ONNX graph with explicit h/c state."""
+    from kinova_bcil.fileio import ONNX, check_output
     from kinova_bcil.learning.export import export_onnx
 
     try:
+        read = model / "best.pt" if model.is_dir() else model  # what load_checkpoint reads
+        check_output(onnx_path, ONNX, "--onnx", [("the checkpoint it exports", read)], force)
         out = export_onnx(model, onnx_path)
     except BcilError as e:
         raise click.ClickException(str(e)) from None

@@ -74,22 +74,21 @@ def export_robomimic(inputs: Sequence[Path], out: Path, fps: int = 1000) -> Expo
     total = 0
     tasks: list[str] = []
     try:
-        with atomic_path(out) as tmp:
-            with _GuardedFile(tmp, "w+") as raw:
-                with h5py.File(raw, "w") as f:
-                    data = f.create_group("data")
-                    for e, (path, name) in enumerate(chosen):
-                        ep = read_episode(path, name)
-                        total += _write_demo(data.create_group(f"demo_{e}"), ep, path, name, fps, extras)
-                        if task_of(ep) not in tasks:
-                            tasks.append(task_of(ep))
-                        if raw.error is not None:  # the disk is full: the rest would be dropped too
-                            break
-                    data.attrs["total"] = total
-                    data.attrs["env_args"] = json.dumps({"env_name": "kinova-bcil-mopping", "type": 0, "env_kwargs": {
-                        "fps": fps, "tasks": tasks, "action": "master theta, dtheta, tau (rad, rad/s, Nm)"}})
-                if raw.error is not None:
-                    raise raw.error
+        with atomic_path(out) as tmp, _GuardedFile(tmp, "w+") as raw:
+            with h5py.File(raw, "w") as f:
+                data = f.create_group("data")
+                for e, (path, name) in enumerate(chosen):
+                    ep = read_episode(path, name)
+                    total += _write_demo(data.create_group(f"demo_{e}"), ep, path, name, fps, extras)
+                    if task_of(ep) not in tasks:
+                        tasks.append(task_of(ep))
+                    if raw.error is not None:  # the disk is full: the rest would be dropped too
+                        break
+                data.attrs["total"] = total
+                data.attrs["env_args"] = json.dumps({"env_name": "kinova-bcil-mopping", "type": 0, "env_kwargs": {
+                    "fps": fps, "tasks": tasks, "action": "master theta, dtheta, tau (rad, rad/s, Nm)"}})
+            if raw.error is not None:
+                raise raw.error
     except OSError as e:
         raise ExportError(f"{out}: cannot write the robomimic file: {write_error(e)}") from None
     return ExportSummary(out, len(chosen), total, fps, tasks, 1, skipped)

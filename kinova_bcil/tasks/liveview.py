@@ -11,8 +11,10 @@ Works the same with real arms: it sees only the loop's samples; the poses come f
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
 import sys
+import tempfile
 import threading
 from pathlib import Path
 from typing import Any
@@ -40,6 +42,20 @@ def _rerun() -> Any:
     except ImportError:
         raise ViewError("the live view needs rerun: pip install 'kinova-bcil[view]'") from None
     return rr
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _beside(target: Path) -> Path:
+    """An empty temporary file in `target`'s folder, named after it (hidden, .tmp.rrd)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp.rrd", dir=target.parent if str(target.parent)
+                               else ".")
+    os.close(fd)
+    return Path(tmp)
 
 
 class LiveView:
@@ -72,15 +88,26 @@ class LiveView:
         self._done = threading.Event()
         self._error: BaseException | None = None
         self.rec = rr.RecordingStream(app_id)
+        # the stream goes to a file beside `save`, renamed onto it by close(): an earlier .rrd there is replaced
+        # only by a finished one, and a run killed midway leaves no half-written file under the name
+        self._save = Path(save) if save is not None else None
+        self._tmp: Path | None = None
         try:
-            if save is not None:
-                self.rec.save(Path(save))
+            if self._save is not None:
+                self._tmp = _beside(self._save)
+                self.rec.save(self._tmp)
             if spawn:
                 self.rec.spawn(connect=True)
         except Exception as e:
+            self._discard()
             raise ViewError(f"the live view could not start: {str(e).splitlines()[0] if str(e) else e}") from None
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
+
+    def _discard(self) -> None:
+        if self._tmp is not None:
+            with contextlib.suppress(OSError):
+                self._tmp.unlink()
 
     def __call__(self, s: CycleSample) -> None:
         if s.k % self.every:
@@ -136,6 +163,13 @@ class LiveView:
             self.rec.disconnect()
         except Exception as e:  # a viewer closed (or never opened) mid-run: the stream has nowhere to go
             self._error = self._error or e
+        if self._save is not None and self._tmp is not None:
+            try:  # what was streamed is kept even when the view failed midway: the run's record up to then
+                os.chmod(self._tmp, 0o666 & ~_umask())  # mkstemp's 0600 is for the half-written file only
+                os.replace(self._tmp, self._save)
+            except OSError as e:
+                self._discard()
+                self._error = self._error or e
         if self._error is not None:
             raise ViewError(f"the live view failed: {type(self._error).__name__}: {self._error}")
         return {"sent": self.sent, "dropped": self.dropped}

@@ -31,6 +31,7 @@ import numpy.typing as npt
 
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.errors import BcilError, first_line
+from kinova_bcil.fileio import check_writable
 from kinova_bcil.tasks.operator import OperatorConfig, script_phase
 from kinova_bcil.types import CycleSample
 
@@ -153,8 +154,10 @@ def check_target(path: Path) -> Path:
     if suffix not in (".mp4", ".gif"):
         raise VideoError(f"{path}: give a .mp4 or .gif file for the video")
     parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise VideoError(f"{path}: folder {parent} does not exist or is not writable")
+    try:
+        check_writable(path)
+    except OSError as e:
+        raise VideoError(str(e)) from None
     if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
         raise VideoError("an MP4 video needs imageio-ffmpeg: pip install 'kinova-bcil[video]' (or write a .gif)")
     return parent
