@@ -82,12 +82,21 @@ def train(
     batch's series (DistributedDataParallel; gloo on CPU, nccl on GPU) and rank 0 alone writes.
     """
     from kinova_bcil.config import validate
+    from kinova_bcil.fileio import check_output_folder
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
     from kinova_bcil.learning.distributed import from_environment
-    from kinova_bcil.learning.trainer import describe_rms, model_folder_error, pick_device, resolve_precision
+    from kinova_bcil.learning.trainer import (
+        OWN_PATTERNS,
+        describe_rms,
+        holds_model,
+        model_folder_error,
+        pick_device,
+        resolve_precision,
+    )
     from kinova_bcil.learning.trainer import train as run
 
     bars = ProgressBars(enabled=False) if quiet else ProgressBars()
+    replacing = False
     try:
         mcfg = validate(ModelConfig, {"hidden_size": hidden, "num_layers": layers}, "options")
         dcfg = validate(
@@ -125,6 +134,8 @@ def train(
         if (why := model_folder_error(out_arg)) is not None:  # a str: Path("") would be the current folder
             raise BcilError(why)
         out_dir = Path(out_arg)
+        check_output_folder(out_dir, "--out", [("one of the training files", d) for d in data], OWN_PATTERNS)
+        replacing = force and holds_model(out_dir)  # the earlier model stays until the new one is complete
         if resume:
             _refuse_contradictions(click.get_current_context(), out_dir, mcfg, dcfg, tcfg)
         resolve_precision(precision, pick_device(device))  # a bf16 this machine cannot run: refused before work
@@ -152,6 +163,12 @@ def train(
         )
     except BcilError as e:
         raise click.ClickException(str(e)) from None
+    except KeyboardInterrupt:
+        if replacing:
+            bars.close()
+            click.echo(f"{out_dir}: its earlier model is kept; --force replaces it only with a complete one",
+                       err=True)
+        raise
     finally:
         bars.close()
     if not shard.writer:

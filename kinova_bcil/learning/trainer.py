@@ -19,6 +19,9 @@ import io
 import math
 import os
 import shutil
+import signal
+import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -315,7 +318,10 @@ def _write_metrics(path: Path, history: Sequence[dict[str, float]]) -> None:
     w.writeheader()
     for row in history:
         w.writerow({k: row.get(k, "") for k in METRICS_FIELDS})
-    atomic_write_text(path, buf.getvalue())
+    try:
+        atomic_write_text(path, buf.getvalue())
+    except OSError as e:  # a full disk, as for the checkpoints
+        raise LearningError(f"cannot write {path}: {e.strerror or e}") from None
 
 
 def _tensorboard(out_dir: Path) -> Any:
@@ -348,9 +354,31 @@ def _occupied_error(out: Path, resume: bool, force: bool) -> str | None:
             "--resume continues its training, --force replaces its model, or choose another --out")
 
 
+OWN_PATTERNS = (*OWN_FILES, "epoch_*.pt")  # every name a training writes in its model folder
+
+
+def _own(name: str) -> bool:
+    """Whether a name in a model folder is a training's own file (what --force replaces)."""
+    return name in OWN_FILES or (name.startswith("epoch_") and name.endswith(".pt"))
+
+
+def holds_model(out: Path) -> bool:
+    """Whether `out` holds a training's files: those a --force training replaces only once it is complete."""
+    return out.is_dir() and any(_own(p.name) for p in out.iterdir())
+
+
+STAGING = ".training-"  # a --force training's folder inside the model folder until the new model is complete
+REPLACED = ".replaced-"  # the earlier model's files for the moment of the swap
+
+
 @contextlib.contextmanager
-def model_folder(out: Path, resume: bool, force: bool) -> Iterator[None]:
-    """Create `out` (with parents), hold its lock for the block, and refuse a folder that holds another model.
+def model_folder(out: Path, resume: bool, force: bool) -> Iterator[Path]:
+    """Create `out` (with parents), hold its lock for the block, refuse a folder that holds another model, and
+    yield the folder the training writes into.
+
+    That is `out` itself, except with force (not resume) over a model already there: then a hidden folder inside
+    it, whose files replace the model's own (OWN_FILES, epoch_*.pt) only when the block ends without an error. A
+    training interrupted or failed leaves the earlier model as it was; files of other names are never touched.
 
     The lock is an flock on the folder itself (no lock file): a second training into the same folder is refused
     while the first runs, and the lock goes with the process however it ends.
@@ -372,13 +400,57 @@ def model_folder(out: Path, resume: bool, force: bool) -> Iterator[None]:
             raise LearningError(f"{out}: cannot lock the folder: {e.strerror or e}") from None
         if (why := _occupied_error(out, resume, force)) is not None:  # again, now that the folder is ours
             raise LearningError(why)
-        if force and not resume:
-            for path in out.iterdir():  # only what a training writes; anything else in the folder is left alone
-                if path.name in OWN_FILES or (path.name.startswith("epoch_") and path.suffix == ".pt"):
-                    shutil.rmtree(path) if path.is_dir() else path.unlink()
-        yield
+        for stale in [*out.glob(f"{STAGING}*"), *out.glob(f"{REPLACED}*")]:  # a killed run's; the lock is ours
+            shutil.rmtree(stale, ignore_errors=True)
+        if resume or not force or not holds_model(out):
+            yield out
+            return
+        try:
+            stage = Path(tempfile.mkdtemp(prefix=STAGING, dir=out))
+        except OSError as e:
+            raise LearningError(f"cannot write in model folder {out}: {e.strerror or e}") from None
+        try:
+            yield stage
+            _swap(out, stage)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
     finally:
         os.close(fd)
+
+
+def _swap(out: Path, stage: Path) -> None:
+    """The complete new model of `stage` in place of the model in `out`: the old files moved aside, the new ones
+    in, the old deleted. A Ctrl-C waits for the renames (microseconds): between two it would leave half of each."""
+    try:
+        trash = Path(tempfile.mkdtemp(prefix=REPLACED, dir=out))
+        with _sigint_deferred():
+            for p in out.iterdir():
+                if _own(p.name):
+                    os.replace(p, trash / p.name)
+            for p in stage.iterdir():
+                os.replace(p, out / p.name)
+    except OSError as e:
+        raise LearningError(f"{out}: cannot put the new model in place: {e.strerror or e}") from None
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) back for the block, then act on it as the handler before would have."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+    before = signal.signal(signal.SIGINT, lambda signum, _frame: got.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
+        if got:
+            if callable(before):
+                before(signal.SIGINT, None)
+            elif before == signal.SIG_DFL:
+                raise KeyboardInterrupt
 
 
 def _estimate(per_batch: float, measured: int, per_epoch: int, epochs: int) -> str:
@@ -388,8 +460,11 @@ def _estimate(per_batch: float, measured: int, per_epoch: int, epochs: int) -> s
             f"batch (measured over {measured}; validation adds a little; early stopping may end it sooner)")
 
 
-def _diverged(epoch: int, what: str, value: float, saved: int) -> LearningError:
-    kept = f"last.pt holds epoch {saved}" if saved else "nothing was saved"
+def _diverged(epoch: int, what: str, value: float, saved: int, replacing: Path | None = None) -> LearningError:
+    if replacing is not None:
+        kept = f"{replacing} keeps its earlier model"
+    else:
+        kept = f"last.pt holds epoch {saved}" if saved else "nothing was saved"
     return LearningError(f"epoch {epoch}: the {what} became {value:g} (the weights diverged; {kept}): "
                          "lower --lr or set --clip-grad")
 
@@ -460,9 +535,11 @@ def train(
         )
     if not shard.writer:  # the other ranks compute, but write and say nothing
         say, tick = (lambda _s: None), None
-    with model_folder(out, resume, force) if shard.writer else contextlib.nullcontext():
-        return _train_loop(out, data, mcfg, dcfg, tcfg, prev, device, precision, files, data_fingerprint, say,
-                           tick or (lambda _w, _d, _t: None), shard)
+    with model_folder(out, resume, force) if shard.writer else contextlib.nullcontext(out) as where:
+        res = _train_loop(where, data, mcfg, dcfg, tcfg, prev, device, precision, files, data_fingerprint, say,
+                          tick or (lambda _w, _d, _t: None), shard, replacing=out if where != out else None)
+    res.out_dir = out  # where the model is now, also when it was trained beside the one it replaced
+    return res
 
 
 def _train_loop(
@@ -479,7 +556,10 @@ def _train_loop(
     say: Progress,
     tick: Ticker,
     shard: Shard,
+    replacing: Path | None = None,
 ) -> TrainResult:
+    """The epochs, writing into `out`; `replacing`: the model folder whose model a complete run replaces (--force),
+    which an incomplete one leaves as it was."""
     last_path, best_path = out / "last.pt", out / "best.pt"
     estimate_pending, t_first = True, 0.0
     say(
@@ -598,13 +678,13 @@ def _train_loop(
             train_mse = float(total) / max(n_batches, 1)
             saved = epoch - 1 if last_path.is_file() else 0
             if not math.isfinite(train_mse):
-                raise _diverged(epoch, "training loss", train_mse, saved)
+                raise _diverged(epoch, "training loss", train_mse, saved, replacing)
             # Without validation episodes the stopping rule falls back to the training loss.
             val_mse = (
                 evaluate(model, data.val, tcfg.batch_size, device, dcfg.stateful) if data.val is not None else train_mse
             )
             if not math.isfinite(val_mse) or not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
-                raise _diverged(epoch, "validation loss", val_mse, saved)
+                raise _diverged(epoch, "validation loss", val_mse, saved, replacing)
             improved = val_mse < best_val - tcfg.min_delta
             if improved:
                 best_val, bad, best_epoch = val_mse, 0, epoch
