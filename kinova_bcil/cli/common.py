@@ -27,6 +27,7 @@ from kinova_bcil.config import (
     paper_gains,
 )
 from kinova_bcil.errors import BcilError
+from kinova_bcil.fileio import DISK_FULL_ERRNOS
 from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.session import ControlSetup, format_faults
@@ -94,6 +95,10 @@ class BcilGroup(click.Group):
         except Exception as e:
             if debug_enabled(ctx):
                 raise
+            if isinstance(e, OSError) and e.errno in DISK_FULL_ERRNOS:  # no layer caught it: still not "unexpected"
+                where = f"{e.filename}: " if e.filename else ""
+                raise click.ClickException(f"bcil {ctx.invoked_subcommand}: {where}{os.strerror(e.errno)}: free "
+                                           "some space, or write to another disk") from None
             stage = ctx.meta.get("bcil.stage")
             raise click.ClickException(unexpected_error_line(e, ctx.invoked_subcommand, stage)) from None
 

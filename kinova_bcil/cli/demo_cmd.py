@@ -9,10 +9,14 @@ import click
 from kinova_bcil.cli.common import ProgressBars, bcil_errors, set_stage, stop_arms_on_signals
 from kinova_bcil.errors import ConfigError
 
+# the names `bcil demo` writes, and so replaces, in its report folder
+DEMO_FILES = ("calibration.yaml", "demos*.h5", "dagger*.h5", "play*.h5", "model", "model_*", "report.md",
+              "observations.json", "metrics.json", "fig_*.png", "clip_*.gif")
+
 
 @click.command("demo")
 @click.option("--out", default="report", show_default=True, type=click.Path(file_okay=False),
-              help="report folder (its demo files are replaced)")
+              help="report folder: a new or empty one, or one an earlier demo wrote (whose demo files are replaced)")
 @click.option("--quick", is_flag=True, help="a small version (seconds, tiny model) for tests and a first look")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--epochs", type=click.IntRange(1, 100_000), default=None,
@@ -26,7 +30,7 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
     from pydantic import ValidationError
 
     from kinova_bcil.config import describe_validation
-    from kinova_bcil.fileio import prepare_folder
+    from kinova_bcil.fileio import claim_folder, json_keys
     from kinova_bcil.tasks.demo import DemoConfig, run_demo
 
     cfg = DemoConfig.quick() if quick else DemoConfig()
@@ -42,10 +46,10 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
         cfg = DemoConfig.model_validate(data)
     except ValidationError as e:
         raise ConfigError(f"demo: {describe_validation(e)}") from None
-    try:  # before anything runs: a report that cannot be written is not started
-        prepare_folder(Path(out))
-    except OSError as e:
-        raise ConfigError(f"--out: {e}") from None
+    # before anything runs: a report that cannot be written, or would replace files the demo did not write, is not
+    # started (a report folder from before the mark is known by its metrics.json)
+    claim_folder(Path(out), "demo", DEMO_FILES,
+                 made_by=lambda p: json_keys(p / "metrics.json", ("condition", "selected", "runs")))
     ctx = click.get_current_context()
     bars = ProgressBars()
 

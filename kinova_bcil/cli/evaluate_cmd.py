@@ -21,6 +21,18 @@ def _lengths(text: str) -> list[float]:
     return [round(lo + i * step, 6) for i in range(n + 1)]
 
 
+# the names `bcil evaluate` writes, and so replaces, in its folder
+EVALUATE_FILES = ("evaluate.json", "evaluate.md", "evaluate.png", "model_*seed*", "dagger*_seed*.h5")
+
+
+def _earlier_evaluation(folder: Path) -> bool:
+    """An evaluation folder from before the mark: its report, or a seed's training (an interrupted run's)."""
+    from kinova_bcil.fileio import json_keys
+
+    return json_keys(folder / "evaluate.json", ("seeds", "methods", "summary")) or any(
+        (m / "last.pt").is_file() for m in folder.glob("model_*seed*"))
+
+
 @click.command("evaluate")
 @click.option("--out", default="evaluation", show_default=True, type=click.Path(file_okay=False),
               help="folder for evaluate.md, evaluate.json, evaluate.png, the recordings and models (its reports and "
@@ -44,6 +56,7 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
              ray_address: str | None, quick: bool, resume: bool, force: bool) -> None:
     """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
     sweep of mop lengths and at length changes both ways; per condition, mean and range over seeds."""
+    from kinova_bcil.fileio import claim_folder
     from kinova_bcil.tasks.evaluate import EvaluateConfig, run_evaluate
 
     cfg = EvaluateConfig.quick() if quick else EvaluateConfig()
@@ -53,6 +66,9 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
     if lengths_text is not None:
         update["lengths"] = _lengths(lengths_text)
     cfg = cfg.model_copy(update=update)
+    # its own demonstrations and calibration only when it records them (without --demos)
+    names = EVALUATE_FILES + (() if demos is not None else ("demos_*.h5", "calibration.yaml"))
+    claim_folder(Path(out), "evaluate", names, made_by=_earlier_evaluation)
     doc = run_evaluate(Path(out), cfg, demos, ray_address, emit=lambda s: click.echo(s, err=True), resume=resume,
                        force=force)
     click.echo(f"evaluation: {Path(out) / 'evaluate.md'}")
