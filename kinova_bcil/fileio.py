@@ -271,8 +271,8 @@ def check_output_folder(folder: str | os.PathLike[str], option: str, inputs: Inp
             continue
         s = Path(src)
         if p.is_dir() and same_file(s.parent, p) and any(fnmatch.fnmatch(s.name, g) for g in writes):
-            raise OutputError(f"{option} {p}: the command writes {s.name} there, and {s} is {what}; choose "
-                              "another folder")
+            raise OutputError(f"{option} {p}: the command writes {s.name} there, and {s} is {what}: a command never "
+                              "writes into its own input; choose another folder")
     return p
 
 

@@ -389,7 +389,7 @@ def check_viz_outputs(video: Path | None, view_save: Path | None, inputs: Output
     from kinova_bcil.fileio import GIF, MP4, RRD, check_output, check_outputs_differ
 
     check_outputs_differ([*others, ("--video", video), ("--view-save", view_save)])
-    if video is not None:
+    if video is not None and video.suffix.lower() in (".mp4", ".gif"):  # another suffix: video.check_target says
         check_output(video, GIF if video.suffix.lower() == ".gif" else MP4, "--video", inputs)
     if view_save is not None:
         check_output(view_save, RRD, "--view-save", inputs)

@@ -94,11 +94,11 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     check_duration(duration)
     check_number(blend_in, "--blend-in", 0.0, LONGEST_RUN, "s")
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
-    spec = checked_spec(video, realtime, is_sim(slave_interface))
     read = None if model is None else Path(model) / "best.pt" if Path(model).is_dir() else model
     inputs = [("the checkpoint it plays", read), ("the --replay file", replay_file),
               *config_inputs(gains_file, calibration_file, loop_file, arm_file)]
     check_viz_outputs(video, view_save, inputs, [("--record", record_file)])
+    spec = checked_spec(video, realtime, is_sim(slave_interface))
     if record_file:
         check_output(record_file, HDF5, "--record", inputs)
         if Path(record_file).exists():

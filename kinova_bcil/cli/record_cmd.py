@@ -83,11 +83,11 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     from kinova_bcil.tasks.video import VideoRecorder, checked_spec, phase_text, recording_video
 
-    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     # every check that can fail happens before an arm moves
     inputs = config_inputs(gains_file, calibration_file, loop_file, arm_file)
     check_output(path, HDF5, "--out", inputs)
     check_viz_outputs(video, view_save, inputs, [("--out", path)])
+    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     if path.exists():
         if not resume:
             raise RecordingError(f"{path}: file exists; pass --resume to append episodes, or choose another --out")
