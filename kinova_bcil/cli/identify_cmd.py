@@ -21,7 +21,7 @@ from kinova_bcil.cli.common import (
     table,
     transport_options,
 )
-from kinova_bcil.errors import BcilError, ConfigError
+from kinova_bcil.errors import BcilError, ConfigError, OutputError
 from kinova_bcil.types import N_JOINTS
 
 DEFAULT_NOISE = 0.05  # Nm: simulated torque-sensor noise, on unless asked otherwise
@@ -81,9 +81,12 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
 
     out = Path(out_file)
     # before the arm moves: a run that cannot be saved, or would be saved over an input, is not started
-    check_output(out, yaml_kind(CalibrationConfig, "a calibration YAML"), "--out",
-                 [("the --calibration it starts from", calibration_file), ("the --loop file", loop_file),
-                  ("the --arm file", arm_file)], force)
+    try:
+        check_output(out, yaml_kind(CalibrationConfig, "a calibration YAML"), "--out",
+                     [("the --calibration it starts from", calibration_file), ("the --loop file", loop_file),
+                      ("the --arm file", arm_file)], force)
+    except OutputError as e:
+        raise click.ClickException(f"cannot write the calibration: {e}") from None
     ids = parse_joints(joints)
     arm = load_arm(arm_file)
     loop = load_loop(loop_file)
