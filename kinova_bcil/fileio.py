@@ -157,7 +157,9 @@ def _is_onnx(path: Path, head: bytes) -> bool:
         return False
     try:
         import onnx
-
+    except ImportError:  # cannot look inside: a file that begins as ONNX does is taken for one
+        return True
+    try:
         model = onnx.load(str(path), load_external_data=False)
     except Exception:  # not a protobuf, or not a model: either way not an ONNX file
         return False

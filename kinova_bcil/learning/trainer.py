@@ -437,8 +437,8 @@ def _swap(out: Path, stage: Path) -> None:
 @contextlib.contextmanager
 def _sigint_deferred() -> Iterator[None]:
     """Hold a Ctrl-C (SIGINT) back for the block, then act on it as the handler before would have."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
+        yield  # not ours to change: another thread's, or a handler Python did not install and cannot restore
         return
     got: list[int] = []
     before = signal.signal(signal.SIGINT, lambda signum, _frame: got.append(signum))
