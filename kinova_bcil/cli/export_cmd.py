@@ -24,18 +24,15 @@ def export_dataset(demos: tuple[Path, ...], fmt: str, out: Path, fps: int) -> No
     tau), action the master's, with both arms' commands, torque references and task signals beside them."""
     from kinova_bcil.fileio import HDF5, check_output, check_output_folder
 
-    inputs = [("one of the demonstration files it exports", d) for d in demos]
-    if fmt == "lerobot":
-        check_output_folder(out, "--out")  # an existing folder must be empty (export_lerobot): no input is in it
-    else:
-        check_output(out, HDF5, "--out", inputs)
     if fmt == "lerobot":
         from kinova_bcil.export.lerobot import export_lerobot
 
+        check_output_folder(out, "--out")  # an existing folder must be empty (export_lerobot): no input is in it
         s = export_lerobot(list(demos), out, fps)
     else:
         from kinova_bcil.export.robomimic import export_robomimic
 
+        check_output(out, HDF5, "--out", [("one of the demonstration files it exports", d) for d in demos])
         s = export_robomimic(list(demos), out, fps)
     skipped = f"; {s.skipped} incomplete episode(s) left out" if s.skipped else ""
     click.echo(f"wrote {s.episodes} episode(s), {s.frames} frames at {s.fps} fps, {len(s.tasks)} task(s) "
