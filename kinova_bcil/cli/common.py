@@ -30,6 +30,7 @@ from kinova_bcil.config import (
     paper_gains,
 )
 from kinova_bcil.errors import BcilError
+from kinova_bcil.fileio import DISK_FULL_ERRNOS
 from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.session import ControlSetup, format_faults
@@ -121,6 +122,10 @@ class BcilGroup(click.Group):
         except Exception as e:
             if debug_enabled(ctx):
                 raise
+            if isinstance(e, OSError) and e.errno in DISK_FULL_ERRNOS:  # no layer caught it: still not "unexpected"
+                where = f"{e.filename}: " if e.filename else ""
+                raise click.ClickException(f"bcil {ctx.invoked_subcommand}: {where}{os.strerror(e.errno)}: free "
+                                           "some space, or write to another disk") from None
             stage = ctx.meta.get("bcil.stage")
             raise click.ClickException(unexpected_error_line(e, ctx.invoked_subcommand, stage)) from None
 
@@ -423,6 +428,30 @@ def viz_options(f: F) -> F:
                      help="simulator, lock-step: render the slave, mop and desk to this .mp4 (extra 'video') "
                      "or .gif at 30 fps")(f)
     return f
+
+
+OutputPaths = Sequence[tuple[str, str | os.PathLike[str] | None]]
+
+
+def config_inputs(gains_file: str | None, calibration_file: str | None, loop_file: str | None,
+                  arm_file: str | None) -> list[tuple[str, str | None]]:
+    """The config files of config_file_options as inputs for fileio.check_output: no output may be written there."""
+    return [("the --gains file", gains_file), ("the --calibration file", calibration_file),
+            ("the --loop file", loop_file), ("the --arm file", arm_file)]
+
+
+def check_viz_outputs(video: Path | None, view_save: Path | None, inputs: OutputPaths,
+                      others: OutputPaths = ()) -> None:
+    """--video and --view-save checked as every output is (fileio.check_output), before the run: neither one of
+    its `inputs`, nor a file of another kind (no --force: a run's side files never replace one), nor one of its
+    `others` outputs ((option, path) pairs)."""
+    from kinova_bcil.fileio import GIF, MP4, RRD, check_output, check_outputs_differ
+
+    check_outputs_differ([*others, ("--video", video), ("--view-save", view_save)])
+    if video is not None and video.suffix.lower() in (".mp4", ".gif"):  # another suffix: video.check_target says
+        check_output(video, GIF if video.suffix.lower() == ".gif" else MP4, "--video", inputs)
+    if view_save is not None:
+        check_output(view_save, RRD, "--view-save", inputs)
 
 
 def live_view(view: bool, view_save: Path | None, period: float) -> Any:
