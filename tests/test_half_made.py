@@ -125,3 +125,27 @@ def test_the_writer_takes_back_an_episode_whose_attributes_cannot_be_stored(tmp_
 def test_the_writer_refuses_an_integer_hdf5_cannot_hold(tmp_path: Path) -> None:
     with RecordingFile(tmp_path / "i.h5") as rec, pytest.raises(RecordingError, match="64-bit integer"):
         rec.begin_episode({"control_period": 0.001, "seed": 2**64})
+
+
+def test_an_episode_with_no_samples_is_incomplete_not_a_duplicate(good: Path, tmp_path: Path) -> None:
+    p = tmp_path / "zero.h5"
+    p.write_bytes(good.read_bytes())
+    with h5py.File(p, "r+") as f:  # a run that ended before its first sample, twice: equal (empty) samples
+        for name in ("ep_0000", "ep_0001"):
+            f[f"episodes/{name}"].attrs["n_samples"] = 0
+    assert [i.completed for i in list_episodes(p)] == [False, False]
+    code, out = invoke("train", str(p), "--out", str(tmp_path / "m"))
+    assert code != 0 and "no completed episodes" in out and "same samples" not in out, out
+
+
+def test_an_episodes_group_linked_to_another_file_is_refused(good: Path, tmp_path: Path) -> None:
+    p = tmp_path / "ext.h5"
+    p.write_bytes(good.read_bytes())
+    with h5py.File(p, "r+") as f:
+        del f["episodes"]
+        f["episodes"] = h5py.ExternalLink(str(good), "/episodes")
+    for args in (["inspect", str(p)], ["export-dataset", str(p), "--out", str(tmp_path / "ds")]):
+        code, out = invoke(*args)
+        last = out.strip().splitlines()[-1]
+        assert code != 0 and last.startswith("Error:") and "is a link to" in last, (args, out)
+    assert not (tmp_path / "ds").exists()

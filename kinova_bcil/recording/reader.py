@@ -98,6 +98,10 @@ def open_episode_file(path: str | os.PathLike[str]) -> Iterator[h5py.File]:
         raise RecordingError(f"{p}: cannot open ({first})") from None
     try:
         schema.validate_file_attrs(f.attrs, p)
+        link = f.get(schema.EPISODES_GROUP, getlink=True)
+        if link is not None and not isinstance(link, h5py.HardLink):  # it would read another file as this one
+            kind = f"a link to {link.filename}" if isinstance(link, h5py.ExternalLink) else "a soft link"
+            raise RecordingError(f"{p}: /{schema.EPISODES_GROUP} is {kind}, not this file's episodes; refused")
         if schema.EPISODES_GROUP not in f or not isinstance(f[schema.EPISODES_GROUP], h5py.Group):
             raise RecordingError(f"{p}: missing group /{schema.EPISODES_GROUP}")
         yield f
@@ -182,7 +186,7 @@ def _info(path: str, g: h5py.Group) -> EpisodeInfo:
         name=g.name.rsplit("/", 1)[-1],
         n_samples=n_samples,
         duration=duration,
-        completed=bool(attrs["completed"]),
+        completed=bool(attrs["completed"]) and n_samples > 0,  # a run that ended before its first sample
         mop_length=mop_length,
         attrs=attrs,
     )
