@@ -1,22 +1,19 @@
-"""Try a broad set of bad inputs against every `bcil` command and count how each one ended.
-
-    PYTHONPATH=. python scripts/probe_bad_inputs.py [--list]
-
-Each case runs the CLI in-process through click's CliRunner, as a user's command line (in a scratch folder), and
-is expected to fail. Outcomes: "clean" (non-zero exit, the last line an "Error: ..." line, no traceback),
-"traceback" (an exception escaped the command), "hang" (no answer within HANG_AFTER), "accepted" (exit code 0: a
-bad input taken as good). Prints the cases that were not clean and the counts; exit code 1 when any was not clean.
+"""A broad set of bad inputs against every `bcil` command, each run as a user's command line (CliRunner, in a scratch
+folder): each must end in one clean line (non-zero exit, the last line an "Error: ..." line, no traceback, no hang),
+and no file that was there before may change. Each class of issue 34's findings has its cases here.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
-import sys
-import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import h5py
+import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from kinova_bcil.cli.main import cli
@@ -31,12 +28,13 @@ YAML = {  # file name -> text: configs that must be refused
     "missed_bool.yaml": "max_missed_cycles: true", "reply_inf.yaml": "reply_timeout: .inf",
     "reply_2.yaml": "reply_timeout: 2.0", "period.yaml": "control_period: 0", "multiple.yaml": "network_period: 0.0015",
     "latency.yaml": "reply_timeout: 0.02\nmax_missed_cycles: 10",
+    "dup.yaml": "control_period: 0.001\ncontrol_period: 0.002",
 }
 GAINS = ["kp_huge", "kf_huge", "kp_bool", "kp_nan", "omega_inf", "g_inf", "M_zero", "kd_neg", "mode", "extra", "list",
          "broken"]
 CAL = ["coulomb_inf", "viscous_neg", "inertia_zero", "extra", "list"]
 ARM = ["vel_huge", "margin", "torque_bool", "extra"]
-LOOP = ["missed", "missed_bool", "reply_inf", "reply_2", "period", "multiple", "latency", "extra"]
+LOOP = ["missed", "missed_bool", "reply_inf", "reply_2", "period", "multiple", "latency", "extra", "dup"]
 
 HANG_AFTER = 60  # s: a case still running then counts as hung
 NUMBERS = ["nan", "inf", "-inf", "-1", "0", "abc", "1e309"]
@@ -90,6 +88,26 @@ def cases() -> list[list[str]]:
                                              ["--epochs", "-3"], ["--out", "ro/r"], ["--out", "text.h5"]]]
     c += [["export", "missing", "--onnx", "x.onnx"], ["export", "bad.pt", "--onnx", "x.onnx"]]
     c += [["no-such-command"], ["record"], ["info", "--bogus"]]
+    # outputs that are the command's own inputs, or files of another kind
+    c += [["export", "model", "--onnx", p] for p in ["model/best.pt", "model/last.pt", "model/metrics.csv"]]
+    c += [["plot", "good.h5", "--out", "good.h5"], ["plot", "good.h5", "--out", "model/best.pt"]]
+    c += [["export-dataset", "good.h5", "--format", "robomimic", "--out", "good.h5"]]
+    c += [[*ply, "--video", "good.h5"], [*ply, "--record", "good.h5"], [*ply, "--view-save", "good.h5"]]
+    # values HDF5 or the run cannot hold, checked before anything moves
+    c += [[*rec, "--seed", v] for v in ["18446744073709551616", "9223372036854775808", "-1", "x"]]
+    c += [["train", "good.h5", "--out", "m", "--seed", "-1"]]
+    c += [[*ply, "--change-length", v] for v in ["1e9:0.53", "0.1:0.53"]]
+    # one intake for every way data enters
+    c += [["export-dataset", "nan.h5", "--out", "dsn", "--fps", "50"],
+          ["export-dataset", "nan.h5", "--format", "robomimic", "--out", "rm.hdf5"],
+          ["export-dataset", "good.h5", "copy.h5", "--out", "dsc"], ["play", "--replay", "nan.h5", "--duration", "0.1"],
+          ["train", "nan.h5", "--out", "m"], ["train", "zero.h5", "--out", "m"], ["inspect", "ext.h5"],
+          ["export-dataset", "ext.h5", "--out", "dse"], ["record", "--out", "new.h5", "--gains", "big.yaml"]]
+    # writing where no disk is
+    c += [["export-dataset", "good.h5", "--out", p] for p in ["/proc/ds", "/sys/ds"]]
+    c += [[*ply, "--video", "/proc/v.mp4"], ["record", "--out", "/proc/x.h5", "--duration", "0.1"]]
+    # checkpoints that are not
+    c += [["play", p, "--duration", "0.1"] for p in ["random.pt", "empty.pt"]]
     return c
 
 
@@ -118,6 +136,24 @@ def make_files(d: Path) -> None:
         g["theta"] = h5py.ExternalLink("/etc/hostname", "/x")
     with h5py.File(d / "empty.h5", "w"):
         pass
+    (d / "nan.h5").write_bytes((d / "good.h5").read_bytes())
+    with h5py.File(d / "nan.h5", "r+") as f:
+        f["episodes/ep_0000/slave/theta"][100, 2] = np.nan
+        f["episodes/ep_0000/slave/tau"][200, 0] = np.inf
+        f["episodes/ep_0000/master/tau"][50, 4] = np.nan  # what a replay plays
+    (d / "zero.h5").write_bytes((d / "good.h5").read_bytes())
+    with h5py.File(d / "zero.h5", "r+") as f:
+        f["episodes/ep_0000"].attrs["n_samples"] = 0
+    (d / "ext.h5").write_bytes((d / "good.h5").read_bytes())
+    with h5py.File(d / "ext.h5", "r+") as f:
+        del f["episodes"]
+        f["episodes"] = h5py.ExternalLink(str(d / "good.h5"), "/episodes")
+    (d / "big.yaml").write_text("# padding\n" * 300_000)  # 3 MB: a config is a few kB
+    (d / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
+    (d / "empty.pt").write_bytes(b"")
+    r = CliRunner().invoke(cli, ["train", str(d / "good.h5"), "--out", str(d / "model"), "--epochs", "1", "--hidden",
+                                 "8", "--layers", "1", "--window", "20", "--val-episodes", "0", "--quiet"])
+    assert r.exit_code == 0, r.output
     import argparse
 
     import torch
@@ -150,33 +186,43 @@ def classify(args: list[str]) -> tuple[str, str]:
     if r.exit_code == 0:
         return "accepted", out.splitlines()[-1] if out else ""
     last = out.splitlines()[-1] if out else ""
-    return ("clean" if last.startswith(("Error:", "SIGTERM", "Usage:")) or "Error" in last else "unclear"), last
+    return ("clean" if last.startswith("Error:") else "unclear"), last
 
 
-def main() -> int:
-    all_cases = cases()
-    if "--list" in sys.argv:
-        print("\n".join(" ".join(c) for c in all_cases))
-        return 0
-    counts = {"clean": 0, "traceback": 0, "accepted": 0, "unclear": 0, "hang": 0}
-    with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
-        old = Path.cwd()
-        os.chdir(d)
-        try:
-            make_files(d)
-            for args in all_cases:
-                kind, line = classify(args)
-                counts[kind] += 1
-                if kind != "clean":
-                    print(f"{kind:9s} bcil {' '.join(args)}\n          {line[:150]}")
-        finally:
-            os.chdir(old)
-    print(f"{len(all_cases)} bad inputs: {counts['clean']} clean one-line errors, {counts['traceback']} tracebacks, "
-          f"{counts['accepted']} wrongly accepted, {counts['unclear']} failed without a clear line, "
-          f"{counts['hang']} hung")
-    return 0 if counts["clean"] == len(all_cases) else 1
+def _digests(d: Path) -> dict[str, str]:
+    """Every regular file under `d` (the FIFO and links left out) by its content's hash."""
+    out = {}
+    for p in sorted(d.rglob("*")):
+        if p.is_file() and not p.is_symlink() and p.stat().st_size < 2**24:
+            out[str(p.relative_to(d))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+@pytest.fixture(scope="module")
+def scratch(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    d = tmp_path_factory.mktemp("bad")
+    old = Path.cwd()
+    os.chdir(d)  # the cases name their files relative to the folder, as a user's command line does
+    try:
+        make_files(d)
+        yield d
+    finally:
+        os.chdir(old)
+
+
+CASES = cases()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("args", CASES, ids=[" ".join(c)[:90] for c in CASES])
+def test_a_bad_input_is_one_clean_line_and_changes_no_file(scratch: Path, args: list[str]) -> None:
+    os.chdir(scratch)
+    before = _digests(scratch)
+    kind, line = classify(args)
+    assert kind == "clean", f"{kind}: bcil {' '.join(args)}\n{line}"
+    after = _digests(scratch)
+    changed = [n for n, h in before.items() if after.get(n) != h]
+    assert not changed, f"bcil {' '.join(args)} changed or removed {changed}"
+    for extra in set(after) - set(before):  # a refused command leaves nothing behind
+        (scratch / extra).unlink()
+        raise AssertionError(f"bcil {' '.join(args)} left {extra} behind")
