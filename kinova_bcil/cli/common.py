@@ -31,6 +31,7 @@ from kinova_bcil.config import (
 )
 from kinova_bcil.errors import BcilError
 from kinova_bcil.fileio import DISK_FULL_ERRNOS
+from kinova_bcil.runtime import rt
 from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.session import ControlSetup, format_faults
@@ -333,8 +334,57 @@ def seed_option(help: str) -> Callable[[F], F]:
 
 mop_length_option = click.option("--mop-length", type=float, default=0.48, show_default=True,
                                  help="simulated mop length, grasp point to pad (m)")
-realtime_option = click.option("--realtime/--lockstep", default=False, show_default=True,
-                               help="pace to the wall clock, or step the simulator as fast as possible")
+_RT_META = "bcil.rt"
+
+
+def _keep_rt_option(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
+    if param.name == "cpu" and value is not None:
+        try:
+            rt.check_cpu(value)
+        except rt.RealtimeError as e:
+            raise click.BadParameter(str(e).split(": ", 1)[1], param_hint="--cpu") from None
+    ctx.meta.setdefault(_RT_META, {})[param.name] = value
+    return value
+
+
+_REALTIME_HELP = "pace to the wall clock, or step the simulator as fast as possible"
+
+
+def realtime_options(default: bool = False, help: str = _REALTIME_HELP) -> Callable[[F], F]:
+    """--realtime/--lockstep, and the control thread's real-time settings with --realtime (runtime/rt.py):
+    --rt-priority, --cpu, --require-rt, kept in the context and applied by every Runner of the command."""
+
+    def deco(f: F) -> F:
+        @functools.wraps(f)
+        def wrapper(*a: Any, **kw: Any) -> Any:
+            o = click.get_current_context().meta.get(_RT_META, {})
+            settings = rt.RtSettings.full(o.get("rt_priority", rt.DEFAULT_PRIORITY), o.get("cpu"),
+                                          bool(o.get("require_rt")))
+            if kw.get("realtime"):
+                try:
+                    rt.preflight(settings)  # --require-rt refuses before any arm is connected
+                except rt.RealtimeError as e:
+                    raise click.ClickException(str(e)) from None
+            with rt.using(settings):
+                return f(*a, **kw)
+
+        g: Any = wrapper
+        g = click.option("--require-rt", is_flag=True, expose_value=False, callback=_keep_rt_option,
+                         help="with --realtime: refuse to run when SCHED_FIFO or memory locking is refused "
+                         "(default: one line, then the run at normal priority)")(g)
+        g = click.option("--cpu", type=click.IntRange(0), default=None, expose_value=False, callback=_keep_rt_option,
+                         help="with --realtime: pin the control thread to this core")(g)
+        g = click.option("--rt-priority", type=click.IntRange(0, rt.MAX_PRIORITY), default=rt.DEFAULT_PRIORITY,
+                         show_default=True, expose_value=False, callback=_keep_rt_option,
+                         help="with --realtime: SCHED_FIFO priority of the control thread alone (0: normal "
+                         "scheduling); memory is locked and the GC kept out of the loop either way")(g)
+        g = click.option("--realtime/--lockstep", default=default, show_default=True, help=help)(g)
+        return g
+
+    return deco
+
+
+realtime_option = realtime_options()
 
 
 def common_run_options(f: F) -> F:
@@ -485,9 +535,11 @@ def print_summary(result: RunResult, monitor: TrackingMonitor | None = None) -> 
     click.echo(f"run {'completed' if result.completed else 'ended'}: {result.reason}; "
                f"{result.cycles} cycles, {result.missed} missed replies ridden through")
     keys = ["work_median_us", "work_p99_us", "work_max_us", "period_error_median_us", "period_error_p99_us",
-            "overruns", "overruns_per_min", "wall_s", "realtime_factor"]
+            "period_error_max_us", "overruns", "overruns_per_min", "wall_s", "realtime_factor"]
     click.echo(table(["cycle statistic", "value"], [[k, float(s.get(k, float("nan")))] for k in keys]))
     click.echo(format_faults(result.faults))
+    if result.realtime:
+        click.echo(result.realtime)
     if monitor is not None and monitor.n:
         e, f = monitor.rms_error(), monitor.rms_force_sum()
         click.echo(table(["joint", "rms theta_m-theta_s rad", "max |err| rad", "rms tau_m+tau_s Nm"],

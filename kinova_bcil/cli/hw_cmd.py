@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, load_loop, stop_arms_on_signals, table
+from kinova_bcil.cli.common import bcil_errors, load_loop, realtime_options, stop_arms_on_signals, table
 
 _SDK_DIR = click.option("--sdk-dir", type=click.Path(file_okay=False), default=None,
                         help="folder of Kinova's SDK libraries (default: $KINOVA_SDK_DIR, then the loader path)")
@@ -66,8 +66,7 @@ def zero_torque_cmd(sdk_dir: str | None, serial: str, yes: bool) -> None:
 @click.option("--angle", type=float, default=5.0, show_default=True, help="how far (deg, at most 15)")
 @click.option("--speed", type=float, default=3.0, show_default=True, help="top speed (deg/s, at most 10)")
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML (default: 10 ms)")
-@click.option("--realtime/--lockstep", default=True, show_default=True,
-              help="pace to the wall clock (a real arm), or as fast as a simulated one answers")
+@realtime_options(True, "pace to the wall clock (a real arm), or as fast as a simulated one answers")
 @click.option("--yes", is_flag=True, help="do not ask for confirmation")
 @bcil_errors
 @stop_arms_on_signals

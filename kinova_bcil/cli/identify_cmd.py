@@ -17,6 +17,7 @@ from kinova_bcil.cli.common import (
     load_calibration,
     load_loop,
     make_transport,
+    realtime_option,
     seed_option,
     stop_arms_on_signals,
     table,
@@ -55,8 +56,7 @@ def parse_joints(text: str) -> list[int]:
               help="simulated torque-sensor noise std (Nm); kinova-sim only")
 @click.option("--cutoff", type=float, default=50.0, show_default=True,
               help="zero-phase low-pass and pseudo-derivative cut-off (rad/s)")
-@click.option("--realtime/--lockstep", default=False, show_default=True,
-              help="pace to the wall clock, or step the simulator as fast as possible")
+@realtime_option
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False),
               help="nominal calibration shown beside the result and kept for joints not identified (default: Table I)")
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")

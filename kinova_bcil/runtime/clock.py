@@ -1,7 +1,8 @@
 """The one clock that owns time: lock-step (as fast as the host goes, time = k T) or paced to the wall clock.
 
 Real-time pacing sleeps until shortly before the deadline and spins the rest, because `time.sleep` alone wakes
-late by a tenth of the period and more (docs/performance.md, "Small choices"). A cycle that starts after the next
+late by a tenth of the period and more (docs/performance.md, "Small choices"); under SCHED_FIFO (runtime/rt.py) it
+sleeps to the deadline instead. A cycle that starts after the next
 deadline is an overrun: counted, and the schedule is re-anchored rather than burst through to catch up (bursting
 would send commands faster than the arm's servo period).
 """
@@ -40,6 +41,12 @@ class LockstepClock:
 
 
 class RealtimeClock:
+    """Paced to the wall clock. Normal scheduling: sleep, then spin the last `_SPIN`. Under SCHED_FIFO
+    (`sleep_to_deadline`): sleep to the deadline, no spin. A spinning real-time thread is throttled by the kernel
+    (sched_rt_runtime_us: a 150 ms stall a second), and a SCHED_FIFO thread wakes ~20 us late (p99 ~40 us on the
+    2-core VM; clock_nanosleep on an absolute deadline through ctypes measured the same as time.sleep, which is
+    clock_nanosleep since Python 3.11)."""
+
     realtime = True
 
     def __init__(self, period: float) -> None:
@@ -48,6 +55,15 @@ class RealtimeClock:
         self.overruns = 0
         self._t0 = 0.0
         self._next = 0.0
+        self._spin = _SPIN
+
+    def sleep_to_deadline(self, on: bool) -> None:
+        """Pace by sleeping to the deadline (True: under SCHED_FIFO) or by sleeping and spinning (False)."""
+        self._spin = 0.0 if on else _SPIN
+
+    def slack(self) -> float:
+        """s left until the next cycle's deadline (negative when it has passed)."""
+        return self._next - time.perf_counter()
 
     def start(self) -> None:
         self.k = -1
@@ -57,9 +73,10 @@ class RealtimeClock:
     def next(self) -> Tick:
         self.k += 1
         deadline = self._next
+        spin = self._spin
         now = time.perf_counter()
-        if deadline - now > _SPIN:
-            time.sleep(deadline - now - _SPIN)
+        if deadline - now > spin:
+            time.sleep(deadline - now - spin)
         while True:
             now = time.perf_counter()
             if now >= deadline:
@@ -86,6 +103,13 @@ class CycleStats:
         self.n = 0
         self.overruns = 0
         self.wall = 0.0
+        self.gc_collections = 0  # young-generation collections the runner ran in a cycle's slack
+
+    def reserve(self, n: int) -> None:
+        """Room for `n` cycles now, so that a known-length run never grows the arrays inside a cycle."""
+        if n > len(self.work):
+            self.work = np.concatenate([self.work, np.zeros(n - len(self.work))])
+            self.lateness = np.concatenate([self.lateness, np.zeros(n - len(self.lateness))])
 
     def add(self, work: float, lateness: float) -> None:
         if self.n == len(self.work):
@@ -108,8 +132,10 @@ class CycleStats:
             "work_max_us": float(w.max() * 1e6),
             "period_error_median_us": float(np.median(late) * 1e6),
             "period_error_p99_us": float(np.percentile(late, 99) * 1e6),
+            "period_error_max_us": float(late.max() * 1e6),
             "overruns": float(self.overruns),
             "overruns_per_min": float(self.overruns / max(sim_time, 1e-9) * 60.0),
+            "gc_collections": float(self.gc_collections),
             "wall_s": self.wall,
             "realtime_factor": float(sim_time / self.wall) if self.wall > 0 else float("nan"),
         }

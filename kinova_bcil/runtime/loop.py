@@ -16,6 +16,8 @@ other pairing. Safety lives here as much as in the driver:
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 import sys
 import threading
@@ -28,7 +30,8 @@ import numpy as np
 
 from kinova_bcil.config import LoopConfig
 from kinova_bcil.errors import ReadingRefused, ReplyTimeout, SafetyError
-from kinova_bcil.runtime.clock import CycleStats, Tick, make_clock
+from kinova_bcil.runtime import rt as rt_settings
+from kinova_bcil.runtime.clock import CycleStats, RealtimeClock, Tick, make_clock
 from kinova_bcil.types import ArmState, CycleSample, Vec6
 
 
@@ -85,6 +88,7 @@ class RunResult:
     extras: dict[str, float] = field(default_factory=dict)
     faults: dict[str, int] = field(default_factory=dict)  # Runner.fault_counts() at the end of the run
     refused_predictions: int = 0  # network outputs the play cycle refused (tasks.session.run_play fills it)
+    realtime: str = ""  # what the real-time settings obtained, one line (rt.Applied.line); "" without them
 
 
 class Runner:
@@ -95,6 +99,8 @@ class Runner:
     :param loop: control period (s) and `max_missed_cycles`, the consecutive faults ridden through.
     :param realtime: pace to the wall clock (real arms); False steps as fast as possible (the lock-step simulator).
     :param listeners: called with each cycle's CycleSample, in the control thread (a recorder, a monitor).
+    :param rt: the control thread's real-time settings in real-time mode (SCHED_FIFO, core, locked memory, GC);
+        None takes `runtime.rt.current()` (the CLI's options). Applied from inside `run`'s thread, so only to it.
     """
 
     def __init__(
@@ -104,8 +110,12 @@ class Runner:
         loop: LoopConfig,
         realtime: bool = False,
         listeners: Sequence[Listener] = (),
+        rt: rt_settings.RtSettings | None = None,
     ) -> None:
         self.arms = list(arms)
+        self.rt = rt if rt is not None else rt_settings.current()
+        self.rt_applied: rt_settings.Applied | None = None
+        self.native_id = 0  # the control thread's kernel id while it runs (0 before)
         self.cycle = cycle
         self.loop = loop
         self.clock = make_clock(loop.control_period, realtime)
@@ -155,7 +165,20 @@ class Runner:
         wall0 = time.perf_counter()
         reason = "duration reached"
         completed = False
+        scope = contextlib.ExitStack()
+        young_gc = False
         try:
+            self.native_id = threading.get_native_id()
+            if self.clock.realtime and self.rt.any:
+                applied = scope.enter_context(rt_settings.ControlThread(self.rt))
+                self.rt_applied = applied
+                if applied.fifo and isinstance(self.clock, RealtimeClock):
+                    self.clock.sleep_to_deadline(True)
+                young_gc = applied.gc_out
+                wall0 = time.perf_counter()  # locking the memory is set-up, not the run's time
+            gc_threshold = gc.get_threshold()[0]
+            if n_max is not None:
+                self.stats.reserve(self.stats.n + n_max)
             states = [a.read() for a in self.arms]
             self.cycle.reset(states)
             self._last_states = states
@@ -200,6 +223,8 @@ class Runner:
                         listener(sample)
                     self.stats.add(time.perf_counter() - t0, tick.lateness)
                     k += 1
+                    if young_gc:
+                        self._collect_in_slack(gc_threshold)
                     continue
                 consecutive = 0
                 cmds = self.cycle.compute(tick, states)
@@ -217,6 +242,8 @@ class Runner:
                         listener(sample)
                 self.stats.add(time.perf_counter() - t0, tick.lateness)
                 k += 1
+                if young_gc:
+                    self._collect_in_slack(gc_threshold)
             else:
                 completed = True
             if self.stop_event.is_set() and not completed:
@@ -224,8 +251,16 @@ class Runner:
         finally:
             for a in self.arms:
                 a.stop()
+            scope.close()  # the thread's policy, core and the GC as they were, once the arms are stopped
             sys.setswitchinterval(old_switch)
             self.stats.wall = time.perf_counter() - wall0
             self.stats.overruns = self.clock.overruns
         return RunResult(self.stats.n, completed, reason, self.stats.summary(T), self.missed,
-                         faults=self.fault_counts())
+                         faults=self.fault_counts(), realtime=self.rt_applied.line() if self.rt_applied else "")
+
+    def _collect_in_slack(self, threshold: int) -> None:
+        """With the automatic GC off: the young generation, once it is due and half a period is left to spare."""
+        if gc.get_count()[0] >= threshold and isinstance(self.clock, RealtimeClock) \
+                and self.clock.slack() > 0.5 * self.loop.control_period:
+            gc.collect(0)
+            self.stats.gc_collections += 1
