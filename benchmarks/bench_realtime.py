@@ -2,18 +2,21 @@
 
     python benchmarks/bench_realtime.py [--seconds S] [--loops 1,4,10] [--priority P] [--cpu N]
 
-Each row is `bcil teleop --realtime` on the simulator (two arms, the mopping world, the operator) for S seconds at
-one of the loops: 1 ms (data/loop.yaml's default), 4 ms (data/loop_rs485_4ms.yaml, a Gen2 over RS-485) and 10 ms
-(data/loop_api_10ms.yaml, the base's API). "without": plain wall-clock pacing at normal priority (sleep, then spin
-the last 0.9 ms), as before the settings existed; "with": what `--realtime` asks for (runtime/rt.py): SCHED_FIFO
-at P for the control thread alone, pinned to core N, memory locked, the GC out of the loop, and sleeping to the
-deadline. "hog": one process spinning (`while :; do :; done`) on every core of the machine for the row's length.
+Each row is `bcil record --realtime` on the simulator for S seconds: two arms, the mopping world, the operator,
+and the episode written by the recorder's process through its relay thread. The loops: 1 ms (the default,
+data/loop.yaml), 4 ms (data/loop_rs485_4ms.yaml, a Gen2 over RS-485) and 10 ms (data/loop_api_10ms.yaml, the
+base's API). "without": plain wall-clock pacing at normal priority (sleep, then spin the last 0.9 ms), as before
+the settings existed; "with": what `--realtime` asks for (runtime/rt.py): SCHED_FIFO at P for the control thread
+alone, pinned to core N, memory locked, the GC out of the loop, and sleeping to the deadline. "hog": one process
+spinning (`while :; do :; done`) on every core of the machine for the row's length.
 
 Every row runs in a fresh process (locked memory lasts a process's life), "without" and "with" interleaved. The
 period error is each cycle's start lateness after its deadline; "missed" counts cycles starting more than one
 period late; a cycle more than max_missed_cycles + 1 periods late stops the run (the arms stopped, the reason
-shown), and the row then gives the cycles before the stop. The ratios divide "without" by "with" (a ratio above 1:
-the settings help). On a shared VM other work disturbs both; `uptime` is printed before and after.
+shown), and the row then gives the cycles before the stop; "recorded" is what the closed file holds. "steal ms"
+is the hypervisor's steal time during the run, all cores (/proc/stat): stalls no setting inside the VM can
+prevent. The ratios divide "without" by "with" (above 1: the settings help). On a shared VM other work disturbs
+both; `uptime` is printed before and after.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -32,7 +36,8 @@ LOOPS = {1: None, 4: DATA / "loop_rs485_4ms.yaml", 10: DATA / "loop_api_10ms.yam
 
 
 def one_run(loop_ms: int, seconds: float, settings: str, priority: int, cpu: int | None) -> dict[str, object]:
-    """One real-time teleoperation run in this process: its statistics, why it ended, what the settings got."""
+    """One real-time teleoperation run in this process, recorded to an HDF5 episode as `bcil record` does: its
+    statistics, why it ended, what the settings got, and what the closed file holds."""
     from kinova_bcil.config import (
         LoopConfig,
         TransportConfig,
@@ -43,6 +48,8 @@ def one_run(loop_ms: int, seconds: float, settings: str, priority: int, cpu: int
         paper_gains,
     )
     from kinova_bcil.errors import SafetyError
+    from kinova_bcil.recording.reader import list_episodes
+    from kinova_bcil.recording.writer import RecordingFile
     from kinova_bcil.runtime import rt
     from kinova_bcil.runtime.loop import Runner
     from kinova_bcil.tasks.mopping import build_world
@@ -57,23 +64,45 @@ def one_run(loop_ms: int, seconds: float, settings: str, priority: int, cpu: int
     runners: list[Runner] = []
     stop = ""
     want = rt.RtSettings.full(priority, cpu) if settings == "with" else rt.RtSettings()
-    try:
-        with rt.using(want):
-            r = run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup, seconds,
-                           realtime=True, extras=w.pad_force, on_runner=runners.append)
-        stats = r.stats
-    except SafetyError as e:
-        if not runners:
-            raise
-        stats = runners[0].stats.summary(loop.control_period)  # the runner closed its statistics before raising
-        stop = str(e)
-    finally:
-        w.release()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.h5"
+        with RecordingFile(out) as rf:  # its writer process and relay thread start before the run, as in record
+            ep = rf.begin_episode({"control_period": loop.control_period}, extras=["pad_force", "stale"])
+            steal0 = steal_ms()
+            try:
+                with rt.using(want):
+                    r = run_teleop(TransportConfig(channel="master"), TransportConfig(channel="slave"), setup,
+                                   seconds, realtime=True, listeners=[ep], extras=w.pad_force,
+                                   on_runner=runners.append)
+                stats = r.stats
+            except SafetyError as e:
+                if not runners:
+                    raise
+                stats = runners[0].stats.summary(loop.control_period)  # closed by the runner before it raised
+                stop = str(e)
+            finally:
+                stolen = steal_ms() - steal0
+                ep.end(completed=not stop, attrs={"end_reason": stop or "duration reached"})
+                w.release()
+        info = list_episodes(out)[0]  # the file as a reader finds it once closed
     applied = runners[0].rt_applied if runners else None
     policy = "normal"
     if applied is not None and applied.fifo:
         policy = f"FIFO {applied.priority}" + (f" core {applied.cpu}" if applied.cpu is not None else "")
-    return {"stats": stats, "stop": stop, "policy": policy}
+    recorded = f"{info.n_samples} samples, {'complete' if info.completed else 'incomplete'}"
+    if info.n_samples != stats.get("cycles", 0):
+        raise SystemExit(f"the recording holds {info.n_samples} samples of {stats.get('cycles')} cycles")
+    return {"stats": stats, "stop": stop, "policy": policy, "steal_ms": stolen, "recorded": recorded}
+
+
+def steal_ms() -> float:
+    """The hypervisor's steal time so far, all cores (ms): time the VM's cores were runnable but not run, which
+    no priority inside the VM can win back."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return float(fields[8]) * 1000 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
 
 
 def hog(n: int) -> list[subprocess.Popen[bytes]]:
@@ -119,7 +148,9 @@ def main() -> None:
     loops = [int(x) for x in a.loops.split(",")]
     if any(ms not in LOOPS for ms in loops):
         raise SystemExit(f"--loops: give some of {sorted(LOOPS)}")
-    print(f"{len(cores)} cores, {a.seconds:g} s per run; before: {uptime()}", flush=True)
+    u = os.uname()
+    print(f"{len(cores)} cores, kernel {u.release} {u.version}; {a.seconds:g} s per run; before: {uptime()}",
+          flush=True)
     rows: list[tuple[int, str, str, dict[str, object]]] = []
     for ms in loops:
         for load in ("idle", "hog"):
@@ -135,7 +166,7 @@ def main() -> None:
                 print(f"  {ms:>2} ms {load:<4} {settings:<7} done", file=sys.stderr, flush=True)
     print(f"after: {uptime()}", flush=True)
     head = (f"{'loop':>5} {'load':<5} {'settings':<8} {'control thread':<17} {'ran s':>6} {'err p50 us':>10} "
-            f"{'p99 us':>8} {'max us':>8} {'missed':>6} {'work p99 us':>11}  stop")
+            f"{'p99 us':>8} {'max us':>8} {'missed':>6} {'work p99 us':>11} {'steal ms':>8}  {'recorded':<28} stop")
     print(head)
     print("-" * len(head))
     for ms, load, settings, r in rows:
@@ -144,7 +175,7 @@ def main() -> None:
         print(f"{ms:>3} ms {load:<5} {settings:<8} {r['policy']!s:<17} {s.get('wall_s', 0.0):6.1f} "
               f"{s.get('period_error_median_us', nan):10.1f} {s.get('period_error_p99_us', nan):8.1f} "
               f"{s.get('period_error_max_us', nan):8.0f} {s.get('overruns', 0):6.0f} "
-              f"{s.get('work_p99_us', nan):11.0f}  {r['stop'] or '-'}")
+              f"{s.get('work_p99_us', nan):11.0f} {r['steal_ms']:8.0f}  {r['recorded']!s:<28} {r['stop'] or '-'}")
     print()
     print(f"{'without / with':<15} {'err p99 ratio':>13} {'err max ratio':>13} {'missed per min':>16} {'ran s':>13}")
     by = {(ms, load, st): r["stats"] for ms, load, st, r in rows}

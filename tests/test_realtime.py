@@ -219,3 +219,29 @@ def test_a_core_the_process_cannot_use_is_refused_in_one_line() -> None:
     assert "may run on cores" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(cli, ["teleop", "--realtime", "--duration", "0.05", "--rt-priority", "100"])
     assert r.exit_code == 2 and "--rt-priority" in r.output
+
+
+def test_a_terminal_that_stops_reading_does_not_hold_up_the_loop() -> None:
+    from kinova_bcil.tasks.session import StatusLine
+
+    release = threading.Event()
+    printed: list[str] = []
+
+    def emit(text: str) -> None:  # a terminal under Ctrl-S: the write blocks until it reads again
+        release.wait(10)
+        printed.append(text)
+
+    status = StatusLine(emit, every=0.5, period=0.5)  # a line every cycle
+    a = ArmSample(ArmState.zeros(), np.zeros(6), np.zeros(6))
+    try:
+        t0 = time.perf_counter()
+        for k in range(1, 4):
+            status(CycleSample(k, k * 0.5, a, a, {"pad_force": 1.0}))
+        assert time.perf_counter() - t0 < 0.1  # the loop went on while the terminal was stopped
+        assert printed == []
+    finally:
+        release.set()
+    deadline = time.monotonic() + 5
+    while len(printed) < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert [line[:11] for line in printed] == ["t=   0.50 s", "t=   1.00 s", "t=   1.50 s"], printed  # all, in order

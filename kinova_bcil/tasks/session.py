@@ -6,8 +6,10 @@ nothing of the simulator. A simulated world, if any, is built beforehand by `tas
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -88,14 +90,51 @@ def host_gravity(slave_channel: str, mop_length: float, master_channel: str | No
     return out
 
 
+class _Printer:
+    """The one thread (normal priority, daemon) that prints the status lines handed to it: a terminal that stops
+    reading (Ctrl-S, a full pipe) then blocks this thread, never the control loop, which only appends to a deque."""
+
+    _lock = threading.Lock()
+    _instance: _Printer | None = None
+
+    def __init__(self) -> None:
+        self.lines: collections.deque[tuple[Callable[[str], None], str]] = collections.deque(maxlen=64)
+        self.wake = threading.Event()
+        threading.Thread(target=self._run, name="bcil-status-line", daemon=True).start()
+
+    @classmethod
+    def get(cls) -> _Printer:
+        with cls._lock:
+            if cls._instance is None:
+                cls._instance = cls()
+            return cls._instance
+
+    def put(self, emit: Callable[[str], None], text: str) -> None:
+        self.lines.append((emit, text))
+        self.wake.set()
+
+    def _run(self) -> None:
+        while True:
+            self.wake.wait()
+            self.wake.clear()
+            while self.lines:
+                emit, text = self.lines.popleft()
+                with contextlib.suppress(Exception):  # a closed stderr ends the status, not the run
+                    emit(text)
+
+
 class StatusLine:
-    """A listener that calls `emit(text)` about every `every` seconds of loop time: rate, position error, force sum."""
+    """A listener that calls `emit(text)` about every `every` seconds of loop time: rate, position error, force sum.
+
+    `emit` runs in a printing thread of its own (started with the first StatusLine, before the loop's real-time
+    policy), so a slow or stopped terminal never holds up a cycle."""
 
     def __init__(self, emit: Callable[[str], None], every: float = 1.0, period: float = 0.001) -> None:
         self.emit = emit
         self.every_k = max(1, round(every / period))
         self._wall0 = time.perf_counter()
         self._k0 = 0
+        self._printer = _Printer.get()
 
     def __call__(self, s: CycleSample) -> None:
         if s.k % self.every_k or s.k == 0:
@@ -106,10 +145,8 @@ class StatusLine:
         err = float(np.max(np.abs(s.master.state.theta - s.slave.state.theta)))
         fsum = float(np.max(np.abs(s.master.state.tau + s.slave.state.tau)))
         contact = s.extras.get("pad_force", float("nan"))
-        self.emit(
-            f"t={s.t:7.2f} s  rate={rate / 1000:6.2f} kHz  |theta_m-theta_s|max={err:.4f} rad  "
-            f"|tau_m+tau_s|max={fsum:6.2f} Nm  pad force={contact:5.1f} N"
-        )
+        self._printer.put(self.emit, f"t={s.t:7.2f} s  rate={rate / 1000:6.2f} kHz  |theta_m-theta_s|max={err:.4f} "
+                          f"rad  |tau_m+tau_s|max={fsum:6.2f} Nm  pad force={contact:5.1f} N")
 
 
 # N: above SAFE_FORCE (tasks.metrics, 60 N) every excursion is warned of and counted; above STOP_FORCE the run stops
