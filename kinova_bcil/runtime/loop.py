@@ -115,7 +115,6 @@ class Runner:
         self.arms = list(arms)
         self.rt = rt if rt is not None else rt_settings.current()
         self.rt_applied: rt_settings.Applied | None = None
-        self.native_id = 0  # the control thread's kernel id while it runs (0 before)
         self.cycle = cycle
         self.loop = loop
         self.clock = make_clock(loop.control_period, realtime)
@@ -155,6 +154,7 @@ class Runner:
         :raises SafetyError: more consecutive faults than `max_missed_cycles`, a missed deadline (realtime), or a
             non-finite command; every arm is stopped first.
         :raises TransportError: the bus failed; every arm is stopped first.
+        :raises RealtimeError: a real-time setting was refused and the settings are `required`; before any cycle.
         """
         T = self.loop.control_period
         n_max = max_cycles if max_cycles is not None else (round(duration / T) if duration is not None else None)
@@ -168,14 +168,13 @@ class Runner:
         scope = contextlib.ExitStack()
         young_gc = False
         try:
-            self.native_id = threading.get_native_id()
             if self.clock.realtime and self.rt.any:
                 applied = scope.enter_context(rt_settings.ControlThread(self.rt))
                 self.rt_applied = applied
-                if applied.fifo and isinstance(self.clock, RealtimeClock):
-                    self.clock.sleep_to_deadline(True)
                 young_gc = applied.gc_out
                 wall0 = time.perf_counter()  # locking the memory is set-up, not the run's time
+            if isinstance(self.clock, RealtimeClock):
+                self.clock.sleep_to_deadline(self.rt_applied is not None and self.rt_applied.fifo)
             gc_threshold = gc.get_threshold()[0]
             if n_max is not None:
                 self.stats.reserve(self.stats.n + n_max)

@@ -101,6 +101,11 @@ class LiveView:
         except Exception as e:
             self._discard()
             raise ViewError(f"the live view could not start: {str(e).splitlines()[0] if str(e) else e}") from None
+        # the first TimeColumn and LineStrips3D cost 15-25 ms of native code holding the GIL (rerun's lazy
+        # imports): paid here, before the run, rather than by a control cycle waiting for the GIL
+        rr.TimeColumn("loop", duration=np.zeros(1))
+        rr.Scalars.columns(scalars=np.zeros((1, 6))).partition([6])
+        rr.LineStrips3D([np.zeros((7, 3))], colors=[(80, 160, 255)])
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
 
