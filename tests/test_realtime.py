@@ -245,3 +245,20 @@ def test_a_terminal_that_stops_reading_does_not_hold_up_the_loop() -> None:
     while len(printed) < 3 and time.monotonic() < deadline:
         time.sleep(0.01)
     assert [line[:11] for line in printed] == ["t=   0.50 s", "t=   1.00 s", "t=   1.50 s"], printed  # all, in order
+
+
+@pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO is not permitted here (needs CAP_SYS_NICE)")
+def test_a_writer_process_started_under_chrt_runs_at_normal_priority(tmp_path: Path) -> None:
+    seen: list[int] = []
+
+    def under_chrt() -> None:  # this thread as `chrt -f 20` leaves a program: children inherit the policy
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+        with RecordingFile(tmp_path / "chrt.h5"):  # returns once the writer process has opened the file
+            pid = next(p for p in multiprocessing.active_children() if p.name == "bcil-recorder").pid
+            assert pid is not None
+            seen.extend([_policy(0), _policy(pid)])
+
+    t = threading.Thread(target=under_chrt)
+    t.start()
+    t.join(30)
+    assert seen == [os.SCHED_FIFO, os.SCHED_OTHER]

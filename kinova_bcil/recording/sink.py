@@ -451,6 +451,9 @@ def process_main(
     counters: WriterCounters,
 ) -> None:
     """Entry point of the writer process (spawned by RecordingFile)."""
+    from kinova_bcil.runtime.rt import normal_priority
+
+    normal_priority()  # started under `chrt`, the writer would take the control thread's real-time priority
     parent = multiprocessing.process.parent_process()
 
     def alive() -> bool:

@@ -88,6 +88,8 @@ def using(settings: RtSettings) -> Iterator[None]:
 
 def check_cpu(cpu: int) -> int:
     """`cpu` if this process may run on it, else RealtimeError naming the cores it may use."""
+    if not hasattr(os, "sched_setaffinity"):
+        raise RealtimeError(f"--cpu {cpu}: pinning the control thread to a core is Linux-only here")
     allowed = sorted(os.sched_getaffinity(0))
     if cpu not in allowed:
         raise RealtimeError(f"--cpu {cpu}: this process may run on cores {_ranges(allowed)} only; pick one of them")
@@ -189,7 +191,7 @@ def lock_memory() -> str | None:
 def _policy(tid: int) -> int | None:
     try:
         return os.sched_getscheduler(tid) & ~_RESET_ON_FORK
-    except OSError:  # the thread ended meanwhile
+    except (OSError, AttributeError):  # the thread ended meanwhile, or no sched_getscheduler here (macOS)
         return None
 
 
@@ -206,6 +208,16 @@ def demote_other_threads() -> int:
                     os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
                     n += 1
     return n
+
+
+def normal_priority() -> bool:
+    """Set the calling thread to normal scheduling if it has a real-time policy (inherited from `chrt`); returns
+    whether it had one. For the threads and processes that must never compete with the control thread."""
+    if _policy(0) not in _RT_POLICIES:
+        return False
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
 
 
 def _native_id() -> int:
