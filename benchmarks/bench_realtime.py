@@ -8,7 +8,8 @@ data/loop.yaml), 4 ms (data/loop_rs485_4ms.yaml, a Gen2 over RS-485) and 10 ms (
 base's API). "without": plain wall-clock pacing at normal priority (sleep, then spin the last 0.9 ms), as before
 the settings existed; "with": what `--realtime` asks for (runtime/rt.py): SCHED_FIFO at P for the control thread
 alone, pinned to core N, memory locked, the GC out of the loop, and sleeping to the deadline. "hog": one process
-spinning (`while :; do :; done`) on every core of the machine for the row's length.
+spinning (`while :; do :; done`) on every core of the machine for the row's length. "floor": the runner at 1 ms
+over an arm that costs nothing, without world or recording: the stalls the machine itself imposes on any loop.
 
 Every row runs in a fresh process (locked memory lasts a process's life), "without" and "with" interleaved. The
 period error is each cycle's start lateness after its deadline; "missed" counts cycles starting more than one
@@ -33,11 +34,65 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent / "data"
 LOOPS = {1: None, 4: DATA / "loop_rs485_4ms.yaml", 10: DATA / "loop_api_10ms.yaml"}  # ms -> loop file
+FLOOR = 0  # the "floor" row: the runner at 1 ms over an arm that costs nothing, no world, no recording
+
+
+class _NoArm:
+    """An arm that answers at once and costs nothing: the floor row measures the machine, not the work."""
+
+    name = "none"
+
+    def read(self) -> object:
+        from kinova_bcil.types import ArmState
+
+        return ArmState.zeros()
+
+    def command(self, cmd: object) -> object:
+        return cmd
+
+    def stop(self) -> None:
+        pass
+
+
+class _Hold:
+    def reset(self, states: object) -> None:
+        pass
+
+    def compute(self, tick: object, states: list[object]) -> list[object]:
+        import numpy as np
+
+        return [np.zeros(6) for _ in states]
+
+    def sample(self, tick: object, states: object, sent: object) -> object:
+        raise AssertionError("no listener")
+
+
+def floor_run(seconds: float, settings: str, priority: int, cpu: int | None) -> dict[str, object]:
+    """The runner's own timing at 1 ms with nothing to do: what the machine allows any loop."""
+    from kinova_bcil.config import default_loop
+    from kinova_bcil.errors import SafetyError
+    from kinova_bcil.runtime import rt
+    from kinova_bcil.runtime.loop import Runner
+
+    loop = default_loop()
+    want = rt.RtSettings.full(priority, cpu) if settings == "with" else rt.RtSettings()
+    runner = Runner([_NoArm()], _Hold(), loop, realtime=True, rt=want)  # type: ignore[list-item, arg-type]
+    stop = ""
+    steal0 = steal_ms()
+    try:
+        stats = runner.run(seconds).stats
+    except SafetyError as e:
+        stats, stop = runner.stats.summary(loop.control_period), str(e)
+    a = runner.rt_applied
+    policy = f"FIFO {a.priority}" + (f" core {a.cpu}" if a.cpu is not None else "") if a and a.fifo else "normal"
+    return {"stats": stats, "stop": stop, "policy": policy, "steal_ms": steal_ms() - steal0, "recorded": "-"}
 
 
 def one_run(loop_ms: int, seconds: float, settings: str, priority: int, cpu: int | None) -> dict[str, object]:
     """One real-time teleoperation run in this process, recorded to an HDF5 episode as `bcil record` does: its
     statistics, why it ended, what the settings got, and what the closed file holds."""
+    if loop_ms == FLOOR:
+        return floor_run(seconds, settings, priority, cpu)
     from kinova_bcil.config import (
         LoopConfig,
         TransportConfig,
@@ -123,6 +178,10 @@ def child(loop_ms: int, seconds: float, settings: str, priority: int, cpu: int |
     return result
 
 
+def label(ms: int) -> str:
+    return "floor " if ms == FLOOR else f"{ms:>3} ms"
+
+
 def uptime() -> str:
     try:
         return "load average " + " ".join(Path("/proc/loadavg").read_text().split()[:3])
@@ -133,7 +192,8 @@ def uptime() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each run (s)")
-    ap.add_argument("--loops", default="1,4,10", help="control periods to run (ms), of 1, 4, 10")
+    ap.add_argument("--loops", default="floor,1,4,10",
+                    help="control periods to run (ms), of 1, 4, 10, and 'floor' (1 ms, no work)")
     ap.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority of the control thread")
     ap.add_argument("--cpu", type=int, default=None,
                     help="core the control thread is pinned to (default: the last core; -1: none)")
@@ -145,9 +205,12 @@ def main() -> None:
         loop_ms, settings = a.one.split(":")
         print(json.dumps(one_run(int(loop_ms), a.seconds, settings, a.priority, cpu)))
         return
-    loops = [int(x) for x in a.loops.split(",")]
-    if any(ms not in LOOPS for ms in loops):
-        raise SystemExit(f"--loops: give some of {sorted(LOOPS)}")
+    try:
+        loops = [FLOOR if x.strip() == "floor" else int(x) for x in a.loops.split(",")]
+    except ValueError:
+        loops = [-1]
+    if any(ms not in LOOPS and ms != FLOOR for ms in loops):
+        raise SystemExit(f"--loops: give some of floor, {', '.join(map(str, sorted(LOOPS)))}")
     u = os.uname()
     print(f"{len(cores)} cores, kernel {u.release} {u.version}; {a.seconds:g} s per run; before: {uptime()}",
           flush=True)
@@ -163,7 +226,7 @@ def main() -> None:
                         p.kill()
                         p.wait()
                 rows.append((ms, load, settings, r))
-                print(f"  {ms:>2} ms {load:<4} {settings:<7} done", file=sys.stderr, flush=True)
+                print(f"  {label(ms)} {load:<4} {settings:<7} done", file=sys.stderr, flush=True)
     print(f"after: {uptime()}", flush=True)
     head = (f"{'loop':>5} {'load':<5} {'settings':<8} {'control thread':<17} {'ran s':>6} {'err p50 us':>10} "
             f"{'p99 us':>8} {'max us':>8} {'missed':>6} {'work p99 us':>11} {'steal ms':>8}  {'recorded':<28} stop")
@@ -172,7 +235,7 @@ def main() -> None:
     for ms, load, settings, r in rows:
         s: dict[str, float] = r["stats"]  # type: ignore[assignment]
         nan = float("nan")
-        print(f"{ms:>3} ms {load:<5} {settings:<8} {r['policy']!s:<17} {s.get('wall_s', 0.0):6.1f} "
+        print(f"{label(ms)} {load:<5} {settings:<8} {r['policy']!s:<17} {s.get('wall_s', 0.0):6.1f} "
               f"{s.get('period_error_median_us', nan):10.1f} {s.get('period_error_p99_us', nan):8.1f} "
               f"{s.get('period_error_max_us', nan):8.0f} {s.get('overruns', 0):6.0f} "
               f"{s.get('work_p99_us', nan):11.0f} {r['steal_ms']:8.0f}  {r['recorded']!s:<28} {r['stop'] or '-'}")
@@ -183,11 +246,14 @@ def main() -> None:
         for load in ("idle", "hog"):
             wo: dict[str, float] = by[(ms, load, "without")]  # type: ignore[assignment]
             wi: dict[str, float] = by[(ms, load, "with")]  # type: ignore[assignment]
-            p99, mx = (wo.get(k, 0.0) / wi[k] if wi.get(k) else float("inf")
-                       for k in ("period_error_p99_us", "period_error_max_us"))
+            if wo.get("cycles", 0.0) < 100:  # a percentile of a few cycles before an early stop means nothing
+                p99 = mx = "n/a"
+            else:
+                p99, mx = (f"{wo.get(k, 0.0) / wi[k]:.1f}" if wi.get(k) else "inf"
+                           for k in ("period_error_p99_us", "period_error_max_us"))
             ran = f"{wo.get('wall_s', 0.0):.1f} / {wi.get('wall_s', 0.0):.1f}"
             missed = f"{wo.get('overruns_per_min', 0.0):.0f} / {wi.get('overruns_per_min', 0.0):.0f}"
-            print(f"{ms:>3} ms {load:<8} {p99:13.1f} {mx:13.1f} {missed:>16} {ran:>13}")
+            print(f"{label(ms)} {load:<8} {p99:>13} {mx:>13} {missed:>16} {ran:>13}")
     print("target: with the settings, the 4 ms and 10 ms loops run the whole time beside the hog, none missed")
 
 

@@ -15,6 +15,7 @@ QUICK = {
     "bench_identify.py": [],
     "bench_sdk.py": ["--cycles", "1000", "--repeat", "1"],
     "bench_view.py": ["--seconds", "3", "--realtime-seconds", "3", "--repeat", "1"],
+    "bench_realtime.py": ["--seconds", "3"],
 }
 
 

@@ -4,7 +4,7 @@ Only the thread that runs the loop gets the real-time policy, set from inside it
 threads (the recorder's relay, the live view) were started before, at normal priority, and stay there, so none of
 them contends at real-time priority for a core or the GIL. The policy carries SCHED_RESET_ON_FORK, so a thread or
 process started from the loop does not inherit it. The kernel's real-time throttle (`sched_rt_runtime_us`, 95 % of
-each second by default) rules out spinning under SCHED_FIFO: the clock then sleeps to an absolute deadline
+each second by default) rules out spinning under SCHED_FIFO: the clock then sleeps to the deadline
 (runtime/clock.py). Every setting is a request: a refusal (no CAP_SYS_NICE, RLIMIT_RTPRIO 0, a locked-memory limit)
 is one line, and the run goes on at normal priority unless the settings are `required`.
 """
@@ -17,7 +17,6 @@ import ctypes
 import ctypes.util
 import gc
 import os
-import resource
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -158,6 +157,8 @@ def libc() -> ctypes.CDLL:
 
 def _may_lock_unlimited() -> bool:
     """True when future allocations cannot hit the locked-memory limit (unlimited, or CAP_IPC_LOCK)."""
+    import resource  # Unix-only: imported here, not by everything that imports the runner
+
     if resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] == resource.RLIM_INFINITY:
         return True
     try:
@@ -180,6 +181,8 @@ def lock_memory() -> str | None:
         return "memory locking is Linux-only here"
     flags = _MCL_CURRENT | (_MCL_FUTURE if _may_lock_unlimited() else 0)
     if libc().mlockall(flags) != 0:
+        import resource
+
         err = ctypes.get_errno()
         limit = resource.getrlimit(resource.RLIMIT_MEMLOCK)[0]
         shown = "unlimited" if limit == resource.RLIM_INFINITY else f"{limit / 2**20:.0f} MiB"
