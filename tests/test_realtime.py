@@ -271,19 +271,20 @@ def test_a_missed_deadline_stops_the_recording_run_saying_why_with_the_file_clos
     from kinova_bcil.tasks.record import RecordPlan, record_simulated
     from kinova_bcil.tasks.session import ControlSetup
 
-    def stall(s: CycleSample) -> None:  # a cycle held up 60 ms: fifteen 4 ms periods, past the 4 + 1 allowed
-        if s.k == 50:
-            time.sleep(0.06)
+    def stall(s: CycleSample) -> None:  # one cycle held up 150 ms, past the 11 periods (44 ms) allowed
+        if s.k == 10:
+            time.sleep(0.15)
 
-    setup = ControlSetup(paper_gains(), paper_calibration(), LoopConfig(control_period=0.004, network_period=0.02,
-                                                                        reply_timeout=0.003), default_arm())
+    # 44 ms of lateness allowed, so that only the stall, not a loaded machine's own, stops the run
+    loop = LoopConfig(control_period=0.004, network_period=0.02, reply_timeout=0.001, max_missed_cycles=10)
+    setup = ControlSetup(paper_gains(), paper_calibration(), loop, default_arm())
     out = tmp_path / "stall.h5"
     plan = RecordPlan(out, 1, [0.48], duration=5.0, realtime=True)
     t0 = time.perf_counter()
     with rt.using(rt.RtSettings()), pytest.raises(SafetyError, match="missed the control deadline by") as e:
         record_simulated(plan, setup, TransportConfig(channel="master"), TransportConfig(channel="slave"),
                          listeners=[stall])
-    assert 56.0 <= float(str(e.value).split(" by ")[1].split()[0]) < 200.0  # ms: the stall, said in the message
+    assert 146.0 <= float(str(e.value).split(" by ")[1].split()[0]) < 300.0  # ms: the stall, said in the message
     assert time.perf_counter() - t0 < 4.5  # stopped there, not at the end of the 5 s run
     (ep,) = list_episodes(out)  # the file is closed and readable
-    assert not ep.completed and ep.n_samples == 51 and "missed the control deadline" in ep.attrs["end_reason"]
+    assert not ep.completed and ep.n_samples == 11 and "missed the control deadline" in ep.attrs["end_reason"]
