@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import math
 import os
-import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,6 +26,7 @@ from kinova_bcil.config import (
     paper_gains,
 )
 from kinova_bcil.errors import BcilError
+from kinova_bcil.interrupt import Terminated, end_stragglers, signals_as_interrupts, stop_line
 from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.session import ControlSetup, format_faults
@@ -78,13 +78,19 @@ def unexpected_error_line(e: BaseException, command: str | None, stage: str | No
 
 class BcilGroup(click.Group):
     """Turns every project error into one line and a non-zero exit, any other exception into one line naming the
-    command and its stage (the traceback with --debug), and Ctrl-C into exit code 130."""
+    command and its stage (the traceback with --debug), Ctrl-C into exit code 130, and SIGTERM and SIGHUP into
+    the same stop as Ctrl-C, then one line and exit code 143 / 129 (128 + the signal's number)."""
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
-            return super().invoke(ctx)
+            with signals_as_interrupts():  # for every command: each one's `finally`s run as for Ctrl-C
+                return super().invoke(ctx)
         except BcilError as e:
             raise click.ClickException(str(e)) from None
+        except Terminated as e:
+            end_stragglers()
+            click.echo(stop_line(e.signum, arms=ctx.invoked_subcommand in ARM_COMMANDS), err=True)
+            sys.exit(128 + e.signum)
         except KeyboardInterrupt:
             stopped = ctx.invoked_subcommand in ARM_COMMANDS
             click.echo("interrupted: arms stopped" if stopped else "interrupted", err=True)
@@ -217,39 +223,19 @@ def check_two_arms(master: TransportConfig, slave: TransportConfig) -> None:
         )
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, raised in the main thread so that every `finally` that stops an arm runs, as for Ctrl-C."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)
-        self.signum = signum
-
-
 def stop_arms_on_signals(f: F) -> F:
-    """For commands that move an arm: SIGTERM and SIGHUP end the run as Ctrl-C does (arms stopped, files closed),
-    then one line and exit code 128 + the signal's number."""
+    """For commands that move an arm, also when run outside the group: SIGTERM and SIGHUP end the run as Ctrl-C
+    does (arms stopped, files closed), then one line and exit code 128 + the signal's number."""
 
     @functools.wraps(f)
     def wrapper(*a: Any, **kw: Any) -> Any:
-        def handler(signum: int, frame: Any) -> None:
-            for s in wanted:  # a second signal must not cut short the stop this one starts
-                signal.signal(s, signal.SIG_IGN)
-            raise Terminated(signum)
-
-        wanted = [s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None]
         try:
-            old = {s: signal.signal(s, handler) for s in wanted}
-        except ValueError:  # not the main thread (a test runner's worker): keep the default handlers
-            old = {}
-        try:
-            return f(*a, **kw)
+            with signals_as_interrupts():
+                return f(*a, **kw)
         except Terminated as e:
-            name = signal.Signals(e.signum).name
-            click.echo(f"{name}: arms stopped, files closed", err=True)
+            end_stragglers()
+            click.echo(stop_line(e.signum, arms=True), err=True)
             sys.exit(128 + e.signum)
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
 
     return wrapper  # type: ignore[return-value]
 

@@ -19,6 +19,7 @@ import multiprocessing.process
 import os
 import queue
 import shutil
+import signal
 import time
 from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
@@ -29,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.errors import RecordingError, first_line
+from kinova_bcil.interrupt import STOP_SIGNALS, started
 from kinova_bcil.recording import schema
 from kinova_bcil.types import N_JOINTS
 
@@ -444,6 +446,9 @@ def process_main(
     counters: WriterCounters,
 ) -> None:
     """Entry point of the writer process (spawned by RecordingFile)."""
+    # Ctrl-C, SIGTERM and SIGHUP reach a whole process group (a terminal's, a service's): the recording process
+    # handles them and closes the file through this writer, which ends at its Close, or at EOF if that process died
+    started(ignore=[signal.SIGINT, *STOP_SIGNALS])
     parent = multiprocessing.process.parent_process()
 
     def alive() -> bool:

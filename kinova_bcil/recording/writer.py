@@ -45,6 +45,7 @@ import numpy.typing as npt
 
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
+from kinova_bcil.interrupt import quiet_start
 from kinova_bcil.recording import schema
 from kinova_bcil.recording.sink import (
     COL_ARMS,
@@ -226,7 +227,8 @@ class RecordingFile:
                 name="bcil-recorder",
                 daemon=True,
             )
-            self._worker.start()
+            with quiet_start():  # a Ctrl-C at its start-up is the recording process's to handle
+                self._worker.start()
             # Only the child keeps these ends: the parent's death then reads as EOF in the child.
             child_in.close()
             child_out.close()
@@ -369,8 +371,9 @@ class RecordingFile:
             self._relay.join(timeout=_REPLY_TIMEOUT)
         self._worker.join(timeout=_REPLY_TIMEOUT)
         if isinstance(self._worker, multiprocessing.process.BaseProcess):
-            if self._worker.is_alive():
-                self._worker.terminate()
+            if self._worker.is_alive():  # stuck past its timeout; it ignores SIGTERM (sink.process_main)
+                self._worker.kill()
+                self._worker.join()
             self._pipe.close()
             self._replies.close()
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from kinova_bcil.errors import BcilError
+from kinova_bcil.interrupt import WorkerPool
 
 Emit = Callable[[str], None]
 
@@ -64,7 +65,8 @@ class _Running:
 class Pool:
     """Independent jobs on a local process pool (spawned processes, `workers` at a time) or on a Ray cluster.
 
-    Use as a context manager: the local processes live until it exits, so each pays its imports once.
+    Use as a context manager: the local processes live until it exits, so each pays its imports once; they never
+    outlive this process (`interrupt.WorkerPool`).
 
     :param workers: processes of the local pool (ignored with Ray, which places jobs on the cluster's cores)
     :param ray_address: a Ray cluster's address; None runs locally
@@ -74,7 +76,7 @@ class Pool:
     def __init__(self, workers: int, ray_address: str | None = None) -> None:
         self.ray: Any = None
         self.workers = workers
-        self._ex: Any = None
+        self._ex: WorkerPool | None = None
         self.work: dict[str, float] = {}  # seconds of job run time by step kind, summed over the jobs
         if ray_address is not None:
             try:
@@ -93,21 +95,12 @@ class Pool:
         ex, self._ex = self._ex, None
         if exc_type is None:
             ex.shutdown(wait=True)
-            return
-        # a job failed or the run was interrupted: a training still running elsewhere would hold the exit for
-        # minutes, so its process is ended (the executor has no public call for it before Python 3.14)
-        procs = list(getattr(ex, "_processes", {}).values())
-        ex.shutdown(wait=False, cancel_futures=True)
-        for p in procs:
-            p.terminate()
+        else:  # a job failed or the run was interrupted: a training still running elsewhere would hold the exit
+            ex.stop()  # for minutes, so the workers are ended (their jobs unwind, closing their files)
 
-    def _executor(self) -> Any:
+    def _executor(self) -> WorkerPool:
         if self._ex is None:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            # spawned: each simulator process starts with a fresh registry and no inherited locks
-            self._ex = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+            self._ex = WorkerPool(self.workers)
         return self._ex
 
     def map(self, fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], emit: Emit, what: str,

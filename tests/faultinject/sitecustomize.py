@@ -6,6 +6,9 @@ bytes of free space, less what PATH itself holds; once PATH passes FILL_AT bytes
 LEFT bytes of what is free. shutil.disk_usage reports that free space, and PATH, when h5py opens it for writing, is
 written through a file object whose writes fail with ENOSPC ("No space left on device") once they would need more
 than is free, as write(2) on a full disk does. Nothing past that reaches the disk; everything before it does.
+
+BCIL_FAULT_STALL=MODULE:FUNCTION:MARKER stands in for a long input (a large dataset): the first call of that function
+creates the file MARKER, then waits STALL_SECONDS before it runs, so that a test can signal a command mid-way.
 """
 
 from __future__ import annotations
@@ -86,3 +89,28 @@ if _SPEC:
     h5py.File = _file  # type: ignore[misc,assignment]
     shutil.disk_usage = _usage  # type: ignore[assignment]
     sys.unraisablehook = _quiet  # type: ignore[assignment]
+
+
+_STALL = os.environ.get("BCIL_FAULT_STALL")
+STALL_SECONDS = 60.0
+
+if _STALL:
+    import functools
+    import importlib
+    import pathlib
+    import time
+    from typing import Any
+
+    _mod_name, _fn_name, _marker = _STALL.split(":", 2)
+    _mod = importlib.import_module(_mod_name)
+    _orig_fn = getattr(_mod, _fn_name)
+
+    @functools.wraps(_orig_fn)
+    def _stalled(*a: Any, **k: Any) -> Any:
+        marker = pathlib.Path(_marker)
+        if not marker.exists():
+            marker.touch()
+            time.sleep(STALL_SECONDS)
+        return _orig_fn(*a, **k)
+
+    setattr(_mod, _fn_name, _stalled)

@@ -1,8 +1,9 @@
 """The demo's simulator work in processes: typed job records, the two job functions, and one order-keeping map.
 
 Lock-step episodes are independent, so a stage's episodes or runs are dealt round-robin to `workers` processes
-(spawned: a fresh simulator registry and no inherited locks), each recording its share into its own file. The map
-gives the results back in the order of the items, whichever process ran them.
+(spawned: a fresh simulator registry and no inherited locks; none outlives the demo, `interrupt.WorkerPool`), each
+recording its share into its own file. The map gives the results back in the order of the items, whichever process
+ran them.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import multiprocessing as mp
 import queue
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ from typing import Any, Literal, Protocol, TypeVar
 
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.errors import BcilError
+from kinova_bcil.interrupt import WorkerPool, start_resource_tracker
 from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.experiment import PlayReport, play_run
 from kinova_bcil.tasks.operator import OperatorConfig
@@ -238,10 +240,11 @@ def map_in_processes(fn: Callable[[J, Emit], list[R]], jobs: Sequence[J], emit: 
 
     if len(jobs) == 1:
         return [fn(jobs[0], say)]
-    ctx = mp.get_context("spawn")
-    log = ctx.Queue()
+    start_resource_tracker()  # before the queue's locks, which need it
+    log = mp.get_context("spawn").Queue()
     try:
-        with ProcessPoolExecutor(len(jobs), mp_context=ctx, initializer=_init_worker, initargs=(log,)) as ex:
+        # on a failed job, Ctrl-C or SIGTERM the pool ends the other workers at once, their files closed
+        with WorkerPool(len(jobs), _init_worker, (log,)) as ex:
             futs: list[Future[list[R]]] = [ex.submit(_in_worker, fn, job) for job in jobs]
             while not all(f.done() for f in futs):
                 with contextlib.suppress(queue.Empty):
