@@ -4,7 +4,8 @@ outlives the process that started it.
 Main process: within `signals_as_interrupts`, the signal raises `Terminated` (a KeyboardInterrupt) in the main
 thread, so every `finally` that stops an arm or closes a file runs. Workers (`WorkerPool`): Ctrl-C is left to the
 parent, which ends them; SIGTERM or SIGHUP unwinds the job a worker runs (its files closed), then the worker exits;
-and a worker gets SIGTERM when its parent dies, however it dies (SIGKILL included).
+and a worker gets SIGTERM when its parent dies, however it dies (SIGKILL included). Child processes start with
+these signals blocked (`quiet_start`) until their handlers are set (`started`), so that none dies mid-import.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any, NoReturn, TypeVar
 
 T = TypeVar("T")
 
-# the signals that ask a run to end (SIGHUP: the terminal closed); Windows has neither
+# the signals that ask a run to end (SIGHUP: the terminal closed; POSIX only)
 STOP_SIGNALS: tuple[signal.Signals, ...] = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP")
                                                  if hasattr(signal, n))
 STOP_GRACE = 2.0  # s a worker gets to unwind its job (close its files) before it is killed

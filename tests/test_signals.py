@@ -89,6 +89,18 @@ def alive(pid: int) -> bool:
         return False
 
 
+def in_session(sid: int) -> set[int]:
+    """Every live process of session `sid`: whatever a command started, wherever it was reparented to."""
+    out = set()
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            if os.getsid(int(d.name)) == sid and alive(int(d.name)):
+                out.add(int(d.name))
+        except OSError:
+            pass
+    return out
+
+
 def wait_until(what: str, cond: Callable[[], bool], timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while not cond():
@@ -147,16 +159,19 @@ class Command:
             pytest.fail(f"still running {timeout:.0f} s after the signal; stderr: {self.lines}")
 
     def survivors(self, within: float = 3.0) -> list[str]:
-        """The processes below it still alive `within` s after it ended (the resource tracker may take a moment
-        to read its EOF)."""
+        """The processes it started still alive `within` s after it ended (the resource tracker may take a
+        moment to read its EOF): those seen below it, and any left in its session."""
         deadline = time.monotonic() + within
-        while (left := [p for p in self.seen if alive(p)]) and time.monotonic() < deadline:
+        while (left := self.left()) and time.monotonic() < deadline:
             time.sleep(0.05)
         return [f"{p}: {cmdline(p)[:120]}" for p in left]
 
+    def left(self) -> set[int]:
+        return {p for p in self.seen if alive(p)} | in_session(self.p.pid)
+
     def close(self) -> None:
         """Whatever a failed check left running is killed: the test never leaves a 600 s run behind."""
-        for pid in [self.p.pid, *self.seen]:
+        for pid in [self.p.pid, *self.left()]:
             if alive(pid):
                 try:
                     os.kill(pid, signal.SIGKILL)
@@ -214,35 +229,50 @@ def ended_by(path: Path) -> list[str]:
 
 # ---- the commands -------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize(("sig", "group"), [(signal.SIGTERM, False), (signal.SIGHUP, True)])
-def test_demo_stops_its_workers_at_once(tmp_path: Path, command: Callable[..., Command], sig: signal.Signals,
-                                        group: bool) -> None:
-    """In the record stage, two workers recording: SIGTERM to the demo alone, or a terminal's SIGHUP to all."""
+def test_demo_stops_its_recording_workers_at_once(tmp_path: Path, command: Callable[..., Command]) -> None:
+    """SIGTERM in the record stage, both workers recording: their jobs unwind (episodes ended, files closed)."""
     c = command(["demo", "--quick", "--out", "rep"], tmp_path)
     files = [tmp_path / "rep" / f"demos_{w}.h5" for w in range(2)]
     wait_until("both workers recording", recording(*files))
-    c.tree()
     assert len(c.workers()) == 2 and all(descendants(w) for w in c.workers())  # each with its recorder
-    assert_stopped(c, 128 + sig, f"{sig.name}: arms stopped, files closed", c.signal(sig, group))
-    for f in files:  # each worker's job unwound: its episode ended and the file closed, not cut off
+    assert_stopped(c, 143, "SIGTERM: arms stopped, files closed", c.signal(signal.SIGTERM))
+    for f in files:  # ended by the worker, not cut off by its death
         assert [e.split(":")[0] for e in ended_by(f)] == ["False Terminated"], ended_by(f)
+
+
+def starting(c: Command, n: int) -> Callable[[], bool]:
+    """n workers started, each already running a process of its own (glfw's probe at `import mujoco`, or its
+    recorder): the moment where a signal that killed them would leave that process to print a traceback."""
+    return lambda: len(w := c.workers()) == n and all(descendants(x) for x in w)
+
+
+def test_a_hangup_stops_the_demo_and_its_starting_workers(tmp_path: Path, command: Callable[..., Command]) -> None:
+    """The terminal closes: SIGHUP to the whole group, workers included, while they start up."""
+    c = command(["demo", "--quick", "--out", "rep"], tmp_path)
+    wait_until("two workers starting", starting(c, 2))
+    assert_stopped(c, 129, "SIGHUP: arms stopped, files closed", c.signal(signal.SIGHUP, group=True))
 
 
 def test_ctrl_c_at_a_terminal_stops_the_demo_and_its_workers(tmp_path: Path,
                                                                command: Callable[..., Command]) -> None:
     c = command(["demo", "--quick", "--out", "rep"], tmp_path)
-    wait_until("two workers", lambda: len(c.workers()) == 2 and all(descendants(w) for w in c.workers()))
+    wait_until("two workers starting", starting(c, 2))
     assert_stopped(c, 130, "interrupted: arms stopped", c.signal(signal.SIGINT, group=True))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
-def test_evaluate_ends_its_worker(tmp_path: Path, command: Callable[..., Command], sig: signal.Signals) -> None:
-    """The tester's case: `bcil evaluate --quick --out ev --workers 1`, then the signal while the worker records."""
+def test_evaluate_ends_its_recording_worker(tmp_path: Path, command: Callable[..., Command]) -> None:
+    """The tester's case: `bcil evaluate --quick --out ev --workers 1`, then SIGTERM while the worker records."""
     c = command(["evaluate", "--quick", "--out", "ev", "--workers", "1"], tmp_path)
     wait_until("the worker recording", recording(tmp_path / "ev" / "demos_0.h5"))
     assert len(c.workers()) == 1
-    assert_stopped(c, 128 + sig, f"{sig.name}: stopped, files closed", c.signal(sig))
+    assert_stopped(c, 143, "SIGTERM: stopped, files closed", c.signal(signal.SIGTERM))
     assert [e.split(":")[0] for e in ended_by(tmp_path / "ev" / "demos_0.h5")] == ["False Terminated"]
+
+
+def test_evaluate_ends_its_starting_worker_on_sighup(tmp_path: Path, command: Callable[..., Command]) -> None:
+    c = command(["evaluate", "--quick", "--out", "ev", "--workers", "1"], tmp_path)
+    wait_until("the worker starting", starting(c, 1))
+    assert_stopped(c, 129, "SIGHUP: stopped, files closed", c.signal(signal.SIGHUP))
 
 
 def test_workers_end_when_their_parent_is_killed(tmp_path: Path, command: Callable[..., Command]) -> None:
@@ -312,3 +342,29 @@ def test_export_dataset_leaves_no_partial_dataset(tmp_path: Path, data: Path, co
     assert [p.name for p in tmp_path.glob(".ds.*.tmp")]  # its staging folder
     assert_stopped(c, 128 + sig, f"{sig.name}: stopped, files closed", c.signal(sig))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["stalled"]  # no dataset, whole or half
+
+
+# ---- the pool itself ----------------------------------------------------------------------------------------------
+
+def _sleep_then_mark(started: str, marker: str) -> None:
+    Path(started).touch()
+    try:
+        time.sleep(60)
+    finally:
+        Path(marker).write_text("unwound")
+
+
+def test_a_pool_left_on_an_error_ends_its_busy_worker_at_once(tmp_path: Path) -> None:
+    """The job is not waited for (60 s): SIGTERM unwinds it (its `finally` runs) and the worker is gone."""
+    from kinova_bcil.interrupt import STOP_GRACE, WorkerPool
+
+    started, marker = tmp_path / "started", tmp_path / "unwound"
+    with pytest.raises(RuntimeError, match="a job failed elsewhere"), WorkerPool(1) as pool:
+        pool.submit(_sleep_then_mark, str(started), str(marker))
+        wait_until("the job running", started.exists)
+        procs = list(pool._processes.values())
+        t0 = time.monotonic()
+        raise RuntimeError("a job failed elsewhere")
+    assert time.monotonic() - t0 < STOP_GRACE
+    assert marker.read_text() == "unwound"
+    assert procs and not any(p.is_alive() for p in procs)

@@ -96,21 +96,48 @@ STALL_SECONDS = 60.0
 
 if _STALL:
     import functools
-    import importlib
+    import importlib.abc
+    import importlib.machinery
     import pathlib
     import time
+    import types
+    from collections.abc import Sequence
     from typing import Any
 
     _mod_name, _fn_name, _marker = _STALL.split(":", 2)
-    _mod = importlib.import_module(_mod_name)
-    _orig_fn = getattr(_mod, _fn_name)
 
-    @functools.wraps(_orig_fn)
-    def _stalled(*a: Any, **k: Any) -> Any:
-        marker = pathlib.Path(_marker)
-        if not marker.exists():
-            marker.touch()
-            time.sleep(STALL_SECONDS)
-        return _orig_fn(*a, **k)
+    def _stall(module: types.ModuleType) -> None:
+        orig = getattr(module, _fn_name)
 
-    setattr(_mod, _fn_name, _stalled)
+        @functools.wraps(orig)
+        def stalled(*a: Any, **k: Any) -> Any:
+            marker = pathlib.Path(_marker)
+            if not marker.exists():
+                marker.touch()
+                time.sleep(STALL_SECONDS)
+            return orig(*a, **k)
+
+        setattr(module, _fn_name, stalled)
+
+    class _StallOnImport(importlib.abc.MetaPathFinder):
+        """Patches the module when the run imports it, never before: every Python process started with this
+        environment runs this file (a helper `import mujoco` starts among them), and importing the module here
+        would start that helper again in each."""
+
+        def find_spec(self, name: str, path: Sequence[str] | None, target: types.ModuleType | None = None
+                      ) -> importlib.machinery.ModuleSpec | None:
+            if name != _mod_name:
+                return None
+            spec = importlib.machinery.PathFinder.find_spec(name, path)
+            if spec is None or spec.loader is None:
+                return None
+            run = spec.loader.exec_module  # type: ignore[union-attr]
+
+            def exec_module(module: types.ModuleType) -> None:
+                run(module)
+                _stall(module)
+
+            spec.loader.exec_module = exec_module  # type: ignore[method-assign,union-attr]
+            return spec
+
+    sys.meta_path.insert(0, _StallOnImport())
