@@ -6,6 +6,9 @@ bytes of free space, less what PATH itself holds; once PATH passes FILL_AT bytes
 LEFT bytes of what is free. shutil.disk_usage reports that free space, and PATH, when h5py opens it for writing, is
 written through a file object whose writes fail with ENOSPC ("No space left on device") once they would need more
 than is free, as write(2) on a full disk does. Nothing past that reaches the disk; everything before it does.
+
+BCIL_FAULT_STALL=MODULE:FUNCTION:MARKER stands in for a long input (a large dataset): the first call of that function
+creates the file MARKER, then waits STALL_SECONDS before it runs, so that a test can signal a command mid-way.
 """
 
 from __future__ import annotations
@@ -86,3 +89,55 @@ if _SPEC:
     h5py.File = _file  # type: ignore[misc,assignment]
     shutil.disk_usage = _usage  # type: ignore[assignment]
     sys.unraisablehook = _quiet  # type: ignore[assignment]
+
+
+_STALL = os.environ.get("BCIL_FAULT_STALL")
+STALL_SECONDS = 60.0
+
+if _STALL:
+    import functools
+    import importlib.abc
+    import importlib.machinery
+    import pathlib
+    import time
+    import types
+    from collections.abc import Sequence
+    from typing import Any
+
+    _mod_name, _fn_name, _marker = _STALL.split(":", 2)
+
+    def _stall(module: types.ModuleType) -> None:
+        orig = getattr(module, _fn_name)
+
+        @functools.wraps(orig)
+        def stalled(*a: Any, **k: Any) -> Any:
+            marker = pathlib.Path(_marker)
+            if not marker.exists():
+                marker.touch()
+                time.sleep(STALL_SECONDS)
+            return orig(*a, **k)
+
+        setattr(module, _fn_name, stalled)
+
+    class _StallOnImport(importlib.abc.MetaPathFinder):
+        """Patches the module when the run imports it, never before: every Python process started with this
+        environment runs this file (a helper `import mujoco` starts among them), and importing the module here
+        would start that helper again in each."""
+
+        def find_spec(self, name: str, path: Sequence[str] | None, target: types.ModuleType | None = None
+                      ) -> importlib.machinery.ModuleSpec | None:
+            if name != _mod_name:
+                return None
+            spec = importlib.machinery.PathFinder.find_spec(name, path)
+            if spec is None or spec.loader is None:
+                return None
+            run = spec.loader.exec_module  # type: ignore[union-attr]
+
+            def exec_module(module: types.ModuleType) -> None:
+                run(module)
+                _stall(module)
+
+            spec.loader.exec_module = exec_module  # type: ignore[method-assign,union-attr]
+            return spec
+
+    sys.meta_path.insert(0, _StallOnImport())
