@@ -6,7 +6,7 @@ names (relative imports resolved against the importing module's package). Then:
 
 - the graph has no cycle (a cycle is named module by module, with the line of each import);
 - imports point down only: cli -> tasks -> export -> calibration -> control/learning/recording -> runtime -> drivers
-  -> config -> types/fileio -> errors, within a top-level package anything goes (the cycle check still holds);
+  -> config -> types/fileio/interrupt -> errors, within a top-level package anything goes (the cycle check still holds);
 - control/ and learning/ know no driver; above drivers/ only tasks/ (the Rig builds its world) touches the
   simulator's registry.
 
@@ -38,7 +38,7 @@ LEVELS: list[tuple[str, ...]] = [
     ("runtime",),
     ("drivers",),
     ("config",),
-    ("types", "fileio"),
+    ("types", "fileio", "interrupt"),  # interrupt: signals as Ctrl-C, and worker pools that never outlive us
     ("errors",),  # the typed errors every layer raises, fileio's one-line write errors among them
 ]
 # Peer imports the plan itself describes (DESIGN lists these in this order, one above the other).
