@@ -21,6 +21,7 @@ def test_deal_and_gather_give_the_items_back_in_order() -> None:
     assert where(shares, 4) == (Path("b.h5"), 1) and where(shares, 6) == (Path("a.h5"), 2)
 
 
+@pytest.mark.slow
 def test_a_failing_worker_is_one_line_naming_it(tmp_path: Path) -> None:
     """Two spawned workers, each asked to play a checkpoint that is not there: the policy refuses to load."""
     setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())

@@ -348,6 +348,7 @@ def test_ctrl_c_in_identify_leaves_the_arm_at_rest() -> None:
     assert _at_rest(arm)
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_train_leaves_the_last_complete_checkpoint(tmp_path: Path) -> None:
     from test_learning import DCFG, synthetic_episodes
 

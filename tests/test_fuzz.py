@@ -67,6 +67,7 @@ def _field_names(model: type[C.Model]) -> list[str]:
     return sorted(model.model_fields)
 
 
+@pytest.mark.slow
 @FAST
 @given(st.sampled_from(MODELS), st.data())
 def test_validate_raises_only_config_error(model: type[C.Model], data: st.DataObject) -> None:

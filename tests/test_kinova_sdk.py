@@ -142,6 +142,7 @@ def _teleop(master: TransportConfig, slave: TransportConfig, duration: float = 3
     return r, log
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("both", [False, True])
 def test_teleop_through_the_fake_sdk_matches_kinova_sim(fk: FakeKinova, both: bool) -> None:
     """The RS-485 layer passes the 16 payload bytes through unchanged and keeps the frames' order, so in lock-step
@@ -465,6 +466,7 @@ def test_teleop_cli_with_a_kinova_usb_slave_needs_the_confirmation(fk: FakeKinov
 # ------------------------------------------------------------------------------------------ two arms, two processes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("interface", ["kinova-api", "kinova-usb"])
 def test_two_sdk_arms_run_one_process_each_and_match_one_process_on_kinova_sim(fk: FakeKinova,
                                                                                  interface: str) -> None:

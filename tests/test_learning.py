@@ -149,6 +149,7 @@ def test_offset_targets_round_trip_to_the_master() -> None:
         assert np.array_equal(y[:, 12:], m[idx + factor, 12:])
 
 
+@pytest.mark.slow
 def test_offset_policy_learns_the_causal_map_and_adds_the_slave_back(episodes: list[Ep], tmp_path: Path) -> None:
     """Trained on offsets, the policy still returns the master's absolute response (network output denormalised
     plus the slave's angle and velocity), its two backends agree, and it predicts the master better than the
@@ -462,6 +463,7 @@ def test_cli_train_and_export(tmp_path: Path) -> None:
         assert r.output.strip().count("\n") == 0, r.output
 
 
+@pytest.mark.slow
 def test_input_noise_is_repeatable_and_only_on_training_inputs(episodes: list[Ep], tmp_path: Path) -> None:
     """Input noise changes training (not the data, not validation) and is drawn from the epoch's seeded generator,
     so two runs with the same seed agree exactly; the noisy model still learns the causal map."""
@@ -493,6 +495,7 @@ def test_input_noise_scale_sets_each_channel_groups_std() -> None:
     np.testing.assert_array_equal(_noisy(x, TrainConfig(input_noise=0.1), np.random.default_rng(3)), plain)
 
 
+@pytest.mark.slow
 def test_stateful_training_runs_whole_series_from_t0(episodes: list[Ep], tmp_path: Path) -> None:
     """Stateful mode: series batches are the series' own first steps, and the model learns the causal map when
     evaluated as play runs it (whole series from a zero state), under the same bounds as windowed training."""

@@ -207,6 +207,7 @@ def test_a_pseudo_filesystem_is_named_as_such(files: dict[str, Path], args: Call
 
 # --- 4. train --force: the earlier model survives until the new one is complete -------------------------------
 
+@pytest.mark.slow
 def test_train_force_keeps_the_earlier_model_through_an_interruption(files: dict[str, Path], tmp_path: Path,
                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     from kinova_bcil.cli.common import ProgressBars
@@ -274,6 +275,7 @@ def _writers_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), str(ROOT)]), "OMP_NUM_THREADS": "1"}
 
 
+@pytest.mark.slow
 def test_a_file_size_limit_is_one_line_for_every_writer(files: dict[str, Path], tmp_path: Path) -> None:
     """RLIMIT_FSIZE (no root needed): each write past 4 KiB fails with EFBIG, as one past a full disk does."""
     out = tmp_path / "out"
@@ -295,6 +297,7 @@ def _mount_namespace() -> bool:
     return r.returncode == 0
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not _mount_namespace(), reason="needs unshare -m and mount (root, or a container that allows it)")
 def test_a_full_disk_is_one_line_for_every_writer(files: dict[str, Path], tmp_path: Path) -> None:
     """A 4 KiB tmpfs of its own, in a private mount namespace (nothing stays mounted): ENOSPC, as the tester's
@@ -312,6 +315,7 @@ def test_a_full_disk_is_one_line_for_every_writer(files: dict[str, Path], tmp_pa
 
 # --- 6. demo and evaluate never replace files they did not write ---------------------------------------------
 
+@pytest.mark.slow
 def test_demo_refuses_a_folder_holding_a_users_recording(files: dict[str, Path], tmp_path: Path) -> None:
     mine = tmp_path / "demos.h5"
     shutil.copy(files["demos"], mine)
@@ -320,6 +324,7 @@ def test_demo_refuses_a_folder_holding_a_users_recording(files: dict[str, Path],
     assert sha(mine) == before and sorted(p.name for p in tmp_path.iterdir()) == ["demos.h5"]  # not even marked
 
 
+@pytest.mark.slow
 def test_evaluate_refuses_a_demo_report_whose_calibration_it_would_replace(tmp_path: Path) -> None:
     claim_folder(tmp_path, "demo", ("calibration.yaml",))  # what `bcil demo` leaves: its mark
     save_yaml(paper_calibration(), tmp_path / "calibration.yaml")

@@ -68,6 +68,7 @@ def _run(setup: ControlSetup, duration: float, log: Log, extras: object = None) 
     assert r.cycles == round(duration / setup.loop.control_period)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("T", list(LOOPS))
 def test_free_motion_settles(T: float) -> None:
     home = np.array(ArmConfig().home)
@@ -83,6 +84,7 @@ def test_free_motion_settles(T: float) -> None:
           f"after 20 s {np.abs(err[-1]).max():.2e} rad")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("T", list(LOOPS))
 def test_steady_pressing_balances_forces(T: float) -> None:
     op = OperatorConfig(approach_time=12.0, settle_time=44.0, n_strokes=0)
@@ -103,6 +105,7 @@ def test_steady_pressing_balances_forces(T: float) -> None:
           f"|err| {np.abs(log.err[-1]).max():.1e} rad")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("T", list(LOOPS))
 def test_a_mopping_run_is_stable_and_mops(T: float) -> None:
     op = OperatorConfig()

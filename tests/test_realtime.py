@@ -197,6 +197,7 @@ def test_refused_settings_are_one_line_then_a_normal_run_or_with_require_rt_no_r
     assert "run completed" not in p.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO is not permitted here (needs CAP_SYS_NICE)")
 def test_realtime_teleop_reports_its_settings_and_locks_memory() -> None:
     cpu = sorted(os.sched_getaffinity(0))[0]
@@ -264,6 +265,7 @@ def test_a_writer_process_started_under_chrt_runs_at_normal_priority(tmp_path: P
     assert seen == [os.SCHED_FIFO, os.SCHED_OTHER]
 
 
+@pytest.mark.slow
 def test_a_missed_deadline_stops_the_recording_run_saying_why_with_the_file_closed(tmp_path: Path) -> None:
     from kinova_bcil.config import TransportConfig, default_arm, paper_calibration, paper_gains
     from kinova_bcil.errors import SafetyError

@@ -60,6 +60,7 @@ class Operator(BaseModel):
     name: str = "sim"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("writer", ["process", "thread"])
 def test_60s_round_trip_exact_against_h5py(tmp_path: Path, writer: str) -> None:
     n = 60_000  # 60 s at 1 ms
@@ -303,6 +304,7 @@ def test_missing_field_and_missing_episode(tmp_path: Path) -> None:
     _one_line(e, "no such file")
 
 
+@pytest.mark.slow
 def test_queue_full_is_counted_and_drops_are_never_silent(tmp_path: Path) -> None:
     data = make_data(400, seed=5)
     # A one-block queue of one-row blocks: the writer (~0.5 ms per block) cannot keep up with a free-running

@@ -70,6 +70,7 @@ def demo_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 # --- 1. a full disk while recording ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_disk_full_ends_the_episode_at_its_last_block_written(tmp_path: Path) -> None:
     """The disk (simulated by tests/faultinject: another process takes all but 32 MiB once the file passes 1 MB)
     fills 1.4 s into the episode: the episode ends at its last block written in full, incomplete, with the reason,
@@ -91,6 +92,7 @@ def test_disk_full_ends_the_episode_at_its_last_block_written(tmp_path: Path) ->
     assert p.returncode == 0, p.stderr
 
 
+@pytest.mark.slow
 def test_disk_full_mid_write_leaves_a_file_the_reader_refuses_in_one_line(tmp_path: Path) -> None:
     """No room left at all (ENOSPC inside a block's write): HDF5's metadata points past the end of the file; the
     reader says so in one line instead of a traceback, and nothing is replayed from it."""
@@ -263,6 +265,7 @@ def test_a_failed_record_leaves_no_empty_file(tmp_path: Path, monkeypatch: pytes
 
 # --- 5. SIGTERM and SIGHUP -----------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_sigterm_stops_the_arms_and_closes_the_file(tmp_path: Path, sig: signal.Signals) -> None:
     out = tmp_path / "r.h5"
@@ -298,6 +301,7 @@ def _terminate_when_recording(p: subprocess.Popen[str], out: Path, sig: signal.S
 
 # --- 6. force above the safe force --------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_excess_force_is_warned_counted_and_recorded(tmp_path: Path) -> None:
     from kinova_bcil.cli.teleop_cmd import setup_from
     from kinova_bcil.config import TransportConfig
@@ -317,6 +321,7 @@ def test_excess_force_is_warned_counted_and_recorded(tmp_path: Path) -> None:
     assert faults["excess_force_events"] >= 1 and reports[0].faults["excess_force_events"] >= 1
 
 
+@pytest.mark.slow
 def test_force_above_the_stop_force_stops_the_run(tmp_path: Path) -> None:
     import json
     from types import SimpleNamespace

@@ -229,6 +229,7 @@ def ended_by(path: Path) -> list[str]:
 
 # ---- the commands -------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_demo_stops_its_recording_workers_at_once(tmp_path: Path, command: Callable[..., Command]) -> None:
     """SIGTERM in the record stage, both workers recording: their jobs unwind (episodes ended, files closed)."""
     c = command(["demo", "--quick", "--out", "rep"], tmp_path)
@@ -246,6 +247,7 @@ def starting(c: Command, n: int) -> Callable[[], bool]:
     return lambda: len(w := c.workers()) == n and all(descendants(x) for x in w)
 
 
+@pytest.mark.slow
 def test_a_hangup_stops_the_demo_and_its_starting_workers(tmp_path: Path, command: Callable[..., Command]) -> None:
     """The terminal closes: SIGHUP to the whole group, workers included, while they start up."""
     c = command(["demo", "--quick", "--out", "rep"], tmp_path)
@@ -253,6 +255,7 @@ def test_a_hangup_stops_the_demo_and_its_starting_workers(tmp_path: Path, comman
     assert_stopped(c, 129, "SIGHUP: arms stopped, files closed", c.signal(signal.SIGHUP, group=True))
 
 
+@pytest.mark.slow
 def test_ctrl_c_at_a_terminal_stops_the_demo_and_its_workers(tmp_path: Path,
                                                                command: Callable[..., Command]) -> None:
     c = command(["demo", "--quick", "--out", "rep"], tmp_path)
@@ -260,6 +263,7 @@ def test_ctrl_c_at_a_terminal_stops_the_demo_and_its_workers(tmp_path: Path,
     assert_stopped(c, 130, "interrupted: arms stopped", c.signal(signal.SIGINT, group=True))
 
 
+@pytest.mark.slow
 def test_evaluate_ends_its_recording_worker(tmp_path: Path, command: Callable[..., Command]) -> None:
     """The tester's case: `bcil evaluate --quick --out ev --workers 1`, then SIGTERM while the worker records."""
     c = command(["evaluate", "--quick", "--out", "ev", "--workers", "1"], tmp_path)
@@ -269,12 +273,14 @@ def test_evaluate_ends_its_recording_worker(tmp_path: Path, command: Callable[..
     assert [e.split(":")[0] for e in ended_by(tmp_path / "ev" / "demos_0.h5")] == ["False Terminated"]
 
 
+@pytest.mark.slow
 def test_evaluate_ends_its_starting_worker_on_sighup(tmp_path: Path, command: Callable[..., Command]) -> None:
     c = command(["evaluate", "--quick", "--out", "ev", "--workers", "1"], tmp_path)
     wait_until("the worker starting", starting(c, 1))
     assert_stopped(c, 129, "SIGHUP: stopped, files closed", c.signal(signal.SIGHUP))
 
 
+@pytest.mark.slow
 def test_workers_end_when_their_parent_is_killed(tmp_path: Path, command: Callable[..., Command]) -> None:
     """SIGKILL leaves the parent no say: the workers see it gone (PR_SET_PDEATHSIG, or their watch) and end."""
     c = command(["evaluate", "--quick", "--out", "ev", "--workers", "1"], tmp_path)
@@ -291,6 +297,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_h5(tmp_path_factory.mktemp("data") / "d.h5", synthetic_episodes(3, 2.0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_train_stops_between_batches_and_keeps_its_checkpoint(tmp_path: Path, data: Path,
                                                                command: Callable[..., Command],
@@ -305,6 +312,7 @@ def test_train_stops_between_batches_and_keeps_its_checkpoint(tmp_path: Path, da
     assert not [p.name for p in (tmp_path / "m").iterdir() if p.name.endswith(".tmp")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("sig", "group"), [(signal.SIGTERM, False), (signal.SIGTERM, True),
                                             (signal.SIGHUP, False), (signal.SIGHUP, True)])
 def test_record_closes_its_file_and_ends_its_writer(tmp_path: Path, command: Callable[..., Command],
@@ -318,6 +326,7 @@ def test_record_closes_its_file_and_ends_its_writer(tmp_path: Path, command: Cal
     assert ended_by(tmp_path / "r.h5") == [f"False Terminated: {int(sig)}"]
 
 
+@pytest.mark.slow
 def test_a_sighup_ignored_by_nohup_stays_ignored(tmp_path: Path, command: Callable[..., Command]) -> None:
     """`nohup bcil record ...` is meant to outlive its terminal: its SIGHUP is ignored, SIGTERM still stops it."""
     c = command(["record", "--out", "r.h5", "--duration", "600", "--quiet"], tmp_path,
@@ -330,6 +339,7 @@ def test_a_sighup_ignored_by_nohup_stays_ignored(tmp_path: Path, command: Callab
     assert_stopped(c, 143, "SIGTERM: arms stopped, files closed", c.signal(signal.SIGTERM))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_export_dataset_leaves_no_partial_dataset(tmp_path: Path, data: Path, command: Callable[..., Command],
                                                   sig: signal.Signals) -> None:
