@@ -101,7 +101,7 @@ def test_strokes_count_in_the_window_by_their_middle_and_contact_is_per_stroke()
 
 
 def test_play_condition_names_what_a_run_misses() -> None:
-    cond = PlayCondition()
+    cond = PlayCondition(min_strokes=4, period=0.25, length=0.25, contact=0.9)  # the pass mark before spec 2
     demo_t, demo_xy, _ = strokes_signal([10.0] * 4, [0.24] * 4)
     demo = stroke_metrics(demo_t, np.full_like(demo_t, 10.0), demo_xy, (5.0, 45.0))
     ref = reference_strokes([demo])
@@ -141,7 +141,7 @@ def test_a_candidate_is_judged_alike_from_its_runs_in_memory_and_read_back_from_
 
     from kinova_bcil.tasks.demo.analysis import Candidate, finite
 
-    cond = PlayCondition()
+    cond = PlayCondition(min_strokes=4, period=0.25, length=0.25, contact=0.9)  # the pass mark before spec 2
     t, xy, _ = strokes_signal([10.0] * 4, [0.24] * 4)
     strokes = stroke_metrics(t, np.full_like(t, 10.0), xy, (5.0, 45.0))
     ref = reference_strokes([strokes])

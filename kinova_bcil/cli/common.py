@@ -267,6 +267,8 @@ def config_file_options(f: F) -> F:
     return f
 
 
+task_option = click.option("--task", "task_file", type=click.Path(dir_okay=False), default=None,
+                           help="task spec YAML: the pass mark runs are judged by (default: data/task_mopping.yaml)")
 mop_length_option = click.option("--mop-length", type=float, default=0.48, show_default=True,
                                  help="simulated mop length, grasp point to pad (m)")
 realtime_option = click.option("--realtime/--lockstep", default=False, show_default=True,

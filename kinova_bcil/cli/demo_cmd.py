@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import ProgressBars, bcil_errors, set_stage, stop_arms_on_signals
+from kinova_bcil.cli.common import ProgressBars, bcil_errors, set_stage, stop_arms_on_signals, task_option
 from kinova_bcil.errors import ConfigError
 
 
@@ -19,15 +19,18 @@ from kinova_bcil.errors import ConfigError
               help="override the number of training epochs (selection candidates past it are dropped)")
 @click.option("--demos", "n_demos", type=click.IntRange(2, 1000), default=None,
               help="override the number of demonstrations (at least 2: one is held out for validation)")
+@task_option
 @bcil_errors
 @stop_arms_on_signals
-def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | None) -> None:
-    """The paper's experiment end to end on the simulated pair of arms, with a Markdown report and figures."""
+def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | None, task_file: str | None) -> None:
+    """The paper's experiment end to end on the simulated pair of arms, with a Markdown report and figures; every
+    run is judged by the task spec (--task; --quick: data/task_mopping_quick.yaml)."""
     from pydantic import ValidationError
 
     from kinova_bcil.config import describe_validation
     from kinova_bcil.fileio import prepare_folder
     from kinova_bcil.tasks.demo import DemoConfig, run_demo
+    from kinova_bcil.tasks.spec import load_task
 
     cfg = DemoConfig.quick() if quick else DemoConfig()
     data = cfg.model_dump()
@@ -42,6 +45,8 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
         cfg = DemoConfig.model_validate(data)
     except ValidationError as e:
         raise ConfigError(f"demo: {describe_validation(e)}") from None
+    task = load_task(task_file, quick=quick)
+    task.check_demonstrations(cfg.operator.duration)  # before the folder is touched
     try:  # before anything runs: a report that cannot be written is not started
         prepare_folder(Path(out))
     except OSError as e:
@@ -55,7 +60,7 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
         bars.line(line)
 
     try:
-        res = run_demo(Path(out), cfg, emit=emit, tick=bars.tick)
+        res = run_demo(Path(out), cfg, emit=emit, tick=bars.tick, task=task)
     finally:
         bars.close()
     click.echo(f"report: {res.out / 'report.md'}")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors
+from kinova_bcil.cli.common import bcil_errors, task_option
 
 
 def _lengths(text: str) -> list[float]:
@@ -39,12 +39,15 @@ def _lengths(text: str) -> list[float]:
               help="keep the models --out holds that were trained on the same data and settings (and the DAgger "
               "recordings their own leader made), continue the interrupted ones, retrain the others")
 @click.option("--force", is_flag=True, help="retrain every model --out holds")
+@task_option
 @bcil_errors
 def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,
-             ray_address: str | None, quick: bool, resume: bool, force: bool) -> None:
+             ray_address: str | None, quick: bool, resume: bool, force: bool, task_file: str | None) -> None:
     """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
-    sweep of mop lengths and at length changes both ways; per condition, mean and range over seeds."""
+    sweep of mop lengths and at length changes both ways; per condition, mean and range over seeds. Runs are
+    judged by the task spec (--task; --quick: data/task_mopping_quick.yaml), and by its strict profile beside it."""
     from kinova_bcil.tasks.evaluate import EvaluateConfig, run_evaluate
+    from kinova_bcil.tasks.spec import load_task
 
     cfg = EvaluateConfig.quick() if quick else EvaluateConfig()
     update: dict[str, object] = {"workers": workers}
@@ -53,10 +56,12 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
     if lengths_text is not None:
         update["lengths"] = _lengths(lengths_text)
     cfg = cfg.model_copy(update=update)
+    task = load_task(task_file, quick=quick)
     doc = run_evaluate(Path(out), cfg, demos, ray_address, emit=lambda s: click.echo(s, err=True), resume=resume,
-                       force=force)
+                       force=force, task=task)
     click.echo(f"evaluation: {Path(out) / 'evaluate.md'}")
     for m in cfg.methods:
         met = sum(s["met"] for s in doc["summary"][m].values())
         total = sum(s["seeds"] for s in doc["summary"][m].values())
-        click.echo(f"  {m:16s} meets the condition in {met} of {total} runs")
+        strict = sum(s["met_strict"] for s in doc["summary"][m].values())
+        click.echo(f"  {m:16s} meets the condition in {met} of {total} runs ({strict} by the strict profile)")

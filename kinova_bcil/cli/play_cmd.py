@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
@@ -25,12 +26,18 @@ from kinova_bcil.cli.common import (
     setup_from,
     stop_arms_on_signals,
     table,
+    task_option,
     transport_options,
     viz_options,
 )
 from kinova_bcil.config import MOP_LENGTH_RANGE
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import check_writable
+from kinova_bcil.tasks.spec import PROFILES
+
+if TYPE_CHECKING:
+    from kinova_bcil.tasks.experiment import PlayReport
+    from kinova_bcil.tasks.spec import Reference, TaskSpec
 
 
 def parse_change(spec: str | None) -> tuple[float, float, float] | None:
@@ -64,26 +71,29 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @mop_length_option
 @click.option("--change-length", "change", default=None,
               help="T:L[:RAMP], extend/shorten the mop to L m from t = T s over RAMP s (default 3)")
-@click.option("--duration", type=float, default=60.0, show_default=True, help="run length (s)")
+@click.option("--duration", type=float, default=None, help="run length (s)  [default: the task spec's, 74 s]")
 @click.option("--record", "record_file", type=click.Path(dir_okay=False), help="record the run (HDF5, appended)")
 @click.option("--backend", type=click.Choice(["fast", "torch", "onnx"]), default="fast", show_default=True,
               help="single-step inference path")
 @click.option("--blend-in", type=float, default=1.0, show_default=True,
               help="s over which the slave's target moves from its own response to the prediction")
 @realtime_option
+@task_option
 @config_file_options
 @viz_options
 @bcil_errors
 @stop_arms_on_signals
 def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool,
-         replay_file: str | None, episode: int, mop_length: float, change: str | None, duration: float,
-         record_file: str | None, backend: str, blend_in: float, realtime: bool, gains_file: str | None,
-         calibration_file: str | None, loop_file: str | None, arm_file: str | None, video: Path | None = None,
-         view: bool = False, view_save: Path | None = None) -> None:
+         replay_file: str | None, episode: int, mop_length: float, change: str | None, duration: float | None,
+         record_file: str | None, backend: str, blend_in: float, realtime: bool, task_file: str | None,
+         gains_file: str | None, calibration_file: str | None, loop_file: str | None, arm_file: str | None,
+         video: Path | None = None, view: bool = False, view_save: Path | None = None) -> None:
     """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
-    played open loop through the same controller (the motion-copying baseline)."""
+    played open loop through the same controller (the motion-copying baseline). The run ends with its verdict
+    under the task spec, against the demonstrations the model was trained on (or those of the --replay file)."""
     from kinova_bcil.tasks.experiment import play_run, replay_arrays
+    from kinova_bcil.tasks.spec import load_task
     from kinova_bcil.tasks.video import checked_spec
 
     if (model is None) == (replay_file is None):
@@ -91,6 +101,9 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     ch = parse_change(change)
     check_mop_length(mop_length)
     check_duration(duration)
+    task = load_task(task_file)
+    if duration is None:
+        duration = task.play_duration
     check_number(blend_in, "--blend-in", 0.0, LONGEST_RUN, "s")
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     spec = checked_spec(video, realtime, is_sim(slave_interface))
@@ -129,6 +142,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
                 simulated=is_sim(slave_interface), blend_in=blend_in, video=spec, record=rec,
                 kind="play",  # not a demonstration: training leaves it out unless asked (learning.dataset)
                 notes=f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else ""),
+                task=task,
             )
     finally:
         close_view(lv, view_save)
@@ -143,3 +157,45 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
         click.echo(f"recorded the run in {record_file}")
     if video:
         click.echo(f"wrote the video to {video}")
+    if not is_sim(slave_interface):
+        click.echo(f"verdict: none under the {task.title()}: the real arms carry no pad signals to judge by")
+        return
+    if predictor is not None:
+        from kinova_bcil.tasks.spec import training_references
+
+        ck = predictor.checkpoint
+        path = Path(model) / "best.pt" if model is not None and Path(model).is_dir() else Path(str(model))
+        refs = training_references(task, ck.files, ck.fingerprint, path)
+    else:
+        from kinova_bcil.tasks.spec import file_references
+
+        refs = file_references(task, [Path(str(replay_file))], str(replay_file))
+    print_verdict(task, report, refs)
+
+
+def print_verdict(task: TaskSpec, report: PlayReport, refs: dict[str, Reference]) -> None:
+    """The run judged under the task spec's pass mark (a table beside the demonstrations' figures and the bound),
+    then under its strict profile, on stdout."""
+    from kinova_bcil.tasks.spec import judge_run
+
+    tr, done = report.trace, bool(report.result.completed)
+    v, strict = (judge_run(task, name, tr.t, tr.pad_force, tr.pad_xy, done, refs[name]) for name in PROFILES)
+    ref, k, tol = v.reference, v.strokes, task.tolerance
+    lo, hi = ref.first_stroke_range
+    within = "within {:.0f}% of {:.4g}".format
+    click.echo(f"verdict under the {task.title()}: {v.text()}")
+    click.echo(table(["under the task spec", "run", "to meet"], [
+        [f"strokes in {task.stroke_window[0]:g}-{task.stroke_window[1]:g} s", k.count, f"at least {task.min_strokes}"],
+        ["stroke period mean s", k.period_mean, within(100 * tol.period, ref.period)],
+        ["stroke interval mean s", k.interval_mean,
+         within(100 * tol.interval, ref.interval) if tol.interval is not None else "not judged"],
+        ["stroke length mean m", k.length_mean, within(100 * tol.length, ref.length)],
+        ["pad on desk % of stroke time", 100 * k.contact_share, f"at least {100 * v.contact_bound:.1f} "
+                                                                 f"({v.contact_rule})"],
+        ["first stroke starts s", v.first_stroke, f"not judged; demonstrations {lo:.1f}-{hi:.1f}"],
+        ["excess-force events", v.excess_events, f"none above {task.safe_force:g} N"],
+    ]))
+    click.echo(f"demonstrations: {ref.source}")
+    s = task.strict
+    click.echo(f"strict ({s.play_duration:g} s, strokes in {s.stroke_window[0]:g}-{s.stroke_window[1]:g} s, pad "
+               f"down {100 * strict.contact_bound:.1f}%): {strict.strokes.count} strokes, {strict.text()}")

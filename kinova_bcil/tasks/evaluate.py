@@ -33,6 +33,7 @@ if TYPE_CHECKING:  # torch is imported in the jobs, not at start-up
     from kinova_bcil.learning.trainer import Checkpoint
     from kinova_bcil.tasks.cycles import ShareSchedule
     from kinova_bcil.tasks.operator import OperatorConfig
+    from kinova_bcil.tasks.spec import Reference, TaskSpec
 
 Emit = Callable[[str], None]
 METHODS = ("policy", "motion copying", "conventional IL")
@@ -115,26 +116,25 @@ def _train_job(method: str, seed: int, files: list[str], out_dir: str, demo: Dem
     return out_dir, what
 
 
-def _play_job(run: PlayRun, setup: Any, seed: int, duration: float, window: tuple[float, float],
-              ref: tuple[float, float], demo: DemoConfig, extra: dict[str, Any]) -> dict[str, Any]:
+def _play_job(run: PlayRun, setup: Any, seed: int, task: TaskSpec, refs: dict[str, Reference],
+              extra: dict[str, Any]) -> dict[str, Any]:
     from kinova_bcil.tasks.demo import run_entry
     from kinova_bcil.tasks.demo.workers import PlayJob, play_job
 
-    (pr,) = play_job(PlayJob(None, [run], setup, seed, duration, window), lambda _text: None)
-    return run_entry(pr, "evaluate", seed, demo.condition(), ref, **extra)
+    (pr,) = play_job(PlayJob(None, [run], setup, seed, task), lambda _text: None)
+    return run_entry(pr, "evaluate", seed, task, refs, **extra)
 
 
-# estimated seconds of one job on one core (a 4 x 200 training on the demo's 15 demonstrations, a 58 s run, one
+# estimated seconds of one job on one core (a 4 x 200 training on the demo's 15 demonstrations, a 74 s run, one
 # recorded episode): only the order in which ready jobs start depends on them
-TRAIN_COST, PLAY_COST, RECORD_COST = 500.0, 8.0, 15.0
+TRAIN_COST, PLAY_COST, RECORD_COST = 500.0, 10.0, 15.0
 
 
 class _Selection:
     """The demo's checkpoint selection for one seed: each candidate epoch plays the selection runs."""
 
-    def __init__(self, setup: Any, duration: float, window: tuple[float, float], ref: tuple[float, float],
-                 demo: DemoConfig, emit: Emit) -> None:
-        self.setup, self.duration, self.window, self.ref = setup, duration, window, ref
+    def __init__(self, setup: Any, task: TaskSpec, refs: dict[str, Reference], demo: DemoConfig, emit: Emit) -> None:
+        self.setup, self.task, self.refs = setup, task, refs
         self.demo, self.emit = demo, emit
         self.candidates: dict[int, list[Any]] = {}  # each seed's candidates (tasks.demo.Candidate), last selection
 
@@ -152,7 +152,7 @@ class _Selection:
         for e in epochs:
             for name, L, change in plan:
                 srun = PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=m / f"epoch_{e:03d}.pt")
-                jobs.append((srun, self.setup, s, self.duration, self.window, self.ref, d, {"epoch": e}))
+                jobs.append((srun, self.setup, s, self.task, self.refs, {"epoch": e}))
                 keys.append(e)
         got = yield Step(_play_job, jobs, f"seed {s}: select {m.name}", "select", PLAY_COST, rest)
         cands = [Candidate.of(e, [g for g, k in zip(got, keys, strict=True) if k == e]) for e in epochs]
@@ -240,7 +240,8 @@ def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
     """Mean and range over seeds of one condition's runs."""
     # with when the first stroke in the window starts (s): a late one leaves no room for the last
     rows = [{**r, "first_stroke_start": (r.get("stroke_starts") or [None])[0]} for r in entries]
-    out: dict[str, float] = {"seeds": len(rows), "met": sum(bool(r["meets_condition"]) for r in rows)}
+    out: dict[str, float] = {"seeds": len(rows), "met": sum(bool(r["meets_condition"]) for r in rows),
+                             "met_strict": sum(bool((r.get("strict") or {}).get("meets_condition")) for r in rows)}
     for key in ("strokes", "stroke_period_mean", "stroke_interval_mean", "stroke_length_mean", "stroke_contact_share",
                 "excess_events", "first_stroke_start"):
         v = np.array([np.nan if r.get(key) is None else float(r[key]) for r in rows])
@@ -252,7 +253,8 @@ def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
 
 
 def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_address: str | None = None,
-                 emit: Emit = print, resume: bool = False, force: bool = False) -> dict[str, Any]:
+                 emit: Emit = print, resume: bool = False, force: bool = False,
+                 task: TaskSpec | None = None) -> dict[str, Any]:
     """Train cfg.seeds seeds, play every method, seed and condition, write evaluate.json / .md / .png into out.
 
     Each seed's policy is a chain of jobs (train, select, the DAgger rounds' record, train and select, play), as is
@@ -264,10 +266,16 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
         interrupted ones, retrain the rest (`reuse`); keep the recordings it holds that this run would make (every
         demonstration planned; a DAgger round led by the same checkpoint bytes, `led_by`); runs are made anew
     :param force: retrain every model out already holds
+    :param task: the pass mark selection and runs are judged by (None: data/task_mopping.yaml); trainings and
+        recordings do not depend on it, so --resume keeps them under another spec and judges anew
     :returns: the document written to evaluate.json
-    :raises BcilError: on a bad demos folder, an unknown method, Ray missing, or models in out without resume or
-        force
+    :raises BcilError: on a bad demos folder, an unknown method, Ray missing, models in out without resume or
+        force, or a task spec whose demonstrations are not cfg.demo's
     """
+    from kinova_bcil.tasks.spec import load_task
+
+    spec = task or load_task()
+    spec.check_demonstrations(cfg.demo.operator.duration)
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
         raise BcilError(f"unknown method(s) {bad}: choose from {list(METHODS)}")
@@ -278,31 +286,44 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
         raise BcilError(f"{out} holds an earlier evaluation's models ({', '.join(held[:3])}"
                         f"{', ...' if len(held) > 3 else ''}): --resume keeps those trained on the same data and "
                         "settings, --force retrains them, or choose another --out")
+    if resume:
+        _earlier_task(out / "evaluate.json", spec, emit)
     out.mkdir(parents=True, exist_ok=True)
+    emit(f"      judged by the {spec.title()}")
     with Pool(cfg.workers, ray_address) as pool:
-        return _evaluate(out, cfg, demos, pool, emit, resume)
+        return _evaluate(out, cfg, demos, pool, emit, resume, spec)
+
+
+def _earlier_task(path: Path, task: TaskSpec, emit: Emit) -> None:
+    """Say whether the evaluation being resumed judged by another task spec (its fingerprint in evaluate.json)."""
+    try:
+        earlier = json.loads(path.read_text(encoding="utf-8")).get("task") or {}
+    except (OSError, ValueError, AttributeError):
+        return  # no earlier report, or not one of ours: nothing to compare
+    fp = earlier.get("fingerprint") if isinstance(earlier, dict) else None
+    if fp != task.fingerprint():
+        was = f"version {earlier.get('version')}" if isinstance(earlier, dict) and fp else "no task spec"
+        emit(f"      {path.name} was judged by {was}, this run by {task.title()}: trainings and recordings are "
+             "kept as they match, every selection and run is judged anew")
 
 
 _REUSED = {"keep": "kept the finished training already there", "continue": "continued the interrupted training",
            "retrain": "retrained: the model there was trained on other data or settings"}
 
 
-def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit, resume: bool
-              ) -> dict[str, Any]:
+def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit, resume: bool,
+              task: TaskSpec) -> dict[str, Any]:
     from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.tasks.experiment import stroke_window
-    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
+    from kinova_bcil.tasks.demo.analysis import condition_doc
+    from kinova_bcil.tasks.spec import references
 
     t_all = time.perf_counter()
     times: dict[str, float] = {}
     setup, files = _demonstrations(out, cfg, demos, pool, emit, resume)
     times["demonstrations"] = time.perf_counter() - t_all
     d = cfg.demo
-    window, duration = stroke_window(d.operator), d.play_duration or d.operator.duration
     eps = [ep for f in files for ep in read_episodes(f)]
-    demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in eps]
-    ref = reference_strokes(demo_strokes)
-    cond = d.condition()
+    refs = references(task, eps, f"the {len(eps)} demonstrations of {', '.join(str(f) for f in files)}")
     conds = _conditions(cfg)
     demo_lengths = [float(ep.mop_length) for ep in eps]
     names = [str(f) for f in files]
@@ -322,10 +343,10 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
                 assert checkpoint is not None
                 run = PlayRun(f"{m} {name}", "policy" if m == "policy" else "il", L, change, checkpoint=checkpoint)
                 extra["checkpoint"] = f"{checkpoint.parent.name}/{checkpoint.name}"
-            jobs.append((run, setup, s, duration, window, ref, d, extra))
+            jobs.append((run, setup, s, task, refs, extra))
         return jobs
 
-    sel = _Selection(setup, duration, window, ref, d, emit)
+    sel = _Selection(setup, task, refs, d, emit)
 
     def trained(s: int, got: list[tuple[str, str]]) -> None:
         (m, what), = got
@@ -391,8 +412,7 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
 
     summary = {m: {name: _summaries(r for r in runs if r["method"] == m and r["condition"] == name)
                    for name, _, _ in conds} for m in cfg.methods}
-    doc = {"condition": {"min_strokes": cond.min_strokes, "tolerance": cond.tolerance, "contact": cond.contact,
-                         "reference_period": ref[0], "reference_length": ref[1]},
+    doc = {"task": task.header(), "condition": condition_doc(task, refs),
            "seeds": cfg.seeds, "methods": cfg.methods, "conditions": [n for n, _, _ in conds],
            "demonstrations": names, "stage_times": times, "job_seconds": dict(pool.work),
            "selection": {str(s): [c.__dict__ | {"rank": list(c.rank())} for c in cs]
@@ -402,8 +422,8 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
 
     emit("[3/3] report")
     atomic_write_text(out / "evaluate.json", json.dumps(finite(doc), indent=2, allow_nan=False, default=str))
-    _figure(out / "evaluate.png", cfg, runs)
-    atomic_write_text(out / "evaluate.md", _markdown(cfg, doc))
+    _figure(out / "evaluate.png", cfg, runs, task.min_strokes)
+    atomic_write_text(out / "evaluate.md", _markdown(cfg, doc, task, refs))
     emit(f"evaluation written to {out / 'evaluate.md'} ({times['total']:.0f} s in all)")
     return doc
 
@@ -418,7 +438,7 @@ def _other_demo(lengths: list[float], L: float, k: int) -> int:
     return far[k % len(far)]
 
 
-def _figure(path: Path, cfg: EvaluateConfig, runs: list[dict[str, Any]]) -> None:
+def _figure(path: Path, cfg: EvaluateConfig, runs: list[dict[str, Any]], min_strokes: int) -> None:
     """Success against mop length, one curve per method: the share of seeds meeting the condition (top) and the
     strokes in the window, mean with the seeds' range as a band (bottom)."""
     import matplotlib
@@ -443,7 +463,7 @@ def _figure(path: Path, cfg: EvaluateConfig, runs: list[dict[str, Any]]) -> None
     ax1.set_ylabel("seeds meeting the condition")
     ax1.set_ylim(-0.05, 1.05)
     ax1.legend()
-    ax2.axhline(cfg.demo.operator.n_strokes, color="k", lw=0.8, ls="--")
+    ax2.axhline(min_strokes, color="k", lw=0.8, ls="--")
     ax2.set_ylabel("complete strokes in the window")
     ax2.set_xlabel("mop length (mm)")
     fig.suptitle(f"{cfg.seeds} training seeds; band: range over seeds")
@@ -461,23 +481,27 @@ def _rng(s: dict[str, float], key: str, spec: str, scale: float = 1.0) -> str:
     return f"{format(scale * m, spec)} ({format(scale * lo, spec)}-{format(scale * hi, spec)})"
 
 
-def _markdown(cfg: EvaluateConfig, doc: dict[str, Any]) -> str:
-    c = doc["condition"]
+def _markdown(cfg: EvaluateConfig, doc: dict[str, Any], task: TaskSpec, refs: dict[str, Reference]) -> str:
+    from kinova_bcil.config import dump_yaml
+    from kinova_bcil.tasks.spec import describe
+
+    lo, hi = refs["pass"].first_stroke_range
     lines = ["# kinova-bcil evaluation", "",
-             f"{cfg.seeds} training seeds on the same demonstrations. The play condition: at least "
-             f"{c['min_strokes']} complete strokes in the stroke window, mean stroke period and length within "
-             f"{100 * c['tolerance']:.0f}% of the demonstrations' ({c['reference_period']:.2f} s, "
-             f"{c['reference_length']:.3f} m), the pad on the desk for {100 * c['contact']:.0f}% of stroke time, no "
-             "excess-force event. Each cell: mean over seeds (range). Motion copying's seeds replay different "
-             "demonstrations made about 50 mm away.", "",
-             "| condition | method | seeds meeting | strokes | period (s) | length (m) | pad on desk (% of stroke "
-             "time) | excess-force events | first stroke starts (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"{cfg.seeds} training seeds on the same demonstrations, judged by the {task.title()}. The play "
+             f"condition: {describe(task, 'pass', refs['pass'])}. The column strict counts the seeds meeting the "
+             f"earlier pass mark, kept so that earlier reports stay comparable: "
+             f"{describe(task, 'strict', refs['strict'])}. The demonstrations' first stroke starts at "
+             f"{lo:.1f}-{hi:.1f} s (not judged). Each cell: mean over seeds (range). Motion copying's seeds replay "
+             "different demonstrations made about 50 mm away.", "",
+             "| condition | method | seeds meeting | strict | strokes | period (s) | interval (s) | length (m) | pad "
+             "on desk (% of stroke time) | excess-force events | first stroke starts (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name in doc["conditions"]:
         for m in cfg.methods:
             s = doc["summary"][m][name]
-            lines.append(f"| {name} | {m} | {s['met']} of {s['seeds']} | {_rng(s, 'strokes', '.1f')} | "
-                         f"{_rng(s, 'stroke_period_mean', '.2f')} | {_rng(s, 'stroke_length_mean', '.3f')} | "
+            lines.append(f"| {name} | {m} | {s['met']} of {s['seeds']} | {s['met_strict']} | "
+                         f"{_rng(s, 'strokes', '.1f')} | {_rng(s, 'stroke_period_mean', '.2f')} | "
+                         f"{_rng(s, 'stroke_interval_mean', '.2f')} | {_rng(s, 'stroke_length_mean', '.3f')} | "
                          f"{_rng(s, 'stroke_contact_share', '.1f', 100)} | {_rng(s, 'excess_events', '.1f')} | "
                          f"{_rng(s, 'first_stroke_start', '.1f')} |")
     lines += ["", "Per seed (policy): the condition met at how many of the conditions, and the checkpoint played.", "",
@@ -491,5 +515,6 @@ def _markdown(cfg: EvaluateConfig, doc: dict[str, Any]) -> str:
     t, w = doc["stage_times"], doc.get("job_seconds", {})
     lines += ["", "Wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items()),
               "", "Run time of the jobs, summed by kind (s): " + ", ".join(f"{k} {v:.0f}" for k, v in w.items()), "",
-              "![evaluate.png](evaluate.png)", "", "Every run: `evaluate.json`.", ""]
+              "![evaluate.png](evaluate.png)", "", "Every run: `evaluate.json`.", "", "## Task spec", "",
+              f"Fingerprint {task.fingerprint()}:", "", "```yaml", dump_yaml(task).rstrip(), "```", ""]
     return "\n".join(lines)

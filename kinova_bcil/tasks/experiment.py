@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -25,6 +25,9 @@ from kinova_bcil.tasks.record import episode_attrs
 from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_play
 from kinova_bcil.tasks.video import VideoSpec, recording_video, window_phase
 from kinova_bcil.types import CycleSample
+
+if TYPE_CHECKING:
+    from kinova_bcil.tasks.spec import TaskSpec
 
 Arr = npt.NDArray[np.float64]
 # the world's signals a recorded play run keeps (the slave's world has no operator, so no hand force)
@@ -76,7 +79,7 @@ class PlayReport:
     mop_length: float
     change: tuple[float, ...] | None  # (t s, length m[, ramp s])
     result: RunResult
-    metrics: MoppingMetrics
+    metrics: MoppingMetrics  # over the stroke window, as the task spec measures
     trace: Trace
     refused: int = 0
     clipped: int = 0  # network steps whose input lay beyond the training range and was clipped (policy runs)
@@ -85,7 +88,7 @@ class PlayReport:
 
 
 def stroke_window(op: OperatorConfig | None = None) -> tuple[float, float]:
-    """The demonstrations' stroke phase (s): where the metrics are taken, in play as in teleoperation."""
+    """The demonstrator's stroke phase in its script (s); the window a run is judged in is the task spec's."""
     o = op or OperatorConfig()
     return o.strokes_start, o.strokes_start + o.n_strokes * o.stroke_period
 
@@ -111,6 +114,7 @@ def play_run(
     seed: int = -1,
     notes: str = "",
     kind: str | None = None,
+    task: TaskSpec | None = None,
 ) -> PlayReport:
     """One autonomous run on the slave; on the simulator the mopping world is built for it (and, with `video`,
     filmed). With `record`, the run is also the next episode of that file: `bcil play --record` and the demo's
@@ -126,7 +130,7 @@ def play_run(
     :param realtime: pace to the wall clock; False steps the simulator as fast as it goes.
     :param listeners: called with each cycle's sample (after the trace and the episode's recorder).
     :param label: the run's name, also the recorded episode's `operator` attribute.
-    :param window: (start s, end s) where the task metrics are taken; default the operator's stroke phase.
+    :param window: (start s, end s) where the task metrics are taken; default the task spec's stroke window.
     :param simulated: build the mopping world (False: real arms).
     :param blend_in: s over which the target moves from the slave's own response to the prediction.
     :param video: film the simulated slave (None: no video).
@@ -136,10 +140,15 @@ def play_run(
     :param seed: the recorded episode's `seed` attribute (-1: none).
     :param notes: the recorded episode's `notes` attribute.
     :param kind: the recorded episode's `kind` attribute; None keeps the writer's default.
+    :param task: the task spec whose stroke detection and force limits the metrics take (None: the default).
     :returns: the run's PlayReport (result, task metrics, trace).
     :raises RecordingError: the episode could not be begun or finished; the run's own errors pass through, and
         the episode then ends incomplete.
     """
+    from kinova_bcil.tasks.spec import load_task
+
+    spec = task or load_task()
+    window = window or spec.stroke_window
     ep = None
     if record is not None:
         attrs = episode_attrs(setup, mop_length, label, seed, duration)
@@ -158,7 +167,7 @@ def play_run(
         trace = Trace(round(duration / setup.loop.control_period) + 1)
         try:
             play_setup = replace(setup, gravity=host_gravity(tcfg.channel, mop_length, calibration=setup.calibration))
-            phase = window_phase(window or stroke_window())
+            phase = window_phase(window)
             with recording_video(video, world.slave if world else None, phase, label, realtime) as vid:
                 result = run_play(
                     tcfg, play_setup, duration, predictor=predictor, replay=replay, realtime=realtime,
@@ -172,8 +181,10 @@ def play_run(
         if ep is not None:
             ep.end(completed=bool(result and result.completed))
     tr = trace.trimmed()
-    m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
-    strokes = stroke_metrics(tr.t, tr.pad_force, tr.pad_xy, window or stroke_window())
+    m = mopping_metrics(tr.t, tr.pad_force, tr.pad_xy, window, contact_force=spec.contact_force,
+                        safe_force=spec.safe_force)
+    strokes = stroke_metrics(tr.t, tr.pad_force, tr.pad_xy, window, hysteresis=spec.stroke_hysteresis,
+                             contact_force=spec.contact_force, smooth=spec.stroke_smoothing)
     clipped = int(getattr(predictor, "out_of_range_count", 0))
     return PlayReport(label, mop_length, change, result, m, tr, result.refused_predictions, clipped, strokes,
                       video.path if video else None)

@@ -10,7 +10,7 @@ with hysteresis (a reversal counts only once the pad has come back `hysteresis` 
 is not a stroke). A stroke is one back-and-forth, from a low turning point over a high one to the next low one (the
 demonstrations start each stroke at rest, the low end); it belongs to the window when its middle does. Each stroke
 has a length (its peak-to-peak travel), a period and a share of its time with the pad on the desk. `PlayCondition`
-is the task's pass mark on those figures against the demonstrations'.
+judges those figures against the demonstrations'; its values are the task spec's (tasks.spec, data/task_*.yaml).
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import numpy as np
 import numpy.typing as npt
 
 Arr = npt.NDArray[np.float64]
+# the defaults of the functions below and of the listeners that run without a task spec (the force guard, the live
+# status line); they are the default task spec's values (data/task_mopping.yaml), which a test holds them to
 CONTACT_FORCE = 0.5  # N: above this the pad is said to touch the desk
 SAFE_FORCE = 60.0  # N: a normal force above this is an excess-force event
 HYSTERESIS = 0.02  # m: a reversal of the pad's travel shorter than this is jitter, not a turn (strokes are 0.1-0.3 m)
@@ -327,14 +329,14 @@ def stroke_segments(time: Arr, pad_xy: Arr, window: tuple[float, float], axis: t
 
 def stroke_metrics(time: Arr, pad_force: Arr, pad_xy: Arr, window: tuple[float, float],
                    axis: tuple[float, float] = (1.0, 0.0), hysteresis: float = HYSTERESIS,
-                   contact_force: float = CONTACT_FORCE) -> StrokeMetrics:
+                   contact_force: float = CONTACT_FORCE, smooth: float = SMOOTH) -> StrokeMetrics:
     """The strokes of a run (whole-run signals: time s, the desk's normal force on the pad N, pad x, y m)."""
     t = np.asarray(time, dtype=np.float64)
     f = np.asarray(pad_force, dtype=np.float64)
-    s = travel(t, pad_xy, axis)
+    s = travel(t, pad_xy, axis, smooth)
     touching = f > contact_force
     strokes = []
-    for i0, _, i2 in stroke_segments(t, pad_xy, window, axis, hysteresis):
+    for i0, _, i2 in stroke_segments(t, pad_xy, window, axis, hysteresis, smooth):
         seg = slice(i0, i2)
         strokes.append(Stroke(float(t[i0]), float(t[i2]), float(np.ptp(s[i0:i2 + 1])),
                               float(np.mean(touching[seg]))))
@@ -342,23 +344,33 @@ def stroke_metrics(time: Arr, pad_force: Arr, pad_xy: Arr, window: tuple[float, 
     return StrokeMetrics(strokes, first)
 
 
-def recorded_strokes(time: Arr, extras: Mapping[str, Arr], window: tuple[float, float]) -> StrokeMetrics:
+def recorded_strokes(time: Arr, extras: Mapping[str, Arr], window: tuple[float, float],
+                     hysteresis: float = HYSTERESIS, contact_force: float = CONTACT_FORCE,
+                     smooth: float = SMOOTH) -> StrokeMetrics:
     """stroke_metrics of a recorded episode, from its extras signals pad_force (N), pad_x and pad_y (m)."""
-    return stroke_metrics(time, extras["pad_force"], np.stack([extras["pad_x"], extras["pad_y"]], axis=1), window)
+    xy = np.stack([extras["pad_x"], extras["pad_y"]], axis=1)
+    return stroke_metrics(time, extras["pad_force"], xy, window, hysteresis=hysteresis, contact_force=contact_force,
+                          smooth=smooth)
 
 
 @dataclass(frozen=True, slots=True)
 class PlayCondition:
-    """The task's pass mark: enough complete strokes at the demonstrations' tempo and length, pad down, no excess."""
+    """A pass mark on a run's strokes against the demonstrations': enough complete strokes at their tempo and
+    length, pad down, no excess. The values come from the task spec (tasks.spec.TaskSpec), never from here."""
 
-    min_strokes: int = 4
-    tolerance: float = 0.25  # relative: mean stroke period and length within this of the demonstrations'
-    contact: float = 0.9  # share of stroke time with the pad on the desk
+    min_strokes: int
+    period: float  # relative: mean stroke period within this of the demonstrations'
+    length: float  # relative: mean stroke length within this of the demonstrations'
+    contact: float  # share of stroke time with the pad on the desk, at least
+    interval: float | None = None  # relative: mean start-to-start interval within this; None: not judged
 
-    def failures(self, strokes: StrokeMetrics, excess_events: int, reference: tuple[float, float]) -> list[str]:
+    def failures(self, strokes: StrokeMetrics, excess_events: int, reference: tuple[float, float],
+                 interval: float = float("nan")) -> list[str]:
         """What a run misses, in words; [] when it meets the condition.
 
         :param reference: the demonstrations' mean stroke period (s) and length (m)
+        :param interval: the demonstrations' mean stroke interval (s); it is judged (with self.interval) only when
+            it is known and the run has the two strokes an interval needs
         """
         period, length = reference
         out = []
@@ -366,9 +378,12 @@ class PlayCondition:
             out.append(f"{strokes.count} of {self.min_strokes} strokes")
         if strokes.count == 0:  # nothing to time, measure or weigh
             return out + ([f"{excess_events} excess-force event(s)"] if excess_events else [])
-        if not abs(strokes.period_mean - period) <= self.tolerance * period:  # NaN fails
+        if not abs(strokes.period_mean - period) <= self.period * period:  # NaN fails
             out.append(f"stroke period {strokes.period_mean:.2f} s against {period:.2f} s")
-        if not abs(strokes.length_mean - length) <= self.tolerance * length:
+        if (self.interval is not None and strokes.count > 1 and np.isfinite(interval)
+                and not abs(strokes.interval_mean - interval) <= self.interval * interval):
+            out.append(f"stroke interval {strokes.interval_mean:.2f} s against {interval:.2f} s")
+        if not abs(strokes.length_mean - length) <= self.length * length:
             out.append(f"stroke length {strokes.length_mean:.3f} m against {length:.3f} m")
         if not strokes.contact_share >= self.contact:
             out.append(f"pad on desk {100 * strokes.contact_share:.1f}% of stroke time")
@@ -384,6 +399,12 @@ def reference_strokes(runs: Sequence[StrokeMetrics]) -> tuple[float, float]:
     if not periods:
         return float("nan"), float("nan")
     return float(np.mean(periods)), float(np.mean(lengths))
+
+
+def reference_interval(runs: Sequence[StrokeMetrics]) -> float:
+    """The demonstrations' mean stroke interval (s): over every pair of consecutive strokes of every run."""
+    gaps = [b.start - a.start for r in runs for a, b in zip(r.strokes, r.strokes[1:], strict=False)]
+    return float(np.mean(gaps)) if gaps else float("nan")
 
 
 def phase_resample(signal: Arr, segments: Sequence[tuple[int, int, int]], n: int = 100) -> Arr:

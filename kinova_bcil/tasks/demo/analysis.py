@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 
 from kinova_bcil.tasks.experiment import PlayReport, amplitude
-from kinova_bcil.tasks.metrics import PlayCondition, StrokeMetrics
+from kinova_bcil.tasks.metrics import StrokeMetrics
+from kinova_bcil.tasks.spec import PROFILES, Reference, TaskSpec, Verdict, judge_run, load_task
 
 
 @dataclass(frozen=True)
@@ -62,21 +63,27 @@ class DemoResult:
     selection: list[Candidate] = field(default_factory=list)
     selected: str = "best.pt"
     il_plays: list[PlayReport] = field(default_factory=list)  # conventional IL, one per condition of `plays`
-    reference: tuple[float, float] = (float("nan"), float("nan"))  # demonstrations' mean stroke period s, length m
-    demo_strokes: list[StrokeMetrics] = field(default_factory=list)
+    task: TaskSpec = field(default_factory=load_task)  # the pass mark every run is judged by
+    refs: dict[str, Reference] = field(default_factory=dict)  # the demonstrations' figures, per profile of the task
+    demo_strokes: list[StrokeMetrics] = field(default_factory=list)  # under the task's own (pass) window
     selection_runs: list[tuple[int, PlayReport]] = field(default_factory=list)  # (epoch, run)
     dagger: list[dict[str, Any]] = field(default_factory=list)  # one summary per DAgger round
     earlier_selection_runs: list[tuple[int, int, PlayReport]] = field(default_factory=list)  # (round, epoch, run)
 
 
-def failures(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> list[str]:
-    """What a run misses of the play condition ([] when it meets it); a stopped run misses it too."""
-    why = cond.failures(p.strokes, p.metrics.excess_events, ref)
-    return why if p.result.completed else [*why, "stopped"]
+def verdicts(p: PlayReport, task: TaskSpec, refs: Mapping[str, Reference]) -> dict[str, Verdict]:
+    """A run judged under each profile of the task spec ("pass", "strict"); a stopped run misses the condition."""
+    tr, done = p.trace, bool(p.result.completed)
+    return {name: judge_run(task, name, tr.t, tr.pad_force, tr.pad_xy, done, refs[name]) for name in PROFILES}
 
 
-def meets(p: PlayReport, cond: PlayCondition, ref: tuple[float, float]) -> bool:
-    return not failures(p, cond, ref)
+def failures(p: PlayReport, task: TaskSpec, refs: Mapping[str, Reference]) -> list[str]:
+    """What a run misses of the task's pass mark ([] when it meets it)."""
+    return list(verdicts(p, task, refs)["pass"].misses)
+
+
+def meets(p: PlayReport, task: TaskSpec, refs: Mapping[str, Reference]) -> bool:
+    return not failures(p, task, refs)
 
 
 def nan0(x: float | None) -> float:
@@ -185,14 +192,36 @@ def method(label: str) -> str:
             "conventional IL" if label.startswith("conventional IL") else "motion copying")
 
 
-def run_entry(p: PlayReport, role: str, seed: int, cond: PlayCondition, ref: tuple[float, float],
+def run_entry(p: PlayReport, role: str, seed: int, task: TaskSpec, refs: Mapping[str, Reference],
               **extra: Any) -> dict[str, Any]:
-    """One run's figures as metrics.json holds them: what played, where, and every metric."""
-    why = failures(p, cond, ref)
+    """One run's figures as metrics.json holds them: what played, where, every metric, the verdict under the task
+    spec with its contact bound beside it, and under `strict` the verdict by the earlier pass mark."""
+    v = verdicts(p, task, refs)
+    ok = v["pass"]
     return {"role": role, "method": method(p.label), "label": p.label, "seed": seed,
             "mop_length": p.mop_length, "change": list(p.change) if p.change else None, **extra,
-            "completed": bool(p.result.completed), "meets_condition": not why, "misses": why,
-            **p.metrics.as_dict(), **p.strokes.as_dict(), "clipped_inputs": p.clipped}
+            "completed": bool(p.result.completed), "meets_condition": ok.meets, "misses": list(ok.misses),
+            "contact_bound": ok.contact_bound, **p.metrics.as_dict(), **p.strokes.as_dict(),
+            "first_stroke_start": ok.first_stroke, "strict": v["strict"].as_dict(), "clipped_inputs": p.clipped}
+
+
+def condition_doc(task: TaskSpec, refs: Mapping[str, Reference]) -> dict[str, Any]:
+    """The pass marks as metrics.json and evaluate.json state them: each profile's bounds with the demonstrations'
+    figures it was judged against (the contact bound as computed); the spec itself goes beside it (header())."""
+    out: dict[str, Any] = {}
+    for name in PROFILES:
+        p, ref = task.profile(name), refs[name]
+        bound, how = ref.contact_bound(p.contact)
+        doc = {"play_duration": p.play_duration, "stroke_window": list(p.stroke_window), "min_strokes": p.min_strokes,
+               "tolerance": p.tolerance.period, "tolerance_interval": p.tolerance.interval,
+               "tolerance_length": p.tolerance.length, "contact": bound, "contact_rule": how,
+               "reference_period": ref.period, "reference_interval": ref.interval, "reference_length": ref.length,
+               "reference_first_stroke": list(ref.first_stroke_range), "reference_source": ref.source}
+        if name == "pass":
+            out |= doc
+        else:
+            out["strict"] = doc
+    return out
 
 
 def finite(x: Any) -> Any:

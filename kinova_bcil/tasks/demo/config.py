@@ -1,4 +1,6 @@
-"""The demo's sizes: `DemoConfig`, the paper's experiment by default and a small version for the tests."""
+"""The demo's sizes: `DemoConfig`, the paper's experiment by default and a small version for the tests.
+
+What a run must do to pass, and how long it lasts, is not here: it is the task spec's (tasks.spec, --task)."""
 
 from __future__ import annotations
 
@@ -6,7 +8,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.tasks.cycles import ShareSchedule
-from kinova_bcil.tasks.metrics import PlayCondition
 from kinova_bcil.tasks.mopping import MOP_RANGE, demo_operators, spread_lengths
 from kinova_bcil.tasks.operator import OperatorConfig
 
@@ -64,16 +65,6 @@ class DemoConfig(BaseModel):
         description="one more selection run whose mop changes between these lengths (m) at change_time, as the "
         "reported change does, but between other lengths; None: no such run",
     )
-    select_contact: float = Field(
-        default=0.9, ge=0, le=1,
-        description="share of stroke time with the pad on the desk that a run must reach (the play condition) (1)",
-    )
-    stroke_tolerance: float = Field(
-        default=0.25, gt=0,
-        description="the play condition: a run's mean stroke period and length within this share of the "
-        "demonstrations' (1); it also needs operator.n_strokes complete strokes in the stroke window, since "
-        "contact alone rewards a policy that presses and barely moves (docs/demo.md)",
-    )
     conventional_il: bool = Field(
         default=True,
         description="train and play the paper's second baseline: the same network trained on the slave's "
@@ -106,7 +97,6 @@ class DemoConfig(BaseModel):
     change_ramp: float = Field(
         default=3.0, ge=0, description="how long the telescopic handle takes to extend, as a person does it (s)"
     )
-    play_duration: float | None = Field(default=None, description="play run length (s); None: the operator's script")
     workers: int = Field(
         default=2, ge=1, le=8,
         description="simulator processes for the record and play stages: lock-step episodes are independent (1)",
@@ -126,10 +116,6 @@ class DemoConfig(BaseModel):
     def dagger_schedule(self) -> ShareSchedule:
         """The policy's share of the slave's reference over a DAgger recording."""
         return ShareSchedule(self.dagger_share, self.dagger_reach_share, self.operator.approach_time)
-
-    def condition(self) -> PlayCondition:
-        """The play condition the selection runs and the reported runs are judged by."""
-        return PlayCondition(self.operator.n_strokes, self.stroke_tolerance, self.select_contact)
 
     def selection_runs(self) -> list[tuple[str, float, tuple[float, ...] | None]]:
         """The selection plan: (name, mop length m, change or None) of each closed-loop run a candidate plays."""

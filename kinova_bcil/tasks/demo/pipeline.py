@@ -34,24 +34,33 @@ from kinova_bcil.tasks.demo.workers import (
     record_job,
     where,
 )
-from kinova_bcil.tasks.experiment import PlayReport, stroke_window
+from kinova_bcil.tasks.experiment import PlayReport
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.record import EpisodeReport
 from kinova_bcil.tasks.session import ControlSetup
+from kinova_bcil.tasks.spec import TaskSpec, load_task, references
 
 
-def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None = None) -> DemoResult:
-    """Run the demo into `out`; `emit` gets the progress lines, `tick` (what, done, total) for progress bars."""
+def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None = None,
+             task: TaskSpec | None = None) -> DemoResult:
+    """Run the demo into `out`; `emit` gets the progress lines, `tick` (what, done, total) for progress bars.
+
+    :param task: the pass mark the selection and the reported runs are judged by (None: data/task_mopping.yaml)
+    :raises ConfigError: the task spec's demonstrations are not the ones cfg records (before anything runs)"""
+    spec = task or load_task()
+    spec.check_demonstrations(cfg.operator.duration)
     token = TICK.set(tick)
     try:
-        return _run_demo(out, cfg, emit)
+        return _run_demo(out, cfg, emit, spec)
     finally:
         TICK.reset(token)
 
 
-def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
+def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoResult:
     out.mkdir(parents=True, exist_ok=True)
-    res = DemoResult(out)
+    res = DemoResult(out, task=task)
+    emit(f"      {task.title()}: {task.play_duration:g} s runs, strokes in {task.stroke_window[0]:g}-"
+         f"{task.stroke_window[1]:g} s")
     t_all = time.perf_counter()
 
     # 1. identify ----------------------------------------------------------------------------------------------
@@ -98,14 +107,12 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
         res.stage_times["train conventional IL"] = time.perf_counter() - t0
 
     from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
 
-    duration = cfg.play_duration or cfg.operator.duration
-    window = stroke_window(cfg.operator)
+    window = task.stroke_window
     demo_eps = gather(shares, [read_episodes(f) for f in demo_files])
-    res.demo_strokes = [recorded_strokes(ep.time, ep.extras, window) for ep in demo_eps]
-    res.reference = reference_strokes(res.demo_strokes)
-    policy_path = select(model_dir, cfg, res, setup, duration, window, emit)
+    res.demo_strokes = task.demonstration_strokes("pass", demo_eps)
+    res.refs = references(task, demo_eps, f"the {len(demo_eps)} demonstrations of {out}")
+    policy_path = select(model_dir, cfg, res, setup, emit)
     train_files = list(demo_files)
     for r in range(1, cfg.dagger_rounds + 1):
         dl, dops = cfg.dagger_demonstrations(r)
@@ -131,7 +138,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
                            "rms_error_max_mrad": 1000 * max(d.rms_error_max for d in dreports)})
         res.earlier_selection_runs += [(r - 1, e, p) for e, p in res.selection_runs]
         res.selection, res.selection_runs = [], []
-        policy_path = select(model_dir, cfg, res, setup, duration, window, emit)
+        policy_path = select(model_dir, cfg, res, setup, emit)
 
     # 4. play --------------------------------------------------------------------------------------------------
     emit(f"[4/5] play ({policy_path.name}): policy, motion-copying baseline"
@@ -158,7 +165,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit) -> DemoResult:
         if f.exists():
             f.unlink()
     play_deal = deal(len(runs), play_files)
-    played = dict(zip(runs, play_shares(play_deal, runs, setup, cfg.seed, duration, window, emit), strict=True))
+    played = dict(zip(runs, play_shares(play_deal, runs, setup, cfg.seed, task, emit), strict=True))
 
     def of(method: str) -> list[PlayReport]:  # one run of `method` per condition, in the order of the conditions
         return [p for r, p in played.items() if r.method == method]
@@ -230,12 +237,11 @@ def record(out: Path, stem: str, lengths: list[float], operators: list[OperatorC
     return files, shares, gather(shares, named)
 
 
-def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, duration: float,
-            window: tuple[float, float], emit: Emit) -> Path:
+def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, emit: Emit) -> Path:
     """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop selection runs (cfg.select_lengths
-    and the cfg.select_change run) most often meet the play condition (cfg.condition() against the demonstrations'
-    strokes, res.reference), safely (no excess-force event, no stop); the mean stroke count, then the mean share of
-    stroke time with the pad down break ties. best.pt when there is nothing to choose from.
+    and the cfg.select_change run) most often meet the play condition (res.task's pass mark against the
+    demonstrations' strokes, res.refs), safely (no excess-force event, no stop); the mean stroke count, then the
+    mean share of stroke time with the pad down break ties. best.pt when there is nothing to choose from.
 
     This is model selection by rollouts (as robomimic does), on mop lengths the report does not play at, so the
     reported runs stay out of the choice."""
@@ -249,13 +255,13 @@ def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetu
     runs = [PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=p, condition=name, epoch=e)
             for e, p in cands for name, L, change in plan]
     played = list(zip(runs, play_shares(deal(len(runs), [None] * min(cfg.workers, len(runs))), runs, setup,
-                                        cfg.seed, duration, window, emit), strict=True))
+                                        cfg.seed, res.task, emit), strict=True))
     n = len(plan)
-    cond = cfg.condition()
     for e, _ in cands:
         mine = [p for r, p in played if r.epoch == e]
         res.selection_runs += [(e, p) for p in mine]
-        res.selection.append(Candidate.of(e, [run_entry(p, "selection", cfg.seed, cond, res.reference) for p in mine]))
+        res.selection.append(Candidate.of(e, [run_entry(p, "selection", cfg.seed, res.task, res.refs)
+                                              for p in mine]))
     best = max(res.selection, key=Candidate.rank)
     chosen = model_dir / "selected.pt"
     atomic_write_bytes(chosen, (model_dir / f"epoch_{best.epoch:03d}.pt").read_bytes())

@@ -12,10 +12,11 @@ from typing import Any
 
 import numpy as np
 
-from kinova_bcil.config import CalibrationConfig, default_loop, paper_calibration, paper_gains
+from kinova_bcil.config import CalibrationConfig, default_loop, dump_yaml, paper_calibration, paper_gains
 from kinova_bcil.fileio import atomic_write_text
-from kinova_bcil.tasks.demo.analysis import DemoResult, failures, finite, meets, run_entry
+from kinova_bcil.tasks.demo.analysis import DemoResult, condition_doc, finite, run_entry, verdicts
 from kinova_bcil.tasks.demo.config import DemoConfig
+from kinova_bcil.tasks.spec import describe, judge
 
 
 @functools.cache
@@ -82,7 +83,8 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
     lines = ["# kinova-bcil demo report", "",
              f"Simulated Kinova Gen2 pair, Table II gains; {cfg.n_demos} demonstrations; LSTM "
              f"{cfg.model.num_layers} x {cfg.model.hidden_size}. Metrics over the stroke phase "
-             f"{window[0]:.0f}-{window[1]:.0f} s of each run.", "", "## Stage wall times", "",
+             f"{window[0]:g}-{window[1]:g} s of each run; judged by the {res.task.title()}.", "",
+             "## Stage wall times", "",
              "| stage | wall time (s) |", "| --- | --- |"]
     lines += [f"| {k} | {v:.1f} |" for k, v in res.stage_times.items()]
     lines += ["", "## Identification", "", "| joint | J identified (kg m^2) | J Table I | std. error |",
@@ -126,18 +128,18 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
         lines += joint_table([("theta (mrad)", 1e3 * r[:6], ".2f"), ("dtheta (mrad/s)", 1e3 * r[6:12], ".2f"),
                                ("tau (Nm)", r[12:], ".3f")])
         lines.append("")
-    cond = cfg.condition()
-    ref_p, ref_l = res.reference
-    cond_text = (f"at least {cond.min_strokes} complete stroke(s) in the stroke window, mean stroke period and length "
-                 f"within {100 * cond.tolerance:.0f}% of the demonstrations' ({fmt(ref_p)} s, {fmt(ref_l)} m), "
-                 f"the pad on the desk for {100 * cond.contact:.0f}% of stroke time, no excess-force event")
+    task, ref = res.task, res.refs["pass"]
+    ref_p, ref_l = ref.period, ref.length
+    cond_text = describe(task, "pass", ref)
     if res.demo_strokes:
-        ok = sum(not cond.failures(k, 0, res.reference) for k in res.demo_strokes)
+        ok = sum(judge(task, "pass", k, 0, ref).meets for k in res.demo_strokes)
         shares = [100 * k.contact_share for k in res.demo_strokes]
+        lo, hi = ref.first_stroke_range
         lines += [f"Strokes of the demonstrations (complete in the stroke window): "
-                  f"{', '.join(str(k.count) for k in res.demo_strokes)}; mean period {fmt(ref_p)} s, mean length "
-                  f"{fmt(ref_l)} m; the pad on the desk {fmt(min(shares), '.1f')}-{fmt(max(shares), '.1f')}% of "
-                  "stroke time. "
+                  f"{', '.join(str(k.count) for k in res.demo_strokes)}; mean period {fmt(ref_p)} s, mean interval "
+                  f"{fmt(ref.interval)} s, mean length {fmt(ref_l)} m; the pad on the desk "
+                  f"{fmt(min(shares), '.1f')}-{fmt(max(shares), '.1f')}% of stroke time; the first stroke starting "
+                  f"at {fmt(lo, '.1f')}-{fmt(hi, '.1f')} s. "
                   f"{ok} of {len(res.demo_strokes)} meet the play condition themselves (without the force test).", ""]
     if res.selection:
         val = {int(r["epoch"]): float(r["val_mse"]) for r in tr.history}
@@ -155,33 +157,38 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
         lines.append("")
     title = "policy beside motion copying" + (" and conventional imitation learning" if res.il_plays else "")
     lines += [f"## Autonomous mopping: {title}", "",
-              prose("mopping_intro", condition=cond_text), "",
-              "| run | strokes | stroke period (s) | stroke length (m) | pad on desk (% of stroke time) | pad on desk "
-              "(% of window) | force mean (N) | force peak (N) | excess-force events | meets the condition |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+              prose("mopping_intro", condition=cond_text,
+                    strict=describe(task, "strict", res.refs["strict"])), "",
+              "| run | strokes | stroke period (s) | stroke interval (s) | stroke length (m) | pad on desk (% of "
+              "stroke time) | pad on desk (% of window) | force mean (N) | force peak (N) | excess-force events | "
+              "first stroke starts (s) | meets the condition | strict |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     triples = [(pol, base, *([res.il_plays[i]] if res.il_plays else [])) for i, (pol, base) in enumerate(res.plays)]
+    judged = {id(p): verdicts(p, task, res.refs) for group in triples for p in group}
     for group in triples:
         for p in group:
             m, k = p.metrics, p.strokes
-            why = failures(p, cond, res.reference)
-            lines.append(f"| {p.label} | {k.count} | {fmt(k.period_mean)} | {fmt(k.length_mean)} | "
-                         f"{fmt(100 * k.contact_share, '.1f')} | {fmt(100 * m.contact_share, '.1f')} | "
-                         f"{fmt(m.force_mean)} | {fmt(m.force_peak)} | {m.excess_events} | "
-                         f"{'yes' if not why else 'no: ' + '; '.join(why)} |")
+            v = judged[id(p)]
+            lines.append(f"| {p.label} | {k.count} | {fmt(k.period_mean)} | {fmt(k.interval_mean)} | "
+                         f"{fmt(k.length_mean)} | {fmt(100 * k.contact_share, '.1f')} | "
+                         f"{fmt(100 * m.contact_share, '.1f')} | {fmt(m.force_mean)} | {fmt(m.force_peak)} | "
+                         f"{m.excess_events} | {fmt(v['pass'].first_stroke, '.1f')} | "
+                         f"{'yes' if v['pass'].meets else 'no: ' + '; '.join(v['pass'].misses)} | "
+                         f"{'yes' if v['strict'].meets else 'no: ' + '; '.join(v['strict'].misses)} |")
     if demo_m:
         lines += ["", f"Demonstrations for comparison: {fmt(ref_p)} s and {fmt(ref_l)} m a stroke (means over "
                   f"their strokes); over the window, travel {np.nanmean([m.stroke_length for m in demo_m]):.3f} m "
                   f"peak to peak at {np.nanmean([m.stroke_frequency for m in demo_m]):.3f} Hz."]
     lines += position_error_lines(res, demo_eps, window, cal)
-    steps = round((cfg.play_duration or cfg.operator.duration) / default_loop().network_period)
+    steps = round(task.play_duration / default_loop().network_period)
     lines += ["", "Network steps whose input lay more than 0.5 (normalised) beyond the training range, and was "
               "clipped: " + ", ".join(f"{p.label.removeprefix('policy ')} {p.clipped}" for p, _ in res.plays)
               + f" (of about {steps} per run)."]
-    pol_ok = all(meets(p, cond, res.reference) for p, _ in res.plays)
-    base_ok = all(meets(b, cond, res.reference) for _, b in res.plays)
+    pol_ok = all(judged[id(p)]["pass"].meets for p, _ in res.plays)
+    base_ok = all(judged[id(b)]["pass"].meets for _, b in res.plays)
     il_text = ""
     if res.il_plays:
-        il_ok = all(meets(p, cond, res.reference) for p in res.il_plays)
+        il_ok = all(judged[id(p)]["pass"].meets for p in res.il_plays)
         il_text = f" Conventional IL: **{'yes' if il_ok else 'no'}**."
     lines += ["", f"Policy meets the play condition in every run: **{'yes' if pol_ok else 'no'}**. Motion copying: "
               f"**{'yes' if base_ok else 'no'}**.{il_text}"]
@@ -206,6 +213,8 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
     lines += ["", "## Clips", ""]
     lines += [f"- {p.label}: ![{p.video.name}]({p.video.name})" for p in clips if p.video is not None] or [
         prose("no_clips")]
+    lines += ["", "## Task spec", "", f"The {task.title()}, fingerprint {task.fingerprint()}:", "", "```yaml",
+              dump_yaml(task).rstrip(), "```"]
     lines += ["", "Files: `calibration.yaml`, `demos*.h5` (one per simulator process), `model/`"
               + (f", `dagger*.h5` and `model_dagger*/` (DAgger rounds, `{model_folder(res)}/` played)"
                  if res.dagger else "")
@@ -292,18 +301,20 @@ def torque_why(o: dict[str, Any]) -> str:
 
 def write_metrics_json(path: Path, cfg: DemoConfig, res: DemoResult, demo_eps: list[Any]) -> None:
     """Every run of the demo in one machine-readable file: demonstrations, selection runs and reported runs."""
-    cond = cfg.condition()
+    task = res.task
     runs: list[dict[str, Any]] = []
-    for ep, k in zip(demo_eps, res.demo_strokes, strict=False):
+    strict = task.demonstration_strokes("strict", demo_eps)
+    for ep, k, ks in zip(demo_eps, res.demo_strokes, strict, strict=False):
+        v = judge(task, "pass", k, 0, res.refs["pass"])
         runs.append({"role": "demonstration", "method": "teleoperation", "label": str(ep.name), "seed": cfg.seed,
-                     "mop_length": float(ep.mop_length), "change": None,
-                     "meets_condition": not cond.failures(k, 0, res.reference), **k.as_dict()})
-    runs += [run_entry(p, "select", cfg.seed, cond, res.reference, epoch=e, round=r)
+                     "mop_length": float(ep.mop_length), "change": None, "meets_condition": v.meets,
+                     **k.as_dict(), "first_stroke_start": v.first_stroke,
+                     "strict": judge(task, "strict", ks, 0, res.refs["strict"]).as_dict()})
+    runs += [run_entry(p, "select", cfg.seed, task, res.refs, epoch=e, round=r)
              for r, e, p in [*res.earlier_selection_runs, *((len(res.dagger), e, p) for e, p in res.selection_runs)]]
     played = [p for pair in res.plays for p in pair] + res.il_plays
-    runs += [run_entry(p, "play", cfg.seed, cond, res.reference) for p in played]
-    doc = {"condition": {"min_strokes": cond.min_strokes, "tolerance": cond.tolerance, "contact": cond.contact,
-                         "reference_period": res.reference[0], "reference_length": res.reference[1]},
+    runs += [run_entry(p, "play", cfg.seed, task, res.refs) for p in played]
+    doc = {"task": task.header(), "condition": condition_doc(task, res.refs),
            "selected": res.selected, "model": model_folder(res), "dagger": res.dagger, "runs": runs}
     atomic_write_text(path, json.dumps(finite(doc), indent=2, allow_nan=False))
 

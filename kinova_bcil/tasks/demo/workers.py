@@ -25,6 +25,7 @@ from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.experiment import PlayReport, play_run
 from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.session import ControlSetup
+from kinova_bcil.tasks.spec import TaskSpec
 
 Emit = Callable[[str], None]
 Tick = Callable[[str, int, int], None]  # (what, done, total), for progress bars
@@ -83,8 +84,7 @@ class PlayJob:
     runs: list[PlayRun]
     setup: ControlSetup
     seed: int
-    duration: float  # s
-    window: tuple[float, float]  # the stroke phase (s), where the metrics are taken
+    task: TaskSpec  # its play_duration is each run's length, its stroke window where the metrics are taken
 
     def items(self) -> int:
         return len(self.runs)
@@ -132,17 +132,18 @@ def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
     from kinova_bcil.recording.writer import RecordingFile
 
     out: list[PlayReport] = []
+    duration, window = job.task.play_duration, job.task.stroke_window
     with contextlib.ExitStack() as stack:
         rec = stack.enter_context(RecordingFile(job.path)) if job.path is not None else None
         for run in job.runs:
             policy = _policy(run.checkpoint) if run.checkpoint is not None else None
             # the count of out-of-range inputs goes into the run's line and the report instead
             with _no_range_warnings():
-                pr = play_run(job.setup, run.mop_length, job.duration, predictor=policy, replay=run.replay,
-                              change=run.change, label=run.label, window=job.window,
-                              video=clip(job.path, run.label, job.window, run.change, job.duration),
+                pr = play_run(job.setup, run.mop_length, duration, predictor=policy, replay=run.replay,
+                              change=run.change, label=run.label, window=window,
+                              video=clip(job.path, run.label, window, run.change, duration),
                               force_channel=run.method != "il", record=rec, seed=job.seed, notes=run.label,
-                              kind="play")  # as bcil play records it: training leaves it out unless asked
+                              kind="play", task=job.task)  # kind: as bcil play records it, left out of training
             m, k = pr.metrics, pr.strokes
             clipped = f", input clipped on {pr.clipped} network steps" if policy is not None else ""
             every = f" (one every {k.interval_mean:.1f} s)" if k.count > 1 else ""
@@ -202,10 +203,10 @@ def where(shares: Sequence[Share], item: int) -> tuple[Path, int]:
     raise ValueError(f"item {item} was not recorded")
 
 
-def play_shares(shares: Sequence[Share], runs: Sequence[PlayRun], setup: ControlSetup, seed: int, duration: float,
-                window: tuple[float, float], emit: Emit) -> list[PlayReport]:
-    """Play `runs`, dealt over `shares`; the reports in the order of the runs."""
-    jobs = [PlayJob(s.path, [runs[i] for i in s.indices], setup, seed, duration, window) for s in shares]
+def play_shares(shares: Sequence[Share], runs: Sequence[PlayRun], setup: ControlSetup, seed: int, task: TaskSpec,
+                emit: Emit) -> list[PlayReport]:
+    """Play `runs` under the task spec, dealt over `shares`; the reports in the order of the runs."""
+    jobs = [PlayJob(s.path, [runs[i] for i in s.indices], setup, seed, task) for s in shares]
     return gather(shares, map_in_processes(play_job, jobs, emit, "runs"))
 
 
