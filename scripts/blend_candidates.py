@@ -29,9 +29,9 @@ def main() -> int:
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.demo.analysis import meets
     from kinova_bcil.tasks.demo.config import DemoConfig
-    from kinova_bcil.tasks.experiment import play_run, stroke_window
-    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
+    from kinova_bcil.tasks.experiment import play_run
     from kinova_bcil.tasks.session import ControlSetup
+    from kinova_bcil.tasks.spec import load_task, references
     from kinova_bcil.types import Vec6
 
     w = args.weight
@@ -55,9 +55,9 @@ def main() -> int:
     cal = load_yaml(args.report / "calibration.yaml", CalibrationConfig)
     setup = ControlSetup.demo(cal)
     cfg = DemoConfig(workers=1)
-    window = stroke_window(cfg.operator)
+    task = load_task()
     eps = [e for f in sorted(args.report.glob("demos*.h5")) for e in read_episodes(f)]
-    ref = reference_strokes([recorded_strokes(e.time, e.extras, window) for e in eps])
+    refs = references(task, eps, f"the demonstrations of {args.report}")
     short, long_ = cfg.play_lengths
     plan = [(f"select {n}", L, ch) for n, L, ch in cfg.selection_runs()] + [
         ("480 mm", short, None), ("530 mm", long_, None),
@@ -65,9 +65,9 @@ def main() -> int:
     for name, length, change in plan:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            pr = play_run(setup, length, cfg.operator.duration, predictor=Blend(), change=change, window=window)
+            pr = play_run(setup, length, task.play_duration, predictor=Blend(), change=change, task=task)
         s = pr.strokes
-        print(f"weight {w} {name}: meets {meets(pr, cfg.condition(), ref)}, {s.count} strokes, period "
+        print(f"weight {w} {name}: meets {meets(pr, task, refs)}, {s.count} strokes, period "
               f"{s.period_mean:.1f} s, length {s.length_mean:.3f} m, pad on desk {100 * s.contact_share:.1f}%, "
               f"{pr.metrics.excess_events} excess-force events, starts {[round(k.start, 1) for k in s.strokes]}",
               flush=True)

@@ -34,6 +34,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more recordings to train on (not reference)")
+    ap.add_argument("--task", type=Path, default=None, help="task spec YAML (default: data/task_mopping.yaml)")
     a = ap.parse_args()
 
     from kinova_bcil.config import CalibrationConfig, load_yaml
@@ -44,9 +45,9 @@ def main() -> int:
     from kinova_bcil.tasks.demo.config import DemoConfig
     from kinova_bcil.tasks.demo.pipeline import select
     from kinova_bcil.tasks.demo.workers import PlayRun, deal, play_shares
-    from kinova_bcil.tasks.experiment import PlayReport, stroke_window
-    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
+    from kinova_bcil.tasks.experiment import PlayReport
     from kinova_bcil.tasks.session import ControlSetup
+    from kinova_bcil.tasks.spec import load_task, references
 
     upd: dict[str, Any] = json.loads(a.updates)
     files = sorted(a.demos.glob("demos*.h5"))
@@ -73,28 +74,27 @@ def main() -> int:
     tfiles = [*files, *a.extra]
     train(load_episodes(tfiles), out / "model", cfg.model, cfg.data, tcfg, files=[str(f) for f in tfiles],
           data_fingerprint=fingerprint(tfiles), force=True, progress=say)
-    res = DemoResult(out)
-    window = stroke_window(cfg.operator)
+    task = load_task(a.task)
+    res = DemoResult(out, task=task)
     eps = [e for f in files for e in read_episodes(f)]
-    res.demo_strokes = [recorded_strokes(e.time, e.extras, window) for e in eps]
-    res.reference = reference_strokes(res.demo_strokes)
-    duration = cfg.operator.duration
-    chosen = select(out / "model", cfg, res, setup, duration, window, say)
+    res.demo_strokes = task.demonstration_strokes("pass", eps)
+    res.refs = references(task, eps, f"the demonstrations of {a.demos}")
+    chosen = select(out / "model", cfg, res, setup, say)
     short, long_ = cfg.play_lengths
     runs = [PlayRun(f"policy {n}", "policy", L, ch, checkpoint=chosen, condition=n) for n, L, ch in
             [("480 mm", short, None), ("530 mm", long_, None),
              ("480 -> 530 mm", short, (cfg.change_time, long_, cfg.change_ramp))]]
-    played = play_shares(deal(len(runs), [None]), runs, setup, a.seed, duration, window, lambda s: None)
-    cond = cfg.condition()
+    played = play_shares(deal(len(runs), [None]), runs, setup, a.seed, task, lambda s: None)
 
     def entry(p: PlayReport) -> dict[str, Any]:
         s = p.strokes
-        return {"label": p.label, "meets": bool(meets(p, cond, res.reference)), "strokes": s.count,
+        return {"label": p.label, "meets": bool(meets(p, task, res.refs)), "strokes": s.count,
                 "period": _num(s.period_mean), "length": _num(s.length_mean), "contact": _num(s.contact_share),
                 "first_contact": _num(s.first_contact), "starts": [round(k.start, 2) for k in s.strokes],
                 "excess": p.metrics.excess_events}
 
     result = {"name": a.name, "updates": upd, "seed": a.seed, "extra": [str(f) for f in a.extra],
+              "task": task.header(),
               "selected": res.selected,
               "selection": [{"epoch": c.epoch, "met": c.met, "strokes_mean": c.strokes_mean,
                              "contact_mean": c.contact_mean} for c in res.selection],

@@ -5,8 +5,9 @@
 
 EVALUATION is a `bcil evaluate --out` folder (its model_dagger<R>_seed<S>/ folders, the last round's), DEMO_FOLDER
 the `bcil demo` folder whose calibration and demonstrations it used. Every run lasts --run seconds and is scored
-three ways, each with the play condition as it is (4 strokes, period and length within 25%, pad down 90%):
-  - "now": its first play_duration seconds, in the demonstrations' stroke window (16-56 s), as bcil scores today;
+three ways, each with the play condition of the task spec's strict profile (4 strokes, period and length within
+25%, pad down 90%: the pass mark before task spec version 2, which took its figures from here):
+  - "now": its first strict play_duration seconds, in the strict stroke window (16-56 s), as bcil scored then;
   - "run": the whole run, in that window (a stroke that starts in the window may end after today's run);
   - "window": the whole run, in a window to --window-end (default: four strokes at the slowest tempo the period
     bound allows, 16 + 4 x 1.25 x the demonstrations' period).
@@ -37,24 +38,36 @@ def _score(job: tuple[Any, ...]) -> dict[str, Any]:
 
     from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.tasks.demo.workers import PlayJob, PlayRun, play_job
-    from kinova_bcil.tasks.metrics import PlayCondition, mopping_metrics, stroke_metrics
+    from kinova_bcil.tasks.metrics import mopping_metrics, stroke_metrics
     from kinova_bcil.tasks.session import ControlSetup
+    from kinova_bcil.tasks.spec import load_task
 
     demos, ck, seed, name, L, change, run_s, windows, now_s, ref = job
     torch.set_num_threads(1)  # one run a core
     setup = ControlSetup.demo(load_yaml(Path(demos) / "calibration.yaml", CalibrationConfig))
     run = PlayRun(f"policy {name}", "policy", L, change, checkpoint=Path(ck))
-    (pr,) = play_job(PlayJob(None, [run], setup, seed, run_s, windows["now"]), lambda _t: None)
+    task = load_task()
+    task = task.model_copy(update={"play_duration": run_s, "stroke_window": windows["now"]})
+    (pr,) = play_job(PlayJob(None, [run], setup, seed, task), lambda _t: None)
     tr, out = pr.trace, {"checkpoint": ck, "seed": seed, "condition": name, "completed": bool(pr.result.completed)}
     for key in SCORES:
         keep = tr.t < (now_s if key == "now" else run_s)
         args = (tr.t[keep], tr.pad_force[keep], tr.pad_xy[keep], windows[key])
         k, m = stroke_metrics(*args), mopping_metrics(*args)
-        why = PlayCondition().failures(k, m.excess_events, ref) + ([] if pr.result.completed else ["stopped"])
+        why = _condition().failures(k, m.excess_events, ref) + ([] if pr.result.completed else ["stopped"])
         out[key] = {"strokes": k.count, "period": k.period_mean, "length": k.length_mean,
                     "contact": float(np.nan_to_num(k.contact_share)), "excess": m.excess_events, "misses": why,
                     "starts": [round(s.start, 1) for s in k.strokes]}
     return out
+
+
+def _condition() -> Any:
+    """The strict profile's condition of the default task spec (its contact a fixed share)."""
+    from kinova_bcil.tasks.metrics import PlayCondition
+    from kinova_bcil.tasks.spec import load_task
+
+    p = load_task().strict
+    return PlayCondition(p.min_strokes, p.tolerance.period, p.tolerance.length, float(p.contact.share or 0.9))
 
 
 def main() -> int:
@@ -72,8 +85,8 @@ def main() -> int:
     from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.demo.analysis import Candidate
     from kinova_bcil.tasks.evaluate import EvaluateConfig, _conditions
-    from kinova_bcil.tasks.experiment import stroke_window
-    from kinova_bcil.tasks.metrics import PlayCondition, recorded_strokes, reference_strokes
+    from kinova_bcil.tasks.metrics import recorded_strokes, reference_strokes
+    from kinova_bcil.tasks.spec import load_task
 
     cfg = EvaluateConfig()
     d = cfg.demo
@@ -88,10 +101,10 @@ def main() -> int:
     if a.out.exists():
         print(f"{a.out} exists: give a new file", file=sys.stderr)
         return 1
-    win = stroke_window(d.operator)
-    now_s = d.play_duration or d.operator.duration
+    strict = load_task().strict
+    win, now_s = strict.stroke_window, strict.play_duration
     ref = reference_strokes([recorded_strokes(ep.time, ep.extras, win) for f in files for ep in read_episodes(f)])
-    end = a.window_end or win[0] + d.operator.n_strokes * (1 + PlayCondition().tolerance) * ref[0]
+    end = a.window_end or win[0] + strict.min_strokes * (1 + strict.tolerance.period) * ref[0]
     windows = {"now": win, "run": win, "window": (win[0], end)}
     if a.run < max(now_s, end):
         print(f"--run {a.run}: give at least {max(now_s, end):.1f} s", file=sys.stderr)

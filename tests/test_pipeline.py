@@ -99,6 +99,11 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
                                  "--record", str(log)])
     assert r.exit_code == 0, r.output
     assert "contact share of stroke time" in r.output
+    # the verdict under the default spec, against the demonstrations the model was trained on (3 s, no stroke)
+    assert "verdict under the task spec mopping version 2" in r.output
+    assert "misses: 0 of 4 strokes; a 2.0 s run, not 74 s" in r.output
+    assert f"demonstrations: the 2 demonstrations of the model's training files ({data})" in r.output
+    assert "no demonstration stroke to take a percentile of" in r.output
     with h5py.File(log, "r") as f:
         ep = f["episodes/ep_0000"]
         assert ep["time"].shape == (2000,)
@@ -106,6 +111,13 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
         assert length[0] == pytest.approx(0.48) and length[-1] == pytest.approx(0.53)  # the change happened
     r = CliRunner().invoke(cli, ["play", "--replay", str(data), "--episode", "1", "--duration", "2"])
     assert r.exit_code == 0, r.output
+    assert f"demonstrations: the 2 demonstrations of {data}" in r.output
+    # the training data gone: the verdict says so and takes the spec's fallback figures, labelled
+    data.rename(tmp_path / "elsewhere.h5")
+    r = CliRunner().invoke(cli, ["play", str(model), "--duration", "0.2"])
+    assert r.exit_code == 0, r.output
+    assert f"the model's training file {data} is not reachable; the task spec's fallback figures" in r.output
+    assert "at least 87.3 (the task spec's fallback for the 10th percentile)" in r.output
     bad = CliRunner().invoke(cli, ["play", str(model), "--change-length", "soon"])
     assert bad.exit_code != 0 and "T:L" in bad.output
     none = CliRunner().invoke(cli, ["play"])

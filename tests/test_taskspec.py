@@ -139,7 +139,8 @@ def test_the_reference_is_the_demonstrations_own() -> None:
     refs = references(spec, DEMOS, "five hand-made demonstrations")
     ref = refs["pass"]
     assert ref.period == pytest.approx(10.0, abs=0.01) and ref.interval == pytest.approx(10.0, abs=0.01)
-    assert ref.length == pytest.approx(0.2, abs=1e-3) and ref.first_stroke_range == pytest.approx((16.0, 16.0), abs=0.01)
+    assert ref.length == pytest.approx(0.2, abs=1e-3)
+    assert ref.first_stroke_range == pytest.approx((16.0, 16.0), abs=0.01)
     # contact shares 0.80, 0.85, 0.90, 0.95, 0.99: the 10th percentile lies 0.4 of the way from the 1st to the 2nd
     bound, how = ref.contact_bound(spec.contact)
     assert bound == pytest.approx(0.82, abs=1e-3) and how == "10th percentile of 5 demonstrations"
