@@ -17,12 +17,12 @@ stroke_smoothing: 0.2
 contact_force: 0.5
 safe_force: 60.0
 fallback:
-  source: "the quick demo's demonstrations (bcil demo --quick, seed 0), rounded"
-  period: 5.0
-  interval: 5.0
-  length: 0.12
-  contact: 0.8
-  first_stroke: [5.0, 7.0]
+  source: "the quick demo's 2 demonstrations (bcil demo --quick, seed 0)"
+  period: 6.34
+  interval: null  # one stroke each
+  length: 0.176
+  contact: 0.096
+  first_stroke: [5.4, 6.0]
 strict:
   play_duration: 13.0
   stroke_window: [6.0, 11.0]

@@ -27,6 +27,7 @@ def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path:
             assert sorted(x["seed"] for x in mine) == [0, 1]
             s = doc["summary"][m][name]
             assert s["met"] == sum(x["meets_condition"] for x in mine) and s["seeds"] == 2
+            assert s["met_strict"] == sum(x["strict"]["meets_condition"] for x in mine)
             k = [x["strokes"] for x in mine]  # the summary is the runs' own mean and range
             assert (s["strokes_mean"], s["strokes_min"], s["strokes_max"]) == (np.mean(k), min(k), max(k))
             first = [x["stroke_starts"][0] for x in mine if x["stroke_starts"]]  # null in JSON without a stroke
@@ -49,6 +50,10 @@ def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path:
     text = (out / "evaluate.md").read_text()
     assert sum(ln.startswith(("| 500 mm |", "| 480 -> 530 mm |", "| 530 -> 480 mm |")) for ln in text.splitlines()) == 9
     assert "meets the condition in" in r.output
+    # judged by the quick runs' task spec, which the summary and the report embed with its version
+    assert doc["task"]["version"] == "2-quick" and doc["condition"]["strict"]["contact"] == 0.9
+    assert f"judged by the task spec mopping version 2-quick ({doc['task']['fingerprint'][:12]}" in text
+    assert "## Task spec" in text and doc["task"]["fingerprint"] in text
     _resume_keeps_what_matches(out)
 
 

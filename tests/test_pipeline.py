@@ -176,6 +176,13 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
         assert e["meets_condition"] == (not e["misses"]) and e["strokes"] == len(e["stroke_periods"])
         assert ("| " + e["label"] + " | " + str(e["strokes"]) + " |") in text
     assert doc["condition"]["min_strokes"] == 1 and doc["condition"]["reference_period"] > 0
+    # judged by the quick runs' task spec, embedded with its version; every run by its strict profile beside it
+    assert doc["task"]["version"] == "2-quick" and doc["task"]["spec"]["play_duration"] == 13.0
+    assert f"judged by the task spec mopping version 2-quick ({doc['task']['fingerprint'][:12]}" in text
+    assert doc["condition"]["strict"]["contact"] == 0.9 and doc["condition"]["contact_rule"].startswith("10th")
+    for e in runs:
+        assert e["strict"]["meets_condition"] == (not e["strict"]["misses"]) and "first_stroke_start" in e
+    assert all(e["contact_bound"] == doc["condition"]["contact"] for e in plays)
     # the played checkpoint is one of the two snapshots, byte for byte, and the report says which and why
     assert "## Checkpoint selection" in text and "[4/5] play (selected.pt)" in r.output
     snaps = {e: (out / "model_dagger1" / f"epoch_{e:03d}.pt").read_bytes() for e in (1, 2)}

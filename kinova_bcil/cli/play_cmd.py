@@ -71,7 +71,8 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @mop_length_option
 @click.option("--change-length", "change", default=None,
               help="T:L[:RAMP], extend/shorten the mop to L m from t = T s over RAMP s (default 3)")
-@click.option("--duration", type=float, default=None, help="run length (s)  [default: the task spec's, 74 s]")
+@click.option("--duration", type=float, default=None,
+              help="run length (s)  [default: the task spec's play_duration, 74 s]")
 @click.option("--record", "record_file", type=click.Path(dir_okay=False), help="record the run (HDF5, appended)")
 @click.option("--backend", type=click.Choice(["fast", "torch", "onnx"]), default="fast", show_default=True,
               help="single-step inference path")

@@ -396,9 +396,11 @@ def describe(spec: TaskSpec, name: str, ref: Reference) -> str:
     tol = p.tolerance
     bound, how = ref.contact_bound(p.contact)
     what = [f"mean stroke period within {100 * tol.period:.0f}% of the demonstrations' ({ref.period:.2f} s)"]
-    if tol.interval is not None:
+    if tol.interval is not None and math.isfinite(ref.interval):
         what.append(f"the mean interval from one stroke's start to the next within {100 * tol.interval:.0f}% of "
                     f"theirs ({ref.interval:.2f} s)")
+    elif tol.interval is not None:
+        what.append("the interval not judged (the demonstrations make one stroke each)")
     what.append(f"the mean length within {100 * tol.length:.0f}% ({ref.length:.3f} m)")
     return (f"in a {p.play_duration:g} s run, at least {p.min_strokes} complete stroke(s) whose middle lies in "
             f"{p.stroke_window[0]:g}-{p.stroke_window[1]:g} s, " + ", ".join(what)
