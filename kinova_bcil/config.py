@@ -17,6 +17,7 @@ import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from kinova_bcil.errors import ConfigError
+from kinova_bcil.fileio import FileKind
 from kinova_bcil.types import N_JOINTS, Vec6
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
@@ -354,28 +355,89 @@ def validate(model: type[M_], data: Any, source: str = "<config>") -> M_:
         raise ConfigError(_format_error(source, e)) from None
 
 
+# a config is a few kB; parsing a file of tens of MB takes PyYAML tens of seconds before any field is checked
+MAX_CONFIG_BYTES = 2**20
+
+
+class DuplicateKeyError(yaml.YAMLError):
+    """A mapping names one key twice: YAML would keep the last silently, so a typo'd edit would never show."""
+
+    def __init__(self, key: Any, first: int, second: int) -> None:
+        super().__init__(f"key {key!r} given twice (lines {first} and {second})")
+        self.key, self.first, self.second = key, first, second
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """safe_load's loader, refusing a key given twice in one mapping (merge keys `<<` may still be overridden)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, int] = {}  # key -> line of its first appearance
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            line = key_node.start_mark.line + 1
+            try:
+                if key in seen:
+                    raise DuplicateKeyError(key, seen[key], line)
+                seen[key] = line
+            except TypeError:  # an unhashable key: the base constructor refuses it with its own message
+                continue
+        return super().construct_mapping(node, deep=deep)
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """YAML text to Python data as yaml.safe_load does, but a key given twice is refused; ConfigError naming
+    `source`, the line and (for a duplicate) the key."""
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: no Python object is ever built
+    except DuplicateKeyError as e:
+        key = " ".join(repr(e.key).split())
+        key = key if len(key) <= 60 else key[:57] + "..."
+        where = f"lines {e.first} and {e.second}" if e.first != e.second else f"line {e.first}"
+        raise ConfigError(f"{source}: key {key} given twice ({where}); keep one") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{source}: not valid YAML{where}") from None
+
+
 def load_yaml(path: Path | str, model: type[M_]) -> M_:
     """Load and validate a YAML file; every failure is a ConfigError naming the file."""
     p = Path(path)
     if p.exists() and not p.is_file():  # a folder, or a FIFO whose read would wait for a writer forever
         raise ConfigError(f"{p}: not a regular file")
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)  # never more: a file that grows while read is refused the same
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(
+                f"{p}: larger than {MAX_CONFIG_BYTES // 2**20} MiB; a config file is a few kB: is it the right file?"
+            )
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: cannot read: {e}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{where}") from None
-    return validate(model, data, str(p))
+    return validate(model, parse_yaml(text, str(p)), str(p))
 
 
 def dump_yaml(model: BaseModel) -> str:
     return yaml.safe_dump(model.model_dump(mode="json"), sort_keys=False)
+
+
+def yaml_kind(model: type[BaseModel], what: str) -> FileKind:
+    """The kind of a YAML file of `model` for fileio.check_output: a mapping whose keys are all fields of `model`
+    (an earlier run's file, edited or not, is of the kind; another config, a recording or a text is not)."""
+
+    def test(path: Path, head: bytes) -> bool:
+        try:
+            data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            return False
+        return isinstance(data, dict) and bool(data) and set(data) <= set(model.model_fields)
+
+    return FileKind(what, test)
 
 
 def save_yaml(model: BaseModel, path: Path | str) -> None:
@@ -394,6 +456,7 @@ def paper_gains() -> GainsConfig:
 
 
 def paper_calibration() -> CalibrationConfig:
+    """The paper's Table I (data/calibration_paper.yaml): the calibration to use before `bcil identify` made one."""
     return load_yaml(default_path("calibration_paper.yaml"), CalibrationConfig)
 
 
@@ -472,10 +535,10 @@ class TrainConfig(Model):
     device: Literal["auto", "cpu", "cuda"] = Field(default="auto", description="auto: cuda when available, else cpu")
     threads: int | None = Field(default=None, gt=0, description="CPU threads; None keeps torch's default (1)")
     precision: Literal["auto", "float32", "bf16"] = Field(
-        default="float32",
-        description="arithmetic of forward/backward: float32, or bf16 autocast (about 2x faster on CPUs with AMX; "
-        "weights and the optimiser stay float32), or auto: bf16 where a probe at start shows the device runs a bf16 "
-        "LSTM, else float32",
+        default="auto",
+        description="arithmetic of forward/backward: auto (bf16 where a probe at start shows the device runs a bf16 "
+        "LSTM, else float32), float32, or bf16 autocast (about 2x faster on CPUs with AMX; weights and the optimiser "
+        "stay float32)",
     )
     clip_grad: float | None = Field(
         default=None, gt=0, description="clip the gradient's global norm to this (1); None: no clipping"

@@ -34,8 +34,16 @@ class RecordingError(BcilError):
     """An HDF5 episode file cannot be written or read."""
 
 
+class RecordingWarning(UserWarning):
+    """Something in an episode file was skipped (a half-made episode): the rest is read, the user is told."""
+
+
 class LearningError(BcilError):
     """A data set or a checkpoint cannot be used."""
+
+
+class OutputError(BcilError):
+    """An output path a command must not write: one of its inputs, a file of another kind, a place with no disk."""
 
 
 def first_line(exc: BaseException) -> str:

@@ -102,7 +102,7 @@ def write_h5(path: Path, eps: list[Ep], drop: str | None = None) -> Path:
 
 SMALL = ModelConfig(hidden_size=32, num_layers=1)
 DCFG = DataConfig(window=50, stride=10, val_episodes=2)
-TCFG = TrainConfig(max_epochs=10, patience=5, lr=1e-2)
+TCFG = TrainConfig(max_epochs=10, patience=5, lr=1e-2, precision="float32")  # the numerics checked in float32
 
 
 @pytest.fixture(scope="module")
@@ -253,13 +253,13 @@ def test_training_is_repeatable_and_resume_continues_the_same_run(episodes: list
     tiny = ModelConfig(hidden_size=16, num_layers=1)
     eps = episodes[:4]
     dcfg = DataConfig(window=50, stride=25, val_episodes=1)
-    a = train(eps, tmp_path / "a", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2))
-    b = train(eps, tmp_path / "b", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2))
+    a = train(eps, tmp_path / "a", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2, precision="float32"))
+    b = train(eps, tmp_path / "b", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2, precision="float32"))
     assert [r["train_mse"] for r in a.history] == [r["train_mse"] for r in b.history]
     assert [r["val_mse"] for r in a.history] == [r["val_mse"] for r in b.history]
-    c = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=2, lr=1e-2))
+    c = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=2, lr=1e-2, precision="float32"))
     assert c.epochs_run == 2
-    c2 = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2), resume=True)
+    c2 = train(eps, tmp_path / "c", tiny, dcfg, TrainConfig(max_epochs=3, lr=1e-2, precision="float32"), resume=True)
     assert c2.epochs_run == 1
     assert [r["val_mse"] for r in c2.history] == [r["val_mse"] for r in a.history]
 
@@ -317,8 +317,8 @@ def test_checkpoint_of_another_schema_is_one_line(trained: tuple[Path, Any], tmp
         assert "\n" not in str(ei.value)
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(LearningError, match="not a readable checkpoint"):
-        load_checkpoint(junk)
+    with pytest.raises(LearningError, match=r"not a torch checkpoint \(not the zip archive torch.save writes\)"):
+        load_checkpoint(junk)  # the unpickler's words (weights only, invalid load key) would mislead
     with pytest.raises(LearningError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "missing")
 

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
 import signal
 import sys
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar, get_args, get_origin
 
 import click
+from pydantic import BaseModel
 
 from kinova_bcil.config import (
     MOP_LENGTH_RANGE,
@@ -27,6 +30,7 @@ from kinova_bcil.config import (
     paper_gains,
 )
 from kinova_bcil.errors import BcilError
+from kinova_bcil.fileio import DISK_FULL_ERRNOS
 from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.session import ControlSetup, format_faults
@@ -76,11 +80,35 @@ def unexpected_error_line(e: BaseException, command: str | None, stage: str | No
             "to report")
 
 
+@contextlib.contextmanager
+def cli_warnings(enabled: bool = True) -> Iterator[None]:
+    """Python warnings raised while a command runs, in the CLI's voice: `warning: <message>` on stderr, once per
+    distinct message, without the source path and line (they name the package's insides, not what the user gave).
+    The warning filters stay as they are (-W, PYTHONWARNINGS); `enabled` False leaves Python's own display."""
+    if not enabled:
+        yield
+        return
+    seen: set[str] = set()
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None,
+             line: str | None = None) -> None:
+        text = str(message).strip()
+        if text not in seen:
+            seen.add(text)
+            click.echo(f"warning: {text}", err=True)
+
+    with warnings.catch_warnings():  # restores showwarning on the way out, and forgets what was shown before
+        warnings.showwarning = show
+        yield
+
+
 class BcilGroup(click.Group):
     """Turns every project error into one line and a non-zero exit, any other exception into one line naming the
-    command and its stage (the traceback with --debug), and Ctrl-C into exit code 130."""
+    command and its stage (the traceback with --debug), Ctrl-C into exit code 130, and warnings into
+    `warning: ...` lines (cli_warnings; Python's own with --debug)."""
 
     def invoke(self, ctx: click.Context) -> Any:
+        ctx.with_resource(cli_warnings(enabled=not debug_enabled(ctx)))  # until the command's context closes
         try:
             return super().invoke(ctx)
         except BcilError as e:
@@ -94,6 +122,10 @@ class BcilGroup(click.Group):
         except Exception as e:
             if debug_enabled(ctx):
                 raise
+            if isinstance(e, OSError) and e.errno in DISK_FULL_ERRNOS:  # no layer caught it: still not "unexpected"
+                where = f"{e.filename}: " if e.filename else ""
+                raise click.ClickException(f"bcil {ctx.invoked_subcommand}: {where}{os.strerror(e.errno)}: free "
+                                           "some space, or write to another disk") from None
             stage = ctx.meta.get("bcil.stage")
             raise click.ClickException(unexpected_error_line(e, ctx.invoked_subcommand, stage)) from None
 
@@ -170,14 +202,14 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
 
     def deco(f: F) -> F:
         f = _sdk_options(f)
-        f = click.option(f"--{p}fd/--{p}no-fd", f"{k}fd", default=True, show_default=True,
+        f = field_option(f"--{p}fd/--{p}no-fd", f"{k}fd", model=TransportConfig, field="fd",
                          help="CAN FD frames (off: classic CAN, messages split in two frames)")(f)
-        f = click.option(f"--{p}bitrate", f"{k}bitrate", type=click.IntRange(1, 10_000_000), default=1_000_000,
-                         show_default=True, help="nominal bitrate (bit/s)")(f)
+        f = field_option(f"--{p}bitrate", f"{k}bitrate", model=TransportConfig, field="bitrate",
+                         type=click.IntRange(1, 10_000_000))(f)
         f = click.option(f"--{p}channel", f"{k}channel", default=default_channel, show_default=True,
                          help="interface channel (can0, PCAN_USBBUS1, the simulated arm's name, or a real Gen2's "
                          "serial for kinova-usb / kinova-api)")(f)
-        f = click.option(f"--{p}interface", f"{k}interface", default="kinova-sim", show_default=True,
+        f = field_option(f"--{p}interface", f"{k}interface", model=TransportConfig, field="interface",
                          help="kinova-sim (simulator), kinova-usb (a Gen2's actuators over the SDK's RS-485, 4 ms), "
                          "kinova-api (a Gen2's base, velocity API, 10 ms), or a python-can interface")(f)
         return f
@@ -187,6 +219,28 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
 
 LONGEST_RUN = 3600.0  # s: the longest teleop, record or play run one command takes
 SHORTEST_RUN = 0.01  # s: ten 1 ms cycles; below it a run (an episode) would hold no sample
+
+
+def field_option(*param_decls: str, model: type[BaseModel], field: str, as_text: Callable[[Any], str] | None = None,
+                 **attrs: Any) -> Callable[[F], F]:
+    """A click option mirroring `model`'s `field`: the field's default (shown in --help) and, unless `help` is given,
+    its description, so a command and the config it fills cannot drift apart. A Literal field is a click.Choice.
+
+    :param as_text: for an option the command parses itself (e.g. "LO:HI"): the field's default as that text
+    :param attrs: click.option's other arguments (type, metavar, multiple, ...); `default` is refused: it is the
+        field's
+    """
+    if "default" in attrs:
+        raise TypeError(f"field_option {param_decls}: the default is {model.__name__}.{field}'s, give none")
+    info = model.model_fields[field]
+    attrs["default"] = info.get_default(call_default_factory=True)
+    if as_text is not None:
+        attrs["default"] = as_text(attrs["default"])
+    attrs.setdefault("help", info.description)
+    attrs.setdefault("show_default", attrs["default"] is not None)
+    if "type" not in attrs and get_origin(info.annotation) is Literal:
+        attrs["type"] = click.Choice([str(a) for a in get_args(info.annotation)])
+    return click.option(*param_decls, **attrs)
 
 
 def check_number(value: float, option: str, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
@@ -265,6 +319,16 @@ def config_file_options(f: F) -> F:
     ]):
         f = opt(f)
     return f
+
+
+SEED_MAX = 2**32 - 1  # every seed (numpy's legacy one too) is a uint32; the recording stores it as int64
+
+
+def seed_option(help: str) -> Callable[[F], F]:
+    """--seed, range-checked before anything moves: a seed HDF5 cannot store would fail only at the episode's
+    write, after the arms ran."""
+    return click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True,
+                        help=f"{help} (0 to {SEED_MAX})")
 
 
 task_option = click.option("--task", "task_file", type=click.Path(dir_okay=False), default=None,
@@ -366,6 +430,30 @@ def viz_options(f: F) -> F:
                      help="simulator, lock-step: render the slave, mop and desk to this .mp4 (extra 'video') "
                      "or .gif at 30 fps")(f)
     return f
+
+
+OutputPaths = Sequence[tuple[str, str | os.PathLike[str] | None]]
+
+
+def config_inputs(gains_file: str | None, calibration_file: str | None, loop_file: str | None,
+                  arm_file: str | None) -> list[tuple[str, str | None]]:
+    """The config files of config_file_options as inputs for fileio.check_output: no output may be written there."""
+    return [("the --gains file", gains_file), ("the --calibration file", calibration_file),
+            ("the --loop file", loop_file), ("the --arm file", arm_file)]
+
+
+def check_viz_outputs(video: Path | None, view_save: Path | None, inputs: OutputPaths,
+                      others: OutputPaths = ()) -> None:
+    """--video and --view-save checked as every output is (fileio.check_output), before the run: neither one of
+    its `inputs`, nor a file of another kind (no --force: a run's side files never replace one), nor one of its
+    `others` outputs ((option, path) pairs)."""
+    from kinova_bcil.fileio import GIF, MP4, RRD, check_output, check_outputs_differ
+
+    check_outputs_differ([*others, ("--video", video), ("--view-save", view_save)])
+    if video is not None and video.suffix.lower() in (".mp4", ".gif"):  # another suffix: video.check_target says
+        check_output(video, GIF if video.suffix.lower() == ".gif" else MP4, "--video", inputs)
+    if view_save is not None:
+        check_output(view_save, RRD, "--view-save", inputs)
 
 
 def live_view(view: bool, view_save: Path | None, period: float) -> Any:

@@ -6,15 +6,26 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import ProgressBars, bcil_errors, set_stage, stop_arms_on_signals, task_option
+from kinova_bcil.cli.common import (
+    ProgressBars,
+    bcil_errors,
+    seed_option,
+    set_stage,
+    stop_arms_on_signals,
+    task_option,
+)
 from kinova_bcil.errors import ConfigError
+
+# the names `bcil demo` writes, and so replaces, in its report folder
+DEMO_FILES = ("calibration.yaml", "demos*.h5", "dagger*.h5", "play*.h5", "model", "model_*", "report.md",
+              "observations.json", "metrics.json", "fig_*.png", "clip_*.gif")
 
 
 @click.command("demo")
 @click.option("--out", default="report", show_default=True, type=click.Path(file_okay=False),
-              help="report folder (its demo files are replaced)")
+              help="report folder: a new or empty one, or one an earlier demo wrote (whose demo files are replaced)")
 @click.option("--quick", is_flag=True, help="a small version (seconds, tiny model) for tests and a first look")
-@click.option("--seed", type=int, default=0, show_default=True)
+@seed_option("seed of the simulated operators, the split, init and batch order")
 @click.option("--epochs", type=click.IntRange(1, 100_000), default=None,
               help="override the number of training epochs (selection candidates past it are dropped)")
 @click.option("--demos", "n_demos", type=click.IntRange(2, 1000), default=None,
@@ -28,7 +39,7 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
     from pydantic import ValidationError
 
     from kinova_bcil.config import describe_validation
-    from kinova_bcil.fileio import prepare_folder
+    from kinova_bcil.fileio import claim_folder, json_keys
     from kinova_bcil.tasks.demo import DemoConfig, run_demo
     from kinova_bcil.tasks.spec import load_task
 
@@ -46,11 +57,11 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
     except ValidationError as e:
         raise ConfigError(f"demo: {describe_validation(e)}") from None
     task = load_task(task_file, quick=quick)
-    task.check_demonstrations(cfg.operator.duration)  # before the folder is touched
-    try:  # before anything runs: a report that cannot be written is not started
-        prepare_folder(Path(out))
-    except OSError as e:
-        raise ConfigError(f"--out: {e}") from None
+    task.check_demo(cfg.operator.duration, cfg.change_time)  # before the folder is touched
+    # before anything runs: a report that cannot be written, or would replace files the demo did not write, is not
+    # started (a report folder from before the mark is known by its metrics.json)
+    claim_folder(Path(out), "demo", DEMO_FILES,
+                 made_by=lambda p: json_keys(p / "metrics.json", ("condition", "selected", "runs")))
     ctx = click.get_current_context()
     bars = ProgressBars()
 

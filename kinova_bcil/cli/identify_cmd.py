@@ -17,11 +17,12 @@ from kinova_bcil.cli.common import (
     load_calibration,
     load_loop,
     make_transport,
+    seed_option,
     stop_arms_on_signals,
     table,
     transport_options,
 )
-from kinova_bcil.errors import BcilError, ConfigError
+from kinova_bcil.errors import BcilError, ConfigError, OutputError
 from kinova_bcil.types import N_JOINTS
 
 DEFAULT_NOISE = 0.05  # Nm: simulated torque-sensor noise, on unless asked otherwise
@@ -49,7 +50,7 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--speed-fraction", type=float, default=0.8, show_default=True,
               help="peak excitation speed as a fraction of the speed limit (1)")
 @click.option("--out", "out_file", type=click.Path(dir_okay=False), required=True, help="calibration YAML to write")
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated sensor noise")
+@seed_option("seed of the simulated sensor noise")
 @click.option("--noise", type=float, default=DEFAULT_NOISE, show_default=True,
               help="simulated torque-sensor noise std (Nm); kinova-sim only")
 @click.option("--cutoff", type=float, default=50.0, show_default=True,
@@ -61,11 +62,13 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--loop", "loop_file", type=click.Path(dir_okay=False), help="loop timing YAML")
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no progress bar")
+@click.option("--force", is_flag=True, help="replace an existing file at --out that is not a calibration YAML")
 @bcil_errors
 @stop_arms_on_signals
 def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, duration: float,
              speed_fraction: float, out_file: str, seed: int, noise: float, cutoff: float, realtime: bool,
-             calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool) -> None:
+             calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool,
+             force: bool = False) -> None:
     """Identify each joint's inertia J, viscous and Coulomb friction and gravity from an excitation run.
 
     Each selected joint in turn follows a smooth multi-sine velocity trajectory from the current pose while the
@@ -74,13 +77,16 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     """
     from kinova_bcil.calibration.excitation import ExcitationSpec
     from kinova_bcil.calibration.session import identify_gravity, identify_run, run_excitation, to_calibration
-    from kinova_bcil.config import describe_validation, save_yaml
-    from kinova_bcil.fileio import check_writable
+    from kinova_bcil.config import CalibrationConfig, describe_validation, save_yaml, yaml_kind
+    from kinova_bcil.fileio import check_output
 
     out = Path(out_file)
+    # before the arm moves: a run that cannot be saved, or would be saved over an input, is not started
     try:
-        check_writable(out)  # before the arm moves: a run that cannot be saved is not started
-    except OSError as e:
+        check_output(out, yaml_kind(CalibrationConfig, "a calibration YAML"), "--out",
+                     [("the --calibration it starts from", calibration_file), ("the --loop file", loop_file),
+                      ("the --arm file", arm_file)], force)
+    except OutputError as e:
         raise click.ClickException(f"cannot write the calibration: {e}") from None
     ids = parse_joints(joints)
     arm = load_arm(arm_file)

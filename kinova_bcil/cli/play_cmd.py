@@ -15,8 +15,10 @@ from kinova_bcil.cli.common import (
     check_duration,
     check_mop_length,
     check_number,
+    check_viz_outputs,
     close_view,
     config_file_options,
+    config_inputs,
     is_sim,
     live_view,
     make_transport,
@@ -31,8 +33,7 @@ from kinova_bcil.cli.common import (
     viz_options,
 )
 from kinova_bcil.config import MOP_LENGTH_RANGE
-from kinova_bcil.errors import RecordingError
-from kinova_bcil.fileio import check_writable
+from kinova_bcil.fileio import HDF5, check_output
 from kinova_bcil.tasks.spec import PROFILES
 
 if TYPE_CHECKING:
@@ -94,6 +95,7 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     played open loop through the same controller (the motion-copying baseline). The run ends with its verdict
     under the task spec, against the demonstrations the model was trained on (or those of the --replay file)."""
     from kinova_bcil.tasks.experiment import play_run, replay_arrays
+    from kinova_bcil.tasks.mopping import check_change_time
     from kinova_bcil.tasks.spec import load_task
     from kinova_bcil.tasks.video import checked_spec
 
@@ -105,14 +107,21 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     task = load_task(task_file)
     if duration is None:
         duration = task.play_duration
+    if ch is not None:
+        try:
+            check_change_time(ch[0], duration)
+        except ValueError as e:
+            raise click.BadParameter(f"'{change}': {e}; give a T below --duration", param_hint="--change-length"
+                                     ) from None
     check_number(blend_in, "--blend-in", 0.0, LONGEST_RUN, "s")
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
+    read = None if model is None else Path(model) / "best.pt" if Path(model).is_dir() else model
+    inputs = [("the checkpoint it plays", read), ("the --replay file", replay_file),
+              *config_inputs(gains_file, calibration_file, loop_file, arm_file)]
+    check_viz_outputs(video, view_save, inputs, [("--record", record_file)])
     spec = checked_spec(video, realtime, is_sim(slave_interface))
     if record_file:
-        try:
-            check_writable(Path(record_file))
-        except OSError as e:
-            raise RecordingError(str(e)) from None
+        check_output(record_file, HDF5, "--record", inputs)
         if Path(record_file).exists():
             from kinova_bcil.recording.reader import verify_file
 

@@ -15,12 +15,16 @@ from kinova_bcil.cli.common import (
     check_duration,
     check_mop_length,
     check_two_arms,
+    check_viz_outputs,
     close_view,
     config_file_options,
+    config_inputs,
+    field_option,
     is_sim,
     live_view,
     make_transport,
     realtime_option,
+    seed_option,
     setup_from,
     stop_arms_on_signals,
     table,
@@ -28,7 +32,13 @@ from kinova_bcil.cli.common import (
     viz_options,
 )
 from kinova_bcil.errors import BcilError, RecordingError
-from kinova_bcil.fileio import check_writable
+from kinova_bcil.fileio import HDF5, check_output
+from kinova_bcil.tasks.demo.config import DemoConfig
+
+
+def _range_text(r: tuple[float, float] | None) -> str:
+    """A (LO, HI) pair as --reach-gap / --slave-push take it; None (none at all) as 0."""
+    return "0" if r is None else f"{r[0]:g}:{r[1]:g}"
 
 
 @click.command("record")
@@ -41,11 +51,11 @@ from kinova_bcil.fileio import check_writable
 @click.option("--duration", type=float, default=None, help="episode length (s); default: the operator's script")
 @click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
 @realtime_option
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operators")
-@click.option("--reach-gap", default="0.005:0.04", show_default=True,
+@seed_option("seed of the simulated operators")
+@field_option("--reach-gap", model=DemoConfig, field="posture_clearance", as_text=_range_text,
               help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
               "or LO:HI drawn per episode; it then presses down until it feels the desk, as the policy must")
-@click.option("--slave-push", default="12:1", show_default=True,
+@field_option("--slave-push", model=DemoConfig, field="slave_push", as_text=_range_text,
               help="simulator: a random push on the slave's grasp point during each episode, STD:TIME (N per axis, "
               "correlation time s), or 0 for none. The operator then pulls a slave pushed off its path back, "
               "which the demonstrations must show for a policy to recover in play")
@@ -81,12 +91,11 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     from kinova_bcil.tasks.video import VideoRecorder, checked_spec, phase_text, recording_video
 
-    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     # every check that can fail happens before an arm moves
-    try:
-        check_writable(path)
-    except OSError as e:
-        raise RecordingError(str(e)) from None
+    inputs = config_inputs(gains_file, calibration_file, loop_file, arm_file)
+    check_output(path, HDF5, "--out", inputs)
+    check_viz_outputs(video, view_save, inputs, [("--out", path)])
+    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     if path.exists():
         if not resume:
             raise RecordingError(f"{path}: file exists; pass --resume to append episodes, or choose another --out")

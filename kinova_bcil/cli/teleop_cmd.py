@@ -13,12 +13,15 @@ from kinova_bcil.cli.common import (
     check_duration,
     check_mop_length,
     check_two_arms,
+    check_viz_outputs,
     close_view,
     common_run_options,
+    config_inputs,
     is_sim,
     live_view,
     make_transport,
     print_summary,
+    seed_option,
     setup_from,
     stop_arms_on_signals,
     transport_options,
@@ -32,7 +35,7 @@ from kinova_bcil.tasks.operator import OperatorConfig
 @transport_options("master", default_channel="master")
 @transport_options("slave", default_channel="slave")
 @common_run_options
-@click.option("--seed", type=int, default=0, show_default=True, help="seed of the simulated operator")
+@seed_option("seed of the simulated operator")
 @viz_options
 @bcil_errors
 @stop_arms_on_signals
@@ -54,6 +57,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     check_duration(duration)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     setup.gravity = host_gravity(slave_channel, mop_length, master_channel, setup.calibration)
+    check_viz_outputs(video, view_save, config_inputs(gains_file, calibration_file, loop_file, arm_file))
     spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)

@@ -275,7 +275,7 @@ def run_evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None = None, ray_
     from kinova_bcil.tasks.spec import load_task
 
     spec = task or load_task()
-    spec.check_demonstrations(cfg.demo.operator.duration)
+    spec.check_demo(cfg.demo.operator.duration, cfg.demo.change_time)
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
         raise BcilError(f"unknown method(s) {bad}: choose from {list(METHODS)}")

@@ -184,18 +184,26 @@ class TaskSpec(Profile):
         return [recorded_strokes(ep.time, ep.extras, w, hysteresis=self.stroke_hysteresis,
                                  contact_force=self.contact_force, smooth=self.stroke_smoothing) for ep in episodes]
 
-    def check_demonstrations(self, script: float) -> None:
-        """Refuse a spec whose demonstrations are not the ones about to be recorded (ConfigError, one line).
+    def check_demo(self, script: float, change_time: float) -> None:
+        """Refuse a spec that does not fit the demo about to run (ConfigError, one line): its demonstrations are
+        not the ones to be recorded, or the demo's length change would come at or after its play runs' end.
 
         :param script: the demonstrator's nominal script length (s), OperatorConfig.duration
+        :param change_time: when the mop changes length in the demo's change runs (s), DemoConfig.change_time
         """
         from kinova_bcil.errors import ConfigError
+        from kinova_bcil.tasks.mopping import check_change_time
 
+        where = self.source or "task spec"
         if abs(script - self.demonstration_duration) > 1e-6:
             raise ConfigError(
-                f"{self.source or 'task spec'}: field 'demonstration_duration': {self.demonstration_duration:g} s, but "
-                f"the demonstrator's script lasts {script:g} s: give a task spec for these demonstrations (--task; "
+                f"{where}: field 'demonstration_duration': {self.demonstration_duration:g} s, but the "
+                f"demonstrator's script lasts {script:g} s: give a task spec for these demonstrations (--task; "
                 f"--quick runs take data/{QUICK_TASK})")
+        try:
+            check_change_time(change_time, self.play_duration)
+        except ValueError as e:
+            raise ConfigError(f"{where}: field 'play_duration': the demo's {e}") from None
 
 
 def load_task(path: Path | str | None = None, quick: bool = False) -> TaskSpec:

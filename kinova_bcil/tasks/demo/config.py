@@ -93,7 +93,9 @@ class DemoConfig(BaseModel):
         "mop lengths, with operators drawn from seed + 100 x round"
     )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
-    change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
+    change_time: float = Field(
+        default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s); before the end of the task "
+        "spec's play run (TaskSpec.check_demo)")
     change_ramp: float = Field(
         default=3.0, ge=0, description="how long the telescopic handle takes to extend, as a person does it (s)"
     )
