@@ -102,6 +102,11 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
                                  "--record", str(log)])
     assert r.exit_code == 0, r.output
     assert "contact share of stroke time" in r.output
+    # the verdict under the default spec, against the demonstrations the model was trained on (3 s, no stroke)
+    assert "verdict under the task spec mopping version 2" in r.output
+    assert "misses: 0 of 4 strokes; a 2.0 s run, not 74 s" in r.output
+    assert f"demonstrations: the 2 demonstrations of the model's training files ({data})" in r.output
+    assert "no demonstration stroke to take a percentile of" in r.output
     with h5py.File(log, "r") as f:
         ep = f["episodes/ep_0000"]
         assert ep["time"].shape == (2000,)
@@ -109,6 +114,13 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
         assert length[0] == pytest.approx(0.48) and length[-1] == pytest.approx(0.53)  # the change happened
     r = CliRunner().invoke(cli, ["play", "--replay", str(data), "--episode", "1", "--duration", "2"])
     assert r.exit_code == 0, r.output
+    assert f"demonstrations: the 2 demonstrations of {data}" in r.output
+    # the training data gone: the verdict says so and takes the spec's fallback figures, labelled
+    data.rename(tmp_path / "elsewhere.h5")
+    r = CliRunner().invoke(cli, ["play", str(model), "--duration", "0.2"])
+    assert r.exit_code == 0, r.output
+    assert f"the model's training file {data} is not reachable; the task spec's fallback figures" in r.output
+    assert "at least 87.3 (the task spec's fallback for the 10th percentile)" in r.output
     bad = CliRunner().invoke(cli, ["play", str(model), "--change-length", "soon"])
     assert bad.exit_code != 0 and "T:L" in bad.output
     none = CliRunner().invoke(cli, ["play"])
@@ -168,6 +180,13 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
         assert e["meets_condition"] == (not e["misses"]) and e["strokes"] == len(e["stroke_periods"])
         assert ("| " + e["label"] + " | " + str(e["strokes"]) + " |") in text
     assert doc["condition"]["min_strokes"] == 1 and doc["condition"]["reference_period"] > 0
+    # judged by the quick runs' task spec, embedded with its version; every run by its strict profile beside it
+    assert doc["task"]["version"] == "2-quick" and doc["task"]["spec"]["play_duration"] == 13.0
+    assert f"judged by the task spec mopping version 2-quick ({doc['task']['fingerprint'][:12]}" in text
+    assert doc["condition"]["strict"]["contact"] == 0.9 and doc["condition"]["contact_rule"].startswith("10th")
+    for e in runs:
+        assert e["strict"]["meets_condition"] == (not e["strict"]["misses"]) and "first_stroke_start" in e
+    assert all(e["contact_bound"] == doc["condition"]["contact"] for e in plays)
     # the played checkpoint is one of the two snapshots, byte for byte, and the report says which and why
     assert "## Checkpoint selection" in text and "[4/5] play (selected.pt)" in r.output
     snaps = {e: (out / "model_dagger1" / f"epoch_{e:03d}.pt").read_bytes() for e in (1, 2)}

@@ -206,7 +206,7 @@ def test_an_oversized_config_is_refused_at_once(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("change", "duration"), [
     ("1e9:0.53", ["--duration", "0.5"]),
     ("0.5:0.53", ["--duration", "0.5"]),  # at the very end: no sample has t >= 0.5
-    ("60:0.53", []),  # the default --duration, 60 s
+    ("74:0.53", []),  # the default --duration, the task spec's play_duration, 74 s
 ])
 def test_play_refuses_a_change_at_or_after_the_end(clean: Path, tmp_path: Path, change: str,
                                                    duration: list[str]) -> None:
@@ -231,19 +231,22 @@ def test_a_change_inside_the_run_happens(tmp_path: Path) -> None:
 
 
 def test_demo_and_play_run_refuse_a_change_after_the_end() -> None:
-    from pydantic import ValidationError
-
     from kinova_bcil.config import paper_calibration
     from kinova_bcil.errors import ConfigError
     from kinova_bcil.tasks.demo import DemoConfig
     from kinova_bcil.tasks.experiment import play_run
     from kinova_bcil.tasks.session import ControlSetup
+    from kinova_bcil.tasks.spec import TaskSpec, load_task
 
-    assert DemoConfig().change_time < DemoConfig().play_run_length  # the shipped sizes change inside the run
-    with pytest.raises(ValidationError, match="at or after the run's end at 30 s"):
-        DemoConfig(play_duration=30)  # change_time 36 s
-    with pytest.raises(ValidationError, match="at or after the run's end at 13 s"):
-        DemoConfig.quick().model_validate({**DemoConfig.quick().model_dump(), "change_time": 13.0})  # the script
+    d, spec = DemoConfig(), load_task()
+    assert d.change_time < spec.play_duration  # the shipped sizes change inside the run
+    spec.check_demo(d.operator.duration, d.change_time)
+    short = TaskSpec.model_validate({**spec.model_dump(), "play_duration": 30.0, "stroke_window": (16.0, 29.0)})
+    with pytest.raises(ConfigError, match="at or after the run's end at 30 s"):
+        short.check_demo(d.operator.duration, d.change_time)  # change_time 36 s
+    quick = DemoConfig.quick()
+    with pytest.raises(ConfigError, match="at or after the run's end at 13 s"):  # the quick spec's run
+        load_task(quick=True).check_demo(quick.operator.duration, 13.0)
     with pytest.raises(ConfigError, match="at or after the run's end"):
         play_run(ControlSetup.demo(paper_calibration()), 0.48, 1.0, replay=(np.zeros((1, 6)),) * 3,
                  change=(1.0, 0.53, 3.0))

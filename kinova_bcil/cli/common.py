@@ -318,6 +318,8 @@ def seed_option(help: str) -> Callable[[F], F]:
                         help=f"{help} (0 to {SEED_MAX})")
 
 
+task_option = click.option("--task", "task_file", type=click.Path(dir_okay=False), default=None,
+                           help="task spec YAML: the pass mark runs are judged by (default: data/task_mopping.yaml)")
 mop_length_option = click.option("--mop-length", type=float, default=0.48, show_default=True,
                                  help="simulated mop length, grasp point to pad (m)")
 _RT_META = "bcil.rt"

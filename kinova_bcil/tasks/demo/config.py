@@ -1,13 +1,14 @@
-"""The demo's sizes: `DemoConfig`, the paper's experiment by default and a small version for the tests."""
+"""The demo's sizes: `DemoConfig`, the paper's experiment by default and a small version for the tests.
+
+What a run must do to pass, and how long it lasts, is not here: it is the task spec's (tasks.spec, --task)."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.tasks.cycles import ShareSchedule
-from kinova_bcil.tasks.metrics import PlayCondition
-from kinova_bcil.tasks.mopping import MOP_RANGE, check_change_time, demo_operators, spread_lengths
+from kinova_bcil.tasks.mopping import MOP_RANGE, demo_operators, spread_lengths
 from kinova_bcil.tasks.operator import OperatorConfig
 
 
@@ -64,16 +65,6 @@ class DemoConfig(BaseModel):
         description="one more selection run whose mop changes between these lengths (m) at change_time, as the "
         "reported change does, but between other lengths; None: no such run",
     )
-    select_contact: float = Field(
-        default=0.9, ge=0, le=1,
-        description="share of stroke time with the pad on the desk that a run must reach (the play condition) (1)",
-    )
-    stroke_tolerance: float = Field(
-        default=0.25, gt=0,
-        description="the play condition: a run's mean stroke period and length within this share of the "
-        "demonstrations' (1); it also needs operator.n_strokes complete strokes in the stroke window, since "
-        "contact alone rewards a policy that presses and barely moves (docs/demo.md)",
-    )
     conventional_il: bool = Field(
         default=True,
         description="train and play the paper's second baseline: the same network trained on the slave's "
@@ -102,26 +93,16 @@ class DemoConfig(BaseModel):
         "mop lengths, with operators drawn from seed + 100 x round"
     )
     play_lengths: tuple[float, float] = Field(default=(0.48, 0.53), description="the paper's two lengths (m)")
-    change_time: float = Field(default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s)")
+    change_time: float = Field(
+        default=36.0, ge=0, description="when the mop changes 480 -> 530 mm in play (s); before the end of the task "
+        "spec's play run (TaskSpec.check_demo)")
     change_ramp: float = Field(
         default=3.0, ge=0, description="how long the telescopic handle takes to extend, as a person does it (s)"
     )
-    play_duration: float | None = Field(default=None, description="play run length (s); None: the operator's script")
     workers: int = Field(
         default=2, ge=1, le=8,
         description="simulator processes for the record and play stages: lock-step episodes are independent (1)",
     )
-
-    @model_validator(mode="after")
-    def _change_within_play(self) -> DemoConfig:
-        # change_time applies to the play runs, which last play_duration or, when None, the operator's script
-        check_change_time(self.change_time, self.play_run_length)
-        return self
-
-    @property
-    def play_run_length(self) -> float:
-        """Length of each play and selection run (s): play_duration, or the operator's script when None."""
-        return self.play_duration or self.operator.duration
 
     def demonstrations(self, seed_offset: int = 0, n: int | None = None) -> tuple[list[float], list[OperatorConfig]]:
         """The mop length (m) and the operator of each of n demonstrations (None: n_demos), spread over demo_lengths
@@ -137,10 +118,6 @@ class DemoConfig(BaseModel):
     def dagger_schedule(self) -> ShareSchedule:
         """The policy's share of the slave's reference over a DAgger recording."""
         return ShareSchedule(self.dagger_share, self.dagger_reach_share, self.operator.approach_time)
-
-    def condition(self) -> PlayCondition:
-        """The play condition the selection runs and the reported runs are judged by."""
-        return PlayCondition(self.operator.n_strokes, self.stroke_tolerance, self.select_contact)
 
     def selection_runs(self) -> list[tuple[str, float, tuple[float, ...] | None]]:
         """The selection plan: (name, mop length m, change or None) of each closed-loop run a candidate plays."""
