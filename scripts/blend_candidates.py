@@ -5,7 +5,8 @@
 Both networks step on the same slave response; the master response handed to the slave's law is
 weight * A + (1 - weight) * B (angles, velocities and torques alike). With A an absolute-target policy and B an
 offset-target one this asks whether B's cadence and A's anchoring combine (docs/findings.md, "Targets:
-absolute, offsets, and a blend"). REPORT is the `bcil demo` folder whose calibration and demonstrations the condition is taken from.
+absolute, offsets, and a blend"). REPORT is the `bcil demo` folder whose calibration and demonstrations the
+condition is taken from.
 """
 
 from __future__ import annotations

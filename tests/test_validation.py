@@ -309,5 +309,6 @@ def test_weights_that_do_not_fit_the_model_are_one_line(checkpoint: Path, tmp_pa
     for args in _uses(holed):
         refused(*run(*args), "fc.bias is missing", "extra.weight is not in the model",
                 "1 missing, 1 not in the model")
-    code, out = run("play", str(checkpoint), "--duration", "0.1")  # the unedited checkpoint plays
+    # the unedited checkpoint loads (its untrained weights may well drive play out of range: export loads it whole)
+    code, out = run("export", str(checkpoint), "--onnx", str(tmp_path / "good.onnx"))
     assert code == 0, out
