@@ -7,8 +7,8 @@ REPORT is a `bcil demo --out REPORT` folder (its calibration.yaml and demos_*.h5
 DataConfig ("data") and TrainConfig ("train"). The candidate trains into DIR/NAME/model, its epochs 20-24 play the
 demo's six selection runs, the chosen one plays 480 mm, 530 mm and 480 -> 530 mm, and DIR/NAME/result.json holds
 every run's strokes (docs/findings.md, "Targets: absolute, offsets, and a blend"). --extra adds recordings to the
-training set only (DAgger's, from scripts/dagger.py); the demonstrations alone give the reference strokes. With --threads 1 two
-candidates share 2 cores without slowing each other's oneDNN threads (pin each with `taskset -c N`).
+training set only (DAgger's, from scripts/dagger.py); the demonstrations alone give the reference strokes. With
+--threads 1 two candidates share 2 cores without slowing each other's oneDNN threads (pin each with `taskset -c N`).
 """
 
 from __future__ import annotations
