@@ -135,7 +135,7 @@ def test_an_episode_with_no_samples_is_incomplete_not_a_duplicate(good: Path, tm
             f[f"episodes/{name}"].attrs["n_samples"] = 0
     assert [i.completed for i in list_episodes(p)] == [False, False]
     code, out = invoke("train", str(p), "--out", str(tmp_path / "m"))
-    assert code != 0 and "no completed episodes" in out and "same samples" not in out, out
+    assert code != 0 and "that are completed" in out and "same samples" not in out, out
 
 
 def test_an_episodes_group_linked_to_another_file_is_refused(good: Path, tmp_path: Path) -> None:

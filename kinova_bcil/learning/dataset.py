@@ -233,6 +233,6 @@ def load_episodes(paths: Sequence[Path | str], include_play: bool = False) -> li
             out.append(ep)
     if not out:
         left = f" ({skipped} play run(s) left out; --include-play takes them)" if skipped else ""
-        raise LearningError(f"no completed episodes in {', '.join(str(p) for p in paths)}{left}; `bcil inspect` "
-                            "lists what each file holds (an episode cut short, or with no samples, is incomplete)")
+        raise LearningError(f"no episodes in {', '.join(str(p) for p in paths)}{left} that are completed; `bcil "
+                            "inspect` lists what each file holds (an episode cut short, or with no samples, is not)")
     return out
