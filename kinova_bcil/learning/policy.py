@@ -31,7 +31,8 @@ import torch
 from kinova_bcil.errors import LearningError
 from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.normalize import MinMaxNormalizer
-from kinova_bcil.learning.trainer import Checkpoint, load_checkpoint, mkldnn
+from kinova_bcil.learning.precision import mkldnn
+from kinova_bcil.learning.trainer import Checkpoint, load_checkpoint
 
 Backend = Literal["torch", "fast", "onnx"]
 F32 = npt.NDArray[np.float32]
