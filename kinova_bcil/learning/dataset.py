@@ -84,6 +84,18 @@ class WindowSet:
         rows = self.bounds[which, 0][:, None] + np.arange(length)[None, :]
         return self.x[rows], self.y[rows]
 
+    def series_batches(self, order: IntArray, batch_size: int) -> list[tuple[IntArray, int]]:
+        """Batches of whole series in `order` (for stateful training and evaluation): (series indices, common
+        length in whole windows); a batch whose shortest series is under one window is left out."""
+        assert self.bounds is not None
+        out = []
+        for i in range(0, len(order), batch_size):
+            idx = order[i : i + batch_size]
+            n_win = int(self.bounds[idx, 1].min()) // self.window
+            if n_win > 0:
+                out.append((idx, n_win * self.window))
+        return out
+
     def __len__(self) -> int:
         return int(self.starts.shape[0])
 

@@ -16,8 +16,8 @@ from torch import nn
 
 from kinova_bcil.errors import LearningError, first_line
 from kinova_bcil.fileio import atomic_path
+from kinova_bcil.learning.checkpoint import SCHEMA, SCHEMA_VERSION, load_checkpoint
 from kinova_bcil.learning.model import BcilLSTM
-from kinova_bcil.learning.trainer import SCHEMA, SCHEMA_VERSION, load_checkpoint
 
 OPSET = 17
 

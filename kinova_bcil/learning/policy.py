@@ -29,10 +29,10 @@ import numpy.typing as npt
 import torch
 
 from kinova_bcil.errors import LearningError
+from kinova_bcil.learning.checkpoint import Checkpoint, load_checkpoint
 from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.normalize import MinMaxNormalizer
 from kinova_bcil.learning.precision import mkldnn
-from kinova_bcil.learning.trainer import Checkpoint, load_checkpoint
 
 Backend = Literal["torch", "fast", "onnx"]
 F32 = npt.NDArray[np.float32]
