@@ -264,6 +264,53 @@ def test_training_is_repeatable_and_resume_continues_the_same_run(episodes: list
     assert [r["val_mse"] for r in c2.history] == [r["val_mse"] for r in a.history]
 
 
+def test_a_trainer_alone_writes_nothing_and_learns_what_train_does(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A Trainer without callbacks leaves no file, and ends with the very weights train() saves in last.pt; a
+    callback sees each hook in order: the start, per epoch its start, batch 0 (drawn) to n, its end; the end."""
+    from kinova_bcil.learning.training import Callback, RunConfig, Trainer
+
+    tiny, dcfg = ModelConfig(hidden_size=8, num_layers=1), DataConfig(window=20, stride=10, val_episodes=1)
+    tcfg = TrainConfig(max_epochs=2, lr=1e-2, batch_size=30, precision="float32")
+    eps = synthetic_episodes(3, 2.0)
+    res = train(eps, tmp_path / "m", tiny, dcfg, tcfg)
+
+    class Record(Callback):
+        def __init__(self) -> None:
+            self.seen: list[tuple[Any, ...]] = []
+
+        def on_train_start(self, trainer: Trainer) -> None:
+            self.seen.append(("start", trainer.epoch))
+
+        def on_epoch_start(self, trainer: Trainer) -> None:
+            self.seen.append(("epoch", trainer.epoch))
+
+        def on_batch(self, trainer: Trainer, done: int, total: int) -> None:
+            self.seen.append(("batch", done, total))
+
+        def on_epoch_end(self, trainer: Trainer, row: dict[str, float], improved: bool) -> None:
+            self.seen.append(("end", row["epoch"], row is trainer.history[-1]))
+
+        def on_train_end(self, trainer: Trainer) -> None:
+            self.seen.append(("done", trainer.epoch))
+
+    empty = tmp_path / "cwd"
+    empty.mkdir()
+    monkeypatch.chdir(empty)
+    data = prepare(eps, dcfg)
+    rec = Record()
+    t = Trainer(RunConfig(tiny, dcfg, tcfg, torch.device("cpu"), "float32"), data, callbacks=[rec])
+    t.fit()
+    assert list(empty.iterdir()) == []
+    n = -(-len(data.train) // tcfg.batch_size)  # windows in batches of 30, the last one short
+    per_epoch = [("batch", i, n) for i in range(n + 1)]
+    assert rec.seen == [("start", 0), ("epoch", 1), *per_epoch, ("end", 1, True), ("epoch", 2), *per_epoch,
+                        ("end", 2, True), ("done", 2)]
+    last = load_checkpoint(tmp_path / "m" / "last.pt").model.state_dict()
+    assert all(torch.equal(v, last[k]) for k, v in t.model.state_dict().items())
+    assert [r["val_mse"] for r in t.history] == [r["val_mse"] for r in res.history]
+
+
 @pytest.mark.skipif(bf16_unavailable("cpu") is not None,
                     reason=f"oneDNN cannot run a bf16 LSTM on this CPU: {bf16_unavailable('cpu')}")
 def test_bf16_training_is_repeatable(episodes: list[Ep], tmp_path: Path) -> None:

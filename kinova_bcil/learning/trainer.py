@@ -1,5 +1,6 @@
 """The training phase's entry, train(): the data, the checkpoint to resume and the precision checked before anything
-is created, then the model folder taken (folder.py) and a Trainer (training.py) run in it.
+is created, then the model folder taken (folder.py) and a Trainer (training.py) run in it with the callbacks
+that write the checkpoints, metrics.csv and TensorBoard's scalars and say the progress (callbacks.py).
 
 What was defined here and moved to a module of its own is still importable from here (__all__).
 """
@@ -7,7 +8,7 @@ What was defined here and moved to a module of its own is still importable from 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,7 +16,17 @@ import torch
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.errors import LearningError
+from kinova_bcil.learning.callbacks import (
+    METRICS_FIELDS,
+    Checkpoints,
+    MetricsCSV,
+    Progress,
+    ProgressReport,
+    TensorBoard,
+    Ticker,
+)
 from kinova_bcil.learning.checkpoint import (
+    LEGACY_TORCH_MAGIC,
     SCHEMA,
     SCHEMA_VERSION,
     Checkpoint,
@@ -30,21 +41,26 @@ from kinova_bcil.learning.evaluation import channel_rms, describe_rms, evaluate
 from kinova_bcil.learning.folder import (
     OWN_FILES,
     OWN_PATTERNS,
+    REPLACED,
+    STAGING,
     holds_model,
     model_folder,
     model_folder_error,
     occupied_error,
 )
 from kinova_bcil.learning.precision import bf16_unavailable, mkldnn, pick_device, precision_line, resolve_precision
-from kinova_bcil.learning.training import METRICS_FIELDS, Diverged, RunConfig, Trainer
+from kinova_bcil.learning.training import Callback, Diverged, RunConfig, Trainer
 from kinova_bcil.learning.training import _noisy as _noisy  # tests/test_learning.py imports it from here
 
 __all__ = [
+    "LEGACY_TORCH_MAGIC",
     "METRICS_FIELDS",
     "OWN_FILES",
     "OWN_PATTERNS",
+    "REPLACED",
     "SCHEMA",
     "SCHEMA_VERSION",
+    "STAGING",
     "Checkpoint",
     "Progress",
     "Ticker",
@@ -80,11 +96,6 @@ class TrainResult:
     # validation episodes
     val_rms: list[float] | None = None
     precision: str = "float32"  # the arithmetic that ran: "float32" or "bf16"
-
-
-Progress = Callable[[str], None]
-# tick(what, done, total): "epochs" once an epoch, "batches" once a batch (0 at an epoch's start), for progress bars
-Ticker = Callable[[str, int, int], None]
 
 
 def train(
@@ -151,22 +162,22 @@ def train(
             f"data have {data.train.x.shape[1]} inputs / {data.train.y.shape[1]} outputs, "
             f"model expects {mcfg.input_size} / {mcfg.output_size}"
         )
-    if not shard.writer:  # the other ranks compute, but write and say nothing
-        say, tick = (lambda _s: None), None
     run = RunConfig(model=mcfg, data=dcfg, train=tcfg, device=device, precision=precision, files=tuple(files),
                     data_fingerprint=data_fingerprint, shard=shard)
     with model_folder(out, resume, force) if shard.writer else contextlib.nullcontext(out) as where:
-        res = _run(run, data, prev, where, say, tick or (lambda _w, _d, _t: None),
-                   replacing=out if where != out else None)
+        # the other ranks compute, but write and say nothing
+        callbacks: list[Callback] = [Checkpoints(where), MetricsCSV(where), TensorBoard(where),
+                                     ProgressReport(say, tick or (lambda _w, _d, _t: None))] if shard.writer else []
+        res = _run(run, data, prev, where, callbacks, say, replacing=out if where != out else None)
     res.out_dir = out  # where the model is now, also when it was trained beside the one it replaced
     return res
 
 
-def _run(run: RunConfig, data: Prepared, prev: Checkpoint | None, out: Path, say: Progress, tick: Ticker,
-         replacing: Path | None) -> TrainResult:
+def _run(run: RunConfig, data: Prepared, prev: Checkpoint | None, out: Path, callbacks: Sequence[Callback],
+         say: Progress, replacing: Path | None) -> TrainResult:
     """The epochs, writing into `out`; `replacing`: the model folder whose model a complete run replaces (--force),
     which an incomplete one leaves as it was."""
-    trainer = Trainer(run, data, prev, out, say, tick)
+    trainer = Trainer(run, data, prev, callbacks)
     try:
         trainer.fit()
     except Diverged as e:

@@ -1,5 +1,6 @@
 """One training run (Sec. III-B): Adam on the MSE of the normalised master response, mini-batches of 100 series,
-validation every epoch on held-out episodes, early stopping on the validation MSE.
+validation every epoch on held-out episodes, early stopping on the validation MSE. What a run writes and says is
+its callbacks' (callbacks.py), so that the Trainer itself touches no file.
 
 Repeatable: the weights are initialised from torch.manual_seed(seed) and epoch e shuffles with
 numpy.random.default_rng((seed, e)), so a resumed run draws the same batches as an uninterrupted one; the optional
@@ -8,27 +9,23 @@ input noise (TrainConfig.input_noise) is drawn from the same generator.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig
 from kinova_bcil.errors import LearningError
-from kinova_bcil.fileio import atomic_write_text
-from kinova_bcil.learning.checkpoint import Checkpoint, save_checkpoint
+from kinova_bcil.learning.checkpoint import Checkpoint
 from kinova_bcil.learning.dataset import Prepared
 from kinova_bcil.learning.distributed import Shard
 from kinova_bcil.learning.evaluation import evaluate
 from kinova_bcil.learning.model import BcilLSTM, State
-from kinova_bcil.learning.precision import mkldnn, precision_line
+from kinova_bcil.learning.precision import mkldnn
 
 # (inputs, targets, whether the LSTM state starts from zero), on the device: (B, T, 18) each
 Batch = tuple[torch.Tensor, torch.Tensor, bool]
@@ -70,11 +67,32 @@ def _noisy(x: np.ndarray, tcfg: TrainConfig, rng: np.random.Generator) -> np.nda
     return x + rng.normal(0.0, 1.0, x.shape) * std
 
 
-def _estimate(per_batch: float, measured: int, per_epoch: int, epochs: int) -> str:
-    """The wall time of `epochs` epochs of `per_epoch` batches at `per_batch` seconds (over `measured` batches)."""
-    total = per_batch * per_epoch * epochs
-    return (f"estimate: {total / 60:.1f} min for {epochs} epoch(s) of {per_epoch} batches at {per_batch:.2f} s a "
-            f"batch (measured over {measured}; validation adds a little; early stopping may end it sooner)")
+class TrainedEpoch(NamedTuple):
+    """What train_epoch() returns."""
+
+    mse: float  # the mean training loss over the epoch's batches, all ranks together
+    windows: int  # windows (or series) the epoch's batches held
+    seconds: float  # its wall time, from before its batches were drawn
+
+
+class Callback:
+    """What a run does besides learning (write, log, report): Trainer.fit calls each hook of its callbacks in their
+    order. The defaults do nothing."""
+
+    def on_train_start(self, trainer: Trainer) -> None:
+        """Before the first epoch (also when none is left to run)."""
+
+    def on_epoch_start(self, trainer: Trainer) -> None:
+        """An epoch, trainer.epoch, begins; its batches are not drawn yet."""
+
+    def on_batch(self, trainer: Trainer, done: int, total: int) -> None:
+        """`done` of the epoch's `total` batches are done (0: they are drawn)."""
+
+    def on_epoch_end(self, trainer: Trainer, row: dict[str, float], improved: bool) -> None:
+        """An epoch is done and `row` its line of trainer.history; `improved`: its validation MSE is a new best."""
+
+    def on_train_end(self, trainer: Trainer) -> None:
+        """The epochs are over, without an error."""
 
 
 class Trainer:
@@ -85,9 +103,9 @@ class Trainer:
     optimiser state and history.
     """
 
-    def __init__(self, run: RunConfig, data: Prepared, prev: Checkpoint | None, out: Path,
-                 say: Callable[[str], None], tick: Callable[[str, int, int], None]) -> None:
-        self.run, self.data, self.out, self.say, self.tick = run, data, out, say, tick
+    def __init__(self, run: RunConfig, data: Prepared, prev: Checkpoint | None = None,
+                 callbacks: Sequence[Callback] = ()) -> None:
+        self.run, self.data, self.callbacks = run, data, list(callbacks)
         torch.manual_seed(run.train.seed)
         self.model = BcilLSTM(run.model).to(run.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=run.train.lr)
@@ -107,10 +125,9 @@ class Trainer:
             self.start_epoch, self.best_val, self.bad = prev.epoch, prev.best_val, prev.bad_epochs
             self.history = list(prev.history)
             self.best_epoch = int(min(self.history, key=lambda r: r["val_mse"])["epoch"]) if self.history else 0
-        self.epoch = self.start_epoch  # the last epoch done
+        self.epoch = self.start_epoch  # the epoch under way, or between epochs the last one done
         self.stopped = self.bad >= run.train.patience
         self._loss = torch.nn.MSELoss()
-        self._estimate_pending, self._t_first, self._t0 = True, 0.0, 0.0
 
     @property
     def stopped_early(self) -> bool:
@@ -170,22 +187,24 @@ class Trainer:
                 chunks.append((dev(_noisy(x, tcfg, rng)), dev(y), True))
         return chunks
 
-    def train_epoch(self) -> tuple[float, int]:
-        """One epoch (the next, `epoch` + 1) of optimiser steps: its mean training loss over the batches (all ranks
-        together) and the number of windows it saw."""
+    def train_epoch(self) -> TrainedEpoch:
+        """One epoch (the next: `epoch` + 1) of optimiser steps over its batches."""
         self.epoch += 1
         tcfg, shard, device = self.run.train, self.run.shard, self.run.device
         self.model.train()
         if tcfg.lr_schedule == "cosine":
             for group in self.opt.param_groups:
                 group["lr"] = self.lr(self.epoch)
-        self._t0 = time.perf_counter()
+        t0 = time.perf_counter()
+        for cb in self.callbacks:
+            cb.on_epoch_start(self)
         chunks = self.batches(self.epoch)
         state: State | None = None
         # the epoch's loss is summed on the device: one host sync an epoch, not one a batch
         total = torch.zeros((), device=device)
         n_windows = 0
-        self._batch_done(0, len(chunks))
+        for cb in self.callbacks:
+            cb.on_batch(self, 0, len(chunks))
         for n_batches, (xb, yb, first) in enumerate(chunks, 1):
             if first:
                 state = None
@@ -205,12 +224,14 @@ class Trainer:
                 state = (new_state[0].detach().float(), new_state[1].detach().float())
             total += loss.detach()
             n_windows += xb.shape[0]
-            self._batch_done(n_batches, len(chunks))
+            for cb in self.callbacks:
+                cb.on_batch(self, n_batches, len(chunks))
         if shard.active:  # the batch's loss is the sum of the ranks' weighted shares
             import torch.distributed as dist
 
             dist.all_reduce(total)
-        return float(total) / max(len(chunks), 1), n_windows
+        seconds = time.perf_counter() - t0
+        return TrainedEpoch(float(total) / max(len(chunks), 1), n_windows, seconds)
 
     def validate(self) -> float | None:
         """The validation MSE of the network as it is, or None without validation episodes."""
@@ -223,21 +244,13 @@ class Trainer:
 
         :raises Diverged: an epoch's training or validation loss, or a weight, is not finite
         """
-        tcfg, dcfg, device = self.run.train, self.run.data, self.run.device
-        data = self.data
-        self.say(
-            f"{len(data.train_names)} training / {len(data.val_names)} validation episodes; "
-            f"{len(data.train)} training windows of {dcfg.window} steps from {data.train.n_series} series; "
-            f"device {device}; {precision_line(tcfg.precision, self.run.precision, device)}"
-        )
-        if self.resumed:
-            self.say(f"resuming after epoch {self.start_epoch} (best validation MSE {self.best_val:.3g})")
-        tb = _tensorboard(self.out) if self.run.shard.writer else None
+        tcfg = self.run.train
+        for cb in self.callbacks:
+            cb.on_train_start(self)
         with mkldnn(True):  # oneDNN's LSTM kernels are the fast ones for batched training on CPU
             while self.epoch < tcfg.max_epochs and not self.stopped:
-                train_mse, n_windows = self.train_epoch()
+                train_mse, n_windows, seconds = self.train_epoch()
                 epoch = self.epoch
-                seconds = time.perf_counter() - self._t0
                 if not math.isfinite(train_mse):
                     raise Diverged(epoch, "training loss", train_mse)
                 # Without validation episodes the stopping rule falls back to the training loss.
@@ -261,56 +274,8 @@ class Trainer:
                     "series_per_s": n_windows / seconds if seconds > 0 else 0.0,
                 }
                 self.history.append(row)
-                if self.run.shard.writer:
-                    if improved:
-                        save_checkpoint(self.out / "best.pt", self.checkpoint(), self.opt)
-                    save_checkpoint(self.out / "last.pt", self.checkpoint(), self.opt)
-                    if epoch in tcfg.snapshot_epochs:
-                        save_checkpoint(self.out / f"epoch_{epoch:03d}.pt", self.checkpoint())
-                    _write_metrics(self.out / "metrics.csv", self.history)
-                if tb is not None:
-                    tb.add_scalar("mse/train", train_mse, epoch)
-                    tb.add_scalar("mse/val", val_mse, epoch)
-                self.say(
-                    f"epoch {epoch}/{tcfg.max_epochs}  train {train_mse:.4g}  val {val_mse:.4g}"
-                    f"{'  *' if improved else ''}  {row['series_per_s']:.0f} series/s"
-                )
                 self.stopped = self.bad >= tcfg.patience
-                self.tick("epochs", epoch, tcfg.max_epochs)
-        if tb is not None:
-            tb.close()
-        if self.stopped_early:
-            self.say(f"stopped early: {tcfg.patience} epochs without a better validation MSE")
-
-    def _batch_done(self, done: int, total: int) -> None:
-        self.tick("batches", done, total)
-        if self._estimate_pending and done > 0:  # the first batch sets oneDNN's kernels up: time the next three
-            self._t_first = time.perf_counter() if done == 1 else self._t_first
-            if done == min(4, total):
-                self._estimate_pending = False
-                measured = max(done - 1, 1)
-                per = (time.perf_counter() - (self._t_first if done > 1 else self._t0)) / measured
-                self.say(_estimate(per, measured, total, self.run.train.max_epochs - self.epoch + 1))
-
-
-METRICS_FIELDS = ["epoch", "train_mse", "val_mse", "best_val_mse", "lr", "seconds", "series_per_s"]
-
-
-def _write_metrics(path: Path, history: list[dict[str, float]]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=METRICS_FIELDS, lineterminator="\n")
-    w.writeheader()
-    for row in history:
-        w.writerow({k: row.get(k, "") for k in METRICS_FIELDS})
-    try:
-        atomic_write_text(path, buf.getvalue())
-    except OSError as e:  # a full disk, as for the checkpoints
-        raise LearningError(f"cannot write {path}: {e.strerror or e}") from None
-
-
-def _tensorboard(out_dir: Path) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except Exception:  # tensorboard is optional; the CSV always exists
-        return None
-    return SummaryWriter(log_dir=str(out_dir / "tb"))
+                for cb in self.callbacks:
+                    cb.on_epoch_end(self, row, improved)
+        for cb in self.callbacks:
+            cb.on_train_end(self)
