@@ -2,7 +2,7 @@
 
     torchrun --standalone --nproc_per_node=N $(which bcil) train ...
 
-Every rank reads the same data and draws the same batches (the seeded order of trainer.py); each takes its shard
+Every rank reads the same data and draws the same batches (the seeded order of training.py); each takes its shard
 of every batch's series, its loss weighted by its share of the batch, so that DDP's mean of the ranks' gradients
 is the gradient of the whole batch's MSE: one epoch equals single-process training on the same global batch, up
 to float rounding. Rank 0 alone writes the model folder and prints. Without torchrun (no WORLD_SIZE), nothing
