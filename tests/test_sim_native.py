@@ -1,4 +1,5 @@
-"""The simulator's compiled reply frames (drivers/sim/_frames.c) against the pure-Python path they replace."""
+"""The simulator's compiled part (drivers/sim/_native.c) against the pure-Python paths it replaces: the reply
+frames, the target commands and the actuators' position loop (one interface, `position_loop.PositionLoop`)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.sim import native
+from kinova_bcil.drivers.sim.position_loop import python_loop
 
 ADDRESSES = [(a, P.HOST) for a in P.JOINTS]
 SCALES = (180.0 / math.pi, 180.0 / math.pi, 1.0)
@@ -72,12 +74,14 @@ def test_without_a_compiler_the_python_path_serves(monkeypatch: pytest.MonkeyPat
                                                                        zip(cols, SCALES, strict=True)), 1.0)
     assert all(g.equals(w, timestamp_delta=None) for g, w in zip(frames(1.0, *cols), ref, strict=True))
     assert not list(tmp_path.iterdir())  # nothing half-built left behind
+    assert native.position_loop() is python_loop
 
 
 def test_the_switch_turns_the_compiled_path_off(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("KINOVA_BCIL_NATIVE", "0")
     assert not native.enabled()
     assert type(native.value_frames(P.Command.ALL_VALUES_1, ADDRESSES, SCALES)).__name__ == "function"
+    assert native.position_loop() is python_loop
 
 
 def _capture(channel: str) -> list[tuple[int, bytes, float]]:
@@ -114,9 +118,8 @@ def _run_arm(native_loop: bool, ff: bool) -> tuple[list[bytes], list[int]]:
     from kinova_bcil.drivers.sim.config import SimConfig
 
     arm = SimArm(SimConfig(tool="mop", gravity_feedforward=ff))
-    if not native_loop:
-        arm._native_loop = None
-    assert (arm._native_loop is not None) == native_loop
+    arm._loop = native.position_loop(native=native_loop)
+    assert (arm._loop is not python_loop) == native_loop
     arm.set_mode("position")
     targets = arm.position_targets
     start = list(targets)
@@ -140,6 +143,71 @@ def test_the_compiled_position_loop_is_the_python_loop_to_the_bit(ff: bool) -> N
     assert sum(sat_ref) > 0  # the saturation branch ran
     assert sat == sat_ref
     assert got == want
+
+
+def _loop_args(seed: int) -> list[object]:
+    """Arguments of one position-loop tick: strided (6,) views as the arm's MjData buffers are, torque limits low
+    enough that some joints saturate each way, with and without the gravity feedforward."""
+    rng = np.random.default_rng(seed)
+
+    def col(scale: float) -> np.ndarray:
+        return (rng.standard_normal(12) * scale)[::2]
+
+    q, dq = col(1.0), col(0.5)
+    pc = q + col(0.3)
+    return [q, dq, col(5.0) if seed % 2 else None, pc.tolist(), (pc + col(0.003)).tolist(),
+            col(2.0).tolist(), rng.uniform(10, 100, 6).tolist(), rng.uniform(1, 10, 6).tolist(),
+            rng.uniform(0, 0.5, 6).tolist(), rng.uniform(5, 60, 6).tolist(), rng.uniform(0, 0.3, 6).tolist(),
+            1000.0, 100.0, np.arange(6, dtype=np.int64), np.full(6, np.nan), np.zeros(12)[::2], np.zeros(6)]
+
+
+def _outputs(args: list[object]) -> list[bytes]:
+    """What a tick writes: prev, integral, saturations, drive, ctrl, friction, as bytes (bit for bit)."""
+    return [np.asarray(args[i]).tobytes() for i in (4, 5, 13, 14, 15, 16)]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_python_position_loop_is_the_loop_the_docstring_states(seed: int) -> None:
+    args = _loop_args(seed)
+    q, dq, g, pc, prev, integ, kp, kd, kit, tl, fc, inv_t, inv_vc = (np.array(a, dtype=np.float64) if a is not
+                                                                     None else np.zeros(6) for a in args[:13])
+    sat0 = np.array(args[13])
+    python_loop(*args)  # type: ignore[arg-type]
+    e = pc - q
+    u = kd * ((pc - prev) * inv_t - dq) + kp * e + integ + g
+    over = np.abs(u) > tl
+    np.testing.assert_allclose(args[14], np.clip(u, -tl, tl), rtol=1e-12)
+    np.testing.assert_array_equal(args[14], args[15])  # ctrl carries the drive torque
+    np.testing.assert_array_equal(args[13], sat0 + over)
+    # the integral does not wind further into a saturation
+    np.testing.assert_allclose(args[5], integ + kit * np.where(over & ((e > 0) == (u > 0)), 0.0, e), rtol=1e-12)
+    np.testing.assert_allclose(args[16], -fc * np.tanh(dq * inv_vc), rtol=1e-12)
+    assert args[4] == pc.tolist()
+
+
+@needs_compiler
+@pytest.mark.parametrize("seed", range(6))
+def test_both_position_loops_write_the_same_bits(seed: int) -> None:
+    compiled = native.position_loop(native=True)
+    assert compiled is not python_loop
+    got, want = _loop_args(seed), _loop_args(seed)
+    compiled(*got)  # type: ignore[arg-type]
+    python_loop(*want)  # type: ignore[arg-type]
+    assert _outputs(got) == _outputs(want)
+    assert isinstance(got[5], list) and all(type(x) is float for x in got[5])
+
+
+def test_the_loops_saturate_both_ways_in_these_cases() -> None:
+    """The cases above reach both saturations and the unsaturated branch (or they would prove little)."""
+    seen = set()
+    for seed in range(6):
+        args = _loop_args(seed)
+        sat0 = np.array(args[13])
+        python_loop(*args)  # type: ignore[arg-type]
+        hit = np.array(args[13]) > sat0
+        u = np.asarray(args[14])
+        seen |= {"up" if x > 0 else "down" for x in u[hit]} | ({"free"} if not hit.all() else set())
+    assert seen == {"up", "down", "free"}
 
 
 @needs_compiler

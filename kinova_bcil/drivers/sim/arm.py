@@ -129,7 +129,7 @@ class SimArm:
         self._ki_t: list[float] = (self._ki * self._tick_period).tolist()
         self._fc_l: list[float] = self._fc.tolist()
         self._drive = np.zeros(N_JOINTS)
-        self._native_loop = native.position_loop()  # the compiled position loop, or None for the Python one
+        self._loop = native.position_loop()  # the compiled position loop, else the Python one
         self._drive_sum = np.zeros(N_JOINTS)
         self._tau_raw = np.zeros(N_JOINTS)
         self._bias = np.zeros(m.nv)
@@ -389,41 +389,12 @@ class SimArm:
         self._apply(u_out, friction)
 
     def _position_loop(self) -> None:
-        """One tick of the six actuators' PID position loops (plain floats, as the velocity servo), then the
-        physics. u = Kd (d target/dt - dtheta) + Kp e + Ki integral(e) + gravity feedforward, saturated at the
-        torque limit; the integral does not wind further into a saturation. The compiled loop (`native`), where
-        there is one, does the same arithmetic to the bit."""
-        fast = self._native_loop
-        if fast is not None:
-            fast(self._qpos, self._qvel, self._g if self._ff else None, self._pos_cmd, self._pos_prev,
-                 self._pos_integral, self._kp_pos_l, self._kv_l, self._ki_pos_t, self._tlim_l, self._fc_l,
-                 self._inv_tick, self._inv_vc, self.saturations, self._drive, self._ctrl, self._qfrc)
-            self._advance()
-            return
-        q_l, dq = self._qpos.tolist(), self._qvel.tolist()
-        g = self._g.tolist() if self._ff else _ZEROS
-        pcs, prev, integ = self._pos_cmd, self._pos_prev, self._pos_integral
-        kp, kd, kit, tl = self._kp_pos_l, self._kv_l, self._ki_pos_t, self._tlim_l
-        inv_t = self._inv_tick
-        fc, inv_vc, tanh = self._fc_l, self._inv_vc, math.tanh
-        u_out = [0.0] * N_JOINTS
-        friction = [0.0] * N_JOINTS
-        for j in range(N_JOINTS):
-            pc = pcs[j]
-            e = pc - q_l[j]
-            v = dq[j]
-            u = kd[j] * ((pc - prev[j]) * inv_t - v) + kp[j] * e + integ[j] + g[j]
-            prev[j] = pc
-            lim = tl[j]
-            if u > lim or u < -lim:
-                self.saturations[j] += 1
-                if (e > 0.0) == (u > 0.0):
-                    e = 0.0
-                u = lim if u > 0.0 else -lim
-            integ[j] += kit[j] * e
-            u_out[j] = u
-            friction[j] = -fc[j] * tanh(v * inv_vc)
-        self._apply(u_out, friction)
+        """One tick of the six actuators' PID position loops (`position_loop.PositionLoop`: the compiled loop or
+        the Python one, the same arithmetic to the bit), then the physics."""
+        self._loop(self._qpos, self._qvel, self._g if self._ff else None, self._pos_cmd, self._pos_prev,
+                   self._pos_integral, self._kp_pos_l, self._kv_l, self._ki_pos_t, self._tlim_l, self._fc_l,
+                   self._inv_tick, self._inv_vc, self.saturations, self._drive, self._ctrl, self._qfrc)
+        self._advance()
 
     def _apply(self, u_out: list[float], friction: list[float]) -> None:
         """Hold the drive torques and friction over the tick and advance the physics by it."""

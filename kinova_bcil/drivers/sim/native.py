@@ -1,11 +1,13 @@
-"""The simulator's optional compiled part: the actuators' value replies built in C (`_native.c`).
+"""The simulator's optional compiled part (`_native.c`): the actuators' value replies, their target commands and
+their position loop built in C.
 
 On first use the source is compiled with the machine's C compiler ($CC, cc, gcc or clang) and CPython's headers
 into a cache folder ($KINOVA_BCIL_CACHE, else $XDG_CACHE_HOME/kinova-bcil, else ~/.cache/kinova-bcil), under a
 name that carries the source's hash and the interpreter's ABI tag, so a changed source or another Python builds
-anew. Without a compiler, without the headers, on a failed build or with KINOVA_BCIL_NATIVE=0, `value_frames`
-gives the pure-Python path (`protocol.fast_frames`), which builds the same frames to the bit (the tests run
-both). Nothing is compiled at install time: an install never needs a compiler.
+anew. Without a compiler, without the headers, on a failed build or with KINOVA_BCIL_NATIVE=0, each loader gives
+the pure-Python path, which does the same to the bit (the tests run both): `value_frames` builds the frames with
+`protocol.fast_frames`, `position_loop` is `position_loop.python_loop`, `target_taker` leaves the frames to the
+bus. Nothing is compiled at install time: an install never needs a compiler.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 import can
 
 from kinova_bcil.drivers import protocol as P
+from kinova_bcil.drivers.sim.position_loop import PositionLoop, python_loop
 
 SOURCE = Path(__file__).with_name("_native.c")
 _MODULE = "_native"
@@ -115,14 +118,15 @@ def load() -> ModuleType | None:
         return module
 
 
-def position_loop(native: bool | None = None) -> Callable[..., None] | None:
-    """The compiled tick of the actuators' position loops (`SimArm._position_loop`'s arithmetic on the same
-    lists and arrays, see `_native.c`), or None for the pure-Python loop.
+def position_loop(native: bool | None = None) -> PositionLoop:
+    """One tick of the actuators' position loops (`position_loop.PositionLoop`): the compiled one (`_native.c`),
+    else the Python loop, which does the same arithmetic to the bit.
 
     :param native: True or False to choose; None (default): the compiled one when `enabled()` and it loads
     """
     module = load() if (enabled() if native is None else native) else None
-    return None if module is None else module.position_loop
+    compiled: PositionLoop | None = None if module is None else module.position_loop
+    return python_loop if compiled is None else compiled
 
 
 def target_taker(arm: Any, have: list[bool], targets: list[float], first_id: int, rad: float,
