@@ -130,7 +130,7 @@ def test_external_force_acts_at_the_grasp_point() -> None:
         arm.set_velocity_commands(np.zeros(6))
         arm.step()
     jac = np.zeros((3, arm.model.nv))
-    mujoco.mj_jacSite(arm.model, arm.data, jac, None, arm._ee_site)
+    mujoco.mj_jacSite(arm.model, arm.data, jac, None, arm.plant.ee_site)
     _, dtheta, _, tau = arm.state()
     assert np.abs(dtheta).max() < 1e-4
     assert tau == pytest.approx(-jac[:, :6].T @ f, abs=0.02)

@@ -18,13 +18,8 @@ import numpy.typing as npt
 
 from kinova_bcil.drivers.sim import native
 from kinova_bcil.drivers.sim.config import SimConfig
-from kinova_bcil.drivers.sim.model import (
-    JOINT_NAMES,
-    build_model,
-    handle_inertial,
-    handle_span,
-    pad_centre,
-)
+from kinova_bcil.drivers.sim.model import handle_inertial, handle_span, pad_centre
+from kinova_bcil.drivers.sim.plant import Plant
 from kinova_bcil.types import N_JOINTS, Vec6
 
 Vec3 = npt.NDArray[np.float64]
@@ -46,19 +41,15 @@ class SimArm:
     def __init__(self, cfg: SimConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else SimConfig()
         c = self.cfg
-        self.model, arma = build_model(c)
-        self._armature = np.asarray(arma, dtype=np.float64)
-        self.data = mujoco.MjData(self.model)
-        # Scratch data for the gravity model: always at zero velocity, so RNE there gives gravity alone.
-        self._gdata = mujoco.MjData(self.model)
+        self.plant = p = Plant(c)
+        self.model, self.data = p.model, p.data
         m = self.model
         self.period = c.control_period
         # the actuators' loops tick `_ticks` times a control period (once at the 1 ms default), each tick
-        # `_nsub` physics steps: the loop's own 1 kHz whatever the host's period
+        # the plant's `substeps` physics steps: the loop's own 1 kHz whatever the host's period
         self._ticks = c.actuator_ticks
         self._tick_period = c.control_period / self._ticks
         self._inv_tick = 1.0 / self._tick_period
-        self._nsub = c.tick_substeps
         self._kv = c.servo_bandwidth * np.asarray(c.joint_inertia, dtype=np.float64)
         self._ki = c.servo_integral * self._kv
         # The actuators' position loop (position mode): PID on the angle error, with the target's rate as the
@@ -80,24 +71,9 @@ class SimArm:
         self._ff = 1.0 if c.gravity_feedforward else 0.0
         self._timeout = c.watchdog_timeout
 
-        self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
-        self._dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
-        # The arm's joints come first in the tree, so their addresses are 0..5 and plain slices work.
-        assert list(self._qadr) == list(range(N_JOINTS)) and list(self._dadr) == list(range(N_JOINTS))
-        self._qpos = self.data.qpos[:N_JOINTS]
-        self._qvel = self.data.qvel[:N_JOINTS]
-        # Views of the MjData buffers step() writes and reads every period (MuJoCo never reallocates them), so
-        # the bindings' attribute look-up and row indexing are paid once.
-        self._ctrl = self.data.ctrl
-        self._qfrc = self.data.qfrc_applied[:N_JOINTS]
-        self._all_qpos = self.data.qpos
-        self._gqpos = self._gdata.qpos
-        self._ee_site = m.site("ee").id
-        self._hand_body = m.body("link_5").id
-        self._ee_xpos = self.data.site_xpos[self._ee_site]
-        self._ee_xmat = self.data.site_xmat[self._ee_site].reshape(3, 3)
-        self._hand_xipos = self.data.xipos[self._hand_body]
-        self._hand_xfrc = self.data.xfrc_applied[self._hand_body]
+        # the plant's views, read every tick
+        self._qpos, self._qvel, self._ctrl, self._qfrc = p.qpos, p.qvel, p.ctrl, p.friction
+        self._ee_xpos, self._hand_xipos, self._hand_xfrc = p.ee_xpos, p.hand_xipos, p.hand_xfrc
         self._has_mop = c.tool == "mop"
         self._pad_body = m.body("pad").id if self._has_mop else -1
         self._pad_geom = m.geom("pad").id if self._has_mop else -1
@@ -132,8 +108,7 @@ class SimArm:
         self._loop = native.position_loop()  # the compiled position loop, else the Python one
         self._drive_sum = np.zeros(N_JOINTS)
         self._tau_raw = np.zeros(N_JOINTS)
-        self._bias = np.zeros(m.nv)
-        self._g = self._bias[:N_JOINTS]
+        self._g = p.gravity
         self._fext = np.zeros(3)
         self._f6 = np.zeros(6)  # mj_contactForce's output, written whole each call
         self._fext_l: list[float] = [0.0] * 3
@@ -149,17 +124,12 @@ class SimArm:
         q = np.asarray(self.cfg.initial_pose if theta is None else theta, dtype=np.float64)
         if q.shape != (N_JOINTS,):
             raise ValueError(f"theta needs shape (6,), got {q.shape}")
-        d = self.data
-        mujoco.mj_resetData(self.model, d)
-        self._qpos[:] = q
-        d.time = self._k * self.period
+        self.plant.reset(q, self._k * self.period)
         self._integral = [0.0] * N_JOINTS
         self._cmd = [0.0] * N_JOINTS
         self._fresh = [False] * N_JOINTS
         self._braking = [False] * N_JOINTS
         self._hold_here()
-        mujoco.mj_forward(self.model, d)
-        self._update_gravity()
         self._drive[:] = self._ff * self._g
         self._read_sensor()
 
@@ -407,8 +377,7 @@ class SimArm:
         """The tick's physics, with the drive torques (`_drive`, `_ctrl`) and friction in place."""
         if self._has_fext:
             self._apply_external()
-        mujoco.mj_step(self.model, self.data, self._nsub)
-        self._update_gravity()
+        self.plant.step()
         self._read_sensor()
 
     def run(self, n: int) -> None:
@@ -445,13 +414,6 @@ class SimArm:
         sensor's reading (Nm, gravity in it)."""
         return (self._qpos * _DEG6).tolist(), (self._qvel * _DEG6).tolist(), self._tau_raw.tolist()
 
-    def _update_gravity(self) -> None:
-        g = self._gdata
-        self._gqpos[:] = self._all_qpos
-        mujoco.mj_kinematics(self.model, g)
-        mujoco.mj_comPos(self.model, g)
-        mujoco.mj_rne(self.model, g, 0, self._bias)
-
     def _read_sensor(self) -> None:
         np.add(self._drive, self._offset, out=self._tau_raw)
         if self._noisy:
@@ -483,8 +445,7 @@ class SimArm:
         # MjData keeps the running state untouched.
         mujoco.mj_setConst(m, mujoco.MjData(m))
         self._mop_length = L
-        mujoco.mj_forward(m, self.data)
-        self._update_gravity()
+        self.plant.forward()
 
     def set_external_force(self, f_world: npt.ArrayLike) -> None:
         """A force (N, world frame) at the grasp point, held until changed; zeros removes it."""
@@ -519,7 +480,7 @@ class SimArm:
 
     def ee_rotation(self) -> npt.NDArray[np.float64]:
         """Orientation of the end-effector frame (3,3); column 2 is the approach axis."""
-        return self._ee_xmat.copy()
+        return self.plant.ee_xmat.copy()
 
     def ee_velocity(self) -> Vec3:
         """Linear velocity of the grasp point (m/s, world)."""
@@ -527,9 +488,7 @@ class SimArm:
 
     def ee_twist(self) -> tuple[Vec3, Vec3]:
         """(linear m/s, angular rad/s) velocity of the end-effector frame, world, from one evaluation."""
-        res = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, res, 0)
-        return res[3:], res[:3]
+        return self.plant.ee_twist()
 
     def ee_angular_velocity(self) -> Vec3:
         """Angular velocity of the end-effector frame (rad/s, world)."""
@@ -611,16 +570,11 @@ class SimArm:
     @property
     def armature(self) -> Vec6:
         """Reflected rotor inertia per joint (kg m^2)."""
-        return self._armature.copy()
+        return self.plant.armature.copy()
 
     def mass_matrix(self) -> npt.NDArray[np.float64]:
         """Joint-space mass matrix of the arm's joints at the current pose (6,6), armature included."""
-        g = self._gdata
-        g.qpos[:] = self.data.qpos
-        mujoco.mj_forward(self.model, g)
-        M = np.zeros((self.model.nv, self.model.nv))
-        mujoco.mj_fullM(self.model, g, M)
-        return M[:N_JOINTS, :N_JOINTS].copy()
+        return self.plant.mass_matrix()
 
     def gravity_torque(self) -> Vec6:
         """Gravity torque of the model (tool included) at the current pose (Nm)."""
