@@ -176,7 +176,7 @@ def _press_pad(arm: SimArm, speed: float, push_time: float) -> None:
     arm.set_mode("velocity")
     touched = 0
     for _ in range(4000):
-        mujoco.mj_jac(m, d, jacp, jacr, arm.pad_position(), arm._pad_body)
+        mujoco.mj_jac(m, d, jacp, jacr, arm.pad_position(), arm.contact.pad_body)
         J6 = np.vstack([jacp[:, :6], jacr[:, :6]])
         arm.set_velocity_commands(np.linalg.lstsq(J6, twist, rcond=None)[0])
         arm.step()

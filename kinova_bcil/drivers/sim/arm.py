@@ -12,22 +12,22 @@ import math
 from collections.abc import Callable
 from typing import Any, Literal
 
-import mujoco
 import numpy as np
 import numpy.typing as npt
 
 from kinova_bcil.drivers.sim import native
 from kinova_bcil.drivers.sim.config import SimConfig
-from kinova_bcil.drivers.sim.model import handle_inertial, handle_span, pad_centre
-from kinova_bcil.drivers.sim.plant import Plant
+from kinova_bcil.drivers.sim.contact import MOP_LENGTH_MAX, MOP_LENGTH_MIN, ToolContact
+from kinova_bcil.drivers.sim.plant import Plant, Vec3
 from kinova_bcil.types import N_JOINTS, Vec6
 
-Vec3 = npt.NDArray[np.float64]
+# the names others import from here, the mop's length range among them (it lives with the tool's contact now)
+__all__ = ["BRAKE_RELEASE", "MOP_LENGTH_MAX", "MOP_LENGTH_MIN", "Hook", "Mode", "SimArm", "Vec3"]
+
 Mode = Literal["idle", "velocity", "position", "torque"]
 _MODES = ("idle", "velocity", "position", "torque")
 Hook = Callable[["SimArm"], Any]
 
-MOP_LENGTH_MIN, MOP_LENGTH_MAX = 0.3, 0.7
 # Speed below which a braking joint counts as stopped and its servo latches the angle (rad/s).
 BRAKE_RELEASE = 1e-4
 _ZEROS: list[float] = [0.0] * N_JOINTS
@@ -43,7 +43,6 @@ class SimArm:
         c = self.cfg
         self.plant = p = Plant(c)
         self.model, self.data = p.model, p.data
-        m = self.model
         self.period = c.control_period
         # the actuators' loops tick `_ticks` times a control period (once at the 1 ms default), each tick
         # the plant's `substeps` physics steps: the loop's own 1 kHz whatever the host's period
@@ -73,15 +72,7 @@ class SimArm:
 
         # the plant's views, read every tick
         self._qpos, self._qvel, self._ctrl, self._qfrc = p.qpos, p.qvel, p.ctrl, p.friction
-        self._ee_xpos, self._hand_xipos, self._hand_xfrc = p.ee_xpos, p.hand_xipos, p.hand_xfrc
-        self._has_mop = c.tool == "mop"
-        self._pad_body = m.body("pad").id if self._has_mop else -1
-        self._pad_geom = m.geom("pad").id if self._has_mop else -1
-        self._desk_geom = m.geom("desk").id if self._has_mop else -1
-        self._handle_body = m.body("mop").id if self._has_mop else -1
-        self._handle_geom = m.geom("handle").id if self._has_mop else -1
-        self._tip_site = m.site("pad_tip").id if self._has_mop else -1
-        self._mop_length = c.mop_length if self._has_mop else 0.0
+        self.contact = ToolContact(c, p)
 
         self._hooks: list[Hook] = []
         self._mode: Mode = "idle"
@@ -109,11 +100,6 @@ class SimArm:
         self._drive_sum = np.zeros(N_JOINTS)
         self._tau_raw = np.zeros(N_JOINTS)
         self._g = p.gravity
-        self._fext = np.zeros(3)
-        self._f6 = np.zeros(6)  # mj_contactForce's output, written whole each call
-        self._fext_l: list[float] = [0.0] * 3
-        self._ftorque_l: list[float] = [0.0] * 3
-        self._has_fext = False
         self.watchdog_trips_per_joint = np.zeros(N_JOINTS, dtype=np.int64)
         self.saturations = np.zeros(N_JOINTS, dtype=np.int64)
         self.reset(c.initial_pose)
@@ -375,8 +361,9 @@ class SimArm:
 
     def _advance(self) -> None:
         """The tick's physics, with the drive torques (`_drive`, `_ctrl`) and friction in place."""
-        if self._has_fext:
-            self._apply_external()
+        contact = self.contact
+        if contact.wrench_on:
+            contact.apply_wrench()
         self.plant.step()
         self._read_sensor()
 
@@ -423,60 +410,27 @@ class SimArm:
     @property
     def mop_length(self) -> float:
         """Grasp point to pad tip (m); 0 without a mop."""
-        return self._mop_length
+        return self.contact.mop_length
 
     def set_mop_length(self, length: float) -> None:
         """Change the handle length live: the pad moves along the approach axis, the handle's mass spreads."""
-        if not self._has_mop:
-            raise RuntimeError("this arm has no mop (tool='none')")
-        L = float(length)
-        if not MOP_LENGTH_MIN <= L <= MOP_LENGTH_MAX or 2 * self.cfg.pad_size[2] >= L:
-            raise ValueError(f"mop length {L} m outside [{MOP_LENGTH_MIN}, {MOP_LENGTH_MAX}] m")
-        m, c = self.model, self.cfg
-        com, inertia = handle_inertial(c, L)
-        h = handle_span(c, L)
-        m.body_ipos[self._handle_body] = com
-        m.body_inertia[self._handle_body] = inertia
-        m.geom_size[self._handle_geom, 1] = h / 2
-        m.geom_pos[self._handle_geom] = (0.0, 0.0, h / 2)
-        m.geom_rbound[self._handle_geom] = h / 2 + c.handle_radius
-        m.body_pos[self._pad_body] = (0.0, 0.0, pad_centre(c, L))
-        # Derived constants (subtree masses, reference inverse weights) follow the new mass layout; a scratch
-        # MjData keeps the running state untouched.
-        mujoco.mj_setConst(m, mujoco.MjData(m))
-        self._mop_length = L
-        self.plant.forward()
+        self.contact.set_mop_length(length)
 
     def set_external_force(self, f_world: npt.ArrayLike) -> None:
         """A force (N, world frame) at the grasp point, held until changed; zeros removes it."""
-        self.set_external_wrench(f_world, (0.0, 0.0, 0.0))
+        self.contact.set_wrench(f_world, (0.0, 0.0, 0.0))
 
     def set_external_wrench(self, f_world: npt.ArrayLike, torque_world: npt.ArrayLike) -> None:
         """A force (N) at the grasp point and a torque (Nm) on the hand, world frame, held until changed."""
-        f = np.asarray(f_world, dtype=np.float64).reshape(3)
-        tq = np.asarray(torque_world, dtype=np.float64).reshape(3)
-        self._fext[:] = f
-        self._fext_l, self._ftorque_l = f.tolist(), tq.tolist()
-        self._has_fext = any(self._fext_l) or any(self._ftorque_l)
-        if not self._has_fext:
-            self._hand_xfrc[:] = 0.0
-
-    def _apply_external(self) -> None:
-        # xfrc_applied acts at the body's centre of mass: add the moment that moves it to the grasp point.
-        rx, ry, rz = (self._ee_xpos - self._hand_xipos).tolist()
-        fx, fy, fz = self._fext_l
-        tx, ty, tz = self._ftorque_l
-        self._hand_xfrc[:] = (
-            fx, fy, fz, tx + ry * fz - rz * fy, ty + rz * fx - rx * fz, tz + rx * fy - ry * fx
-        )
+        self.contact.set_wrench(f_world, torque_world)
 
     @property
     def external_force(self) -> Vec3:
-        return self._fext.copy()
+        return self.contact.external_force
 
     def ee_position(self) -> Vec3:
         """Grasp point (m, world)."""
-        return self._ee_xpos.copy()
+        return self.plant.ee_xpos.copy()
 
     def ee_rotation(self) -> npt.NDArray[np.float64]:
         """Orientation of the end-effector frame (3,3); column 2 is the approach axis."""
@@ -496,67 +450,18 @@ class SimArm:
 
     def pad_position(self) -> Vec3:
         """Centre of the pad's working face, the tip (m, world)."""
-        if not self._has_mop:
-            raise RuntimeError("this arm has no mop (tool='none')")
-        return self.data.site_xpos[self._tip_site].copy()
-
-    def _pad_contacts(self) -> tuple[Any, list[int]]:
-        """The contact list and the indices of the pad's contacts with the desk in it (touching or pressing)."""
-        if not self._has_mop:
-            return None, []
-        d = self.data
-        n = d.ncon
-        if not n:
-            return None, []
-        # each attribute of d.contact is a new array from the bindings: every one is taken once a call
-        c = d.contact
-        pad, desk = self._pad_geom, self._desk_geom
-        g1, g2, dist = c.geom1[:n].tolist(), c.geom2[:n].tolist(), c.dist[:n].tolist()
-        return c, [i for i in range(n)
-                   if dist[i] <= 0.0 and ((g1[i] == pad and g2[i] == desk) or (g1[i] == desk and g2[i] == pad))]
-
-    def _contact_sum(self, with_point: bool = True) -> tuple[Vec3, Vec3 | None]:
-        """The desk's force on the pad (N, world) and, `with_point`, the contacts' force-weighted point (m)."""
-        d = self.data
-        total = np.zeros(3)
-        c, idx = self._pad_contacts()
-        if not idx:
-            return total, None
-        frames, g1 = c.frame, c.geom1.tolist()
-        pos = c.pos if with_point else None
-        point = np.zeros(3)
-        wsum = 0.0
-        f6, f3, model, pad = self._f6, self._f6[:3], self.model, self._pad_geom
-        for i in idx:
-            mujoco.mj_contactForce(model, d, i, f6)
-            # The contact frame's normal points from geom1 to geom2 and the force is the one on geom2.
-            fw = frames[i].reshape(3, 3).T @ f3
-            if g1[i] == pad:
-                total -= fw  # the same to the bit as adding -fw
-            else:
-                total += fw
-            if pos is not None:
-                w = abs(float(f6[0]))
-                point += w * pos[i]
-                wsum += w
-        return total, (point / wsum if wsum > 0 else None)
+        return self.contact.pad_position()
 
     def contact_force(self) -> Vec3:
         """Force of the desk on the pad (N, world), summed over the contact points."""
-        return self._contact_sum(with_point=False)[0]
+        return self.contact.contact_force()
 
     def in_contact(self) -> bool:
-        return bool(self._pad_contacts()[1])
+        return self.contact.in_contact()
 
     def pad_jacobian(self) -> npt.NDArray[np.float64]:
         """Translational Jacobian (3,6) of the pad's contact point (force-weighted, else the tip) wrt theta."""
-        if not self._has_mop:
-            raise RuntimeError("this arm has no mop (tool='none')")
-        _, point = self._contact_sum()
-        p = self.data.site_xpos[self._tip_site].copy() if point is None else point
-        jacp = np.zeros((3, self.model.nv))
-        mujoco.mj_jac(self.model, self.data, jacp, None, p, self._pad_body)
-        return jacp[:, :N_JOINTS].copy()
+        return self.contact.pad_jacobian()
 
     # --- ground truth --------------------------------------------------------------------------------
     @property
