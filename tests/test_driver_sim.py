@@ -99,7 +99,7 @@ def test_velocity_step_through_the_driver_settles_and_the_arm_holds_on_exit() ->
             d.command(cmd)
         assert abs(s.dtheta[0] - 0.3) < 0.015
     # leaving the context set every target where the arm comes to rest: the actuators hold there
-    np.testing.assert_allclose(arm._pos_cmd, s.theta + s.dtheta * STOP_TIME, atol=1e-6)
+    np.testing.assert_allclose(arm.position_targets, s.theta + s.dtheta * STOP_TIME, atol=1e-6)
     assert arm.mode == "position"
 
 
@@ -129,7 +129,7 @@ def test_the_velocity_target_never_leads_the_arm_by_more_than_the_bound() -> Non
         for _ in range(400):
             s = d.read()
             d.command(np.array([0, 0, 0, 0, 0, -0.8]))
-            worst = max(worst, float(np.abs(np.asarray(arm._pos_cmd) - s.theta).max()))  # the actuators' target
+            worst = max(worst, float(np.abs(np.asarray(arm.position_targets) - s.theta).max()))  # the actuators' target
         assert d.stats.lead_clamps > 100
         assert LEAD - 1e-6 < worst <= LEAD + 1e-9
         for _ in range(1500):
@@ -152,14 +152,14 @@ def test_the_arm_holds_its_last_target_when_commands_stop(loop_file: str) -> Non
             s = d.read()
             d.command(np.array([0.3, 0.2, 0, 0.3, 0, 0]))
         assert np.abs(arm.qvel).max() > 0.15
-        target = np.array(arm._pos_cmd)
+        target = np.array(arm.position_targets)
         assert np.abs(target - s.theta).max() <= LEAD
         # the host goes silent; the world goes on (the actuators' own 1 kHz loops), 1.5 s
         for _ in range(round(1.5 / T)):
             arm.step()
         np.testing.assert_allclose(arm.qpos, target, atol=2e-3)  # at rest on the last target
         assert np.abs(arm.qvel).max() < 1e-3
-        np.testing.assert_array_equal(np.array(arm._pos_cmd), target)
+        np.testing.assert_array_equal(np.array(arm.position_targets), target)
 
 
 def test_torque_mode_switches_with_0x203_and_falls_back_to_holding_without_commands() -> None:
@@ -219,7 +219,7 @@ def test_ctrl_c_inside_the_session_stops_the_arm() -> None:
             d.command(np.full(6, 0.2))
         raise KeyboardInterrupt
     # the stop set every target where the arm comes to rest, from the last reading
-    np.testing.assert_allclose(arm._pos_cmd, s.theta + s.dtheta * STOP_TIME, atol=1e-6)
+    np.testing.assert_allclose(arm.position_targets, s.theta + s.dtheta * STOP_TIME, atol=1e-6)
 
 
 def test_a_joint_that_does_not_answer_raises_a_typed_error() -> None:

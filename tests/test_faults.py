@@ -114,7 +114,7 @@ REST = 0.01  # rad/s (0.6 deg/s): "at rest" in docs/safety.md
 def _held(arm: SimArm) -> bool:
     """The stop reached the arm: its actuators hold position targets where it comes to rest (speed x STOP_TIME
     from its angle at the stop, 21 mrad at the fastest)."""
-    return arm.mode == "position" and float(np.max(np.abs(np.asarray(arm._pos_cmd) - arm.qpos))) < 0.025
+    return arm.mode == "position" and float(np.max(np.abs(np.asarray(arm.position_targets) - arm.qpos))) < 0.025
 
 
 def _at_rest(arm: SimArm) -> bool:

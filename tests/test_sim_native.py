@@ -118,8 +118,9 @@ def _run_arm(native_loop: bool, ff: bool) -> tuple[list[bytes], list[int]]:
     from kinova_bcil.drivers.sim.config import SimConfig
 
     arm = SimArm(SimConfig(tool="mop", gravity_feedforward=ff))
-    arm._loop = native.position_loop(native=native_loop)
-    assert (arm._loop is not python_loop) == native_loop
+    pos = arm.actuators.position
+    pos.loop = native.position_loop(native=native_loop)
+    assert (pos.loop is not python_loop) == native_loop
     arm.set_mode("position")
     targets = arm.position_targets
     start = list(targets)
@@ -130,8 +131,8 @@ def _run_arm(native_loop: bool, ff: bool) -> tuple[list[bytes], list[int]]:
             targets[j] = start[j] + (0.8 if 50 <= k < 200 else 0.002 * (k % 50)) * (-1) ** j
         arm.step()
         d = arm.data
-        states.append(np.concatenate([arm.qpos, arm.qvel, arm._drive, d.ctrl, d.qfrc_applied, arm._tau_raw,
-                                      arm._pos_integral, arm._pos_prev]).tobytes())
+        states.append(np.concatenate([arm.qpos, arm.qvel, arm.drive_torque, d.ctrl, d.qfrc_applied,
+                                      arm.sensor_arrays()[2], pos.integral, pos.prev]).tobytes())
     return states, arm.saturations.tolist()
 
 
@@ -172,7 +173,7 @@ def test_the_python_position_loop_is_the_loop_the_docstring_states(seed: int) ->
     q, dq, g, pc, prev, integ, kp, kd, kit, tl, fc, inv_t, inv_vc = (np.array(a, dtype=np.float64) if a is not
                                                                      None else np.zeros(6) for a in args[:13])
     sat0 = np.array(args[13])
-    python_loop(*args)  # type: ignore[arg-type]
+    python_loop(*args)
     e = pc - q
     u = kd * ((pc - prev) * inv_t - dq) + kp * e + integ + g
     over = np.abs(u) > tl
@@ -191,8 +192,8 @@ def test_both_position_loops_write_the_same_bits(seed: int) -> None:
     compiled = native.position_loop(native=True)
     assert compiled is not python_loop
     got, want = _loop_args(seed), _loop_args(seed)
-    compiled(*got)  # type: ignore[arg-type]
-    python_loop(*want)  # type: ignore[arg-type]
+    compiled(*got)
+    python_loop(*want)
     assert _outputs(got) == _outputs(want)
     assert isinstance(got[5], list) and all(type(x) is float for x in got[5])
 
@@ -203,7 +204,7 @@ def test_the_loops_saturate_both_ways_in_these_cases() -> None:
     for seed in range(6):
         args = _loop_args(seed)
         sat0 = np.array(args[13])
-        python_loop(*args)  # type: ignore[arg-type]
+        python_loop(*args)
         hit = np.array(args[13]) > sat0
         u = np.asarray(args[14])
         seen |= {"up" if x > 0 else "down" for x in u[hit]} | ({"free"} if not hit.all() else set())

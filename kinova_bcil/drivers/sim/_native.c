@@ -1,7 +1,7 @@
 /* The optional compiled part of the simulator (kinova_bcil/drivers/sim/native.py builds and loads it): three hot
  * pieces of a lock-step period, each with a pure-Python path it must match to the bit (the tests run both).
  *
- * position_loop(...): one tick of the six actuators' PID position loops, SimArm._position_loop's arithmetic.
+ * position_loop(...): one tick of the six actuators' PID position loops, position_loop.python_loop's arithmetic.
  * TargetTaker: the five 0x14 frames of a period that only set a target, as KinovaSimBus._answer takes them.
  *
  * ValueFrames(message_type, arbitration_ids, scales)(timestamp, a, b, c) -> list of can.Message, frame i carrying
@@ -170,27 +170,27 @@ static PyTypeObject ValueFramesType = {
 
 /* ------------------------------------------------------------------------------------------- a period's targets */
 
-/* TargetTaker(arm, have, targets, first_id, rad).take(bus, msg) -> bool: KinovaSimBus._answer's first branch, for
+/* TargetTaker(actuators, have, targets, first_id, rad).take(bus, msg) -> bool: KinovaSimBus._answer's first branch, for
  * the frames it answers with nothing: a well-formed, finite POSITION_CMD_ALL (0x14, CAN FD, 16 bytes) from the host
  * to joint j = arbitration_id - first_id (0..5), not yet had this period (have[j] false), with more than one joint
- * still missing (bus._missing > 1) and the arm in position mode. Then, as Python does it: targets[j] = angle (deg)
+ * still missing (bus._missing > 1) and actuators.mode "position". Then, as Python does it: targets[j] = angle (deg)
  * x rad, have[j] = True, bus._missing -= 1, and True. Anything else: False and nothing touched (Python answers). */
 typedef struct {
     PyObject_HEAD
-    PyObject *arm, *have, *targets, *position, *missing_name, *mode_name, *one;
+    PyObject *actuators, *have, *targets, *position, *missing_name, *mode_name, *one;
     long first_id;
     double rad;
 } TargetTaker;
 
 static int tt_traverse(TargetTaker *self, visitproc visit, void *arg) {
-    Py_VISIT(self->arm);
+    Py_VISIT(self->actuators);
     Py_VISIT(self->have);
     Py_VISIT(self->targets);
     return 0;
 }
 
 static int tt_clear(TargetTaker *self) {
-    Py_CLEAR(self->arm);
+    Py_CLEAR(self->actuators);
     Py_CLEAR(self->have);
     Py_CLEAR(self->targets);
     Py_CLEAR(self->position);
@@ -207,16 +207,16 @@ static void tt_dealloc(TargetTaker *self) {
 }
 
 static int tt_init(TargetTaker *self, PyObject *args, PyObject *kwds) {
-    PyObject *arm, *have, *targets;
-    if (!PyArg_ParseTuple(args, "OO!O!ld", &arm, &PyList_Type, &have, &PyList_Type, &targets, &self->first_id,
+    PyObject *actuators, *have, *targets;
+    if (!PyArg_ParseTuple(args, "OO!O!ld", &actuators, &PyList_Type, &have, &PyList_Type, &targets, &self->first_id,
                           &self->rad))
         return -1;
-    Py_XSETREF(self->arm, Py_NewRef(arm));
+    Py_XSETREF(self->actuators, Py_NewRef(actuators));
     Py_XSETREF(self->have, Py_NewRef(have));
     Py_XSETREF(self->targets, Py_NewRef(targets));
     Py_XSETREF(self->position, PyUnicode_InternFromString("position"));
     Py_XSETREF(self->missing_name, PyUnicode_InternFromString("_missing"));
-    Py_XSETREF(self->mode_name, PyUnicode_InternFromString("_mode"));
+    Py_XSETREF(self->mode_name, PyUnicode_InternFromString("mode"));
     Py_XSETREF(self->one, PyLong_FromLong(1));
     return self->position && self->missing_name && self->mode_name && self->one ? 0 : -1;
 }
@@ -269,7 +269,7 @@ static int tt_try(TargetTaker *self, PyObject *bus, PyObject *msg) {
         Py_DECREF(missing);
         return more < 0 ? -1 : 0;
     }
-    PyObject *mode = PyObject_GetAttr(self->arm, self->mode_name);
+    PyObject *mode = PyObject_GetAttr(self->actuators, self->mode_name);
     int positional = mode == NULL ? -1 : PyObject_RichCompareBool(mode, self->position, Py_EQ);
     Py_XDECREF(mode);
     if (positional != 1) {
@@ -309,7 +309,7 @@ static PyTypeObject TargetTakerType = {
     .tp_basicsize = sizeof(TargetTaker),
     .tp_dealloc = (destructor)tt_dealloc,
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
-    .tp_doc = "TargetTaker(arm, have, targets, first_id, rad): the period's target-only 0x14 frames, taken",
+    .tp_doc = "TargetTaker(actuators, have, targets, first_id, rad): the period's target-only 0x14 frames, taken",
     .tp_traverse = (traverseproc)tt_traverse,
     .tp_clear = (inquiry)tt_clear,
     .tp_methods = tt_methods,
@@ -423,7 +423,7 @@ done:
 
 static PyMethodDef native_methods[] = {
     {"position_loop", (PyCFunction)(void (*)(void))position_loop, METH_FASTCALL,
-     "One tick of the six actuators' position loops (SimArm._position_loop's arithmetic)."},
+     "One tick of the six actuators' position loops (position_loop.python_loop's arithmetic)."},
     {NULL, NULL, 0, NULL},
 };
 

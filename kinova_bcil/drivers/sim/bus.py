@@ -71,6 +71,7 @@ class KinovaSimBus(can.BusABC):
         registry.claim(self.channel_name, self)  # ValueError when another bus holds the channel
         self._claimed = True
         self.arm: SimArm = arm
+        self._actuators = arm.actuators  # whose `mode` _answer and _command read for each command frame
         if arm.mode == "idle":
             arm.set_mode("position")  # a powered Gen2 actuator holds its position until told otherwise
         to_host = [(a, P.HOST) for a in P.JOINTS]
@@ -87,7 +88,7 @@ class KinovaSimBus(can.BusABC):
         self._have = [False] * P.N_JOINTS  # which joints have their command of this period (reset in place)
         self._missing = P.N_JOINTS
         # the compiled first branch of _answer for the five commands of a period that only set a target, or None
-        self._take = native.target_taker(arm, self._have, self._targets, min(self._cmd_ids), _RAD)
+        self._take = native.target_taker(arm.actuators, self._have, self._targets, min(self._cmd_ids), _RAD)
         self._rx: collections.deque[can.Message] = collections.deque()
         self._ready = threading.Event()
         self._reasm = P.Reassembler()
@@ -183,7 +184,7 @@ class KinovaSimBus(can.BusABC):
                 self.protocol_errors += 1
                 return []
             have = self._have
-            if not have[j] and self._missing > 1 and self.arm._mode == "position":
+            if not have[j] and self._missing > 1 and self._actuators.mode == "position":
                 # the five commands of a period that only set a target (the sixth steps the world)
                 self._targets[j] = pos * _RAD
                 have[j] = True
@@ -224,7 +225,7 @@ class KinovaSimBus(can.BusABC):
             self._missing = P.N_JOINTS
             self.lost_periods += 1
             arm.step()
-        if arm._mode == "torque":  # the attribute, not the property: this runs six times a period
+        if self._actuators.mode == "torque":  # the attribute, not the arm's property: this runs six times a period
             arm.set_torque_command(j, torque)
         else:
             self._targets[j] = pos_deg * _RAD  # finite: _answer checked it

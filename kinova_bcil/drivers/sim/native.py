@@ -129,16 +129,16 @@ def position_loop(native: bool | None = None) -> PositionLoop:
     return python_loop if compiled is None else compiled
 
 
-def target_taker(arm: Any, have: list[bool], targets: list[float], first_id: int, rad: float,
+def target_taker(actuators: Any, have: list[bool], targets: list[float], first_id: int, rad: float,
                  native: bool | None = None) -> Callable[[Any, can.Message], bool] | None:
     """The compiled `take(bus, msg)` for the 0x14 frames of a period that only set a target (see `_native.c`:
-    KinovaSimBus._answer's first branch for them, on the bus's `have` and `_missing`), or None: `_answer` takes
-    them all.
+    KinovaSimBus._answer's first branch for them, on the bus's `have` and `_missing` and the `mode` of the arm's
+    `actuators`), or None: `_answer` takes them all.
 
     :param native: True or False to choose; None (default): the compiled one when `enabled()` and it loads
     """
     module = load() if (enabled() if native is None else native) else None
-    return None if module is None else module.TargetTaker(arm, have, targets, first_id, rad).take
+    return None if module is None else module.TargetTaker(actuators, have, targets, first_id, rad).take
 
 
 def value_frames(command: P.Command, addresses: Sequence[tuple[int, int]], scales: tuple[float, float, float],
