@@ -381,3 +381,24 @@ def test_the_actuators_hold_their_last_target_when_commands_stop(period: float) 
     arm.run(round(1.5 / period))  # no command after the first: 1.5 s of silence
     np.testing.assert_allclose(arm.qpos, target, atol=2e-4)
     assert np.abs(arm.qvel).max() < 1e-4
+
+
+@pytest.mark.parametrize("period", [0.001, 0.004])
+def test_the_actuators_gains_are_the_configured_ones(period: float) -> None:
+    # each constant from the documented formulas, per loop tick (1 ms whatever the host period)
+    from kinova_bcil.drivers.sim.actuators import Gains
+
+    cfg = SimConfig(control_period=period, substeps=8, servo_bandwidth=70.0, servo_integral=15.0,
+                    position_integral=4.0, coulomb=[0.3, 0.2, 0.1, 0.05, 0.04, 0.03], coulomb_velocity=0.02)
+    g = Gains.of(cfg)
+    kv = [70.0 * J for J in TABLE_I_INERTIA]
+    np.testing.assert_allclose(g.kv, kv, rtol=1e-15)
+    np.testing.assert_allclose(g.kp, [15.0 * k for k in kv], rtol=1e-15)
+    np.testing.assert_allclose(g.ki_tick, [15.0 * k * 0.001 for k in kv], rtol=1e-15)
+    np.testing.assert_allclose(g.ki_pos_tick, [4.0 * 15.0 * k * 0.001 for k in kv], rtol=1e-15)
+    assert g.inv_tick == pytest.approx(1000.0) and g.inv_vc == pytest.approx(50.0)
+    assert g.torque_limit == list(cfg.arm.torque_limit) and g.velocity_limit == list(cfg.arm.velocity_limit)
+    assert g.coulomb == cfg.coulomb
+    # the loops read these very lists (the compiled loop takes lists of floats)
+    assert all(type(x) is list and all(type(v) is float for v in x)
+               for x in (g.kv, g.ki_tick, g.kp, g.ki_pos_tick, g.torque_limit, g.velocity_limit, g.coulomb))
