@@ -182,6 +182,8 @@ class ActuatorBank:
     the drive torque and the torque sensors."""
 
     def __init__(self, cfg: SimConfig, plant: Plant) -> None:
+        # Fewer than 30 attributes (27): CPython 3.11 keeps an object's attribute reads fast up to 29, and the
+        # loops read these every tick.
         self.gains = Gains.of(cfg)
         # the plant's views: the angles and speeds the loops read, the gravity torque, the torques they write
         self.q, self.dq, self.g = plant.qpos, plant.qvel, plant.gravity
@@ -200,13 +202,11 @@ class ActuatorBank:
         # the torque sensors
         self.tau_raw: Vec6 = np.zeros(N_JOINTS)  # the reading (Nm): drive torque + noise + offset
         self._offset = cfg.arr("sensor_offset")
-        self._noise_std = cfg.arr("sensor_noise")
-        self._noisy = bool(np.any(self._noise_std > 0))
+        noise = cfg.arr("sensor_noise")
+        self._noise_std = noise if np.any(noise > 0) else None  # Nm, or none
         self._rng = np.random.default_rng(cfg.seed)
         self.idle, self.velocity = IdleMode(self), VelocityMode(self)
         self.position, self.torque = PositionMode(self), TorqueMode(self)
-        self._modes: dict[str, ActuatorMode] = {m.name: m for m in (self.idle, self.velocity, self.position,
-                                                                     self.torque)}
         self.mode: Mode = "idle"  # an attribute, not a property: the bus reads it six times a period
         self.tick: Callable[[float], None] = self.idle.tick  # the active mode's tick (see ActuatorMode.tick)
 
@@ -220,7 +220,7 @@ class ActuatorBank:
         mode's own `enter`; the same mode again changes nothing."""
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        new = self._modes[mode]
+        new: ActuatorMode = getattr(self, mode)  # each mode is the attribute of its name
         if mode != self.mode:
             self.velocity.commands = [0.0] * N_JOINTS
             self.fresh = [False] * N_JOINTS
@@ -380,5 +380,5 @@ class ActuatorBank:
     def read_sensor(self) -> None:
         """The torque sensors' reading of the drive torque now, with their offset and noise."""
         np.add(self.drive, self._offset, out=self.tau_raw)
-        if self._noisy:
+        if self._noise_std is not None:
             self.tau_raw += self._rng.normal(0.0, 1.0, N_JOINTS) * self._noise_std
