@@ -378,3 +378,18 @@ def test_a_pool_left_on_an_error_ends_its_busy_worker_at_once(tmp_path: Path) ->
     assert time.monotonic() - t0 < STOP_GRACE
     assert marker.read_text() == "unwound"
     assert procs and not any(p.is_alive() for p in procs)
+
+
+def test_a_model_swap_holds_sigterm_back_until_it_is_whole() -> None:
+    """`train --force` swaps the new model in by renames; a SIGTERM between two would leave half of each model."""
+    from kinova_bcil.interrupt import Terminated, signals_as_interrupts
+    from kinova_bcil.learning.folder import _interrupts_deferred
+
+    done: list[str] = []
+    with pytest.raises(Terminated), signals_as_interrupts():
+        with _interrupts_deferred():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)  # the signal has arrived by now: held back, the block goes on
+            done.append("swapped")
+        done.append("after")  # never reached: the held-back signal acts as soon as the block ends
+    assert done == ["swapped"]

@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from kinova_bcil.errors import LearningError
+from kinova_bcil.interrupt import STOP_SIGNALS
 
 OWN_FILES = ("best.pt", "last.pt", "metrics.csv", "tb")
 OWN_PATTERNS = (*OWN_FILES, "epoch_*.pt")  # every name a training writes in its model folder
@@ -104,7 +105,7 @@ def _swap(out: Path, stage: Path) -> None:
     in, the old deleted. A Ctrl-C waits for the renames (microseconds): between two it would leave half of each."""
     try:
         trash = Path(tempfile.mkdtemp(prefix=REPLACED, dir=out))
-        with _sigint_deferred():
+        with _interrupts_deferred():
             for p in out.iterdir():
                 if _own(p.name):
                     os.replace(p, trash / p.name)
@@ -116,19 +117,27 @@ def _swap(out: Path, stage: Path) -> None:
 
 
 @contextlib.contextmanager
-def _sigint_deferred() -> Iterator[None]:
-    """Hold a Ctrl-C (SIGINT) back for the block, then act on it as the handler before would have."""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
-        yield  # not ours to change: another thread's, or a handler Python did not install and cannot restore
+def _interrupts_deferred() -> Iterator[None]:
+    """Hold Ctrl-C, SIGTERM and SIGHUP back for the block (the renames that swap a model in: cut between two, the
+    folder would hold half of each model), then act on the first as the handler before would have."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # not ours to change: another thread's
         return
+    # a handler Python did not install (None) cannot be restored: leave that signal alone
+    wanted = [s for s in (signal.SIGINT, *STOP_SIGNALS) if signal.getsignal(s) is not None]
     got: list[int] = []
-    before = signal.signal(signal.SIGINT, lambda signum, _frame: got.append(signum))
+    before = {s: signal.signal(s, lambda signum, _frame: got.append(signum)) for s in wanted}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, before)
+        for s, handler in before.items():
+            signal.signal(s, handler)
         if got:
-            if callable(before):
-                before(signal.SIGINT, None)
-            elif before == signal.SIG_DFL:
-                raise KeyboardInterrupt
+            signum = got[0]
+            handler = before[signal.Signals(signum)]
+            if callable(handler):
+                handler(signum, None)
+            elif handler == signal.SIG_DFL:
+                if signum == signal.SIGINT:
+                    raise KeyboardInterrupt
+                os.kill(os.getpid(), signum)  # the default action (the process ends), now that the swap is whole
