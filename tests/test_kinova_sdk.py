@@ -4,6 +4,7 @@ loading, the kinova-usb bus under KinovaGen2, an end-to-end teleoperation agains
 from __future__ import annotations
 
 import ctypes
+import gc
 import struct
 from collections.abc import Iterator
 
@@ -499,7 +500,15 @@ def test_two_sdk_arms_run_one_process_each_and_match_one_process_on_kinova_sim(f
 
     got = Last()
     setup.gravity = host_gravity("FAKE-S", 0.48, "FAKE-M")  # the same models, by the SDK arms' serials
-    r = run_teleop(t("FAKE-M", "master"), t("FAKE-S", "slave"), setup, 4.0, listeners=[got])
+    # The arm processes stop their arms after 0.25 s without a request (the host watchdog, a safety bound that
+    # stays as it is); a full collection of this test worker's heap (hundreds of tests' leftovers) on a loaded
+    # machine once took longer than that mid-run: collect first, and keep the collector out of the run.
+    gc.collect()
+    gc.disable()
+    try:
+        r = run_teleop(t("FAKE-M", "master"), t("FAKE-S", "slave"), setup, 4.0, listeners=[got])
+    finally:
+        gc.enable()
     assert r.completed and r_ref.completed and r.cycles == round(4.0 / T)
     assert fk.switches == 0  # nothing went through this process's SDK
     exact = interface == "kinova-usb"
