@@ -10,9 +10,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from test_reliability import run  # the CLI as a user runs it, a traceback failing the test
 
-from kinova_bcil.cli.main import cli
 from kinova_bcil.errors import RecordingError, RecordingWarning
 from kinova_bcil.recording.reader import list_episodes, read_episode, read_episodes, verify_file
 from kinova_bcil.recording.writer import RecordingFile
@@ -21,17 +20,10 @@ from kinova_bcil.types import ArmSample, ArmState, CycleSample
 HALF = "was never fully begun"
 
 
-def invoke(*args: str) -> tuple[int, str]:
-    r = CliRunner().invoke(cli, list(args))
-    if r.exception is not None and not isinstance(r.exception, SystemExit):
-        raise AssertionError(f"traceback for {args}: {r.exception!r}")
-    return r.exit_code, r.output
-
-
 @pytest.fixture(scope="module")
 def good(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("half")
-    code, out = invoke("record", "--out", str(d / "good.h5"), "--episodes", "2", "--duration", "0.3", "--quiet")
+    code, out = run("record", "--out", str(d / "good.h5"), "--episodes", "2", "--duration", "0.3", "--quiet")
     assert code == 0, out
     return d / "good.h5"
 
@@ -49,7 +41,7 @@ def damaged(good: Path, tmp_path: Path) -> Path:
 @pytest.mark.parametrize("seed", ["18446744073709551616", "9223372036854775808", "-1", "4294967296"])
 def test_a_seed_out_of_range_is_refused_before_anything_moves(tmp_path: Path, seed: str) -> None:
     out = tmp_path / "s.h5"
-    code, text = invoke("record", "--out", str(out), "--duration", "0.1", "--seed", seed, "--quiet")
+    code, text = run("record", "--out", str(out), "--duration", "0.1", "--seed", seed, "--quiet")
     lines = [x for x in text.strip().splitlines() if x.strip()]
     assert code == 2 and "--seed" in lines[-1] and "Traceback" not in text, text
     assert not out.exists()  # no episode ran, no file was made
@@ -70,16 +62,16 @@ def test_every_reader_skips_a_half_made_episode_with_one_warning(damaged: Path, 
 
 
 def test_the_cli_readers_take_the_good_episodes_of_a_damaged_file(damaged: Path, tmp_path: Path) -> None:
-    code, out = invoke("inspect", str(damaged))
+    code, out = run("inspect", str(damaged))
     assert code == 0 and "ep_0000" in out and "ep_0001" in out and HALF in out, out
-    code, out = invoke("play", "--replay", str(damaged), "--episode", "1", "--duration", "0.1")
+    code, out = run("play", "--replay", str(damaged), "--episode", "1", "--duration", "0.1")
     assert code == 0, out
-    code, out = invoke("play", "--replay", str(damaged), "--episode", "2", "--duration", "0.1")
+    code, out = run("play", "--replay", str(damaged), "--episode", "2", "--duration", "0.1")
     last = out.strip().splitlines()[-1]
     assert code != 0 and last.startswith("Error:") and "no episode 2" in last and HALF in out, out
     assert "Traceback" not in out and out.count(HALF) == 1, out  # the warning once, in the CLI's voice
     pytest.importorskip("pyarrow")
-    code, out = invoke("export-dataset", str(damaged), "--out", str(tmp_path / "ds"))
+    code, out = run("export-dataset", str(damaged), "--out", str(tmp_path / "ds"))
     assert code == 0 and "wrote 2 episode(s)" in out, out
 
 
@@ -91,7 +83,7 @@ def test_train_reads_the_good_episodes_of_a_damaged_file(damaged: Path, tmp_path
 
 
 def test_resume_appends_after_a_half_made_episode(damaged: Path) -> None:
-    code, out = invoke("record", "--out", str(damaged), "--resume", "--duration", "0.3", "--quiet")
+    code, out = run("record", "--out", str(damaged), "--resume", "--duration", "0.3", "--quiet")
     assert code == 0, out
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RecordingWarning)
@@ -134,7 +126,7 @@ def test_an_episode_with_no_samples_is_incomplete_not_a_duplicate(good: Path, tm
         for name in ("ep_0000", "ep_0001"):
             f[f"episodes/{name}"].attrs["n_samples"] = 0
     assert [i.completed for i in list_episodes(p)] == [False, False]
-    code, out = invoke("train", str(p), "--out", str(tmp_path / "m"))
+    code, out = run("train", str(p), "--out", str(tmp_path / "m"))
     assert code != 0 and "that are completed" in out and "same samples" not in out, out
 
 
@@ -145,7 +137,7 @@ def test_an_episodes_group_linked_to_another_file_is_refused(good: Path, tmp_pat
         del f["episodes"]
         f["episodes"] = h5py.ExternalLink(str(good), "/episodes")
     for args in (["inspect", str(p)], ["export-dataset", str(p), "--out", str(tmp_path / "ds")]):
-        code, out = invoke(*args)
+        code, out = run(*args)
         last = out.strip().splitlines()[-1]
         assert code != 0 and last.startswith("Error:") and "is a link to" in last, (args, out)
     assert not (tmp_path / "ds").exists()

@@ -15,21 +15,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from test_reliability import run  # the CLI as a user runs it, a traceback failing the test
 
-from kinova_bcil.cli.main import cli
 from kinova_bcil.config import MAX_CONFIG_BYTES, GainsConfig, LoopConfig, default_arm, load_yaml
 from kinova_bcil.recording import RecordingFile
 from kinova_bcil.types import ArmSample, ArmState, CycleSample
 
 DT = 1e-3
-
-
-def run(*args: str) -> tuple[int, str]:
-    r = CliRunner().invoke(cli, list(args))
-    if r.exception is not None and not isinstance(r.exception, SystemExit):
-        raise AssertionError(f"traceback for {args}: {r.exception!r}")
-    return r.exit_code, r.output
 
 
 def refused(code: int, out: str, *needles: str) -> str:
