@@ -167,13 +167,32 @@ MASS_CEILING = 20.0  # kg: no link of a Gen2 comes near it
 MOMENT_CEILING = 10.0  # kg m
 
 
-class GravityParams(Model):
-    """The links' mass moments that `bcil identify` fitted: the host's gravity model tau_g = Y_g(theta) pi."""
+class BaseParameter(Model):
+    """One gravity base parameter: a combination of the links' mass moments that identification determines."""
 
-    mass: Six = Field(description="m_i, each link's mass (kg), the hand's without a tool")
+    name: str = Field(description="the combination, e.g. 'm5 +1 m2 +1 m3 +1 m4' (kg, kg m)")
+    value: float = Field(description="its identified value (kg or kg m)")
+    stderr: float | None = Field(None, ge=0, description="its standard error (same unit)")
+
+
+class GravityParams(Model):
+    """The identified gravity model: tau_g = Y_g(theta) pi, with pi the links' mass moments `mass`, `first_moment`.
+
+    kind "base-parameters" (`bcil identify` over static poses): `base` holds the identified base parameters
+    pi_b = K pi, and mass / first_moment the link parameters closest to the nominal ones with exactly those base
+    parameters (the same torque in every pose). kind "mass-moments": files written before, which stored a full pi.
+    """
+
+    kind: Literal["base-parameters", "mass-moments"] = Field(
+        "mass-moments", description="what was identified; absent: mass-moments (files before the base parameters)"
+    )
+    mass: Six = Field(description="m_i, each link's mass (kg), the hand's with the tool it held (`tool`)")
     first_moment: list[tuple[float, float, float]] = Field(
         description="m_i c_i, each link's mass times its centre of mass in the link's own frame (kg m)"
     )
+    base: list[BaseParameter] | None = Field(None, description="the identified base parameters (kind base-parameters)")
+    tool: Literal["none", "mop"] = Field("none", description="what the hand held while the gravity was identified")
+    mop_length: float | None = Field(None, gt=0, le=2.0, description="that mop's length (m), tool mop only")
     mass_stderr: SixStat | None = Field(None, description="standard error of m_i (kg)")
     first_moment_stderr: list[tuple[float, float, float]] | None = Field(
         None, description="standard error of m_i c_i (kg m)"
@@ -181,6 +200,14 @@ class GravityParams(Model):
     sensor_offset: Six | None = Field(None, description="torque sensor offsets fitted beside pi, not applied (Nm)")
     residual_rms: float | None = Field(None, ge=0, description="RMS of the fit's residual over all joints (Nm)")
     method: str = Field("least squares", description="how pi was fitted and regularised")
+
+    @model_validator(mode="after")
+    def _kind(self) -> GravityParams:
+        if (self.kind == "base-parameters") != (self.base is not None):
+            raise ValueError("gravity: kind base-parameters needs `base`, and only it has one")
+        if (self.tool == "mop") != (self.mop_length is not None):
+            raise ValueError("gravity: tool mop needs its mop_length (m), and only it has one")
+        return self
 
     @field_validator("mass")
     @classmethod

@@ -1,5 +1,6 @@
-"""The host's gravity model: Y_g(theta) pi against MuJoCo's own RNE, its identification by `bcil identify` on an arm
-whose link masses differ from the nominal model, and old calibration files falling back to the nominal model."""
+"""The host's gravity model: Y_g(theta) pi against MuJoCo's own RNE, its identification by `bcil identify` (static
+poses) on an arm whose link masses differ from the nominal model, and old calibration files falling back to the
+nominal model."""
 
 from __future__ import annotations
 
@@ -101,13 +102,13 @@ def test_bcil_identify_fits_the_gravity_of_a_heavier_arm(tmp_path: Path) -> None
     out = tmp_path / "cal.yaml"
     r = CliRunner().invoke(identify, ["--channel", CH, "--duration", "10", "--out", str(out), "--quiet"])
     assert r.exit_code == 0, r.output
-    assert "gravity: link masses" in r.output
+    assert "base parameters over 16 static poses (bare hand)" in r.output
     cal = load_yaml(out, CalibrationConfig)
-    assert cal.gravity is not None and "ridge" in cal.gravity.method
-    # random poses in the excitation's reach: every joint within the range its own sweep covered
+    assert cal.gravity is not None and "static poses" in cal.gravity.method
+    # random poses in the static poses' reach: every joint within the range they covered
     assert cal.excitation is not None
-    reach = np.array([p["range_rad"] for p in cal.excitation["plans"]])
-    theta = np.random.default_rng(6).uniform(reach[:, 0], reach[:, 1], (300, 6))
+    read = np.array(cal.excitation["gravity_poses"]["theta_rad"])
+    theta = np.random.default_rng(6).uniform(read.min(axis=0), read.max(axis=0), (300, 6))
     truth = _rne_gravity(SimConfig(tool="none", link_mass_scale=SCALE), theta)
     rms = {}
     for name, g in (("nominal", ArmGravity()), ("identified", ArmGravity.from_calibration(cal))):

@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from kinova_bcil.calibration import ExcitationSpec, check_plan, identify_run, plan_joint, run_excitation
 from kinova_bcil.calibration.identify import JointFit
+from kinova_bcil.calibration.poses import PoseSpec
 from kinova_bcil.cli.identify_cmd import identify
 from kinova_bcil.config import ArmConfig, CalibrationConfig, TransportConfig, load_yaml
 from kinova_bcil.drivers.sim import registry
@@ -28,8 +29,8 @@ def _run(seed: int) -> tuple[list[JointFit], np.ndarray, SimConfig]:
     cfg = SimConfig(tool="none", sensor_noise=[NOISE] * 6, sensor_offset=[0.2] * 6, seed=seed)
     arm = registry.create(CH, cfg)
     M = arm.mass_matrix()  # at the excitation pose: each joint returns to it, and M_ii does not depend on theta_i
-    s = run_excitation(TransportConfig(interface="kinova-sim", channel=CH), range(6), SPEC)
-    fits = identify_run(s)
+    s = run_excitation(TransportConfig(interface="kinova-sim", channel=CH), range(6), SPEC, poses=PoseSpec())
+    fits = identify_run(s)  # gravity from the static poses, taken out of every joint's torque
     registry.clear()
     return fits, np.diag(M), cfg
 
@@ -114,7 +115,7 @@ def test_unwritable_output_refused_before_the_arm_moves(tmp_path: Path) -> None:
 def test_cli_end_to_end_writes_a_loadable_calibration(tmp_path: Path) -> None:
     out = tmp_path / "cal.yaml"
     r = CliRunner().invoke(
-        identify, ["--channel", CH, "--joints", "0,5", "--duration", "6", "--out", str(out), "--quiet"]
+        identify, ["--channel", CH, "--joints", "0,5", "--duration", "6", "--poses", "6", "--out", str(out), "--quiet"]
     )
     assert r.exit_code == 0, r.output
     cal = load_yaml(out, CalibrationConfig)
@@ -140,7 +141,7 @@ def test_sensor_delay_matches_zero_order_hold_torque() -> None:
     J, D, Fc, G = 0.3, 0.05, 0.05, 20.0
     vm, thm = np.r_[v[0], (v[1:] + v[:-1]) / 2], np.r_[th[0], (th[1:] + th[:-1]) / 2]
     tau = J * np.r_[0.0, np.diff(v) / T] + D * vm + Fc * np.sign(vm) + G * np.sin(thm) + 0.2
-    good = identify_joint(th, v, tau, T)
-    late = identify_joint(th, v, tau, T, sensor_delay=0.0)
+    good = identify_joint(th, v, tau, T, gravity=G * np.sin(th))
+    late = identify_joint(th, v, tau, T, gravity=G * np.sin(th), sensor_delay=0.0)
     assert abs(good.D / D - 1) < 0.01 and abs(good.J / J - 1) < 0.01, (good.D, good.J)
     assert abs(late.D / D - 1) > 0.05, late.D  # G cos(theta) T/2 = 0.01 Nm s/rad lands on D

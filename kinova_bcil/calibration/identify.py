@@ -2,15 +2,15 @@
 
 With every other joint held, joint i rotates its distal subtree about an axis fixed in space, and its torque is
 
-    tau_raw = J ddtheta + D dtheta + Fc sign(dtheta) + a cos(theta) + b sin(theta) + c + sum_j M_ij ddtheta_j
+    tau_raw - g(theta) = J ddtheta + D dtheta + Fc sign(dtheta) + c + sum_j M_ij ddtheta_j
+
+with g the joint's gravity torque from the model identified over static poses (`gravity_base.py`), valid in
+every pose, so the fit carries no gravity terms of its own.
 
 - J is the mass-matrix diagonal M_ii. It does not depend on theta_i (turning a body about an axis does not change
   its inertia about that axis), so it is constant along the run, and there is no Coriolis term
   (1/2 dM_ii/dtheta_i dtheta_i^2 = 0).
-- The gravity torque of a body turning about a fixed axis is exactly a sinusoid of the angle:
-  -d/dtheta (m g . R(theta) r) = a cos(theta) + b sin(theta), for any axis orientation (a vertical axis gives
-  a = b = 0; a tilted one only shrinks the amplitude). No constant comes from gravity, so c absorbs what is
-  constant: the torque sensor's offset, and any steady load.
+- c absorbs what is constant: the torque sensor's offset, and any steady load.
 - The held joints j are held by their velocity servos, not locked: joint i's motion makes them deflect a little,
   and their acceleration reaches joint i through the off-diagonal inertia M_ij. The servo's response lags joint
   i's acceleration, so part of it is in phase with dtheta_i: left out of the model, it reads as viscous friction
@@ -36,7 +36,7 @@ sensor is sampled at another instant (a torque sensor read with the state, a bus
 Signal path (offline, so zero-phase): acceleration is the pseudo-derivative of the reported velocity, i.e. the
 backward difference low-passed; every regressor column and the torque go through the same first-order low-pass
 forward and then backward, so gains and phases match (filtering both sides of a linear equation with one linear
-filter keeps it true, and the nonlinear columns sign, cos, sin are formed before filtering).
+filter keeps it true, and the nonlinear column sign is formed before filtering).
 
 Uncertainty: the residual variance times (A^T A)^-1 assumes independent residuals; filtered samples are not
 independent, so the covariance is inflated by the residual's integrated autocorrelation time (N / N_eff). That
@@ -56,7 +56,7 @@ from kinova_bcil.errors import BcilError
 
 Array = npt.NDArray[np.float64]
 
-PARAMS = ("J", "D", "Fc", "a", "b", "c")
+PARAMS = ("J", "D", "Fc", "c")
 
 
 class IdentificationError(BcilError):
@@ -65,14 +65,12 @@ class IdentificationError(BcilError):
 
 @dataclass(slots=True)
 class JointFit:
-    """One joint's estimates (SI units: kg m^2, Nm s/rad, Nm, Nm, Nm, Nm) with standard errors and fit quality."""
+    """One joint's estimates (SI units: kg m^2, Nm s/rad, Nm, Nm) with standard errors and fit quality."""
 
     joint: int
     J: float
     D: float
     Fc: float
-    a: float  # gravity: cos(theta) coefficient (Nm)
-    b: float  # gravity: sin(theta) coefficient (Nm)
     c: float  # constant: sensor offset and steady load (Nm)
     stderr: dict[str, float]
     r2: float
@@ -170,6 +168,8 @@ def identify_joint(
     tau_raw: npt.ArrayLike,
     period: float,
     cutoff: float = 50.0,
+    *,
+    gravity: npt.ArrayLike,
     joint: int = 0,
     trim: float | None = None,
     min_speed: float = 0.05,
@@ -180,8 +180,9 @@ def identify_joint(
     coupling_threshold: float = 0.05,
 ) -> JointFit:
     """Fit one joint's model to its recorded angle (rad), velocity (rad/s) and raw torque (Nm), sampled every
-    `period` s. `cutoff` (rad/s) is the low-pass of the zero-phase filter and of the pseudo-derivative; `trim`
-    (s, default 5 time constants) is dropped at both ends, where the filters start.
+    `period` s, with `gravity` (Nm) the joint's gravity torque at each sample's pose. `cutoff` (rad/s) is the
+    low-pass of the zero-phase filter and of the pseudo-derivative; `trim` (s, default 5 time constants) is dropped
+    at both ends, where the filters start.
 
     held_dtheta: (n, m) velocities of the held joints (rad/s), named by `held_joints` (default 0..m-1), for the
     coupling columns M_ij ddtheta_j; a held joint that did not move at all is left out. sensor_delay: periods
@@ -193,9 +194,11 @@ def identify_joint(
     th = np.asarray(theta, dtype=np.float64).ravel()
     v = np.asarray(dtheta, dtype=np.float64).ravel()
     tau = np.asarray(tau_raw, dtype=np.float64).ravel()
-    if not th.shape == v.shape == tau.shape:
-        raise IdentificationError(f"joint {joint}: theta, dtheta and tau_raw differ in length")
-    if not (np.all(np.isfinite(th)) and np.all(np.isfinite(v)) and np.all(np.isfinite(tau))):
+    g = np.asarray(gravity, dtype=np.float64).ravel()
+    if not th.shape == v.shape == tau.shape == g.shape:
+        raise IdentificationError(f"joint {joint}: theta, dtheta, tau_raw and gravity differ in length")
+    if not (np.all(np.isfinite(th)) and np.all(np.isfinite(v)) and np.all(np.isfinite(tau))
+            and np.all(np.isfinite(g))):
         raise IdentificationError(f"joint {joint}: the recording holds non-finite samples")
     if not -1.0 <= sensor_delay <= 5.0:
         raise IdentificationError(f"joint {joint}: sensor_delay {sensor_delay} periods is outside [-1, 5]")
@@ -223,22 +226,19 @@ def identify_joint(
     acc = accs[:, 0]
     acc_held = [accs[:, 1 + q] for q in range(len(moved))]
     v_d = _delay(v, sensor_delay)
-    th_d = _delay(th, sensor_delay)
     v_f = _forward_backward(v_d[:, None], cutoff, period)[:, 0]
-    th0 = float(th[0])
-    # cos/sin about the start angle span the same functions as cos/sin(theta) but stay well conditioned
-    # over the short arc the joint sweeps; converted back below.
-    raw = np.column_stack([v_d, np.sign(v_f), np.cos(th_d - th0), np.sin(th_d - th0), np.ones(n), tau])
+    # the gravity torque moved to the torque's instant with the state (linear in the angle over half a period)
+    raw = np.column_stack([v_d, np.sign(v_f), np.ones(n), tau - _delay(g, sensor_delay)])
     filt = _forward_backward(raw, cutoff, period)
     keep = keep_mask(v, n_trim, cutoff, period, min_speed)
     if keep.sum() < 10 * len(PARAMS):
         raise IdentificationError(
             f"joint {joint}: only {int(keep.sum())} samples above {min_speed} rad/s; the run was not exciting"
         )
-    y = filt[keep, 5]
+    y = filt[keep, 3]
 
     def solve(cols: list[Array]) -> tuple[Array, Array, Array, Array]:
-        A = np.column_stack([acc, filt[:, :5], *cols])[keep]
+        A = np.column_stack([acc, filt[:, :3], *cols])[keep]
         scale = np.sqrt((A**2).mean(axis=0))
         if np.any(scale == 0):
             raise IdentificationError(f"joint {joint}: a regressor is identically zero; the run was not exciting")
@@ -271,22 +271,14 @@ def identify_joint(
     se = np.sqrt(np.maximum(np.diag(cov_s), 0.0)) / scale
     sst = float(((y - y.mean()) ** 2).sum())
     r2 = 1.0 - rss / sst if sst > 0 else 0.0
-    J, D, Fc, a0, b0, c = (float(z) for z in x[: len(PARAMS)])
-    # a0 cos(th - th0) + b0 sin(th - th0) = a cos th + b sin th
-    ct, st = np.cos(th0), np.sin(th0)
-    a = a0 * ct - b0 * st
-    b = a0 * st + b0 * ct
-    se_a = float(np.hypot(se[3] * ct, se[4] * st))
-    se_b = float(np.hypot(se[3] * st, se[4] * ct))
+    J, D, Fc, c = (float(z) for z in x[: len(PARAMS)])
     return JointFit(
         joint=joint,
         J=J,
         D=D,
         Fc=Fc,
-        a=float(a),
-        b=float(b),
         c=c,
-        stderr={"J": float(se[0]), "D": float(se[1]), "Fc": float(se[2]), "a": se_a, "b": se_b, "c": float(se[5])},
+        stderr={"J": float(se[0]), "D": float(se[1]), "Fc": float(se[2]), "c": float(se[3])},
         r2=float(r2),
         residual_rms=float(np.sqrt(rss / m)),
         n_samples=m,

@@ -1,4 +1,5 @@
-"""`bcil identify`: excite each joint, fit J, D, Fc and the links' gravity parameters, write a calibration YAML."""
+"""`bcil identify`: read gravity at rest over static poses, excite each joint, fit the gravity base parameters and
+J, D, Fc, write a calibration YAML."""
 
 from __future__ import annotations
 
@@ -28,16 +29,19 @@ from kinova_bcil.types import N_JOINTS
 
 DEFAULT_NOISE = 0.05  # Nm: simulated torque-sensor noise, on unless asked otherwise
 MAX_NOISE = 10.0  # Nm: beyond this the simulated sensor says nothing about the joint
+SIM_MOP_CLEAR = (0.0, -0.2, 0.3, 0.0, 0.0, 0.0)  # rad from home: the shoulder and elbow lift a mop off the desk
 
 
 def parse_joints(text: str) -> list[int]:
-    """'all' or a comma list such as '0,1,2' -> sorted distinct joint indices."""
+    """'all', 'none' or a comma list such as '0,1,2' -> sorted distinct joint indices."""
     if text.strip().lower() == "all":
         return list(range(N_JOINTS))
+    if text.strip().lower() == "none":
+        return []
     try:
         joints = sorted({int(x) for x in text.split(",") if x.strip()})
     except ValueError:
-        raise ConfigError(f"--joints: expected 'all' or indices like 0,1,2, got '{text}'") from None
+        raise ConfigError(f"--joints: expected 'all', 'none' or indices like 0,1,2, got '{text}'") from None
     bad = [j for j in joints if not 0 <= j < N_JOINTS]
     if not joints or bad:
         raise ConfigError(f"--joints: joints are 0..{N_JOINTS - 1}, got '{text}'")
@@ -46,7 +50,15 @@ def parse_joints(text: str) -> list[int]:
 
 @click.command("identify")
 @transport_options(default_channel="identify")
-@click.option("--joints", default="all", show_default=True, help="joints to identify: 'all' or e.g. 0,1,2")
+@click.option("--joints", default="all", show_default=True,
+              help="joints whose J, D, Fc to identify: 'all', 'none' (gravity only) or e.g. 0,1,2")
+@click.option("--poses", type=int, default=16, show_default=True, help="static poses gravity is read at (1)")
+@click.option("--reach", type=float, default=0.8, show_default=True,
+              help="largest turn of any joint from the start pose while visiting the poses (rad)")
+@click.option("--tool", type=click.Choice(["none", "mop"]), default="none", show_default=True,
+              help="what the hand holds during identification (kept in the calibration)")
+@click.option("--mop-length", type=float, default=0.48, show_default=True,
+              help="that mop's length, grasp point to pad tip (m); --tool mop only")
 @click.option("--duration", type=float, default=20.0, show_default=True, help="excitation per joint (s)")
 @click.option("--speed-fraction", type=float, default=0.8, show_default=True,
               help="peak excitation speed as a fraction of the speed limit (1)")
@@ -65,17 +77,21 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--force", is_flag=True, help="replace an existing file at --out that is not a calibration YAML")
 @bcil_errors
 @stop_arms_on_signals
-def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, duration: float,
-             speed_fraction: float, out_file: str, seed: int, noise: float, cutoff: float, realtime: bool,
-             calibration_file: str | None, loop_file: str | None, arm_file: str | None, quiet: bool,
-             force: bool = False) -> None:
-    """Identify each joint's inertia J, viscous and Coulomb friction and gravity from an excitation run.
+def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, poses: int, reach: float,
+             tool: str, mop_length: float, duration: float, speed_fraction: float, out_file: str, seed: int,
+             noise: float, cutoff: float, realtime: bool, calibration_file: str | None, loop_file: str | None,
+             arm_file: str | None, quiet: bool, force: bool = False) -> None:
+    """Identify the arm's gravity model and each joint's inertia J, viscous and Coulomb friction.
 
-    Each selected joint in turn follows a smooth multi-sine velocity trajectory from the current pose while the
-    others hold; the plan is checked against the speed, range and torque limits before anything moves. The file
-    is written only when every joint was fitted.
+    The arm first visits --poses static poses within --reach of where it stands (joint 0 still, the hand and the
+    tool never below their start height: start from a pose with room below and around), holding each still while
+    the torques are read; the gravity base parameters fitted to them give a model valid in every pose. Then each
+    selected joint in turn follows a smooth multi-sine velocity trajectory while the others hold. Every plan is
+    checked against the speed, range and torque limits before anything moves; the file is written only when
+    everything was fitted.
     """
     from kinova_bcil.calibration.excitation import ExcitationSpec
+    from kinova_bcil.calibration.poses import PoseSpec
     from kinova_bcil.calibration.session import identify_gravity, identify_run, run_excitation, to_calibration
     from kinova_bcil.config import CalibrationConfig, describe_validation, save_yaml, yaml_kind
     from kinova_bcil.fileio import check_output
@@ -92,8 +108,11 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     arm = load_arm(arm_file)
     loop = load_loop(loop_file)
     nominal = load_calibration(calibration_file)
+    check_number(mop_length, "--mop-length", 0.0, 2.0, "m", lo_open=True)
     try:
         spec = ExcitationSpec.model_validate({"duration": duration, "speed_fraction": speed_fraction})
+        pose_spec = PoseSpec.model_validate({"poses": poses, "reach": reach,
+                                             "tool_length": mop_length if tool == "mop" else 0.0})
     except ValidationError as e:
         option = "--" + str(e.errors()[0]["loc"][0]).replace("_", "-")
         raise ConfigError(f"{option}: {describe_validation(e).split(': ', 1)[1]}") from None
@@ -102,6 +121,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     check_number(noise, "--noise", 0.0, MAX_NOISE, "Nm")
     transport = make_transport(interface, channel, bitrate, fd)
     extras: dict[str, Any] = {"interface": interface, "channel": channel, "realtime": realtime, "cutoff_rad_s": cutoff}
+    held = (tool, mop_length if tool == "mop" else None)
     world = None
     if interface == "kinova-sim":
         from kinova_bcil.drivers.sim import registry
@@ -109,8 +129,15 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
 
         world = registry.get(channel)
         if world is None:  # a test or a task may have built the world already; otherwise the bare arm
-            world = registry.create(channel, SimConfig(arm=arm, tool="none", sensor_noise=[noise] * N_JOINTS,
-                                                       seed=seed, control_period=loop.control_period))
+            # the simulator's home rests a mop's pad on the desk; a user starts identification clear of it
+            start = list(arm.home) if tool == "none" else [h + d for h, d in zip(arm.home, SIM_MOP_CLEAR, strict=True)]
+            world = registry.create(channel, SimConfig(arm=arm, tool=tool, mop_length=mop_length,
+                                                       sensor_noise=[noise] * N_JOINTS, seed=seed,
+                                                       control_period=loop.control_period, initial_pose=start))
+        if (world.cfg.tool, world.cfg.mop_length if world.cfg.tool == "mop" else None) != held:
+            held_sim = "no tool" if world.cfg.tool == "none" else f"a {world.cfg.mop_length:g} m mop"
+            raise ConfigError(f"--tool {tool}: the simulated arm on channel '{channel}' holds {held_sim}; "
+                              "say what it holds")
         extras["sim"] = {"sensor_noise_Nm": list(world.cfg.sensor_noise), "seed": world.cfg.seed}
 
     last = [-1, -1]  # joint, percent shown
@@ -122,10 +149,14 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
         if [joint, pct] != last:
             last[:] = [joint, pct]
             bar = "#" * (pct // 5)
-            click.echo(f"\rjoint {joint} [{bar:<20}] {pct:3d}%", nl=pct == 100, err=True)
+            what = "poses  " if joint < 0 else f"joint {joint}"
+            click.echo(f"\r{what} [{bar:<20}] {pct:3d}%", nl=pct == 100, err=True)
 
     try:
-        session = run_excitation(transport, ids, spec, arm, loop, realtime, progress)
+        session = run_excitation(transport, ids, spec, arm, loop, realtime, progress, poses=pose_spec)
+        gravity = identify_gravity(session)
+        fits = identify_run(session, cutoff, gravity=gravity.torque)
+        cal = to_calibration(session, fits, nominal, arm.name, extras, gravity, held)
     except Terminated:
         raise
     except KeyboardInterrupt:
@@ -133,9 +164,6 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
         raise SystemExit(130) from None
     except BcilError as e:
         raise click.ClickException(f"{e} (arm stopped, nothing written)") from None
-    fits = identify_run(session, cutoff)
-    gravity = identify_gravity(session, fits, nominal, cutoff)
-    cal = to_calibration(session, fits, nominal, arm.name, extras, gravity)
     try:
         save_yaml(cal, out)
     except OSError as e:  # a full disk, a folder gone read-only during the run
@@ -145,8 +173,11 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
         i = f.joint
         rows.append([i, f"{f.J:.4g} ± {f.stderr['J']:.2g}", nominal.inertia[i], f"{f.D:.3g} ± {f.stderr['D']:.2g}",
                      f"{f.Fc:.3g} ± {f.stderr['Fc']:.2g}", f"{f.r2:.5f}", f.residual_rms, f.n_samples])
-    click.echo(table(["joint", "J kg m^2", "J nominal", "D Nm s/rad", "Fc Nm", "R^2", "rms Nm", "samples"], rows))
-    masses = ", ".join(f"{m:.3f}" for m in gravity.params[:, 0])
-    click.echo(f"gravity: link masses {masses} kg, residual {gravity.residual_rms:.3f} Nm rms "
-               f"({gravity.n_rows} rows of all joints)")
-    click.echo(f"wrote {out} ({sum(r.theta.shape[0] for r in session.recordings)} samples, {session.wall:.1f} s)")
+    if rows:
+        click.echo(table(["joint", "J kg m^2", "J nominal", "D Nm s/rad", "Fc Nm", "R^2", "rms Nm", "samples"],
+                         rows))
+    held_text = "bare hand" if tool == "none" else f"mop {mop_length:g} m"
+    click.echo(f"gravity: {len(gravity.values)} base parameters over {gravity.n_poses} static poses ({held_text}), "
+               f"residual {gravity.residual_rms:.4f} Nm rms, condition number {gravity.cond:.3g}")
+    click.echo(f"wrote {out} ({gravity.n_poses} poses, {sum(r.theta.shape[0] for r in session.recordings)} "
+               f"excitation samples, {session.wall:.1f} s)")

@@ -26,6 +26,8 @@ from kinova_bcil.drivers.model import (
     GRAVITY,
     N_LINK_PARAMS,
     N_LINKS,
+    PARAM_NAMES,
+    gravity_basis,
     gravity_regressor,
     link_placement,
     mop_load,
@@ -68,11 +70,37 @@ def _mjcf(pi: Mat) -> str:
 
 
 def calibration_mass_params(calibration: CalibrationConfig | None) -> tuple[Mat, str]:
-    """pi (6, 4) the calibration's `gravity` holds, and where it comes from; the nominal one for a file without."""
+    """The bare arm's pi (6, 4) from the calibration's `gravity` (the tool it was identified with taken out by its
+    nominal model), and where it comes from; the nominal one for a file without.
+
+    :raises ConfigError: base parameters that are not this package's basis, or that the file's own link
+        parameters do not reproduce (a file edited by hand, or from other kinematics): re-run bcil identify
+    """
     g = None if calibration is None else calibration.gravity
     if g is None:
+        if calibration is not None and calibration.excitation and "joint_gravity" in calibration.excitation:
+            return nominal_mass_params(), ("nominal model (this calibration's per-joint cos/sin gravity fit holds "
+                                           "only along each joint's sweep; re-run bcil identify for one valid in "
+                                           "every pose)")
         return nominal_mass_params(), "nominal model (the calibration has no identified gravity)"
-    return g.params(), f"identified ({g.method})"
+    pi = g.params()
+    if g.base is not None:
+        basis = gravity_basis()
+        names = [b.name for b in g.base]
+        values = np.array([b.value for b in g.base])
+        # the leading term names the independent column; the combination is checked by value below
+        if [n.split(" ")[0] for n in names] != [PARAM_NAMES[c] for c in basis.base]:
+            raise ConfigError("calibration gravity: its base parameters are not this version's "
+                              f"({len(names)} named, {len(basis.names)} expected); re-run bcil identify")
+        got = basis.project(pi)
+        if not np.allclose(got, values, rtol=1e-6, atol=1e-9):
+            worst = int(np.argmax(np.abs(got - values)))
+            raise ConfigError(f"calibration gravity: mass/first_moment give base parameter '{names[worst]}' "
+                              f"{got[worst]:.6g}, the file says {values[worst]:.6g}; re-run bcil identify")
+    if g.tool == "mop" and g.mop_length is not None:
+        mass, moment = mop_load(g.mop_length)
+        pi = with_tool(pi, -mass, -moment)
+    return pi, f"identified ({g.method})"
 
 
 class ArmGravity:

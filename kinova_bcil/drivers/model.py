@@ -16,11 +16,19 @@ frame origin p_i and rotation R_i, the torque that holds the arm against gravity
     tau_j = G sum_{i >= j} (a_jx r_iy - a_jy r_ix),   r_i = m_i (p_i - o_j) + R_i (m_i c_i)
 
 (G e_z . (a_j x r_i): the rate at which turning joint j raises link i's potential energy).
+
+Not every direction of pi reaches a torque (link 0 turns about the vertical axis; a moment along the axes that
+could turn it gives nothing), so what identification can know is the base parameters pi_b = K pi
+(`gravity_basis`): the columns of Y_g independent over all poses (greedy Gram-Schmidt over random poses, distal
+links first), every other column their combination (Y_dep = Y_base beta, so pi_b = pi_base + beta pi_dep and
+Y_g pi = Y_base pi_b at every pose, for every pi). The basis follows from the kinematics alone.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 import numpy.typing as npt
@@ -45,6 +53,10 @@ GRAVITY = 9.81  # m/s^2, along -z of the base frame
 ACTUATOR_PERIOD = 0.001  # s: each Gen2 actuator runs its own position loop at 1 kHz, whatever the host's rate
 N_LINKS = 6
 N_LINK_PARAMS = 4  # m, m c_x, m c_y, m c_z
+N_PI = N_LINKS * N_LINK_PARAMS
+PARAM_NAMES = tuple(f"{q}{i}" for i in range(N_LINKS) for q in ("m", "mcx", "mcy", "mcz"))
+BASIS_POSES = 400  # random poses the basis is computed over: 2400 rows for 24 columns
+BASIS_TOL = 1e-8  # relative residual norm below which a column is a combination of those kept
 
 # The mop the slave holds (the simulator's defaults and the host's tool model): handle and pad masses (kg), pad
 # thickness (m). The handle runs from the grasp point along the hand's approach axis to the pad's near face.
@@ -179,3 +191,68 @@ def gravity_regressor(theta: npt.ArrayLike) -> Mat:
         Y[:, j, j:, 0] = GRAVITY * (ax * d[:, :, 1] - ay * d[:, :, 0])
         Y[:, j, j:, 1:] = GRAVITY * (ax[:, :, None] * R[:, j:, 1, :] - ay[:, :, None] * R[:, j:, 0, :])
     return Y.reshape(n, N_LINKS, N_LINKS * N_LINK_PARAMS)
+
+
+@dataclass(frozen=True, slots=True)
+class GravityBasis:
+    """pi_b = K pi: `base` the independent columns of Y (indices into the 24), K (n_b, 24)."""
+
+    base: tuple[int, ...]
+    K: Mat
+
+    @property
+    def names(self) -> list[str]:
+        """Each base parameter as its combination of link parameters, e.g. 'm5 - 2.43902 mcy1 + m2 + m3 + m4'."""
+        out = []
+        for r, c in enumerate(self.base):
+            terms = [PARAM_NAMES[c]]
+            for k in range(N_PI):
+                if k != c and abs(self.K[r, k]) > 1e-12:
+                    v = float(self.K[r, k])
+                    size = "" if abs(abs(v) - 1.0) < 1e-12 else f"{abs(v):.6g} "
+                    terms.append(f"{'-' if v < 0 else '+'} {size}{PARAM_NAMES[k]}")
+            out.append(" ".join(terms))
+        return out
+
+    def regressor(self, theta: npt.ArrayLike) -> Mat:
+        """Y_base (n, 6, n_b) at each pose of `theta` (n, 6) (rad): tau_g = Y_base @ pi_b."""
+        return gravity_regressor(theta)[:, :, list(self.base)]
+
+    def project(self, pi: npt.ArrayLike) -> Mat:
+        """pi_b (n_b,) of full link parameters pi (6, 4)."""
+        return self.K @ np.asarray(pi, dtype=np.float64).reshape(-1)
+
+    def full(self, pi_b: npt.ArrayLike, reference: npt.ArrayLike) -> Mat:
+        """Link parameters pi (6, 4) with base parameters `pi_b`, closest to `reference` (6, 4): the same torques
+        in every pose, in the form the host's MuJoCo evaluation takes (K pi = pi_b, minimum |pi - reference|)."""
+        ref = np.asarray(reference, dtype=np.float64).reshape(-1)
+        d = np.asarray(pi_b, dtype=np.float64) - self.K @ ref
+        return (ref + np.linalg.pinv(self.K) @ d).reshape(N_LINKS, N_LINK_PARAMS)
+
+
+@cache
+def gravity_basis() -> GravityBasis:
+    """The j2n6s300's gravity base parameters (cached: a few ms, the same for every call)."""
+    theta = np.random.default_rng(20240917).uniform(-np.pi, np.pi, (BASIS_POSES, N_LINKS))
+    Y = gravity_regressor(theta).reshape(-1, N_PI)
+    # distal links first: their mass moments are the ones a payload changes, so they stay named as themselves
+    order = [4 * i + q for i in reversed(range(N_LINKS)) for q in (1, 2, 3, 0)]
+    kept: list[int] = []
+    Q = np.zeros((Y.shape[0], 0))
+    floor = BASIS_TOL * float(np.linalg.norm(Y, axis=0).max())
+    for c in order:
+        col = Y[:, c]
+        norm = float(np.linalg.norm(col))
+        if norm <= floor:
+            continue  # zero but for rounding: a moment along the axes that could turn it (mcz2 on joints 1, 2)
+        rest = col - Q @ (Q.T @ col)
+        if float(np.linalg.norm(rest)) > BASIS_TOL * norm:
+            kept.append(c)
+            Q = np.column_stack([Q, rest / np.linalg.norm(rest)])
+    base = tuple(sorted(kept))
+    beta: Mat = np.linalg.lstsq(Y[:, list(base)], Y, rcond=None)[0].astype(np.float64)  # Y = Y_base beta
+    beta[np.abs(beta) < 1e-10] = 0.0
+    for r, c in enumerate(base):
+        beta[:, c] = 0.0
+        beta[r, c] = 1.0
+    return GravityBasis(base, beta)

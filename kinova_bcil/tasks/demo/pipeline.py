@@ -192,7 +192,8 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
 
 def identify(out: Path, cfg: DemoConfig, emit: Emit) -> CalibrationConfig:
     from kinova_bcil.calibration.excitation import ExcitationSpec
-    from kinova_bcil.calibration.session import identify_run, run_excitation, to_calibration
+    from kinova_bcil.calibration.poses import PoseSpec
+    from kinova_bcil.calibration.session import identify_gravity, identify_run, run_excitation, to_calibration
     from kinova_bcil.drivers.sim import registry
     from kinova_bcil.drivers.sim.config import SimConfig
 
@@ -200,9 +201,11 @@ def identify(out: Path, cfg: DemoConfig, emit: Emit) -> CalibrationConfig:
     registry.create("identify", SimConfig(tool="none", sensor_noise=[noise] * 6, seed=cfg.seed))
     try:
         spec = ExcitationSpec(duration=cfg.identify_duration)
-        session = run_excitation(TransportConfig(channel="identify"), cfg.identify_joints, spec)
-        fits = identify_run(session)
-        cal = to_calibration(session, fits, paper_calibration(), "j2n6s300 (simulated)")
+        session = run_excitation(TransportConfig(channel="identify"), cfg.identify_joints, spec,
+                                 poses=PoseSpec(poses=8))  # the fewest that keep the fit well posed: a short demo
+        gravity = identify_gravity(session)
+        fits = identify_run(session, gravity=gravity.torque)
+        cal = to_calibration(session, fits, paper_calibration(), "j2n6s300 (simulated)", gravity=gravity)
     finally:
         registry.release("identify")
     save_yaml(cal, out / "calibration.yaml")
