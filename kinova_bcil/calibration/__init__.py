@@ -34,9 +34,9 @@ __all__ = [
     "identify_gravity",
     "identify_joint",
     "identify_run",
-    "plan_poses",
     "plan_all",
     "plan_joint",
+    "plan_poses",
     "run_excitation",
     "to_calibration",
 ]
