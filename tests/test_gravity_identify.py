@@ -14,8 +14,9 @@ from click.testing import CliRunner, Result
 from kinova_bcil.calibration.gravity_base import GravityFitError, fit_static
 from kinova_bcil.calibration.poses import PoseSpec, hand_points, plan_poses
 from kinova_bcil.cli.main import cli
-from kinova_bcil.config import ArmConfig, CalibrationConfig, dump_yaml, load_yaml, save_yaml
+from kinova_bcil.config import ArmConfig, CalibrationConfig, default_path, dump_yaml, load_yaml, save_yaml
 from kinova_bcil.drivers.gravity import ArmGravity
+from kinova_bcil.drivers.kinova_sdk.fake import build, fake_sdk, find_compiler, sdk_dir_of
 from kinova_bcil.drivers.model import gravity_basis, gravity_regressor, nominal_mass_params
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.config import SimConfig
@@ -204,3 +205,30 @@ def test_poses_keep_the_hand_above_its_start_and_within_reach() -> None:
     vmax = np.abs(plan.dtheta).max(axis=0)
     assert np.all(vmax <= spec.speed_fraction * ARM.arr("velocity_limit") + 1e-9), vmax
     assert np.abs(plan.theta[-1] - np.asarray(START)).max() < 1e-12  # it ends where it started
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(find_compiler() is None, reason="no C compiler (cc, gcc, clang) to build the fake SDK")
+def test_bcil_identify_through_the_fake_kinova_sdk_recovers_the_payload(tmp_path: Path) -> None:
+    # the high-level API at its 10 ms loop: what a user's USB arm runs, with the payload as above
+    fk = fake_sdk(str(build(tmp_path / "fake-kinova")))
+    try:
+        cfg = SimConfig(**PAYLOAD, initial_pose=START, control_period=0.01, substeps=20, sensor_noise=[0.05] * 6)
+        registry.create("slave", cfg)
+        fk.add_device("FAKE-S", "slave")
+        out = tmp_path / "cal.yaml"
+        r = CliRunner().invoke(cli, ["identify", "--interface", "kinova-api", "--channel", "FAKE-S", "--sdk-dir",
+                                     sdk_dir_of(fk), "--loop", str(default_path("loop_api_10ms.yaml")),
+                                     "--joints", "none", "--poses", "12", "--tool", "mop", "--mop-length", "0.62",
+                                     "--out", str(out), "--quiet"])
+        assert r.exit_code == 0, r.output
+        assert not fk.errors, fk.errors
+    finally:
+        fk.reset()
+    cal = load_yaml(out, CalibrationConfig)
+    theta = _held_out(START, 0.8, 0.62)
+    truth = _truth(cfg, theta)
+    got, err = _worst_error(ArmGravity.from_calibration(cal, "mop", 0.62), truth, theta)
+    nominal, _ = _worst_error(ArmGravity("mop", 0.62), truth, theta)
+    assert nominal > 0.10, nominal
+    assert got < 0.05, (got, err)
