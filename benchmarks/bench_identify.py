@@ -1,4 +1,5 @@
-"""Wall time of a full six-joint identification in lock-step mode, and the samples used per joint.
+"""Wall time of a full six-joint identification (the gravity poses, then every joint's excitation) in lock-step
+mode, and the samples used per joint.
 
     python benchmarks/bench_identify.py [--duration 20] [--noise 0.05]
 """
@@ -10,7 +11,7 @@ import time
 
 import numpy as np
 
-from kinova_bcil.calibration import ExcitationSpec, identify_run, run_excitation
+from kinova_bcil.calibration import ExcitationSpec, PoseSpec, identify_run, run_excitation
 from kinova_bcil.cli.common import table
 from kinova_bcil.config import TransportConfig
 from kinova_bcil.drivers.sim import registry
@@ -28,7 +29,8 @@ def main() -> None:
     M = np.diag(arm.mass_matrix())
     spec = ExcitationSpec.model_validate({"duration": a.duration})
     t0 = time.perf_counter()
-    s = run_excitation(TransportConfig(interface="kinova-sim", channel="bench-identify"), range(6), spec)
+    s = run_excitation(TransportConfig(interface="kinova-sim", channel="bench-identify"), range(6), spec,
+                       poses=PoseSpec())
     t1 = time.perf_counter()
     fits = identify_run(s)
     t2 = time.perf_counter()
@@ -40,7 +42,10 @@ def main() -> None:
     rows.append(["all", sum(r.theta.shape[0] for r in s.recordings), sum(f.n_samples for f in fits),
                  round(sum(f.n_eff for f in fits)), t1 - t0, float("nan"), float("nan"), float("nan")])
     print(table(["joint", "recorded", "fitted", "n_eff", "run wall s", "J err %", "D err %", "Fc err %"], rows))
-    print(f"excitation {t1 - t0:.2f} s wall for {6 * a.duration:.0f} s of arm time (lock-step), "
+    assert s.static is not None
+    arm_time = 6 * a.duration + s.static.plan.n * s.recordings[0].period
+    print(f"poses and excitation {t1 - t0:.2f} s wall for {arm_time:.0f} s of arm time (lock-step; poses "
+          f"{s.static.wall:.2f} s), "
           f"fit {t2 - t1:.2f} s, total {t2 - t0:.2f} s")
 
 

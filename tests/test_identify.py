@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from kinova_bcil.calibration import ExcitationSpec, check_plan, identify_run, plan_joint, run_excitation
+from kinova_bcil.calibration import (
+    ExcitationSpec,
+    check_plan,
+    identify_gravity,
+    identify_run,
+    plan_joint,
+    run_excitation,
+)
 from kinova_bcil.calibration.identify import JointFit
 from kinova_bcil.calibration.poses import PoseSpec
 from kinova_bcil.cli.identify_cmd import identify
@@ -27,10 +34,16 @@ SPEC = ExcitationSpec.model_validate({"duration": 20.0})
 def _run(seed: int) -> tuple[list[JointFit], np.ndarray, SimConfig]:
     registry.clear()
     cfg = SimConfig(tool="none", sensor_noise=[NOISE] * 6, sensor_offset=[0.2] * 6, seed=seed)
+    tcfg = TransportConfig(interface="kinova-sim", channel=CH)
+    # the gravity model from the static poses, on an arm of its own: the excitation below then sees the noise
+    # stream these bounds were measured with (D on joints 3-5 is only ~1.5 standard errors inside its bound)
+    registry.create(CH, cfg)
+    gravity = identify_gravity(run_excitation(tcfg, [], poses=PoseSpec()))
+    registry.clear()
     arm = registry.create(CH, cfg)
     M = arm.mass_matrix()  # at the excitation pose: each joint returns to it, and M_ii does not depend on theta_i
-    s = run_excitation(TransportConfig(interface="kinova-sim", channel=CH), range(6), SPEC, poses=PoseSpec())
-    fits = identify_run(s)  # gravity from the static poses, taken out of every joint's torque
+    s = run_excitation(tcfg, range(6), SPEC)
+    fits = identify_run(s, gravity=gravity.torque)  # the static poses' gravity out of every joint's torque
     registry.clear()
     return fits, np.diag(M), cfg
 

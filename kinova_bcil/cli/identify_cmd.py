@@ -164,6 +164,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
         raise SystemExit(130) from None
     except BcilError as e:
         raise click.ClickException(f"{e} (arm stopped, nothing written)") from None
+    earlier = out.is_file() and out.stat().st_size > 0  # said below: a calibration is never replaced silently
     try:
         save_yaml(cal, out)
     except OSError as e:  # a full disk, a folder gone read-only during the run
@@ -179,5 +180,5 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     held_text = "bare hand" if tool == "none" else f"mop {mop_length:g} m"
     click.echo(f"gravity: {len(gravity.values)} base parameters over {gravity.n_poses} static poses ({held_text}), "
                f"residual {gravity.residual_rms:.4f} Nm rms, condition number {gravity.cond:.3g}")
-    click.echo(f"wrote {out} ({gravity.n_poses} poses, {sum(r.theta.shape[0] for r in session.recordings)} "
-               f"excitation samples, {session.wall:.1f} s)")
+    click.echo(f"{'replaced the earlier calibration' if earlier else 'wrote'} {out} ({gravity.n_poses} poses, "
+               f"{sum(r.theta.shape[0] for r in session.recordings)} excitation samples, {session.wall:.1f} s)")
