@@ -2,11 +2,11 @@
 
     python scripts/lockstep_fingerprint.py [SECONDS]     # default 15 s; prints three lines of hashes
 
-Three runs of the mopping world through `run_teleop`: plain (the fast path), with `capture` on both buses and the
-world's full extras, and 5 s with faults on the slave's bus (drops, delays, corruption, spikes). Each line hashes
-every cycle sample (k, t, both arms' state, command and torque reference, the extras), every captured frame (id,
-data, timestamp, direction, flags) and the final simulator state (positions, speeds, controls, applied forces,
-warm start, time, the actuators' targets, integrals and sensor readings), with the run's fault counts. Run it
+Three runs of the mopping world through a simulated Rig's teleop: plain (the fast path), with `capture` on both
+buses and the world's full extras, and 5 s with faults on the slave's bus (drops, delays, corruption, spikes). Each
+line hashes every cycle sample (k, t, both arms' state, command and torque reference, the extras), every captured
+frame (id, data, timestamp, direction, flags) and the final simulator state (positions, speeds, controls, applied
+forces, warm start, time, the actuators' targets, integrals and sensor readings), with the run's fault counts. Run it
 before and after a change (and with KINOVA_BCIL_NATIVE=0 for the pure-Python simulator): the lines must match.
 """
 
@@ -22,9 +22,9 @@ import numpy as np
 
 from kinova_bcil.config import TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
 from kinova_bcil.errors import SafetyError
-from kinova_bcil.tasks.mopping import build_world
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
+from kinova_bcil.tasks.rig import Rig
+from kinova_bcil.tasks.session import ControlSetup
 from kinova_bcil.types import CycleSample
 
 FAULTS = {"drop_rate": 0.01, "delay_rate": 0.01, "delay_cycles": [1, 2], "corrupt_rate": 0.005,
@@ -37,9 +37,7 @@ def _arr(h: Any, a: Any) -> None:
 
 def run(seconds: float, capture: bool, faults: dict[str, Any] | None = None, full_extras: bool = False) -> str:
     """One run's fingerprint line."""
-    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm(),
-                         host_gravity("slave", 0.50, "master"))
-    w = build_world(0.50, OperatorConfig())
+    setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
     caps: dict[str, list[can.Message]] = {"master": [], "slave": []}
     hs = hashlib.sha256()
     n = 0
@@ -64,10 +62,13 @@ def run(seconds: float, capture: bool, faults: dict[str, Any] | None = None, ful
 
     stop = None
     counts: dict[str, int] | None = None
+    rig = Rig.simulated(setup, 0.50, OperatorConfig(),
+                        master=TransportConfig(channel="master", kwargs=kwargs("master")),
+                        slave=TransportConfig(channel="slave", kwargs=kwargs("slave")))
+    w = rig.world
+    assert w is not None
     try:
-        r = run_teleop(TransportConfig(channel="master", kwargs=kwargs("master")),
-                       TransportConfig(channel="slave", kwargs=kwargs("slave")), setup, seconds, realtime=False,
-                       listeners=[listener], extras=w.extras if full_extras else w.pad_force)
+        r = rig.teleop(seconds, listeners=[listener], full_extras=full_extras)
         counts = {k: v for k, v in r.faults.items() if v}
     except SafetyError as e:
         stop = str(e)
@@ -87,7 +88,7 @@ def run(seconds: float, capture: bool, faults: dict[str, Any] | None = None, ful
                                   f.is_extended_id))
             hf.update(bytes(f.data))
             hf.update(str(f.channel).encode())
-    w.release()
+    rig.close()
     return (f"samples {n} {hs.hexdigest()[:16]}  state {hst.hexdigest()[:16]}  frames {frames} "
             f"{hf.hexdigest()[:16]}  stop {stop}  faults {counts}")
 

@@ -243,7 +243,7 @@ def _setup10(mop_length: float | None = None, master: str = "master", slave: str
     """The 10 ms loop; with `mop_length`, the host's gravity models of the two arms by their transports' channels."""
     from kinova_bcil.config import LoopConfig, default_path, load_yaml
 
-    gravity = {} if mop_length is None else host_gravity(slave, mop_length, master)
+    gravity = None if mop_length is None else host_gravity(slave, mop_length, master)
     return ControlSetup(paper_gains(), paper_calibration(), load_yaml(default_path("loop_api_10ms.yaml"), LoopConfig),
                         default_arm(), gravity)
 

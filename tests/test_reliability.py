@@ -250,14 +250,14 @@ def test_demo_refuses_before_running(args: list[str]) -> None:
 
 
 def test_a_failed_record_leaves_no_empty_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import kinova_bcil.tasks.record as rec
+    import kinova_bcil.tasks.rig as rig
     from kinova_bcil.errors import BcilError
 
     def broken(*a: object, **k: object) -> None:
         raise BcilError("the simulated world failed")
     out = tmp_path / "r.h5"
     with monkeypatch.context() as m:
-        m.setattr(rec, "build_world", broken)
+        m.setattr(rig, "build_world", broken)
         one_line_error(*run("record", "--out", str(out), "--duration", "0.1"), "the simulated world failed")
     assert not out.exists()
     assert run("record", "--out", str(out), "--duration", "0.1", "--quiet")[0] == 0

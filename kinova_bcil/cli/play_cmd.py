@@ -94,8 +94,9 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline). The run ends with its verdict
     under the task spec, against the demonstrations the model was trained on (or those of the --replay file)."""
-    from kinova_bcil.tasks.experiment import play_run, replay_arrays
+    from kinova_bcil.tasks.experiment import replay_arrays
     from kinova_bcil.tasks.mopping import check_change_time
+    from kinova_bcil.tasks.rig import Rig
     from kinova_bcil.tasks.spec import load_task
     from kinova_bcil.tasks.video import checked_spec
 
@@ -145,11 +146,12 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
 
     lv = live_view(view, view_save, setup.loop.control_period)
     try:
-        with RecordingFile(record_file, resume=True) if record_file else contextlib.nullcontext() as rec:
-            report = play_run(
-                setup, mop_length, duration, predictor=predictor, replay=replay, change=ch, slave=slave,
-                realtime=realtime, listeners=[lv] if lv is not None else [], label=label,
-                simulated=is_sim(slave_interface), blend_in=blend_in, video=spec, record=rec,
+        with RecordingFile(record_file, resume=True) if record_file else contextlib.nullcontext() as rec, \
+                Rig.simulated(setup, mop_length, with_master=False, slave=slave) if is_sim(slave_interface) \
+                else Rig.real(slave, setup=setup, mop_length=mop_length) as rig:
+            report = rig.play(
+                predictor, duration, replay=replay, change=ch, realtime=realtime,
+                listeners=[lv] if lv is not None else [], label=label, blend_in=blend_in, video=spec, record=rec,
                 kind="play",  # not a demonstration: training leaves it out unless asked (learning.dataset)
                 notes=f"bcil play: {label}; master = prediction" + (f"; length change {change}" if change else ""),
                 task=task,

@@ -10,7 +10,6 @@ import click
 
 from kinova_bcil.cli.common import (
     ProgressBars,
-    Terminated,
     bcil_errors,
     check_duration,
     check_mop_length,
@@ -31,7 +30,7 @@ from kinova_bcil.cli.common import (
     transport_options,
     viz_options,
 )
-from kinova_bcil.errors import BcilError, RecordingError
+from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import HDF5, check_output
 from kinova_bcil.tasks.demo.config import DemoConfig
 
@@ -161,38 +160,20 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
                  setup: Any, master: Any, slave: Any, quiet: bool) -> None:
     """Real arms: a person teleoperates; between episodes Enter starts, r re-records the last, q quits.
     Ctrl-C during an episode ends it early (kept, marked incomplete)."""
-    from kinova_bcil.recording.writer import RecordingFile
-    from kinova_bcil.tasks.record import episode_attrs
-    from kinova_bcil.tasks.session import StatusLine, run_teleop
+    from kinova_bcil.tasks.record import RecordPlan, record_real
+    from kinova_bcil.tasks.session import StatusLine
 
     if not realtime:
         raise click.UsageError("real arms need --realtime: lock-step timing exists only on the simulator")
     person = click.prompt("demonstrator's name", default="operator")
-    with RecordingFile(path, resume=resume) as rec:
-        i = 0
-        while i < episodes:
-            key = click.prompt(f"episode {i + 1}/{episodes} at mop {lengths[i]:.3f} m: [Enter] start, r re-record "
-                               "the last, q quit", default="", show_default=False).strip().lower()
-            if key == "q":
-                break
-            if key == "r" and i > 0:
-                i -= 1
-                click.echo("re-recording: the new episode is written after the old one, whose notes say so")
-            ep = rec.begin_episode({**episode_attrs(setup, lengths[i], person, -1, duration)})
-            result = None
-            try:
-                result = run_teleop(master, slave, setup, duration, True,
-                                    [ep, StatusLine(lambda s: click.echo(s, err=True))])
-            except Terminated:
-                ep.end(completed=False)
-                raise
-            except KeyboardInterrupt:
-                click.echo("episode ended early", err=True)
-            except BcilError:
-                ep.end(completed=False)
-                raise
-            ep.end(completed=bool(result and result.completed))
-            i += 1
+
+    def ask(i: int, n: int, length: float) -> str:
+        return str(click.prompt(f"episode {i + 1}/{n} at mop {length:.3f} m: [Enter] start, r re-record the last, "
+                                "q quit", default="", show_default=False))
+
+    plan = RecordPlan(path, episodes, lengths, duration, resume=resume, realtime=True)
+    record_real(plan, setup, master, slave, ask, person, [StatusLine(lambda s: click.echo(s, err=True))],
+                say=lambda line: click.echo(line, err=True))
 
 
 def _parse_push(text: str) -> tuple[float, float] | None:

@@ -49,42 +49,37 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     On the simulator (both interfaces kinova-sim) a simulated operator moves the master through the paper's
     mopping strokes while the slave holds a mop over a desk.
     """
-    from kinova_bcil.tasks.mopping import build_world
-    from kinova_bcil.tasks.session import StatusLine, host_gravity, run_teleop
+    from kinova_bcil.tasks.rig import Rig
+    from kinova_bcil.tasks.session import StatusLine
     from kinova_bcil.tasks.video import checked_spec, phase_text, recording_video
 
     check_mop_length(mop_length)
     check_duration(duration)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
-    setup.gravity = host_gravity(slave_channel, mop_length, master_channel, setup.calibration)
     check_viz_outputs(video, view_save, config_inputs(gains_file, calibration_file, loop_file, arm_file))
-    spec = checked_spec(video, realtime, is_sim(master_interface, slave_interface))
+    sim = is_sim(master_interface, slave_interface)
+    spec = checked_spec(video, realtime, sim)
     master = make_transport(master_interface, master_channel, master_bitrate, master_fd)
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
     check_two_arms(master, slave)
-    world = None
     op = OperatorConfig(seed=seed)
-    if is_sim(master_interface, slave_interface):
-        world = build_world(mop_length, op, master_channel=master_channel, slave_channel=slave_channel,
-                            control_period=setup.loop.control_period)
-    if duration is None:
-        duration = op.duration if world is not None else 60.0
-    monitor = TrackingMonitor()
-    listeners: list[Any] = [monitor]
-    if not quiet:
-        listeners.append(StatusLine(lambda s: click.echo(s, err=True), 2.0, setup.loop.control_period))
-    lv = live_view(view, view_save, setup.loop.control_period)
-    try:
-        if lv is not None:
-            listeners.append(lv)
-        with recording_video(spec, world.slave if world else None, phase_text(op),
-                             "teleoperation", realtime) as vid:
-            result = run_teleop(master, slave, setup, duration, realtime, [*listeners, *([vid] if vid else [])],
-                                extras=world.pad_force if world else None)
-    finally:
-        close_view(lv, view_save)
-        if world is not None:
-            world.release()
+    with Rig.simulated(setup, mop_length, op, master=master, slave=slave) if sim else \
+            Rig.real(slave, master, setup, mop_length) as rig:
+        if duration is None:
+            duration = op.duration if sim else 60.0
+        monitor = TrackingMonitor()
+        listeners: list[Any] = [monitor]
+        if not quiet:
+            listeners.append(StatusLine(lambda s: click.echo(s, err=True), 2.0, setup.loop.control_period))
+        lv = live_view(view, view_save, setup.loop.control_period)
+        try:
+            if lv is not None:
+                listeners.append(lv)
+            with recording_video(spec, rig.world.slave if rig.world else None, phase_text(op),
+                                 "teleoperation", realtime) as vid:
+                result = rig.teleop(duration, realtime=realtime, listeners=[*listeners, *([vid] if vid else [])])
+        finally:
+            close_view(lv, view_save)
     print_summary(result, monitor)
     if video:
         click.echo(f"wrote the video to {video}")

@@ -16,6 +16,7 @@ from kinova_bcil.drivers.kinova_gen2 import GravityModel
 from kinova_bcil.drivers.kinova_sdk.api_arm import INTERFACE as API_INTERFACE
 from kinova_bcil.drivers.kinova_sdk.pair import RemoteArm
 from kinova_bcil.drivers.local_arm import LocalArm, make_arm, without_process_keys
+from kinova_bcil.errors import ConfigError
 
 __all__ = ["SDK_INTERFACES", "Arm", "make_arm", "make_arms"]
 
@@ -28,22 +29,38 @@ def make_arms(transports: Sequence[TransportConfig], arm: ArmConfig | None, loop
     """One arm per transport; with two or more SDK arms, each of those in its own process (connected and enabled
     there, in `mode`), the others as make_arm's, not yet connected.
 
-    :param gravity: the host's gravity model of each arm by channel (make_arm's `gravity`; default the bare arm)
+    :param gravity: the host's gravity model of each arm by channel (make_arm's `gravity`); None: each arm's the
+        bare arm's. A mapping must name every transport's channel: an arm held with the wrong model would read its
+        tool's weight as a force.
 
+    :raises ConfigError: `gravity` names no model for a transport's channel (nothing is opened)
     :raises TransportError: an arm process could not open its arm (the ones already started are closed)
     """
     sdk = [t for t in transports if t.interface in SDK_INTERFACES and t.kwargs.get("own_process", True)]
-    g = gravity or {}
+    g = _models(transports, gravity)
     out: list[Arm] = []
     try:
         for t in transports:
             if len(sdk) > 1 and any(t is s for s in sdk):
                 init = t.kwargs.get("process_init")
-                out.append(RemoteArm(without_process_keys(t), arm, loop, mode, init=init, gravity=g.get(t.channel)))
+                out.append(RemoteArm(without_process_keys(t), arm, loop, mode, init=init, gravity=g[t.channel]))
             else:
-                out.append(make_arm(t, arm, loop, g.get(t.channel)))
+                out.append(make_arm(t, arm, loop, g[t.channel]))
     except BaseException:
         for a in out:
             a.close()
         raise
     return out
+
+
+def _models(transports: Sequence[TransportConfig],
+            gravity: Mapping[str, GravityModel] | None) -> dict[str, GravityModel | None]:
+    """Each transport's gravity model by channel (None: the bare arm's, when no mapping is given at all)."""
+    if gravity is None:
+        return {t.channel: None for t in transports}
+    missing = [t.channel for t in transports if t.channel not in gravity]
+    if missing:
+        have = ", ".join(f"'{c}'" for c in sorted(gravity)) or "none"
+        raise ConfigError(f"no gravity model for the arm on channel(s) {', '.join(repr(c) for c in missing)} "
+                          f"(models for: {have}); build the run from one Rig, whose models follow its transports")
+    return {t.channel: gravity[t.channel] for t in transports}

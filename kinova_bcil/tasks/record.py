@@ -9,21 +9,22 @@ cycles the runner held.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from kinova_bcil.config import TransportConfig
+from kinova_bcil.interrupt import Terminated
 from kinova_bcil.recording.writer import RecordingFile
-from kinova_bcil.runtime.loop import Listener, Runner, RunResult
+from kinova_bcil.runtime.loop import Listener
 from kinova_bcil.tasks.cycles import Predictor, ShareSchedule
-from kinova_bcil.tasks.metrics import TrackingMonitor
-from kinova_bcil.tasks.mopping import MoppingWorld, build_world, demo_operators
+from kinova_bcil.tasks.mopping import MoppingWorld, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.session import ControlSetup, host_gravity, run_teleop
+from kinova_bcil.tasks.rig import EpisodeReport as EpisodeReport  # re-exported: what a recorded episode reports
+from kinova_bcil.tasks.rig import Rig
+from kinova_bcil.tasks.rig import episode_attrs as episode_attrs  # re-exported: an episode's attributes
+from kinova_bcil.tasks.session import ControlSetup
 
 
 def parse_range(spec: str) -> tuple[float, float] | None:
@@ -55,20 +56,6 @@ def parse_lengths(spec: str, n: int) -> list[float]:
 
 
 @dataclass
-class EpisodeReport:
-    name: str
-    mop_length: float
-    completed: bool
-    reason: str
-    samples: int
-    stats: dict[str, float]
-    recorder: dict[str, float]
-    rms_error_max: float
-    contact_share: float
-    faults: dict[str, int] = field(default_factory=dict)
-
-
-@dataclass
 class RecordPlan:
     out: Path
     episodes: int
@@ -94,23 +81,6 @@ class RecordPlan:
 PUSH_SEED_OFFSET = 7
 
 
-def episode_attrs(setup: ControlSetup, mop_length: float, operator: dict[str, Any] | str, seed: int,
-                  duration: float) -> dict[str, Any]:
-    """An episode's attributes from its run (software_version and start_time are the writer's to set)."""
-    return {
-        "control_period": setup.loop.control_period,
-        "mop_length": mop_length,
-        "operator": json.dumps(operator) if isinstance(operator, dict) else operator,
-        "seed": seed,
-        "gains": setup.gains.model_dump(mode="json"),
-        "calibration": setup.calibration.model_dump(mode="json"),
-        "loop": setup.loop.model_dump(mode="json"),
-        "arm": setup.arm.model_dump(mode="json"),
-        "planned_duration": duration,
-        "cmd_unit": {"velocity": "rad/s", "position": "rad", "torque": "Nm"}[setup.gains.mode],
-    }
-
-
 def record_simulated(
     plan: RecordPlan,
     setup: ControlSetup,
@@ -134,49 +104,59 @@ def record_simulated(
             duration = plan.duration if plan.duration is not None else op.duration
             if on_episode:
                 on_episode(first + i, length)
-            world = build_world(length, op, master_channel=master.channel, slave_channel=slave.channel,
-                                control_period=setup.loop.control_period)
-            ep_setup = replace(setup, gravity=host_gravity(slave.channel, length, master.channel, setup.calibration))
-            attrs = episode_attrs(setup, length, op.model_dump(mode="json"), op.seed, duration)
-            if plan.slave_push is not None:
-                world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
-                attrs["slave_push"] = list(plan.slave_push)
-            if plan.shared is not None:
-                attrs["policy"] = plan.shared[2]
-                if plan.shared_sha256 is not None:
-                    attrs["policy_sha256"] = plan.shared_sha256
-                attrs.update(ShareSchedule.of(plan.shared[1]).attrs())
-            if on_world:
-                try:
-                    on_world(world)
-                except BaseException:
-                    world.release()
-                    raise
-            monitor = TrackingMonitor()
-            ep = rec.begin_episode(attrs, extras=[*sorted(world.extras()), "stale"])
-            result: RunResult | None = None
-            holder: list[Runner] = []
-            end_reason = "interrupted"
-            try:
-                result = run_teleop(master, slave, ep_setup, duration, plan.realtime, [ep, monitor, *listeners],
-                                    extras=world.extras, on_runner=holder.append,
+            with Rig.simulated(setup, length, op, master=master, slave=slave, listeners=listeners) as rig:
+                assert rig.world is not None
+                attrs: dict[str, object] = {}
+                if plan.slave_push is not None:
+                    rig.world.push_slave(*plan.slave_push, seed=op.seed + PUSH_SEED_OFFSET)
+                    attrs["slave_push"] = list(plan.slave_push)
+                if plan.shared is not None:
+                    attrs["policy"] = plan.shared[2]
+                    if plan.shared_sha256 is not None:
+                        attrs["policy_sha256"] = plan.shared_sha256
+                    attrs.update(ShareSchedule.of(plan.shared[1]).attrs())
+                if on_world:
+                    on_world(rig.world)
+                report = rig.record(rec, duration, realtime=plan.realtime, attrs=attrs,
                                     shared=None if plan.shared is None else plan.shared[:2])
-                end_reason = result.reason
-            except BaseException as exc:
-                end_reason = f"{type(exc).__name__}: {exc}"
-                raise
-            finally:
-                # an exception (fault, Ctrl-C) ends the episode as incomplete; its flushed part stays on disk
-                faults = holder[0].fault_counts() if holder else {}
-                stats = ep.end(completed=bool(result and result.completed),
-                               attrs={"faults": faults, "end_reason": end_reason})
-                world.release()
-            report = EpisodeReport(
-                ep.name, length, result.completed, result.reason, stats.samples_recorded, result.stats,
-                {k: float(v) for k, v in stats.as_dict().items()}, float(monitor.rms_error().max()),
-                monitor.contact / max(monitor.n, 1), result.faults,
-            )
             reports.append(report)
             if on_done:
                 on_done(report)
+    return reports
+
+
+Ask = Callable[[int, int, float], str]  # (episode index, of how many, mop length m) -> "", "r" or "q"
+
+
+def record_real(plan: RecordPlan, setup: ControlSetup, master: TransportConfig, slave: TransportConfig,
+                ask: Ask, person: str = "operator", listeners: Sequence[Listener] = (),
+                say: Callable[[str], None] = print) -> list[EpisodeReport]:
+    """Record demonstrations on real arms: a person teleoperates, `ask` is asked before each episode ("" starts
+    it, "r" re-records the last, "q" quits). Each episode's slave gravity model holds the mop of that episode's
+    length, as teleop and play do, so recorded and played tau_s agree at a pose. Ctrl-C during an episode ends it
+    early (kept, marked incomplete) and goes on to the next; SIGTERM, SIGHUP and faults end it and are raised.
+
+    :param person: the episodes' `operator` attribute.
+    :param say: where the lines between episodes go."""
+    if len(plan.mop_lengths) != plan.episodes:
+        raise ValueError("RecordPlan needs one mop length per episode")
+    duration = plan.duration if plan.duration is not None else 60.0
+    reports: list[EpisodeReport] = []
+    with RecordingFile(plan.out, resume=plan.resume) as rec:
+        i = 0
+        while i < plan.episodes:
+            key = ask(i, plan.episodes, plan.mop_lengths[i]).strip().lower()
+            if key == "q":
+                break
+            if key == "r" and i > 0:
+                i -= 1
+                say("re-recording: the new episode is written after the old one, whose notes say so")
+            rig = Rig.real(slave, master, setup, plan.mop_lengths[i], listeners)
+            try:
+                reports.append(rig.record(rec, duration, realtime=plan.realtime, operator=person, seed=-1))
+            except Terminated:
+                raise
+            except KeyboardInterrupt:
+                say("episode ended early")
+            i += 1
     return reports

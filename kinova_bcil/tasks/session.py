@@ -1,7 +1,7 @@
 """Sessions: open the arms, run a cycle on the runner, and always leave the arms stopped.
 
-These are the functions the CLI commands call (teleop, record, play); they take configs and transports and know
-nothing of the simulator. A simulated world, if any, is built beforehand by `tasks.mopping`.
+The runs a Rig (`tasks.rig`) makes of its arms (teleop, play); they take configs and transports and know nothing
+of the simulator. The Rig builds the simulated world, if any, and the gravity models of its arms.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,8 +51,9 @@ class ControlSetup:
     calibration: CalibrationConfig
     loop: LoopConfig
     arm: ArmConfig
-    # the host's gravity model of each arm with its tool, by channel (default: the bare arm); see host_gravity
-    gravity: dict[str, GravityModel] = field(default_factory=dict)
+    # the host's gravity model of each arm with its tool, by channel; None: every arm's the bare arm's. A Rig
+    # (tasks.rig) sets it from its own transports; a mapping that misses an arm's channel is refused (make_arms)
+    gravity: dict[str, GravityModel] | None = None
 
     @classmethod
     def demo(cls, calibration: CalibrationConfig) -> ControlSetup:
