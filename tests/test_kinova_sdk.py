@@ -579,3 +579,54 @@ def test_identify_through_the_api_face_finds_the_simulated_inertia(fk: FakeKinov
     with open(out) as f:
         cal = yaml.safe_load(f)
     assert cal["inertia"][5] == pytest.approx(TABLE_I_INERTIA[5], rel=0.02)  # the simulator's ground truth
+
+
+# ------------------------------------------------------------------------------------------ recorded and played tau_s
+
+
+def test_recorded_and_played_tau_s_agree_on_a_real_slave_holding_its_mop(fk: FakeKinova, tmp_path: object) -> None:
+    """`bcil record` on real arms (here the slave a kinova-usb arm of the fake SDK, holding a 0.50 m mop) and
+    `bcil play` on the same arm take off the same gravity model, the mop's: at the same pose and tool the slave's
+    recorded and played tau_s agree. Recording with the bare arm's model (as real recording once did) would leave
+    the mop's weight in tau_s (0.6 Nm on the shoulder at the home pose), which the policy would meet nowhere in play."""
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+    from kinova_bcil.config import default_path
+    from kinova_bcil.drivers.gravity import ArmGravity
+    from kinova_bcil.recording.reader import read_episodes
+    from kinova_bcil.tasks.mopping import sim_timing
+
+    T, length = 0.004, 0.50
+    tmp = Path(str(tmp_path))
+
+    def arms() -> None:  # both arms fresh at the home pose: the same pose for both runs
+        fk.reset()
+        registry.create("master", SimConfig(tool="none", **sim_timing(T)))
+        registry.create("slave", SimConfig(tool="mop", mop_length=length, **sim_timing(T)))
+        fk.add_device("FAKE-S", "slave")
+
+    slave = ["--slave-interface", "kinova-usb", "--slave-channel", "FAKE-S", "--sdk-dir", sdk_dir_of(fk),
+             "--confirm-rs485", "--loop", str(default_path("loop_rs485_4ms.yaml")), "--mop-length", f"{length}"]
+    arms()
+    rec = tmp / "rec.h5"
+    r = CliRunner().invoke(cli, ["record", *slave, "--out", str(rec), "--duration", "0.2", "--realtime", "--quiet"],
+                           input="tester\n\n")
+    assert r.exit_code == 0, r.output
+    arms()
+    played = tmp / "play.h5"
+    r = CliRunner().invoke(cli, ["play", *slave, "--replay", str(rec), "--duration", "0.2", "--realtime",
+                                 "--record", str(played)])
+    assert r.exit_code == 0, r.output
+    (a,) = read_episodes(rec, include_incomplete=True)
+    (b,) = read_episodes(played, include_incomplete=True)
+    assert a.attrs["operator"] == "tester" and a.attrs["end_reason"] == "duration reached" and b.attrs["kind"] == "play"
+    np.testing.assert_allclose(a.slave.theta[0], b.slave.theta[0], atol=1e-6)  # the same pose
+    mop = ArmGravity.from_calibration(paper_calibration(), "mop", length)(a.slave.theta[0])
+    bare = ArmGravity.from_calibration(paper_calibration(), "none")(a.slave.theta[0])
+    assert np.abs(mop - bare).max() > 0.5  # the mop's weight: what a wrong model would leave in tau_s
+    np.testing.assert_allclose(a.slave.tau[0], b.slave.tau[0], rtol=0, atol=1e-3)
+    # and the model taken off is the mop's: tau_s is the raw torque less it
+    np.testing.assert_allclose(a.slave.tau[0], a.slave.tau_raw[0] - mop, rtol=0, atol=1e-4)
