@@ -2,10 +2,14 @@
 
     import kinova_bcil as kb
 
+    with kb.Rig.simulated(mop_length=0.48) as rig:        # the mopping world; Rig.real(...) for real arms
+        rig.record("demos.h5", duration=30.0)             # one teleoperated demonstration, appended
     episodes = kb.load_episodes(["demos.h5"])             # the HDF5 episodes `bcil record` wrote, checked
     kb.train(episodes, "model/", train_cfg=kb.TrainConfig(max_epochs=50))
     policy = kb.Policy.load("model/")                      # best.pt of a training folder
     theta_m, dtheta_m, tau_m = policy.step(theta_s, dtheta_s, tau_s)  # one network period, SI units
+    with kb.Rig.simulated(mop_length=0.48, with_master=False) as rig:
+        report = rig.play(policy, duration=74.0)           # the slave alone; report.metrics, report.trace
 
 Every name is imported on first use (module `__getattr__`), so `import kinova_bcil` -- which every submodule's
 import runs first, the episode writer's process included -- loads neither torch nor MuJoCo.
@@ -30,6 +34,8 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors; not
     from kinova_bcil.learning.policy import Policy
     from kinova_bcil.learning.trainer import train
     from kinova_bcil.recording.reader import list_episodes, read_episode, read_episodes
+    from kinova_bcil.tasks.operator import OperatorConfig
+    from kinova_bcil.tasks.rig import Rig
     from kinova_bcil.tasks.session import ControlSetup
 
 # name -> the module it lives in
@@ -42,7 +48,10 @@ _LAZY: dict[str, str] = {
     "load_episodes": "kinova_bcil.learning.dataset",
     "train": "kinova_bcil.learning.trainer",
     "Policy": "kinova_bcil.learning.policy",
-    # control: gains, calibration, loop and arm limits of a run (ControlSetup.demo: the paper's)
+    # runs: the arms with their world and gravity models (teleop, record, play); gains, calibration, loop and arm
+    # limits of a run (ControlSetup.demo: the paper's)
+    "Rig": "kinova_bcil.tasks.rig",
+    "OperatorConfig": "kinova_bcil.tasks.operator",  # the simulated operator of Rig.simulated
     "ControlSetup": "kinova_bcil.tasks.session",
     # configs: YAML files in and out, the trainer's three parts and the calibration
     "load_yaml": "kinova_bcil.config",
@@ -62,6 +71,8 @@ __all__ = [  # noqa: RUF022 -- grouped as in _LAZY, not sorted
     "load_episodes",
     "train",
     "Policy",
+    "Rig",
+    "OperatorConfig",
     "ControlSetup",
     "load_yaml",
     "save_yaml",
