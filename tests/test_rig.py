@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import kinova_bcil as kb
 from kinova_bcil.config import TransportConfig, paper_calibration
 from kinova_bcil.drivers.arms import make_arms
 from kinova_bcil.drivers.sim import registry
@@ -106,3 +107,25 @@ def test_record_then_replay_on_rigs(tmp_path: Path) -> None:
     assert rep.result.completed and rep.trace.n == 400
     moved = np.abs(a.slave.theta[-1] - a.slave.theta[0]).max()
     assert moved > 0.01 and np.abs(rep.trace.theta_s[-1] - a.slave.theta[-1]).max() < 0.2 * moved
+
+
+def test_only_the_rig_builds_the_world_and_only_the_world_touches_the_registry() -> None:
+    """Read from the source (nothing imported): in the package, `build_world` is called from tasks/rig.py alone,
+    and the simulator's registry is imported above drivers/ by the world itself, the demo's identify stage and
+    the one command test_layering lists (`bcil identify`), never by the CLI's run commands or the other tasks."""
+    import ast
+
+    root = Path(kb.__file__).resolve().parent
+    builds, registry_users = set(), set()
+    for path in root.rglob("*.py"):
+        rel = path.relative_to(root).as_posix()
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) == "build_world":
+                builds.add(rel)
+            if isinstance(node, ast.ImportFrom) and node.module == "kinova_bcil.drivers.sim" and any(
+                    a.name == "registry" for a in node.names):
+                registry_users.add(rel)
+    assert builds == {"tasks/rig.py"}
+    above = {r for r in registry_users if not r.startswith("drivers/")}
+    assert above == {"tasks/mopping.py", "tasks/demo/pipeline.py", "cli/identify_cmd.py"}

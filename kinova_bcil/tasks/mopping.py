@@ -1,8 +1,8 @@
 """The mopping world of the paper's experiment, built in the simulator, and the signals it reports.
 
 The slave holds a mop over a desk (pad compliant like a sponge), the master has no tool, and a simulated operator
-acts on the master. Tests and this module are the only places above `drivers/` that build a simulated world; the
-control code still reaches the arms only through the transport (`kinova-sim` channels).
+acts on the master. In the package only a Rig (`tasks.rig`) builds and releases this world; tests may build it
+directly. The control code still reaches the arms only through the transport (`kinova-sim` channels).
 """
 
 from __future__ import annotations
