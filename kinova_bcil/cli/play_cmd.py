@@ -146,9 +146,9 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
 
     lv = live_view(view, view_save, setup.loop.control_period)
     try:
-        with RecordingFile(record_file, resume=True) if record_file else contextlib.nullcontext() as rec, \
-                Rig.simulated(setup, mop_length, with_master=False, slave=slave) if is_sim(slave_interface) \
-                else Rig.real(slave, setup=setup, mop_length=mop_length) as rig:
+        rig = (Rig.simulated(setup, mop_length, with_master=False, slave=slave) if is_sim(slave_interface)
+               else Rig.real(slave, setup=setup, mop_length=mop_length))
+        with rig, RecordingFile(record_file, resume=True) if record_file else contextlib.nullcontext() as rec:
             report = rig.play(
                 predictor, duration, replay=replay, change=ch, realtime=realtime,
                 listeners=[lv] if lv is not None else [], label=label, blend_in=blend_in, video=spec, record=rec,

@@ -63,8 +63,9 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
     check_two_arms(master, slave)
     op = OperatorConfig(seed=seed)
-    with Rig.simulated(setup, mop_length, op, master=master, slave=slave) if sim else \
-            Rig.real(slave, master, setup, mop_length) as rig:
+    rig = (Rig.simulated(setup, mop_length, op, master=master, slave=slave) if sim
+           else Rig.real(slave, master, setup, mop_length))
+    with rig:
         if duration is None:
             duration = op.duration if sim else 60.0
         monitor = TrackingMonitor()
