@@ -612,8 +612,8 @@ def test_recorded_and_played_tau_s_agree_on_a_real_slave_holding_its_mop(fk: Fak
              "--confirm-rs485", "--loop", str(default_path("loop_rs485_4ms.yaml")), "--mop-length", f"{length}"]
     arms()
     rec = tmp / "rec.h5"
-    r = CliRunner().invoke(cli, ["record", *slave, "--out", str(rec), "--duration", "0.2", "--realtime", "--quiet"],
-                           input="tester\n\n")
+    r = CliRunner().invoke(cli, ["record", *slave, "--out", str(rec), "--episodes", "2", "--duration", "0.2",
+                                 "--realtime", "--quiet"], input="tester\n\nq\n")  # one episode, then quit
     assert r.exit_code == 0, r.output
     arms()
     played = tmp / "play.h5"
