@@ -147,7 +147,10 @@ def _policy(policy: Predictor | str | Path) -> Predictor:
 
 class Rig:
     """The arms of a run with their world, gravity models and listeners; build it with `Rig.simulated` or
-    `Rig.real`, use it as a context manager (the simulated world is released on the way out)."""
+    `Rig.real`, use it as a context manager (the simulated world is released on the way out).
+
+    Runs on one Rig follow each other: a simulated world carries on from where the last run left it (a length
+    change stays scheduled), so a run that must start fresh at the home pose gets a Rig of its own."""
 
     def __init__(self, setup: ControlSetup, slave: TransportConfig, master: TransportConfig | None = None,
                  mop_length: float = 0.48, world: MoppingWorld | None = None,
@@ -235,10 +238,6 @@ class Rig:
         self.close()
 
     # ------------------------------------------------------------------------------------------------ reading
-    @property
-    def simulated_world(self) -> bool:
-        return self.world is not None
-
     @property
     def operator(self) -> OperatorConfig | None:
         """The simulated operator's settings (None on real arms or without a master)."""
