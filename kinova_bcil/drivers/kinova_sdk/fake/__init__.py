@@ -15,6 +15,11 @@ then advances the world one control period, as a cycle's six 0x14 do on `kinova-
 actuators hold the last targets. The getters read the arm's state through the actuators' float32 words; the
 gravity-free torque is the base's model's (the simulated arm's own, tool included).
 
+The Gen2's timing (`timing.Gen2Timing`, off by default: `FakeKinova.set_timing`): the calls block for USB
+latencies, the base applies velocity points on its own 10 ms tick from a 2000-deep FIFO on the wall clock, torque
+mode reverts after 250 ms without a command, the torque offsets drift and the velocity reading is noisy. Off, the
+fake is lock-step, as above, and a run equals one on kinova-sim.
+
 It stands where Kinova's libraries would: the binding loads it by path through the same probing, the
 `kinova-usb` bus and the API arm drive it through the same calls, so a test runs the whole real path on the
 simulator. Fault hooks (`set_fault`) act in C: NACKs, timeouts, a short read, an arm unplugged mid-run; a missing
@@ -23,11 +28,14 @@ device is a fake with no device added.
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import math
 import os
+import random
 import struct
 import subprocess
+import time
 from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
@@ -36,6 +44,7 @@ from typing import Any
 from kinova_bcil.drivers import protocol as P
 from kinova_bcil.drivers.kinova_gen2 import LEAD, STOP_TIME
 from kinova_bcil.drivers.kinova_sdk import binding as B
+from kinova_bcil.drivers.kinova_sdk.fake.timing import Gen2Timing
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.native import find_compiler
 from kinova_bcil.errors import ProtocolError
@@ -45,6 +54,8 @@ LIBRARY_NAME = B.COMMAND_LAYERS[0]
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _F32X6 = struct.Struct("<6f")
+_F32X4 = struct.Struct("<4f")
+_STATE_REPLIES = (int(P.Command.ALL_VALUES_1), 0x02)  # RS-485 replies whose f[2], f[3] are speed and torque
 
 
 class Fault(IntEnum):
@@ -108,6 +119,11 @@ class FakeDevice:
     zeroed: list[int] = field(default_factory=list)  # actuator addresses SetTorqueZero was called for
     trajectory_points: int = 0
     base: FakeBase | None = None  # the base's velocity mode, made when the control API starts
+    # the timing model's state (FakeKinova.set_timing): the torque sensors' drifting offsets (Nm), when they were
+    # last advanced, and when the RS-485 replies of the last write become readable (time.perf_counter)
+    offsets: list[float] = field(default_factory=lambda: [0.0] * 6)
+    offsets_at: float = 0.0
+    replies_at: float = 0.0
 
 
 class FakeKinova:
@@ -129,25 +145,51 @@ class FakeKinova:
         lib.FakeKinova_Reset.restype = None
         self.devices: list[FakeDevice] = []
         self.errors: list[BaseException] = []  # exceptions the backend met (returned to C as 666)
+        self.timing: Gen2Timing | None = None
+        self._rng = random.Random(0)
+        self.blocked = 0.0  # seconds the timing model's latencies have blocked calls, for the benchmark
         self._cb = _BACKEND(self._backend)  # kept referenced: C holds only the pointer
         lib.FakeKinova_SetBackend(self._cb)
         self.reset()
 
     # ----------------------------------------------------------------- set-up
     def reset(self) -> None:
-        """No device, no fault, the API closed: a fresh library."""
+        """No device, no fault, the API closed, lock-step (no timing model): a fresh library."""
         for d in self.devices:
             if d.bus is not None:
                 d.bus.shutdown()
         self.devices = []
         self.errors = []
+        self.timing = None
+        self.blocked = 0.0
         self.lib.FakeKinova_Reset()
+
+    def set_timing(self, timing: Gen2Timing | None) -> None:
+        """Switch the Gen2 timing model on (`timing.gen2()` for the reported figures) or off (None: lock-step).
+        Set it before the arms connect: a base already made keeps the mode it was made in until the control API
+        restarts."""
+        self.timing = timing
+        self._rng = random.Random(timing.seed if timing is not None else 0)
+        now = time.perf_counter()
+        for d in self.devices:
+            d.offsets = list(timing.initial_offset) if timing is not None else [0.0] * 6
+            d.offsets_at = now
+            d.base = None
+
+    def torque_offsets(self, index: int) -> list[float]:
+        """Device `index`'s torque-sensor offsets now (Nm): the timing model's ground truth of the drift."""
+        d = self.devices[index]
+        self._drift(d)
+        return list(d.offsets)
 
     def add_device(self, serial: str, channel: str, model: str = "JACO2 6DOF (fake)",
                    firmware: tuple[int, int, int] = (6, 1, 2), velocity_factor: float = 0.5) -> None:
         """An arm the SDK will list: `serial`, backed by the simulated arm on registry channel `channel`."""
         self.lib.FakeKinova_AddDevice(serial.encode(), model.encode(), *firmware)
-        self.devices.append(FakeDevice(serial, channel, velocity_factor))
+        t = self.timing
+        self.devices.append(FakeDevice(serial, channel, velocity_factor,
+                                       offsets=list(t.initial_offset) if t is not None else [0.0] * 6,
+                                       offsets_at=time.perf_counter()))
 
     def set_fault(self, kind: Fault, after: int = 0, count: int = -1) -> None:
         """From the `after`-th device transaction on, `count` transactions (-1: all) meet `kind`."""
@@ -187,14 +229,55 @@ class FakeKinova:
             raise RuntimeError(f"fake Kinova SDK: no simulated arm on channel '{d.channel}'")
         return arm
 
-    @staticmethod
-    def _base(d: FakeDevice, arm: SimArm) -> FakeBase:
+    def _new_base(self, arm: SimArm) -> FakeBase:
+        return FakeBase(arm) if self.timing is None else TimedBase(arm, self.timing)
+
+    def _base(self, d: FakeDevice, arm: SimArm) -> FakeBase:
         if d.base is None or d.base.arm is not arm:
-            d.base = FakeBase(arm)
+            d.base = self._new_base(arm)
         return d.base
+
+    # ----------------------------------------------------------------- the timing model
+    def _block(self, op: Op) -> None:
+        """The transaction's USB time: sleep to a drawn deadline (the GIL released, as a blocking C call does)."""
+        assert self.timing is not None
+        lat = self.timing.rs485_latency if op in (Op.RS485_READ, Op.RS485_WRITE) else self.timing.api_latency
+        x = lat.draw(self._rng)
+        self.blocked += x
+        end = time.perf_counter() + x
+        while (left := end - time.perf_counter()) > 0:
+            time.sleep(left)
+
+    def _drift(self, d: FakeDevice) -> None:
+        """Advance the offsets' random walk to now."""
+        t = self.timing
+        now = time.perf_counter()
+        dt, d.offsets_at = now - d.offsets_at, now
+        if t is None or t.offset_drift == 0 or dt <= 0:
+            return
+        s = t.offset_drift * math.sqrt(dt)
+        d.offsets = [o + self._rng.gauss(0.0, s) for o in d.offsets]
+
+    def _noise(self) -> float:
+        assert self.timing is not None
+        return self._rng.gauss(0.0, self.timing.velocity_noise) if self.timing.velocity_noise else 0.0
+
+    def _rs485_reply(self, d: FakeDevice, command: int, src: int, data: bytes) -> bytes:
+        """A state reply as the timed sensors give it: the joint's torque offset and the speed's noise added."""
+        j = src - B.JOINT_ADDRESSES[0]
+        if command not in _STATE_REPLIES or not 0 <= j < 6:
+            return data
+        f = list(_F32X4.unpack(data))
+        f[2] += self._noise()
+        f[3] += d.offsets[j]
+        return _F32X4.pack(*f)
 
     def _handle(self, op: Op, d: FakeDevice, buf_or_none: int | None, n: int, out: Any) -> int:
         buf = buf_or_none or 0
+        timed = self.timing is not None
+        if timed:
+            self._block(op)
+            self._drift(d)
         if op is Op.RS485_ACTIVATE:
             from kinova_bcil.drivers.sim.bus import KinovaSimBus
 
@@ -206,25 +289,36 @@ class FakeKinova:
             for i in range(n):
                 d.bus.send(P.rs485_frame(*B.message_fields(msgs[i])))
             out[0] = n
+            if timed:
+                assert self.timing is not None
+                d.replies_at = time.perf_counter() + self.timing.rs485_reply_delay
             return B.SUCCESS
         if op is Op.RS485_READ:
             msgs = ctypes.cast(buf, ctypes.POINTER(B.RS485_Message))
             k = 0
+            if timed and time.perf_counter() < d.replies_at:
+                n = 0  # the actuators' answers are not back yet
             while k < n:
                 f = d.bus.recv(0)
                 if f is None:
                     break
                 try:
-                    fields = P.rs485_fields(f)
+                    command, src, dst, data = P.rs485_fields(f)
                 except ProtocolError:
                     continue  # an error frame, say: nothing an RS-485 message carries
-                B.fill_message(msgs[k], *fields)
+                if timed:
+                    data = self._rs485_reply(d, command, src, data)
+                B.fill_message(msgs[k], command, src, dst, data)
                 k += 1
             out[0] = k
             return B.SUCCESS
         arm = self._arm(d)
+        if timed and op is not Op.START_CONTROL:
+            base = self._base(d, arm)
+            if isinstance(base, TimedBase):
+                base.catch_up()  # the base's ticks since the last call, on the wall clock
         if op in (Op.GET_POSITION, Op.GET_VELOCITY, Op.GET_FORCE, Op.GET_FORCE_GF):
-            # a reading does not advance the world: a command does (below), as on kinova-sim
+            # lock-step, a reading does not advance the world: a command does (below), as on kinova-sim
             theta, dtheta, tau_raw, tau = arm.state()
             vals = {
                 Op.GET_POSITION: theta * _DEG,
@@ -234,7 +328,12 @@ class FakeKinova:
             }[op]
             arr = ctypes.cast(buf, ctypes.POINTER(ctypes.c_float))
             for j in range(6):
-                arr[j] = float(vals[j])
+                x = float(vals[j])
+                if timed and op is Op.GET_VELOCITY:
+                    x += self._noise()
+                elif timed and op in (Op.GET_FORCE, Op.GET_FORCE_GF):
+                    x += d.offsets[j]
+                arr[j] = x
             return B.SUCCESS
         if op is Op.TRAJECTORY:
             p = ctypes.cast(buf, ctypes.POINTER(B.TrajectoryPoint)).contents
@@ -246,17 +345,23 @@ class FakeKinova:
             d.trajectory_points += 1
             return B.SUCCESS
         if op is Op.START_CONTROL:
-            d.base = FakeBase(arm)
+            d.base = self._new_base(arm)
             return B.SUCCESS
         if op in (Op.STOP_CONTROL, Op.ERASE):
             self._base(d, arm).hold()  # the base stops the arm where it comes to rest
             return B.SUCCESS
         if op is Op.TORQUE_ZERO:
             d.zeroed.append(n)
+            j = n - B.JOINT_ADDRESSES[0]
+            if timed and 0 <= j < 6:
+                d.offsets[j] = -float(arm.state()[2][j])  # the present reading becomes zero
             return B.SUCCESS
         if op is Op.SWITCH_TORQUE:
             if n:
                 arm.set_mode("torque")
+                base = self._base(d, arm)
+                if isinstance(base, TimedBase):
+                    base.torque([0.0] * 6)
             else:
                 self._base(d, arm).hold()
             return B.SUCCESS
@@ -264,6 +369,10 @@ class FakeKinova:
             if arm.mode != "torque":
                 return 2100
             tq = ctypes.cast(buf, ctypes.POINTER(ctypes.c_float))
+            base = self._base(d, arm)
+            if isinstance(base, TimedBase):
+                base.torque([float(tq[j]) for j in range(6)])  # the world moves on the base's clock
+                return B.SUCCESS
             for j in range(6):
                 arm.set_torque_command(j, float(tq[j]))
             arm.step()
@@ -300,16 +409,83 @@ class FakeBase:
         advances one control period."""
         if self.arm.mode != "position":
             self.hold()
-        T = self.arm.period
-        self.target = [min(max(o + v * _RAD * T, t - LEAD), t + LEAD)
+        self._move(v_deg, self.arm.period)
+        self.arm.step()
+
+    def _move(self, v_deg: list[float], dt: float) -> None:
+        self.target = [min(max(o + v * _RAD * dt, t - LEAD), t + LEAD)
                        for o, v, t in zip(self.target, v_deg, self.angles(), strict=True)]
         self._send()
-        self.arm.step()
 
     def _send(self) -> None:
         # the targets as a 0x14 carries them to the actuators: float32 degrees
         for j, x in enumerate(_f32([x * _DEG for x in self.target])):
             self.arm.set_position_command(j, x * _RAD)
+
+
+class TimedBase(FakeBase):
+    """The base on the wall clock (the timing model): a FIFO of velocity points, one applied every `base_tick`,
+    torque mode held by re-sending the last torque command each tick until `api_torque_revert` passes."""
+
+    def __init__(self, arm: SimArm, timing: Gen2Timing) -> None:
+        self.timing = timing
+        self.fifo: collections.deque[list[float]] = collections.deque()
+        self.dropped = 0  # points sent to a full FIFO
+        self.empty_ticks = 0  # velocity-mode ticks that found no point
+        self.tick = timing.base_tick
+        steps = self.tick / arm.period
+        self.steps = round(steps)
+        if self.steps < 1 or abs(steps - self.steps) > 1e-6:
+            raise RuntimeError(f"fake Kinova SDK: the simulated arm's period {arm.period} s does not divide the "
+                               f"base's tick {self.tick} s")
+        self.t0 = time.perf_counter()
+        self.ticks = 0
+        self.torque_cmd = [0.0] * 6
+        self.torque_at = -math.inf  # base-clock time of the last torque command
+        super().__init__(arm)
+
+    def hold(self) -> None:
+        self.fifo.clear()
+        super().hold()
+
+    def velocity(self, v_deg: list[float]) -> None:
+        """Queue one ANGULAR_VELOCITY point; a full FIFO drops it."""
+        if len(self.fifo) >= self.timing.buffer_depth:
+            self.dropped += 1
+        else:
+            self.fifo.append(list(v_deg))
+
+    def torque(self, tau: list[float]) -> None:
+        self.torque_cmd = list(tau)
+        self.torque_at = self._now()
+
+    def _now(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def catch_up(self) -> None:
+        """Run the base's ticks due by now."""
+        due = int(self._now() / self.tick)
+        while self.ticks < due:
+            self.ticks += 1
+            self._tick(self.ticks * self.tick)
+
+    def _tick(self, t: float) -> None:
+        arm = self.arm
+        if arm.mode == "torque":
+            if t - self.torque_at > self.timing.api_torque_revert:
+                self.hold()  # the base reverts to position, the arm held where it comes to rest
+            else:
+                for j, x in enumerate(self.torque_cmd):
+                    arm.set_torque_command(j, x)
+        elif self.fifo:
+            if arm.mode != "position":
+                super().hold()
+            self._move(self.fifo.popleft(), self.tick)
+        else:
+            self.empty_ticks += 1
+            self._send()  # nothing queued: the targets stay, the arm stops on them
+        for _ in range(self.steps):
+            arm.step()
 
 
 _LOADED: dict[str, FakeKinova] = {}
@@ -329,11 +505,16 @@ def sdk_dir_of(fk: FakeKinova) -> str:
     return str(Path(fk.path).parent)
 
 
-def child_world(sdk_dir: str, serial: str, channel: str, sim: dict[str, Any]) -> None:
+def child_world(sdk_dir: str, serial: str, channel: str, sim: dict[str, Any],
+                timing: dict[str, Any] | None = None) -> None:
     """For an arm process (`pair.RemoteArm`'s init): load the fake from `sdk_dir`, create the simulated arm on
-    `channel` from SimConfig fields `sim`, and list it as the device `serial`."""
+    `channel` from SimConfig fields `sim`, and list it as the device `serial`; with `timing` (Gen2Timing fields),
+    the timing model on."""
     from kinova_bcil.drivers.sim import registry
     from kinova_bcil.drivers.sim.config import SimConfig
 
     registry.create(channel, SimConfig(**sim))
-    fake_sdk(sdk_dir).add_device(serial, channel)
+    fk = fake_sdk(sdk_dir)
+    if timing is not None:
+        fk.set_timing(Gen2Timing(**timing))
+    fk.add_device(serial, channel)
