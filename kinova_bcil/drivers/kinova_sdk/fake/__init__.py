@@ -216,7 +216,15 @@ class FakeKinova:
     # ----------------------------------------------------------------- the backend
     def _backend(self, op: int, device: int, buf: int | None, n: int, out: Any) -> int:
         try:
-            return self._handle(Op(op), self.devices[device], buf, n, out)
+            if self.timing is None:
+                return self._handle(Op(op), self.devices[device], buf, n, out)
+            # the call lasts its drawn USB latency, the fake's own work (the base's ticks, the physics) inside it:
+            # what the base does runs on its own processor, not on the host's time
+            end = time.perf_counter() + self._latency(Op(op))
+            code = self._handle(Op(op), self.devices[device], buf, n, out)
+            while (left := end - time.perf_counter()) > 0:
+                time.sleep(left)
+            return code
         except BaseException as e:  # an exception must not cross into C
             self.errors.append(e)
             return 666
@@ -238,15 +246,13 @@ class FakeKinova:
         return d.base
 
     # ----------------------------------------------------------------- the timing model
-    def _block(self, op: Op) -> None:
-        """The transaction's USB time: sleep to a drawn deadline (the GIL released, as a blocking C call does)."""
+    def _latency(self, op: Op) -> float:
+        """The transaction's USB time (s), drawn; the call sleeps it out (the GIL released, as a blocking C call)."""
         assert self.timing is not None
         lat = self.timing.rs485_latency if op in (Op.RS485_READ, Op.RS485_WRITE) else self.timing.api_latency
         x = lat.draw(self._rng)
         self.blocked += x
-        end = time.perf_counter() + x
-        while (left := end - time.perf_counter()) > 0:
-            time.sleep(left)
+        return x
 
     def _drift(self, d: FakeDevice) -> None:
         """Advance the offsets' random walk to now."""
@@ -276,7 +282,6 @@ class FakeKinova:
         buf = buf_or_none or 0
         timed = self.timing is not None
         if timed:
-            self._block(op)
             self._drift(d)
         if op is Op.RS485_ACTIVATE:
             from kinova_bcil.drivers.sim.bus import KinovaSimBus
