@@ -269,7 +269,9 @@ def test_teleop_through_the_api_face_matches_kinova_sim_at_10ms(fk: FakeKinova) 
     ref_r, ref = _teleop10(TransportConfig(channel="master"), TransportConfig(channel="slave"))
     fk.add_device("FAKE-M", "master")
     fk.add_device("FAKE-S", "slave")
-    r, got = _teleop10(api("FAKE-M", fk, own_process=False), api("FAKE-S", fk, own_process=False))
+    # every getter every cycle, as kinova-sim reads them (a real arm's 10 ms affords two: default_calls_per_cycle)
+    r, got = _teleop10(api("FAKE-M", fk, own_process=False, calls_per_cycle=4),
+                       api("FAKE-S", fk, own_process=False, calls_per_cycle=4))
     assert r.completed and ref_r.completed  # type: ignore[attr-defined]
     assert len(got.samples) == len(ref.samples) == 600
     a0, b0 = ref.samples[0], got.samples[0]
@@ -358,7 +360,7 @@ def test_an_api_timeout_is_a_missed_reply_and_a_nack_stops(fk: FakeKinova) -> No
     registry.create("slave", SimConfig(tool="none", control_period=0.01, substeps=20))
     fk.add_device("FAKE-S", "slave")
     setup = _setup10()
-    a = KinovaApiArm(api("FAKE-S", fk), default_arm(), setup.loop)
+    a = KinovaApiArm(api("FAKE-S", fk, calls_per_cycle=4), default_arm(), setup.loop)  # transaction 100: a getter
     a.connect()
     a.enable()
     fk.set_fault(Fault.TIMEOUT, after=100, count=1)
@@ -496,6 +498,8 @@ def test_two_sdk_arms_run_one_process_each_and_match_one_process_on_kinova_sim(f
         kw: dict[str, object] = {"sdk_dir": d, "process_init": (child_world, (d, serial, ch, sims[ch]))}
         if interface == "kinova-usb":
             kw["confirm_rs485"] = True
+        else:
+            kw["calls_per_cycle"] = 4  # every getter every cycle, as kinova-sim reads them
         return TransportConfig(interface=interface, channel=serial, kwargs=kw)
 
     got = Last()

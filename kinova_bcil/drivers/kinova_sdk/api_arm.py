@@ -10,10 +10,17 @@ removes gravity with its model) and GetAngularForce (Nm), one USB transaction ea
 The velocity factor is checked, not assumed: common firmware reports half the true joint speed (public drivers
 multiply by 2), so the reading is scaled by `velocity_factor` (default 2) and, while the arm moves, compared with
 the speed the position readings give (a least-squares ratio over `velocity_check_samples` moving samples). A ratio
-outside 0.8-1.25 stops the arm with a SafetyError naming the factor that would fit.
+outside 0.8-1.25 stops the arm with a SafetyError naming the factor that would fit. Both speeds are averaged over
+windows of `_WINDOW` cycles (the positions' over the window's periods: the world's time, lock-step or paced), and
+a window counts where both show motion: the
+reading is noisy (kinova-ros #381) and the base moves its joints on its own 10 ms tick, so one cycle's pair is
+not a fair sample, and a noisy reading selected on its own size would bias the ratio.
 
 `calls_per_cycle` bounds the getters a cycle may afford: the position every cycle, the other three in turn (a
-value not read this cycle is the last one read). Torque mode goes through SwitchTrajectoryTorque and
+value not read this cycle is the last one read). Each call blocks on USB, about USB_CALL_TIME (kinova-ros's 9 calls
+a cycle reach 40 Hz, #281), so by default a cycle makes as many as `USB_BUDGET` of its period holds with the
+trajectory point: 2 getters at 10 ms (3 calls, 8.3 ms; `python benchmarks/bench_sdk.py --timing` measures it).
+Torque mode goes through SwitchTrajectoryTorque and
 SendAngularTorqueCommand (the base reverts to position after 250 ms without one). Safety as in KinovaGen2: a
 non-finite command is refused, commands are clamped to the speed and torque limits, a joint at its margin may not be
 driven further into it, a getter's timeout is a missed reply (ReplyTimeout: the runner holds), a reading out of
@@ -41,7 +48,15 @@ INTERFACE = "kinova-api"
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _GETTERS = ("GetAngularVelocity", "GetAngularForceGravityFree", "GetAngularForce")
-_MOVING = 0.02  # rad/s: a sample counts towards the velocity check above this reported speed
+_MOVING = 0.02  # rad/s: a window counts towards the velocity check where both speeds exceed this
+_WINDOW = 10  # cycles a velocity-check window spans (100 ms at 10 ms)
+USB_CALL_TIME = 1.0 / 40.0 / 9  # s a high-level API call blocks over USB: 25 ms / 9 calls (kinova-ros #281, #372)
+USB_BUDGET = 0.85  # share of the period the USB calls may take; the rest is the host's work and the calls' jitter
+
+
+def default_calls_per_cycle(period: float) -> int:
+    """Getters a cycle of `period` (s) affords beside its trajectory point, 2..4."""
+    return max(2, min(4, int(USB_BUDGET * period / USB_CALL_TIME) - 1))
 
 
 @dataclass(slots=True)
@@ -58,13 +73,15 @@ class ApiStats:
 
 class KinovaApiArm:
     def __init__(self, transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None,
-                 velocity_factor: float = 2.0, calls_per_cycle: int = 4, velocity_check_samples: int = 100) -> None:
+                 velocity_factor: float = 2.0, calls_per_cycle: int | None = None,
+                 velocity_check_samples: int = 100) -> None:
         """One arm through the high-level API.
 
         :param transport: interface "kinova-api", channel the arm's serial; kwargs may hold sdk_dir,
             velocity_factor, calls_per_cycle
         :param velocity_factor: true speed / GetAngularVelocity's reading expected (2 on common firmware), checked
-        :param calls_per_cycle: getter calls a cycle may make, 2..4 (the position and at least one other)
+        :param calls_per_cycle: getter calls a cycle may make, 2..4 (the position and at least one other); None:
+            what the loop's period affords (`default_calls_per_cycle`)
         """
         kw = dict(transport.kwargs)
         self.transport_cfg = transport
@@ -72,7 +89,9 @@ class KinovaApiArm:
         self.loop = loop or LoopConfig()
         self.sdk_dir: str | None = kw.pop("sdk_dir", None)
         self.velocity_factor = float(kw.pop("velocity_factor", velocity_factor))
-        self.calls_per_cycle = int(kw.pop("calls_per_cycle", calls_per_cycle))
+        calls = kw.pop("calls_per_cycle", calls_per_cycle)
+        self.calls_per_cycle = int(calls) if calls is not None else default_calls_per_cycle(
+            self.loop.control_period)
         if kw:
             raise SafetyError(f"{INTERFACE}: unknown option(s) {sorted(kw)}")
         if not 2 <= self.calls_per_cycle <= 4:
@@ -84,6 +103,11 @@ class KinovaApiArm:
         self._check_n = velocity_check_samples
         self._sfv = self._svv = 0.0
         self._nv = 0
+        # the open velocity-check window: its first position, the readings' sum and count, its cycles
+        self._w_theta: Vec6 | None = None
+        self._w_sum = np.zeros(N_JOINTS)
+        self._w_n = 0
+        self._w_cycles = 0
         self._s: B.Sdk | None = None
         self._session: Session | None = None
         self._enabled = False
@@ -181,8 +205,7 @@ class KinovaApiArm:
         dtheta = self._last["GetAngularVelocity"] * (_RAD * self.velocity_factor)
         tau, tau_raw = self._last["GetAngularForceGravityFree"], self._last["GetAngularForce"]
         self._check_reading(theta, dtheta, tau, tau_raw)
-        if "GetAngularVelocity" in names:
-            self._check_velocity(theta, dtheta)
+        self._check_velocity(theta, dtheta if "GetAngularVelocity" in names else None)
         self._last_theta = theta
         self.stats.cycles += 1
         return ArmState(theta, dtheta, tau.copy(), tau_raw.copy(), time.monotonic())
@@ -282,17 +305,34 @@ class KinovaApiArm:
                 f"dtheta rad/s {np.round(dtheta, 2).tolist()}, tau Nm {np.round(tau, 1).tolist()})"
             )
 
-    def _check_velocity(self, theta: Vec6, dtheta: Vec6) -> None:
-        """Accumulate the fit of the position's finite difference against the scaled velocity reading."""
-        if self._nv >= self._check_n or self._last_theta is None:
+    def _check_velocity(self, theta: Vec6, dtheta: Vec6 | None) -> None:
+        """Accumulate the fit of the positions' speed against the scaled velocity reading (`dtheta`: None in a
+        cycle that did not read it), one window of _WINDOW cycles at a time."""
+        if self._nv >= self._check_n:
             return
-        fd = (theta - self._last_theta) / self.loop.control_period
-        moving = np.abs(dtheta) > _MOVING
+        if self._w_theta is None:
+            self._w_theta = theta
+            self._w_sum[:], self._w_n, self._w_cycles = 0.0, 0, 0
+            return
+        if dtheta is not None:
+            self._w_sum += dtheta
+            self._w_n += 1
+        self._w_cycles += 1
+        if self._w_cycles < _WINDOW:
+            return
+        elapsed, n = _WINDOW * self.loop.control_period, self._w_n
+        fd = (theta - self._w_theta) / elapsed
+        v = self._w_sum / max(n, 1)  # the window's mean reading
+        self._w_theta = theta
+        self._w_sum, self._w_n, self._w_cycles = np.zeros(N_JOINTS), 0, 0
+        if n == 0:
+            return
+        moving = (np.abs(v) > _MOVING) & (np.abs(fd) > _MOVING)
         if not moving.any():
             return
-        self._sfv += float(np.dot(fd[moving], dtheta[moving]))
-        self._svv += float(np.dot(dtheta[moving], dtheta[moving]))
-        self._nv += int(moving.sum())
+        self._sfv += n * float(np.dot(fd[moving], v[moving]))
+        self._svv += n * float(np.dot(v[moving], v[moving]))
+        self._nv += n * int(moving.sum())
         if self._nv < self._check_n:
             return
         ratio = self._sfv / self._svv
