@@ -1,12 +1,20 @@
-"""`bcil hw`: the first connection to a real Gen2 through Kinova's SDK: probe, zero-torque, jog."""
+"""`bcil hw`: the first connection to a real Gen2 through Kinova's SDK: probe, zero-torque, jog, check."""
 
 from __future__ import annotations
 
+import math
 import sys
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, load_loop, realtime_options, stop_arms_on_signals, table
+from kinova_bcil.cli.common import (
+    bcil_errors,
+    load_calibration,
+    load_loop,
+    realtime_options,
+    stop_arms_on_signals,
+    table,
+)
 
 _SDK_DIR = click.option("--sdk-dir", type=click.Path(file_okay=False), default=None,
                         help="folder of Kinova's SDK libraries (default: $KINOVA_SDK_DIR, then the loader path)")
@@ -15,7 +23,8 @@ _SERIAL = click.option("--serial", required=True, help="the arm's serial number 
 
 @click.group("hw")
 def hw() -> None:
-    """A real arm's first connection: probe (read-only), zero-torque, jog. docs/hardware.md has the steps."""
+    """A real arm's first connection: probe (read-only), zero-torque, jog, and check (before every run).
+    docs/hardware.md has the steps."""
 
 
 @hw.command("probe")
@@ -83,3 +92,35 @@ def jog_cmd(sdk_dir: str | None, serial: str, joint: int, angle: float, speed: f
                       "Keep the power switch in reach.", abort=True)
     start, end = jog(serial, sdk_dir, joint, angle, speed, loop, realtime)
     click.echo(f"joint {joint}: {start:.2f} -> {end:.2f} deg (asked {angle:+g})")
+
+
+@hw.command("check")
+@_SDK_DIR
+@_SERIAL
+@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False),
+              help="calibration YAML whose identified gravity the run will use (default: the nominal model)")
+@click.option("--tool", type=click.Choice(["none", "mop"]), default="none", show_default=True,
+              help="what the arm holds: the bare hand (master) or the mop (slave)")
+@click.option("--mop-length", type=float, default=0.48, show_default=True, help="the mop's length (m)")
+@bcil_errors
+def check_cmd(sdk_dir: str | None, serial: str, calibration_file: str | None, tool: str, mop_length: float) -> None:
+    """Before a run, with the arm at rest in its start pose: its torque sensors' offsets and the gravity model's
+    residual there. Moves nothing; one line per problem, with what to do, and exit status 1."""
+    from typing import Literal, cast
+
+    from kinova_bcil.drivers.gravity import ArmGravity
+    from kinova_bcil.tasks.hw import check_at_rest
+
+    cal = load_calibration(calibration_file)  # without a file, Table I's: the nominal gravity model
+    model = ArmGravity.from_calibration(cal, cast(Literal["none", "mop"], tool), mop_length)
+    rep = check_at_rest(serial, sdk_dir, model)
+    click.echo(table(["joint", "angle (deg)", "torque (Nm)", "gravity model (Nm)", "residual (Nm)"],
+                     [[str(j + 1), f"{math.degrees(rep.theta[j]):.1f}", f"{rep.tau_raw[j]:+.2f}",
+                       f"{rep.gravity[j]:+.2f}", f"{rep.residual[j]:+.2f}"] for j in range(6)]))
+    checked = ", ".join(str(j + 1) for j in rep.unloaded)
+    click.echo(f"torque offsets checked on joint(s) {checked or 'none'} (gravity hardly loads them in this pose)")
+    if not rep.ok:
+        for line in rep.problems:
+            click.echo(line, err=True)
+        sys.exit(1)
+    click.echo("ok: offsets and the gravity model within bounds at this pose")

@@ -1,14 +1,16 @@
-"""The first connection to a real Gen2: probe (read-only), zero the torque sensors, jog one joint slowly.
+"""The first connection to a real Gen2: probe (read-only), zero the torque sensors, jog one joint slowly, and the
+checks before a run at rest (`check_at_rest`: the torque sensors' offsets and the gravity model's residual).
 
-All three go through Kinova's high-level API (the base on, with its protections), never RS-485. docs/hardware.md
-walks through them in order.
+All go through Kinova's high-level API (the base on, with its protections), never RS-485. The velocity factor is
+checked by the API arm while a joint moves (`jog`, and every run's first moving cycles). docs/hardware.md walks
+through them in order.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -156,3 +158,96 @@ def jog(serial: str, sdk_dir: str | None, joint: int, angle_deg: float, speed_de
     if not cycle.done:
         raise SafetyError(f"joint {joint} did not reach its target in time ({r.reason}); stopped")
     return first[0], last[0]
+
+
+# ------------------------------------------------------------------------------------------ checks before a run
+
+
+@dataclass(frozen=True)
+class RestBounds:
+    """What the checks at rest allow (Nm). Offsets drift (kinova-ros #366, #411); the gravity model is the host's,
+    identified (`bcil identify`) or nominal."""
+
+    offset: float = 0.3  # a torque sensor's reading beyond gravity, on a joint gravity cannot load at this pose
+    unloaded: float = 0.5  # a joint counts as unloaded where the model's gravity torque is below this
+    gravity_abs: float = 0.4  # the gravity model's residual allowed on every joint ...
+    gravity_rel: float = 0.05  # ... plus this share of the joint's gravity torque (identification's 5%)
+    still_deg: float = 0.2  # the arm counts as at rest when no joint moves more than this over the samples
+
+
+@dataclass
+class RestCheck:
+    """Readings at rest and what the checks made of them. theta in rad, torques in Nm, per joint."""
+
+    theta: list[float]
+    tau_raw: list[float]  # the torque sensors' mean over the samples
+    gravity: list[float]  # the host's model at theta
+    residual: list[float]  # tau_raw - gravity
+    unloaded: list[int]  # joints (0-based) the offset check covered
+    problems: list[str] = field(default_factory=list)  # one line each, what to do
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def rest_readings(a: KinovaApiArm, samples: int = 20, still_deg: float = 0.2) -> tuple[list[float], list[float]]:
+    """The joint angles (rad) and the torque sensors' mean (Nm) over `samples` readings at rest.
+
+    :raises SafetyError: a joint moved more than `still_deg` meanwhile: the checks need the arm still
+    """
+    thetas, taus = [], []
+    for _ in range(samples):
+        thetas.append(a.angles_deg())
+        taus.append(a.torques_raw())
+    th = np.array(thetas)
+    spread = th.max(axis=0) - th.min(axis=0)
+    if spread.max() > still_deg:
+        j = int(spread.argmax())
+        raise SafetyError(f"the arm is not at rest: joint {j + 1} moved {spread[j]:.2f} deg while being read; "
+                          "let it come to rest and check again")
+    return np.radians(th.mean(axis=0)).tolist(), np.array(taus).mean(axis=0).tolist()
+
+
+def judge_at_rest(theta: Sequence[float], tau_raw: Sequence[float], gravity: Callable[[Vec6], Vec6],
+                  bounds: RestBounds = RestBounds()) -> RestCheck:
+    """The two checks on readings at rest.
+
+    Offsets: on a joint the model's gravity hardly loads at this pose (joint 1 always; in the candle pose all), the
+    reading at rest is its sensor's offset. Gravity: on every joint the reading less the model's torque; where it
+    is beyond the bound, either the offsets or the model are off, and zeroing comes first because it is cheap.
+    """
+    th = np.asarray(theta, dtype=np.float64)
+    tau = np.asarray(tau_raw, dtype=np.float64)
+    g = np.asarray(gravity(th), dtype=np.float64)
+    r = tau - g
+    unloaded = [j for j in range(6) if abs(g[j]) < bounds.unloaded]
+    out = RestCheck(th.tolist(), tau.tolist(), g.tolist(), r.tolist(), unloaded)
+    drift = [j for j in unloaded if abs(r[j]) > bounds.offset]
+    if drift:
+        j = max(drift, key=lambda k: abs(r[k]))
+        out.problems.append(
+            f"torque offset drifted: joint {j + 1} reads {r[j]:+.2f} Nm at rest where gravity loads it "
+            f"{g[j]:+.2f} Nm (bound {bounds.offset:g} Nm); run `bcil hw zero-torque` in the candle pose")
+    allowed = bounds.gravity_abs + bounds.gravity_rel * np.abs(g)
+    off = [j for j in range(6) if abs(r[j]) > allowed[j] and j not in drift]
+    if off:
+        j = max(off, key=lambda k: abs(r[k]) - allowed[k])
+        out.problems.append(
+            f"the gravity model misses {r[j]:+.2f} Nm at joint {j + 1} at the start pose (model {g[j]:+.2f} Nm, "
+            f"bound {allowed[j]:.2f} Nm); zero the torque sensors in the candle pose (`bcil hw zero-torque`) and, "
+            "if it stays, identify the arm with its tool (`bcil identify`)")
+    return out
+
+
+def check_at_rest(serial: str, sdk_dir: str | None, gravity: Callable[[Vec6], Vec6],
+                  bounds: RestBounds = RestBounds(), samples: int = 20) -> RestCheck:
+    """Read the arm at rest through the API and judge its torque offsets and the gravity model (`gravity`: the
+    host's, theta rad -> Nm) at its pose. Moves nothing."""
+    a = _api_arm(serial, sdk_dir, None, None)
+    a.connect()
+    try:
+        theta, tau = rest_readings(a, samples, bounds.still_deg)
+    finally:
+        a.close()
+    return judge_at_rest(theta, tau, gravity, bounds)

@@ -11,8 +11,9 @@ The velocity factor is checked, not assumed: common firmware reports half the tr
 multiply by 2), so the reading is scaled by `velocity_factor` (default 2) and, while the arm moves, compared with
 the speed the position readings give (a least-squares ratio over `velocity_check_samples` moving samples). A ratio
 outside 0.8-1.25 stops the arm with a SafetyError naming the factor that would fit. Both speeds are averaged over
-windows of `_WINDOW` cycles (the positions' over the window's periods: the world's time, lock-step or paced), and
-a window counts where both show motion: the
+windows of `_WINDOW` cycles (the positions' over the longer of the window's periods and its wall-clock time: a
+lock-step simulator runs ahead of the wall, a paced loop that overran behind its periods), and a window counts
+where both show motion: the
 reading is noisy (kinova-ros #381) and the base moves its joints on its own 10 ms tick, so one cycle's pair is
 not a fair sample, and a noisy reading selected on its own size would bias the ratio.
 
@@ -105,6 +106,7 @@ class KinovaApiArm:
         self._nv = 0
         # the open velocity-check window: its first position, the readings' sum and count, its cycles
         self._w_theta: Vec6 | None = None
+        self._w_t = 0.0
         self._w_sum = np.zeros(N_JOINTS)
         self._w_n = 0
         self._w_cycles = 0
@@ -243,6 +245,12 @@ class KinovaApiArm:
         self._use()
         return self._get("GetAngularPosition").tolist()
 
+    def torques_raw(self) -> list[float]:
+        """The six joints' torque sensors as GetAngularForce reports them (Nm, gravity in them), outside the
+        cycle."""
+        self._use()
+        return self._get("GetAngularForce").tolist()
+
     def zero_torque_sensors(self) -> None:
         """SetTorqueZero on the six actuators: their present torque becomes zero (do it in the candle pose)."""
         self._use()
@@ -310,8 +318,9 @@ class KinovaApiArm:
         cycle that did not read it), one window of _WINDOW cycles at a time."""
         if self._nv >= self._check_n:
             return
+        now = time.perf_counter()
         if self._w_theta is None:
-            self._w_theta = theta
+            self._w_theta, self._w_t = theta, now
             self._w_sum[:], self._w_n, self._w_cycles = 0.0, 0, 0
             return
         if dtheta is not None:
@@ -320,10 +329,10 @@ class KinovaApiArm:
         self._w_cycles += 1
         if self._w_cycles < _WINDOW:
             return
-        elapsed, n = _WINDOW * self.loop.control_period, self._w_n
+        elapsed, n = max(_WINDOW * self.loop.control_period, now - self._w_t), self._w_n
         fd = (theta - self._w_theta) / elapsed
         v = self._w_sum / max(n, 1)  # the window's mean reading
-        self._w_theta = theta
+        self._w_theta, self._w_t = theta, now
         self._w_sum, self._w_n, self._w_cycles = np.zeros(N_JOINTS), 0, 0
         if n == 0:
             return

@@ -436,6 +436,7 @@ class TimedBase(FakeBase):
         self.timing = timing
         self.fifo: collections.deque[list[float]] = collections.deque()
         self.dropped = 0  # points sent to a full FIFO
+        self.applied = 0  # points the ticks applied
         self.empty_ticks = 0  # velocity-mode ticks that found no point
         self.tick = timing.base_tick
         steps = self.tick / arm.period
@@ -486,6 +487,7 @@ class TimedBase(FakeBase):
             if arm.mode != "position":
                 super().hold()
             self._move(self.fifo.popleft(), self.tick)
+            self.applied += 1
         else:
             self.empty_ticks += 1
             self._send()  # nothing queued: the targets stay, the arm stops on them
