@@ -329,3 +329,28 @@ def test_the_velocity_check_holds_a_noisy_reading_at_rest_and_catches_a_wrong_fa
     with pytest.raises(SafetyError, match="this firmware needs velocity_factor") as e:  # it reports the true speed
         _paced_api(fk, 1.0, 0.3, JogCycle(5, 0.6, 0.3), 2.5)
     assert float(str(e.value).rsplit(" ", 1)[1]) == pytest.approx(1.0, abs=0.1)  # the factor that fits
+
+
+def test_hw_jog_under_the_gen2_timing_moves_by_the_angle_and_stops(fk: FakeKinova) -> None:
+    """`bcil hw jog` paced at 10 ms against the base's own tick: it reaches the angle, and its stop (a zero point,
+    then EraseAllTrajectories) leaves no queued point moving the arm on."""
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+
+    arm = _timed_arm(fk)
+    q0 = arm.qpos.copy()  # type: ignore[attr-defined]
+    r = CliRunner().invoke(cli, ["hw", "jog", "--sdk-dir", sdk_dir_of(fk), "--serial", "FAKE-S", "--joint", "3",
+                                 "--angle", "-4", "--speed", "8", "--yes"])
+    assert r.exit_code == 0, r.output
+    base = fk.devices[0].base
+    assert isinstance(base, TimedBase) and not base.fifo
+    time.sleep(0.2)
+    sdk = B.load(sdk_dir_of(fk))  # a reading 0.2 s on: the base's ticks since the stop run, none with a point
+    sdk.call("InitAPI")
+    sdk.call("SetActiveDevice", sdk.devices()[0])
+    sdk.angular("GetAngularPosition")
+    sdk.call("CloseAPI")
+    assert base.ticks * base.tick >= 0.2
+    moved = np.degrees(arm.qpos - q0)  # type: ignore[attr-defined]
+    assert moved[2] == pytest.approx(-4.0, abs=0.3) and np.abs(np.delete(moved, 2)).max() < 0.3, moved
