@@ -354,3 +354,34 @@ def test_hw_jog_under_the_gen2_timing_moves_by_the_angle_and_stops(fk: FakeKinov
     assert base.ticks * base.tick >= 0.2
     moved = np.degrees(arm.qpos - q0)  # type: ignore[attr-defined]
     assert moved[2] == pytest.approx(-4.0, abs=0.3) and np.abs(np.delete(moved, 2)).max() < 0.3, moved
+
+
+def test_the_10ms_loops_default_getters_fit_its_period_under_the_usb_latency(fk: FakeKinova) -> None:
+    """loop_api_10ms.yaml's decision: a 10 ms cycle affords the position, one more getter and the point (8.3 ms of
+    USB); all four getters would not fit."""
+    from kinova_bcil.config import LoopConfig, default_path, load_yaml
+    from kinova_bcil.drivers.kinova_sdk.api_arm import KinovaApiArm, default_calls_per_cycle
+
+    loop = load_yaml(default_path("loop_api_10ms.yaml"), LoopConfig)
+    t = gen2()
+    per_call = t.api_latency.mean
+    registry.create("slave", SimConfig(tool="none", control_period=0.01, substeps=20))
+    fk.set_timing(t)
+    fk.add_device("FAKE-S", "slave")
+    a = KinovaApiArm(TransportConfig(interface="kinova-api", channel="FAKE-S", kwargs={"sdk_dir": sdk_dir_of(fk)}),
+                     default_arm(), loop)
+    assert a.calls_per_cycle == default_calls_per_cycle(0.01) == 2
+    assert (4 + 1) * per_call > loop.control_period  # the old default's five calls: 13.9 ms
+    a.connect()
+    a.enable()
+    try:
+        n = 60
+        b0 = fk.blocked
+        for _ in range(n):
+            a.read()
+            a.command(np.zeros(6))
+        usb = (fk.blocked - b0) / n
+    finally:
+        a.close()
+    assert usb == pytest.approx(3 * per_call, rel=0.15)  # three calls a cycle, each the model's latency
+    assert usb < 0.9 * loop.control_period
