@@ -51,19 +51,24 @@ def _earlier_evaluation(folder: Path) -> bool:
               help="keep the models --out holds that were trained on the same data and settings (and the DAgger "
               "recordings their own leader made), continue the interrupted ones, retrain the others")
 @click.option("--force", is_flag=True, help="retrain every model --out holds")
+@click.option("--ablate", type=click.Choice(["force"]), default=None,
+              help="force: play each trained network (the policy, conventional IL) again with its torque inputs held "
+              "at their training mean, and report the drop per condition")
 @task_option
 @bcil_errors
 def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,
-             ray_address: str | None, quick: bool, resume: bool, force: bool, task_file: str | None) -> None:
+             ray_address: str | None, quick: bool, resume: bool, force: bool, ablate: str | None,
+             task_file: str | None) -> None:
     """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
-    sweep of mop lengths and at length changes both ways; per condition, mean and range over seeds. Runs are
-    judged by the task spec (--task; --quick: data/task_mopping_quick.yaml), and by its strict profile beside it."""
+    sweep of mop lengths and at length changes both ways; per condition, the success rate with its 95% Wilson
+    interval and each metric's mean and range over seeds. Runs are judged by the task spec (--task; --quick:
+    data/task_mopping_quick.yaml), and by its strict profile beside it."""
     from kinova_bcil.fileio import claim_folder
     from kinova_bcil.tasks.evaluate import EvaluateConfig, run_evaluate
     from kinova_bcil.tasks.spec import load_task
 
     cfg = EvaluateConfig.quick() if quick else EvaluateConfig()
-    update: dict[str, object] = {"workers": workers}
+    update: dict[str, object] = {"workers": workers, "ablate": ablate}
     if seeds is not None:
         update["seeds"] = seeds
     if lengths_text is not None:
@@ -82,3 +87,8 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
         total = sum(s["seeds"] for s in doc["summary"][m].values())
         strict = sum(s["met_strict"] for s in doc["summary"][m].values())
         click.echo(f"  {m:16s} meets the condition in {met} of {total} runs ({strict} by the strict profile)")
+    ab = doc.get("ablation") or {"methods": []}
+    for m in ab["methods"]:
+        met = sum(s["met"] for s in ab["summary"][m].values())
+        total = sum(s["seeds"] for s in ab["summary"][m].values())
+        click.echo(f"  {m + ', torque held':16s} meets the condition in {met} of {total} runs")

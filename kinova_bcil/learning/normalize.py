@@ -3,6 +3,7 @@
 Maps each channel's training range [lo, hi] onto [-1, 1] (default) or [0, 1]. Fitted on the training episodes only, so
 the validation score is not flattered by ranges it should not know. A channel with (near) zero range would divide by
 zero; it is widened to a unit span centred on its value, so that constant maps to the middle of the target range.
+The fit also keeps each channel's mean over the same samples: the value an ablation holds an input at (`typical`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ class MinMaxNormalizer:
     lo: FloatArray
     hi: FloatArray
     range: NormRange = "-1..1"
+    # each channel's mean over the samples fitted on; None in checkpoints written before it was kept
+    mean: FloatArray | None = None
 
     @property
     def bounds(self) -> tuple[float, float]:
@@ -46,7 +49,14 @@ class MinMaxNormalizer:
         centre = 0.5 * (lo + hi)
         lo = np.where(tiny, centre - 0.5, lo)
         hi = np.where(tiny, centre + 0.5, hi)
-        return cls(lo=lo, hi=hi, range=range)
+        return cls(lo=lo, hi=hi, range=range, mean=a.mean(axis=0))
+
+    def typical(self) -> tuple[FloatArray, str]:
+        """Each channel's typical training value and what it is: the training mean, or, for a normaliser that kept
+        only the range (an older checkpoint), the middle of the range."""
+        if self.mean is not None:
+            return self.mean.copy(), "training mean"
+        return 0.5 * (self.lo + self.hi), "midpoint of the training range"
 
     @property
     def _scale(self) -> FloatArray:
@@ -63,7 +73,10 @@ class MinMaxNormalizer:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain lists and strings only, so a checkpoint loads with torch.load(weights_only=True)."""
-        return {"lo": self.lo.tolist(), "hi": self.hi.tolist(), "range": self.range}
+        out: dict[str, Any] = {"lo": self.lo.tolist(), "hi": self.hi.tolist(), "range": self.range}
+        if self.mean is not None:
+            out["mean"] = self.mean.tolist()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> MinMaxNormalizer:
@@ -71,8 +84,11 @@ class MinMaxNormalizer:
             lo = np.asarray(d["lo"], dtype=np.float64)
             hi = np.asarray(d["hi"], dtype=np.float64)
             rng = d["range"]
+            mean = None if d.get("mean") is None else np.asarray(d["mean"], dtype=np.float64)
         except (KeyError, TypeError, ValueError) as e:
             raise LearningError(f"normaliser in checkpoint is malformed: {e}") from None
         if lo.shape != hi.shape or lo.ndim != 1 or not np.all(hi > lo) or rng not in ("-1..1", "0..1"):
             raise LearningError("normaliser in checkpoint is malformed: bad bounds or range")
-        return cls(lo=lo, hi=hi, range=rng)
+        if mean is not None and (mean.shape != lo.shape or not np.all(np.isfinite(mean))):
+            raise LearningError("normaliser in checkpoint is malformed: its mean does not fit its bounds")
+        return cls(lo=lo, hi=hi, range=rng, mean=mean)

@@ -15,6 +15,10 @@ Safety: a NaN (or infinite) input or output raises LearningError, so NaN is neve
 more than `margin` beyond the normalised training range counts as an out-of-range event (property
 `out_of_range_count`, a RuntimeWarning the first time) and is clipped to that margin, because an LSTM driven far
 outside what it saw in training gives meaningless answers.
+
+Ablation: with `hold_torque` the six slave-torque inputs are replaced by their training mean at every step
+(`held_torque`), so the network sees its other inputs as they come and no force at all: what it does then shows what
+the force channel was worth (`bcil evaluate --ablate force`).
 """
 
 from __future__ import annotations
@@ -192,6 +196,20 @@ class PolicyOptions(TypedDict, total=False):
     threads: int  # torch and onnxruntime threads (1)
     onnx_path: Path | str | None  # the exported model for the 'onnx' backend; None exports it in memory
     deferred: bool  # 'fast' only: split each step so the recurrent half runs after the loop's command (False)
+    hold_torque: bool  # the force ablation: hold the slave-torque inputs at their training mean (False)
+
+
+TORQUE_INPUTS = slice(12, 18)  # the slave's tau (Nm) among the network's 18 inputs (theta, dtheta, tau)
+
+
+def held_torque(x_norm: MinMaxNormalizer) -> tuple[F64, str]:
+    """The six values the force ablation feeds for the slave's torques (Nm), and what they are: the training mean
+    the normaliser kept, or the middle of the training range for a checkpoint that kept only the range.
+
+    The mean, not zero or the range's middle, so the held input is one the network saw often: the ablation then
+    removes the force information, not moves the input somewhere the network never was."""
+    values, what = x_norm.typical()
+    return values[TORQUE_INPUTS].copy(), what
 
 
 class Policy:
@@ -203,7 +221,7 @@ class Policy:
 
     :param ck: the checkpoint: network, normalisers and the configs it was trained with.
     :param backend: "fast" (numpy, the default), "torch" or "onnx" (needs onnxruntime); the three agree to 1e-5.
-    :param options: PolicyOptions: margin (normalised units), clip, threads, onnx_path, deferred.
+    :param options: PolicyOptions: margin (normalised units), clip, threads, onnx_path, deferred, hold_torque.
     :raises LearningError: an unknown backend, `deferred` with a backend other than "fast", or "onnx" without
         onnxruntime.
     """
@@ -221,6 +239,11 @@ class Policy:
         self.clip = options.get("clip", True)
         threads = options.get("threads", 1)
         onnx_path = options.get("onnx_path")
+        # the force ablation's held torques (Nm) and what they are; None plays the torques as they come
+        self.held: F64 | None = None
+        self.held_from = ""
+        if options.get("hold_torque", False):
+            self.held, self.held_from = held_torque(self.x_norm)
         a, b = self.x_norm.bounds
         self.out_of_range_count = 0
         self.steps = 0
@@ -288,6 +311,8 @@ class Policy:
             x[12:18] = tau_s
         except ValueError:
             raise LearningError("policy inputs must be three arrays of 6 values (theta, dtheta, tau)") from None
+        if self.held is not None:
+            x[TORQUE_INPUTS] = self.held
         # u = normalised input minus the centre of the range; one |u| <= bound test catches NaN (every comparison
         # with NaN is False) and out-of-range at once, so the common case costs a handful of vector operations.
         np.multiply(x, self._in_scale, out=u)

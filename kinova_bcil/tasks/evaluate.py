@@ -6,8 +6,11 @@ lengths and at length changes both ways; motion copying replays, per "seed", ano
 different length. Every training and every run is a job, run on a standard process pool (concurrent.futures) or,
 with `ray_address`, on a Ray cluster; the jobs that depend on each other (a seed's training, its selection, its
 DAgger rounds, its runs) form a chain, and the chains run side by side (`tasks.schedule`). The result:
-evaluate.json (every run's figures, as the demo's metrics.json), evaluate.md (per condition and method, mean and
-range over seeds) and a figure of success against mop length.
+evaluate.json (every run's figures, as the demo's metrics.json), evaluate.md (per condition and method, the success
+rate with its 95% Wilson interval and each metric's mean and range over seeds) and a figure of success against mop
+length. With `ablate="force"` each trained network (the policy and conventional IL, both of which take the slave's
+torques as inputs) plays every condition again with those inputs held at their training mean, and the report sets
+the drop beside the full runs.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import math
 import time
 from collections.abc import Callable, Generator, Iterable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -27,6 +30,7 @@ from kinova_bcil.fileio import atomic_write_text
 from kinova_bcil.tasks.demo import DemoConfig
 from kinova_bcil.tasks.demo.workers import PlayRun, RecordJob, record_job
 from kinova_bcil.tasks.schedule import Chain, Pool, Step
+from kinova_bcil.tasks.stats import drop, rate
 
 if TYPE_CHECKING:  # torch is imported in the jobs, not at start-up
     from kinova_bcil.config import TrainConfig
@@ -37,6 +41,7 @@ if TYPE_CHECKING:  # torch is imported in the jobs, not at start-up
 
 Emit = Callable[[str], None]
 METHODS = ("policy", "motion copying", "conventional IL")
+ABLATED = ("policy", "conventional IL")  # the methods whose network takes the slave's torques as inputs
 Change = tuple[float, float]  # mop length before and after the change (m)
 
 
@@ -57,6 +62,9 @@ class EvaluateConfig(BaseModel):
     methods: list[str] = Field(default=list(METHODS), description="what to play, of " + ", ".join(METHODS))
     demo: DemoConfig = Field(default_factory=DemoConfig, description="identify, record, train and select sizes")
     workers: int = Field(default=2, ge=1, le=64, description="processes of the local pool (1)")
+    ablate: Literal["force"] | None = Field(
+        default=None, description="force: play each trained network again with its torque inputs held at their "
+        "training mean, and report the drop")
 
     @staticmethod
     def quick() -> EvaluateConfig:
@@ -121,6 +129,13 @@ def _play_job(run: PlayRun, setup: Any, seed: int, task: TaskSpec, refs: dict[st
     from kinova_bcil.tasks.demo import run_entry
     from kinova_bcil.tasks.demo.workers import PlayJob, play_job
 
+    if run.hold_torque:  # the values the ablated run's network saw for the torques, in its entry
+        from kinova_bcil.learning.checkpoint import load_checkpoint
+        from kinova_bcil.learning.policy import held_torque
+
+        assert run.checkpoint is not None
+        values, what = held_torque(load_checkpoint(run.checkpoint).x_norm)
+        extra = {**extra, "ablation": "force", "held_at": what, "held_torque": values.tolist()}
     (pr,) = play_job(PlayJob(None, [run], setup, seed, task), lambda _text: None)
     return run_entry(pr, "evaluate", seed, task, refs, **extra)
 
@@ -242,6 +257,7 @@ def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
     rows = [{**r, "first_stroke_start": (r.get("stroke_starts") or [None])[0]} for r in entries]
     out: dict[str, float] = {"seeds": len(rows), "met": sum(bool(r["meets_condition"]) for r in rows),
                              "met_strict": sum(bool((r.get("strict") or {}).get("meets_condition")) for r in rows)}
+    out |= rate(int(out["met"]), len(rows))  # the success rate and its 95% Wilson interval
     for key in ("strokes", "stroke_period_mean", "stroke_interval_mean", "stroke_length_mean", "stroke_contact_share",
                 "excess_events", "first_stroke_start"):
         v = np.array([np.nan if r.get(key) is None else float(r[key]) for r in rows])
@@ -331,20 +347,26 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
     def sweep(m: str, s: int, checkpoint: Path | None) -> list[tuple[Any, ...]]:
         jobs = []
         for name, L, change in conds:
-            extra: dict[str, Any] = {"condition": name}
-            run: PlayRun
-            if m == "motion copying":
-                k = _other_demo(demo_lengths, L, s)
-                ep = eps[k]
-                label = f"motion copying {name} (replays a demonstration at {1000 * demo_lengths[k]:.0f} mm)"
-                run = PlayRun(label, "baseline", L, change, replay=(ep.master.theta, ep.master.dtheta, ep.master.tau))
-                extra["replays"] = demo_lengths[k]
-            else:
-                assert checkpoint is not None
-                run = PlayRun(f"{m} {name}", "policy" if m == "policy" else "il", L, change, checkpoint=checkpoint)
-                extra["checkpoint"] = f"{checkpoint.parent.name}/{checkpoint.name}"
-            jobs.append((run, setup, s, task, refs, extra))
-        return jobs
+            for held in (False, True) if cfg.ablate == "force" and m in ABLATED else (False,):
+                jobs.append(run_job(m, s, checkpoint, name, L, change, held))
+        return jobs  # an ablated run right after its full one: a slow stretch of the machine falls on both
+
+    def run_job(m: str, s: int, checkpoint: Path | None, name: str, L: float, change: tuple[float, ...] | None,
+                held: bool) -> tuple[Any, ...]:
+        extra: dict[str, Any] = {"condition": name}
+        run: PlayRun
+        if m == "motion copying":
+            k = _other_demo(demo_lengths, L, s)
+            ep = eps[k]
+            label = f"motion copying {name} (replays a demonstration at {1000 * demo_lengths[k]:.0f} mm)"
+            run = PlayRun(label, "baseline", L, change, replay=(ep.master.theta, ep.master.dtheta, ep.master.tau))
+            extra["replays"] = demo_lengths[k]
+        else:
+            assert checkpoint is not None
+            run = PlayRun(f"{m}, torque held, {name}" if held else f"{m} {name}",
+                          "policy" if m == "policy" else "il", L, change, checkpoint=checkpoint, hold_torque=held)
+            extra["checkpoint"] = f"{checkpoint.parent.name}/{checkpoint.name}"
+        return (run, setup, s, task, refs, extra)
 
     sel = _Selection(setup, task, refs, d, emit)
 
@@ -403,12 +425,14 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
     make = {"policy": policy, "conventional IL": il, "motion copying": copying}
     emit(f"[2/3] train, select and play: {', '.join(cfg.methods)} x {cfg.seeds} seeds"
          + (f", the policy with {d.dagger_rounds} DAgger round(s)" if d.dagger_rounds and "policy" in cfg.methods
-            else "") + f"; {len(conds)} conditions each")
+            else "") + f"; {len(conds)} conditions each"
+         + (", each network again with its torque inputs held" if cfg.ablate == "force" else ""))
     t0 = time.perf_counter()
-    got = pool.run({(m, s): make[m](s) for m in cfg.methods for s in range(cfg.seeds)}, emit)
+    got = pool.run({key: make[key[0]](key[1]) for key in job_order(cfg.methods, cfg.seeds)}, emit)
     times["train, select and play"] = time.perf_counter() - t0
     times["total"] = time.perf_counter() - t_all
-    runs = [r for m in cfg.methods for s in range(cfg.seeds) for r in got[(m, s)][1]]
+    played = [r for m in cfg.methods for s in range(cfg.seeds) for r in got[(m, s)][1]]
+    runs = [r for r in played if "ablation" not in r]
 
     summary = {m: {name: _summaries(r for r in runs if r["method"] == m and r["condition"] == name)
                    for name, _, _ in conds} for m in cfg.methods}
@@ -418,6 +442,8 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
            "selection": {str(s): [c.__dict__ | {"rank": list(c.rank())} for c in cs]
                          for s, cs in sorted(sel.candidates.items())},
            "summary": summary, "runs": runs}
+    if cfg.ablate == "force":
+        doc["ablation"] = _ablation(cfg, summary, [r for r in played if r.get("ablation") == "force"])
     from kinova_bcil.tasks.demo.analysis import finite
 
     emit("[3/3] report")
@@ -426,6 +452,26 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
     atomic_write_text(out / "evaluate.md", _markdown(cfg, doc, task, refs))
     emit(f"evaluation written to {out / 'evaluate.md'} ({times['total']:.0f} s in all)")
     return doc
+
+
+def job_order(methods: Sequence[str], seeds: int) -> list[tuple[str, int]]:
+    """The chains (method, seed) in the order they are handed to the pool: seed by seed, every method within a seed,
+    so that jobs of equal priority (which the pool starts in this order, a job of each in turn) alternate between
+    methods and seeds, and a slow stretch of the machine is shared by all of them instead of falling on one."""
+    return [(m, s) for s in range(seeds) for m in methods]
+
+
+def _ablation(cfg: EvaluateConfig, summary: dict[str, dict[str, dict[str, float]]], held: list[dict[str, Any]]
+              ) -> dict[str, Any]:
+    """The force ablation's part of evaluate.json: its runs, their summary per method and condition, and the drop
+    from the full runs (full minus held, `stats.drop`)."""
+    names = list(next(iter(summary.values())))
+    ms = [m for m in cfg.methods if m in ABLATED]
+    hsum = {m: {n: _summaries(r for r in held if r["method"] == m and r["condition"] == n) for n in names}
+            for m in ms}
+    return {"inputs": "force", "held": "the slave's six joint torques (network inputs 12-17)",
+            "held_at": sorted({str(r["held_at"]) for r in held}), "methods": ms, "summary": hsum,
+            "drop": {m: {n: drop(summary[m][n], hsum[m][n]) for n in names} for m in ms}, "runs": held}
 
 
 def _other_demo(lengths: list[float], L: float, k: int) -> int:
@@ -448,25 +494,32 @@ def _figure(path: Path, cfg: EvaluateConfig, runs: list[dict[str, Any]], min_str
 
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     L = np.array(cfg.lengths) * 1000
-    for m in cfg.methods:
-        met, lo, hi, mean = [], [], [], []
+    # each method's bars a little to the side (mm), so equal rates do not hide each other's interval
+    step = float(np.min(np.diff(np.sort(L)))) if len(L) > 1 else 10.0
+    dodge = 0.15 * step * (np.arange(len(cfg.methods)) - (len(cfg.methods) - 1) / 2)
+    for j, m in enumerate(cfg.methods):
+        met, met_lo, met_hi, lo, hi, mean = [], [], [], [], [], []
         for x in cfg.lengths:
             rs = [r for r in runs if r["method"] == m and r["change"] is None and abs(r["mop_length"] - x) < 1e-9]
-            met.append(np.mean([r["meets_condition"] for r in rs]) if rs else np.nan)
+            ok = rate(sum(bool(r["meets_condition"]) for r in rs), len(rs))
+            met.append(ok["met_rate"])
+            met_lo.append(ok["met_rate"] - ok["met_rate_lo"] if rs else np.nan)
+            met_hi.append(ok["met_rate_hi"] - ok["met_rate"] if rs else np.nan)
             k = np.array([r["strokes"] for r in rs], dtype=float)
             mean.append(k.mean() if k.size else np.nan)
             lo.append(k.min() if k.size else np.nan)
             hi.append(k.max() if k.size else np.nan)
-        ax1.plot(L, met, marker="o", label=m)
+        # the error bars: the 95% Wilson interval of the rate, asymmetric near 0 and 1
+        ax1.errorbar(L + dodge[j], met, yerr=[met_lo, met_hi], marker="o", capsize=3, label=m)
         (line,) = ax2.plot(L, mean, marker="o", label=m)
         ax2.fill_between(L, lo, hi, color=line.get_color(), alpha=0.2)
-    ax1.set_ylabel("seeds meeting the condition")
+    ax1.set_ylabel("share of seeds meeting the condition")
     ax1.set_ylim(-0.05, 1.05)
     ax1.legend()
     ax2.axhline(min_strokes, color="k", lw=0.8, ls="--")
     ax2.set_ylabel("complete strokes in the window")
     ax2.set_xlabel("mop length (mm)")
-    fig.suptitle(f"{cfg.seeds} training seeds; band: range over seeds")
+    fig.suptitle(f"{cfg.seeds} training seeds; bars: 95% Wilson interval; band: range over seeds")
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=100)
@@ -481,6 +534,46 @@ def _rng(s: dict[str, float], key: str, spec: str, scale: float = 1.0) -> str:
     return f"{format(scale * m, spec)} ({format(scale * lo, spec)}-{format(scale * hi, spec)})"
 
 
+def _success(s: dict[str, float]) -> str:
+    """A success rate and its 95% Wilson interval, in percent: "67% (21-94%)"."""
+    if not math.isfinite(s["met_rate"]):
+        return "n/a"
+    return f"{100 * s['met_rate']:.0f}% ({100 * s['met_rate_lo']:.0f}-{100 * s['met_rate_hi']:.0f}%)"
+
+
+def _ablation_table(cfg: EvaluateConfig, doc: dict[str, Any]) -> list[str]:
+    """The force ablation beside the full runs: per condition, each network's success with its torque inputs as they
+    come and held, the drop in percentage points and in stroke length, and motion copying for scale."""
+    ab = doc["ablation"]
+    ms = ab["methods"]
+    head = ["condition"]
+    for m in ms:
+        head += [m, f"{m}, torque held", "drop (points)", "stroke length drop (m)"]
+    if "motion copying" in cfg.methods:
+        head.append("motion copying")
+    lines = ["", "## Force ablation", "",
+             f"Each trained network played every condition again with {ab['held']} held at their "
+             f"{' or '.join(ab['held_at']) or 'training mean'} (the normaliser's statistics of the data it was "
+             "trained on), so it sees its angles and velocities as they come and no force. Each success cell: runs "
+             "meeting the condition, and its 95% Wilson interval; drop: the full runs' success minus the held runs' "
+             "(percentage points) and their mean stroke length minus the held runs' (m); positive where the force "
+             "input helped. An interval of the held runs that overlaps the full runs' is no evidence of a drop.", "",
+             "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for name in doc["conditions"]:
+        row = [name]
+        for m in ms:
+            full, held, dr = doc["summary"][m][name], ab["summary"][m][name], ab["drop"][m][name]
+            row += [f"{full['met']} of {full['seeds']}, {_success(full)}",
+                    f"{held['met']} of {held['seeds']}, {_success(held)}",
+                    f"{100 * dr['met_rate']:+.0f}" if math.isfinite(dr["met_rate"]) else "n/a",
+                    f"{dr['stroke_length_mean_mean']:+.3f}" if math.isfinite(dr["stroke_length_mean_mean"]) else "n/a"]
+        if "motion copying" in cfg.methods:
+            mc = doc["summary"]["motion copying"][name]
+            row.append(f"{mc['met']} of {mc['seeds']}, {_success(mc)}")
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
 def _markdown(cfg: EvaluateConfig, doc: dict[str, Any], task: TaskSpec, refs: dict[str, Reference]) -> str:
     from kinova_bcil.config import dump_yaml
     from kinova_bcil.tasks.spec import describe
@@ -491,19 +584,23 @@ def _markdown(cfg: EvaluateConfig, doc: dict[str, Any], task: TaskSpec, refs: di
              f"condition: {describe(task, 'pass', refs['pass'])}. The column strict counts the seeds meeting the "
              f"earlier pass mark, kept so that earlier reports stay comparable: "
              f"{describe(task, 'strict', refs['strict'])}. The demonstrations' first stroke starts at "
-             f"{lo:.1f}-{hi:.1f} s (not judged). Each cell: mean over seeds (range). Motion copying's seeds replay "
-             "different demonstrations made about 50 mm away.", "",
-             "| condition | method | seeds meeting | strict | strokes | period (s) | interval (s) | length (m) | pad "
-             "on desk (% of stroke time) | excess-force events | first stroke starts (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"{lo:.1f}-{hi:.1f} s (not judged). Success: the share of runs (one a seed) meeting the condition, "
+             "with its 95% Wilson score interval. Each other cell: mean over seeds (range). Motion copying's seeds "
+             "replay different demonstrations made about 50 mm away.", "",
+             "| condition | method | seeds meeting | success (95% interval) | strict | strokes | period (s) | "
+             "interval (s) | length (m) | pad on desk (% of stroke time) | excess-force events | first stroke starts "
+             "(s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name in doc["conditions"]:
         for m in cfg.methods:
             s = doc["summary"][m][name]
-            lines.append(f"| {name} | {m} | {s['met']} of {s['seeds']} | {s['met_strict']} | "
+            lines.append(f"| {name} | {m} | {s['met']} of {s['seeds']} | {_success(s)} | {s['met_strict']} | "
                          f"{_rng(s, 'strokes', '.1f')} | {_rng(s, 'stroke_period_mean', '.2f')} | "
                          f"{_rng(s, 'stroke_interval_mean', '.2f')} | {_rng(s, 'stroke_length_mean', '.3f')} | "
                          f"{_rng(s, 'stroke_contact_share', '.1f', 100)} | {_rng(s, 'excess_events', '.1f')} | "
                          f"{_rng(s, 'first_stroke_start', '.1f')} |")
+    if "ablation" in doc:
+        lines += _ablation_table(cfg, doc)
     lines += ["", "Per seed (policy): the condition met at how many of the conditions, and the checkpoint played.", "",
               "| seed | checkpoint | conditions met |", "| --- | --- | --- |"]
     pol = [r for r in doc["runs"] if r["method"] == "policy"]

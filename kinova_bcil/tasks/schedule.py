@@ -4,7 +4,9 @@ A chain is a generator: it yields a `Step` (jobs that may run at once), is resum
 order, and returns its own result. Chains run side by side with no barrier between them, so one seed's long
 training overlaps another seed's closed-loop runs instead of leaving a core idle at the end of a stage. Of the
 ready jobs the pool starts the one with the most estimated work after it on its chain (list scheduling by the
-critical path), so a chain's first training is not held behind a queue of short runs.
+critical path), so a chain's first training is not held behind a queue of short runs. Of ready jobs with the same
+priority it starts a job of each step in turn (the first job of every step, then the second, ...; steps in the
+order they became ready), so no chain's jobs run as one block while another's wait.
 """
 
 from __future__ import annotations
@@ -126,7 +128,7 @@ class Pool:
 
     def _run(self, chains: Mapping[Any, Chain], emit: Emit) -> dict[Any, Any]:
         done: dict[Any, Any] = {}
-        ready: list[tuple[float, int, int, int]] = []  # (-priority, order, running id, job index)
+        ready: list[tuple[float, int, int, int, int]] = []  # (-priority, job index, order, running id, job index)
         running: dict[int, _Running] = {}
         inflight: dict[Any, tuple[int, int]] = {}  # future or Ray reference -> (running id, job index)
         order, ids = itertools.count(), itertools.count()
@@ -145,7 +147,8 @@ class Pool:
             rid = next(ids)
             running[rid] = _Running(key, gen, step, [None] * len(step.jobs), len(step.jobs))
             for i in range(len(step.jobs)):
-                heapq.heappush(ready, (-(step.cost + step.rest), next(order), rid, i))
+                # equal priority: by the job's place in its step first, so the steps' jobs are dealt in turn
+                heapq.heappush(ready, (-(step.cost + step.rest), i, next(order), rid, i))
 
         for key, gen in chains.items():
             advance(key, gen, None)
@@ -153,7 +156,7 @@ class Pool:
         remote = self.ray.remote(_timed) if self.ray is not None else None
         while ready or inflight:
             while ready and len(inflight) < cap:
-                _, _, rid, i = heapq.heappop(ready)
+                _, _, _, rid, i = heapq.heappop(ready)
                 r = running[rid]
                 if remote is not None:
                     handle = remote.remote(r.step.fn, r.step.jobs[i])

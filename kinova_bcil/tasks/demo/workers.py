@@ -76,6 +76,7 @@ class PlayRun:
     replay: tuple[Arr, Arr, Arr] | None = None  # baseline: master theta rad, dtheta rad/s, tau Nm, each (N, 6)
     condition: str = ""  # the reported condition ("480 mm"), or the selection plan's name
     epoch: int | None = None  # the candidate checkpoint's epoch, for selection runs
+    hold_torque: bool = False  # the force ablation: the network's torque inputs held at their training mean
 
 
 @dataclass(frozen=True)
@@ -92,11 +93,12 @@ class PlayJob:
         return len(self.runs)
 
 
-def _policy(checkpoint: Path) -> Any:
-    """A checkpoint as the demo plays it: the fast backend, its recurrent half deferred to the next cycle."""
+def _policy(checkpoint: Path, hold_torque: bool = False) -> Any:
+    """A checkpoint as the demo plays it: the fast backend, its recurrent half deferred to the next cycle (with
+    hold_torque, its torque inputs held at their training mean: the force ablation)."""
     from kinova_bcil.learning.policy import Policy
 
-    return Policy.load(checkpoint, backend="fast", deferred=True)
+    return Policy.load(checkpoint, backend="fast", deferred=True, hold_torque=hold_torque)
 
 
 @contextlib.contextmanager
@@ -138,7 +140,7 @@ def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
     with contextlib.ExitStack() as stack:
         rec = stack.enter_context(RecordingFile(job.path)) if job.path is not None else None
         for run in job.runs:
-            policy = _policy(run.checkpoint) if run.checkpoint is not None else None
+            policy = _policy(run.checkpoint, run.hold_torque) if run.checkpoint is not None else None
             # the count of out-of-range inputs goes into the run's line and the report instead
             with _no_range_warnings():
                 pr = play_run(job.setup, run.mop_length, duration, predictor=policy, replay=run.replay,
