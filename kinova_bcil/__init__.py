@@ -14,7 +14,12 @@ import runs first, the episode writer's process included -- loads neither torch 
 from __future__ import annotations
 
 import importlib
+import os
 from typing import TYPE_CHECKING, Any
+
+# OpenMP threads that spin at barriers slow training 5-30x while any other process holds a core (measured:
+# docs/performance.md, training beside a busy core); set before torch loads OpenMP. A user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors; nothing is imported at run time
     from kinova_bcil.config import (

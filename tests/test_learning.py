@@ -585,3 +585,37 @@ def test_channel_rms_is_in_channel_units_and_sums_to_the_mse(episodes: list[Ep],
     norm = rms * 2 / (p.y_norm.hi - p.y_norm.lo)
     assert np.mean(norm**2) == pytest.approx(evaluate(model, p.val, 100, cpu), rel=1e-5)
     assert res.val_rms is not None and np.allclose(res.val_rms, rms, rtol=1e-5)
+
+
+def test_a_warm_start_begins_from_the_checkpoint_in_its_units(episodes: list[Ep], trained: tuple[Path, Any],
+                                                            tmp_path: Path) -> None:
+    out, _ = trained
+    start = load_checkpoint(out / "best.pt")
+    # other episodes, whose own min-max differs: the warm start must keep the checkpoint's units all the same
+    other = synthetic_episodes(4, 8.0, seed=5)
+    tcfg = TCFG.model_copy(update={"max_epochs": 1, "lr": 1e-9})
+    res = train(other, tmp_path / "warm", SMALL, DCFG, tcfg, init=out / "best.pt")
+    warm = load_checkpoint(res.out_dir / "last.pt")
+    np.testing.assert_array_equal(warm.x_norm.lo, start.x_norm.lo)
+    np.testing.assert_array_equal(warm.y_norm.hi, start.y_norm.hi)
+    assert warm.epoch == 1 and len(warm.history) == 1  # its own epochs, not the checkpoint's
+    # at a vanishing learning rate the weights are the checkpoint's: they started there
+    for a, b in zip(warm.model.state_dict().values(), start.model.state_dict().values(), strict=True):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-5)
+    fresh = load_checkpoint(train(other, tmp_path / "fresh", SMALL, DCFG, tcfg).out_dir / "last.pt")
+    assert not np.allclose(fresh.x_norm.lo, start.x_norm.lo)
+    w0 = next(iter(start.model.state_dict().values())).numpy()
+    assert not np.allclose(next(iter(fresh.model.state_dict().values())).numpy(), w0, atol=1e-3)
+
+
+def test_a_warm_start_refuses_what_it_cannot_start_from(trained: tuple[Path, Any], tmp_path: Path) -> None:
+    from kinova_bcil.errors import LearningError
+
+    out, _ = trained
+    eps = synthetic_episodes(3, 4.0)
+    with pytest.raises(LearningError, match="no such checkpoint"):
+        train(eps, tmp_path / "a", SMALL, DCFG, TCFG, init=tmp_path / "missing.pt")
+    with pytest.raises(LearningError, match=r"is not the one configured \(1 x 16\)"):
+        train(eps, tmp_path / "b", ModelConfig(hidden_size=16, num_layers=1), DCFG, TCFG, init=out / "best.pt")
+    with pytest.raises(LearningError, match="exclude each other"):
+        train(eps, tmp_path / "c", SMALL, DCFG, TCFG, init=out / "best.pt", resume=True)

@@ -160,8 +160,10 @@ class Prepared:
     val_names: list[str]
 
 
-def prepare(episodes: Sequence[EpisodeLike], cfg: DataConfig) -> Prepared:
-    """Episodes -> split -> normaliser fitted on the training episodes -> phase series -> windows."""
+def prepare(episodes: Sequence[EpisodeLike], cfg: DataConfig, norms: tuple[Any, Any] | None = None) -> Prepared:
+    """Episodes -> split -> normaliser fitted on the training episodes -> phase series -> windows.
+
+    :param norms: (x_norm, y_norm) to use instead of fitting them: a warm start keeps its network's units"""
     from kinova_bcil.learning.normalize import MinMaxNormalizer
 
     if not episodes:
@@ -181,8 +183,11 @@ def prepare(episodes: Sequence[EpisodeLike], cfg: DataConfig) -> Prepared:
         skip = cfg.factor  # rows that are never a target do not set the targets' range
     else:
         skip = 0
-    x_norm = MinMaxNormalizer.fit(np.concatenate([feats[i][0] for i in tr]), cfg.norm_range)
-    y_norm = MinMaxNormalizer.fit(np.concatenate([feats[i][1][skip:] for i in tr]), cfg.norm_range)
+    if norms is not None:
+        x_norm, y_norm = norms
+    else:
+        x_norm = MinMaxNormalizer.fit(np.concatenate([feats[i][0] for i in tr]), cfg.norm_range)
+        y_norm = MinMaxNormalizer.fit(np.concatenate([feats[i][1][skip:] for i in tr]), cfg.norm_range)
 
     def windows(idx: IntArray, what: str) -> WindowSet:
         series = []

@@ -112,6 +112,7 @@ def train(
     progress: Progress | None = None,
     tick: Ticker | None = None,
     shard: Shard | None = None,
+    init: Path | str | None = None,
 ) -> TrainResult:
     """Train, validate each epoch, stop early, write best.pt / last.pt / metrics.csv into out_dir.
 
@@ -124,9 +125,13 @@ def train(
         an epoch)
     :param tick: receives (what, done, total) for progress bars: "batches" each batch, "epochs" each epoch
     :param shard: this process's rank among torchrun's (learning.distributed); rank 0 alone writes and reports
+    :param init: a warm start: a checkpoint whose weights and normalisers the run starts from, with a fresh
+        optimiser and its own epochs (the model configuration must be the checkpoint's); not with `resume`
     :raises LearningError: bad data, folder, checkpoint or precision; a loss that turns non-finite
     """
     out = Path(out_dir)
+    if init is not None and resume:
+        raise LearningError("a warm start (init) and resume exclude each other: resume continues last.pt")
     if (why := model_folder_error(out_dir)) is not None:
         raise LearningError(why)
     if (why := occupied_error(out, resume, force)) is not None:
@@ -148,6 +153,14 @@ def train(
     mcfg = model_cfg or ModelConfig()
     dcfg = data_cfg or DataConfig()
     tcfg = train_cfg or TrainConfig()
+    start: Checkpoint | None = None
+    if init is not None:
+        if not Path(init).is_file():
+            raise LearningError(f"{init}: no such checkpoint to start from")
+        start = load_checkpoint(init)
+        if start.model_cfg != mcfg:
+            raise LearningError(f"{init}: its network ({start.model_cfg.num_layers} x {start.model_cfg.hidden_size}) "
+                                f"is not the one configured ({mcfg.num_layers} x {mcfg.hidden_size})")
 
     if tcfg.threads is not None:
         torch.set_num_threads(tcfg.threads)
@@ -156,7 +169,7 @@ def train(
     if shard.active and device.type == "cuda":
         device = torch.device("cuda", shard.local_rank)
     precision = resolve_precision(tcfg.precision, device)
-    data: Prepared = prepare(episodes, dcfg)
+    data: Prepared = prepare(episodes, dcfg, None if start is None else (start.x_norm, start.y_norm))
     if data.train.x.shape[1] != mcfg.input_size or data.train.y.shape[1] != mcfg.output_size:
         raise LearningError(
             f"data have {data.train.x.shape[1]} inputs / {data.train.y.shape[1]} outputs, "
@@ -168,16 +181,16 @@ def train(
         # the other ranks compute, but write and say nothing
         callbacks: list[Callback] = [Checkpoints(where), MetricsCSV(where), TensorBoard(where),
                                      ProgressReport(say, tick or (lambda _w, _d, _t: None))] if shard.writer else []
-        res = _run(run, data, prev, where, callbacks, say, replacing=out if where != out else None)
+        res = _run(run, data, prev, where, callbacks, say, replacing=out if where != out else None, init=start)
     res.out_dir = out  # where the model is now, also when it was trained beside the one it replaced
     return res
 
 
 def _run(run: RunConfig, data: Prepared, prev: Checkpoint | None, out: Path, callbacks: Sequence[Callback],
-         say: Progress, replacing: Path | None) -> TrainResult:
+         say: Progress, replacing: Path | None, init: Checkpoint | None = None) -> TrainResult:
     """The epochs, writing into `out`; `replacing`: the model folder whose model a complete run replaces (--force),
     which an incomplete one leaves as it was."""
-    trainer = Trainer(run, data, prev, callbacks)
+    trainer = Trainer(run, data, prev, callbacks, init=init)
     try:
         trainer.fit()
     except Diverged as e:

@@ -99,15 +99,17 @@ class Trainer:
     """A run's network, optimiser and stopping state, and its steps: `batches(epoch)`, `train_epoch()`,
     `validate()`, and `fit()`, which runs the epochs until max_epochs or the patience is spent.
 
-    The network is initialised from the seed at construction, then, when resuming, takes `prev`'s weights,
-    optimiser state and history.
+    The network is initialised from the seed at construction (or from `init`'s weights: a warm start), then, when
+    resuming, takes `prev`'s weights, optimiser state and history.
     """
 
     def __init__(self, run: RunConfig, data: Prepared, prev: Checkpoint | None = None,
-                 callbacks: Sequence[Callback] = ()) -> None:
+                 callbacks: Sequence[Callback] = (), init: Checkpoint | None = None) -> None:
         self.run, self.data, self.callbacks = run, data, list(callbacks)
         torch.manual_seed(run.train.seed)
         self.model = BcilLSTM(run.model).to(run.device)
+        if init is not None:  # a warm start: the weights only; the optimiser, the epochs and the history are new
+            self.model.load_state_dict(init.model.state_dict())
         self.opt = torch.optim.Adam(self.model.parameters(), lr=run.train.lr)
         self.net: torch.nn.Module = self.model  # what the batches go through: the model, or DDP around it
         if run.shard.active:

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from kinova_bcil.tasks.demo.plan import Progress
 from kinova_bcil.tasks.experiment import PlayReport, amplitude
 from kinova_bcil.tasks.metrics import StrokeMetrics
 from kinova_bcil.tasks.spec import PROFILES, Reference, TaskSpec, Verdict, judge_run, load_task
@@ -69,6 +70,7 @@ class DemoResult:
     selection_runs: list[tuple[int, PlayReport]] = field(default_factory=list)  # (epoch, run)
     dagger: list[dict[str, Any]] = field(default_factory=list)  # one summary per DAgger round
     earlier_selection_runs: list[tuple[int, int, PlayReport]] = field(default_factory=list)  # (round, epoch, run)
+    progress: Progress | None = None  # the plan's estimates beside the stages' actual times
 
 
 def verdicts(p: PlayReport, task: TaskSpec, refs: Mapping[str, Reference]) -> dict[str, Verdict]:

@@ -88,6 +88,22 @@ class DemoConfig(BaseModel):
         "the slave there, and a network trained on that lead runs away in its reach (docs/demo.md); None: "
         "dagger_share throughout (1)"
     )
+    dagger_warm_epochs: int | None = Field(
+        default=None, ge=1, description="DAgger's training: None trains anew (train.max_epochs, as the first); a "
+        "number warm-starts from the policy that led the round, for this many epochs, keeping its normalisers"
+    )
+    dagger_warm_lr: float = Field(
+        default=0.3, gt=0, le=1, description="a warm start's learning rate as a share of train.lr: it refines "
+        "weights that already mop instead of learning them anew (1)"
+    )
+    dagger_select_epochs: list[int] | None = Field(
+        default=None, description="the DAgger round's selection candidates (epochs of its own training); None: "
+        "select_epochs"
+    )
+    il_epochs: int | None = Field(
+        default=None, ge=1, description="conventional IL's epochs (None: train.max_epochs)"
+    )
+    recipe: str = Field(default="paper", description="the name of the recipe these sizes are (tasks.demo.recipes)")
     dagger_episodes: int | None = Field(
         default=None, ge=1, description="DAgger demonstrations a round (None: n_demos), at the demonstrations' "
         "mop lengths, with operators drawn from seed + 100 x round"
@@ -114,6 +130,18 @@ class DemoConfig(BaseModel):
     def dagger_demonstrations(self, round_: int) -> tuple[list[float], list[OperatorConfig]]:
         """DAgger round `round_`'s demonstrations: dagger_episodes of them, operators drawn from seed + 100 round."""
         return self.demonstrations(100 * round_, self.dagger_episodes)
+
+    def dagger_candidates(self) -> list[int]:
+        """The epochs the DAgger round's selection chooses among."""
+        return sorted(set(self.select_epochs if self.dagger_select_epochs is None else self.dagger_select_epochs))
+
+    def dagger_epochs(self) -> int:
+        """How many epochs the DAgger round's training runs."""
+        return self.train.max_epochs if self.dagger_warm_epochs is None else self.dagger_warm_epochs
+
+    def il_max_epochs(self) -> int:
+        """How many epochs conventional IL's training runs."""
+        return self.train.max_epochs if self.il_epochs is None else self.il_epochs
 
     def dagger_schedule(self) -> ShareSchedule:
         """The policy's share of the slave's reference over a DAgger recording."""

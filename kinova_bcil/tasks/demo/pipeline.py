@@ -20,6 +20,7 @@ from kinova_bcil.fileio import atomic_write_bytes
 from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.demo.analysis import Candidate, DemoResult, closest, observations, run_entry
 from kinova_bcil.tasks.demo.config import DemoConfig
+from kinova_bcil.tasks.demo.plan import Progress, Rates, describe, measure, plan
 from kinova_bcil.tasks.demo.report import figures, write_report
 from kinova_bcil.tasks.demo.workers import (
     TICK,
@@ -43,32 +44,45 @@ from kinova_bcil.tasks.spec import TaskSpec, load_task, references
 
 
 def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None = None,
-             task: TaskSpec | None = None) -> DemoResult:
+             task: TaskSpec | None = None, rates: Rates | None = None) -> DemoResult:
     """Run the demo into `out`; `emit` gets the progress lines, `tick` (what, done, total) for progress bars.
 
     :param task: the pass mark the selection and the reported runs are judged by (None: data/task_mopping.yaml)
+    :param rates: this machine's speeds for the plan's ETA (None: measured first, a few seconds)
     :raises ConfigError: the task spec's demonstrations are not the ones cfg records (before anything runs)"""
     spec = task or load_task()
     spec.check_demo(cfg.operator.duration, cfg.change_time)
     token = TICK.set(tick)
     try:
-        return _run_demo(out, cfg, emit, spec)
+        return _run_demo(out, cfg, emit, spec, rates)
     finally:
         TICK.reset(token)
 
 
-def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoResult:
+def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec, rates: Rates | None) -> DemoResult:
     out.mkdir(parents=True, exist_ok=True)
     res = DemoResult(out, task=task)
     emit(f"      {task.title()}: {task.play_duration:g} s runs, strokes in {task.stroke_window[0]:g}-"
          f"{task.stroke_window[1]:g} s")
     t_all = time.perf_counter()
+    if rates is None:
+        emit("      measuring this machine for the plan ...")
+        rates = measure(cfg)
+    stages = plan(cfg, task, rates)
+    for line in describe(stages, rates, cfg.recipe):
+        emit(line)
+    res.progress = Progress(stages, t0=t_all)
+
+    def finished(name: str, t0: float) -> None:
+        res.stage_times[name] = res.stage_times.get(name, 0.0) + time.perf_counter() - t0
+        if res.progress is not None:
+            res.progress.done(name, time.perf_counter() - t0)
 
     # 1. identify ----------------------------------------------------------------------------------------------
     emit(f"[1/5] identify: joints {cfg.identify_joints}, {cfg.identify_duration:.0f} s each")
     t0 = time.perf_counter()
     calibration = identify(out, cfg, emit)
-    res.stage_times["identify"] = time.perf_counter() - t0
+    finished("identify", t0)
     setup = ControlSetup.demo(calibration)
 
     # 2. record ------------------------------------------------------------------------------------------------
@@ -78,7 +92,8 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
          f"{workers} simulator process(es)")
     t0 = time.perf_counter()
     demo_files, shares, reports = record(out, "demos", lengths, operators, setup, cfg, cfg.slave_push, None, emit)
-    res.stage_times["record"] = time.perf_counter() - t0
+    finished("record", t0)
+    emit(res.progress.eta_line())
     teleop_stats = reports[0].stats
 
     # 3. train -------------------------------------------------------------------------------------------------
@@ -93,7 +108,8 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
     tr = train(eps, model_dir, cfg.model, cfg.data, tcfg,
                files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files), force=True,
                progress=lambda s: emit("      " + s), tick=TICK.get())
-    res.stage_times["train"] = time.perf_counter() - t0
+    finished("train", t0)
+    emit(res.progress.eta_line())
     il_path = None
     if cfg.conventional_il:
         from kinova_bcil.tasks.baselines import slave_only
@@ -101,11 +117,13 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
         emit("      conventional imitation learning: the same network on the slave's responses alone")
         t0 = time.perf_counter()
         il_dir = out / "model_il"
-        train(slave_only(eps), il_dir, cfg.model, cfg.data, tcfg.model_copy(update={"snapshot_epochs": []}),
+        il_cfg = tcfg.model_copy(update={"snapshot_epochs": [], "max_epochs": cfg.il_max_epochs()})
+        train(slave_only(eps), il_dir, cfg.model, cfg.data, il_cfg,
               files=[str(f) for f in demo_files], data_fingerprint=fingerprint(demo_files), force=True,
               progress=lambda s: emit("      IL " + s))
         il_path = il_dir / "best.pt"
-        res.stage_times["train conventional IL"] = time.perf_counter() - t0
+        finished("train conventional IL", t0)
+        emit(res.progress.eta_line())
 
     from kinova_bcil.recording.reader import read_episodes
 
@@ -113,7 +131,8 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
     demo_eps = gather(shares, [read_episodes(f) for f in demo_files])
     res.demo_strokes = task.demonstration_strokes("pass", demo_eps)
     res.refs = references(task, demo_eps, f"the {len(demo_eps)} demonstrations of {out}")
-    policy_path = select(model_dir, cfg, res, setup, emit)
+    policy_path = select(model_dir, cfg.select_epochs, cfg, res, setup, emit)
+    emit(res.progress.eta_line())
     train_files = list(demo_files)
     for r in range(1, cfg.dagger_rounds + 1):
         dl, dops = cfg.dagger_demonstrations(r)
@@ -124,15 +143,23 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
         t0 = time.perf_counter()
         files, _, dreports = record(out, f"dagger{r}", dl, dops, setup, cfg, None, (policy_path, cfg.dagger_schedule()),
                                     emit)
-        res.stage_times[f"DAgger {r}: record"] = time.perf_counter() - t0
+        finished(f"DAgger {r}: record", t0)
         train_files += files
         t0 = time.perf_counter()
         model_dir = out / f"model_dagger{r}"
-        tr = train(load_episodes(train_files), model_dir, cfg.model, cfg.data, tcfg,
+        dcfg, init = tcfg.model_copy(update={"snapshot_epochs": cfg.dagger_candidates()}), None
+        if cfg.dagger_warm_epochs is not None:  # refine the policy that led the round, in its normalisers' units
+            dcfg = dcfg.model_copy(update={"max_epochs": cfg.dagger_warm_epochs, "lr": tcfg.lr * cfg.dagger_warm_lr})
+            init = policy_path
+            emit(f"      DAgger {r}: warm start from {policy_path.parent.name}/{policy_path.name}, "
+                 f"{cfg.dagger_warm_epochs} epochs at {cfg.dagger_warm_lr:g} x the learning rate")
+        tr = train(load_episodes(train_files), model_dir, cfg.model, cfg.data, dcfg,
                    files=[str(f) for f in train_files], data_fingerprint=fingerprint(train_files), force=True,
-                   progress=functools.partial(_prefixed, emit, f"      DAgger {r} "), tick=TICK.get())
-        res.stage_times[f"DAgger {r}: train"] = time.perf_counter() - t0
+                   progress=functools.partial(_prefixed, emit, f"      DAgger {r} "), tick=TICK.get(), init=init)
+        finished(f"DAgger {r}: train", t0)
+        emit(res.progress.eta_line())
         res.dagger.append({"round": r, "episodes": n, "share": cfg.dagger_share,
+                           "warm_start": cfg.dagger_warm_epochs is not None, "epochs": dcfg.max_epochs,
                            "reach_share": cfg.dagger_reach_share,
                            "guide": Path(os.path.relpath(policy_path, out)).as_posix(),  # the report moves whole
                            "guide_selected": res.selected,
@@ -140,7 +167,8 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
                            "rms_error_max_mrad": 1000 * max(d.rms_error_max for d in dreports)})
         res.earlier_selection_runs += [(r - 1, e, p) for e, p in res.selection_runs]
         res.selection, res.selection_runs = [], []
-        policy_path = select(model_dir, cfg, res, setup, emit)
+        policy_path = select(model_dir, cfg.dagger_candidates(), cfg, res, setup, emit)
+        emit(res.progress.eta_line())
 
     # 4. play --------------------------------------------------------------------------------------------------
     emit(f"[4/5] play ({policy_path.name}): policy, motion-copying baseline"
@@ -174,7 +202,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
 
     res.plays = list(zip(of("policy"), of("baseline"), strict=True))
     res.il_plays = of("il")
-    res.stage_times["play"] = time.perf_counter() - t0
+    finished("play", t0)
 
     # 5. report ------------------------------------------------------------------------------------------------
     emit("[5/5] report")
@@ -183,7 +211,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec) -> DemoRes
     res.observations = observations(res.plays[0][0], res.plays[1][0], window, near)
     policy_runs = [where(play_deal, i) for i, r in enumerate(runs) if r.method == "policy"]
     figure_names = figures(out, policy_runs)
-    res.stage_times["report"] = time.perf_counter() - t0
+    finished("report", t0)
     res.stage_times["total"] = time.perf_counter() - t_all
     write_report(out, cfg, res, calibration, reports, tr, teleop_stats, figure_names, demo_eps, window)
     emit(f"report written to {out / 'report.md'} ({res.stage_times['total']:.0f} s in all)")
@@ -239,15 +267,16 @@ def record(out: Path, stem: str, lengths: list[float], operators: list[OperatorC
     return files, shares, gather(shares, named)
 
 
-def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetup, emit: Emit) -> Path:
-    """The checkpoint to play: of cfg.select_epochs, the one whose closed-loop selection runs (cfg.select_lengths
+def select(model_dir: Path, epochs: list[int], cfg: DemoConfig, res: DemoResult, setup: ControlSetup,
+           emit: Emit) -> Path:
+    """The checkpoint to play: of `epochs`, the one whose closed-loop selection runs (cfg.select_lengths
     and the cfg.select_change run) most often meet the play condition (res.task's pass mark against the
     demonstrations' strokes, res.refs), safely (no excess-force event, no stop); the mean stroke count, then the
     mean share of stroke time with the pad down break ties. best.pt when there is nothing to choose from.
 
     This is model selection by rollouts (as robomimic does), on mop lengths the report does not play at, so the
     reported runs stay out of the choice."""
-    cands = [(e, model_dir / f"epoch_{e:03d}.pt") for e in sorted(set(cfg.select_epochs))]
+    cands = [(e, model_dir / f"epoch_{e:03d}.pt") for e in sorted(set(epochs))]
     cands = [(e, p) for e, p in cands if p.exists()]
     plan = cfg.selection_runs()
     if len(cands) < 2 or not plan:
@@ -269,6 +298,8 @@ def select(model_dir: Path, cfg: DemoConfig, res: DemoResult, setup: ControlSetu
     atomic_write_bytes(chosen, (model_dir / f"epoch_{best.epoch:03d}.pt").read_bytes())
     res.selected = f"epoch {best.epoch}"
     res.stage_times["select"] = res.stage_times.get("select", 0.0) + time.perf_counter() - t0
+    if res.progress is not None:
+        res.progress.done("select", time.perf_counter() - t0)
     emit(f"      selected epoch {best.epoch}: {best.met} of {n} runs meet the play condition, "
          f"{best.strokes_mean:.1f} strokes and the pad on the desk {100 * best.contact_mean:.1f}% of stroke time on "
          f"average, {best.excess} excess-force events")

@@ -84,9 +84,9 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
              f"Simulated Kinova Gen2 pair, Table II gains; {cfg.n_demos} demonstrations; LSTM "
              f"{cfg.model.num_layers} x {cfg.model.hidden_size}. Metrics over the stroke phase "
              f"{window[0]:g}-{window[1]:g} s of each run; judged by the {res.task.title()}.", "",
-             "## Stage wall times", "",
-             "| stage | wall time (s) |", "| --- | --- |"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in res.stage_times.items()]
+             f"Recipe: **{cfg.recipe}** ({recipe_line(cfg)}).", "",
+             "## Stage wall times", ""]
+    lines += plan_lines(res)
     lines += ["", "## Identification", "", "| joint | J identified (kg m^2) | J Table I | std. error |",
               "| --- | --- | --- | --- |"]
     table_i = paper_calibration().inertia
@@ -223,8 +223,35 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
     atomic_write_text(out / "report.md", "\n".join(lines))
     atomic_write_text(out / "observations.json", json.dumps(
         {"stage_times": res.stage_times, "observations": o,
+         "plan": [] if res.progress is None else [{"stage": n, "estimate_s": e, "actual_s": a}
+                                                  for n, e, a in res.progress.table()],
          "plays": [{"label": p.label, **p.metrics.as_dict()} for pair in res.plays for p in pair]}, indent=2))
     write_metrics_json(out / "metrics.json", cfg, res, demo_eps)
+
+
+def recipe_line(cfg: DemoConfig) -> str:
+    """How the recipe spent the epochs, in words."""
+    dagger = (f"DAgger warm-started from the leading policy for {cfg.dagger_warm_epochs} epochs at "
+              f"{cfg.dagger_warm_lr:g} x the learning rate" if cfg.dagger_warm_epochs is not None
+              else "DAgger trained anew")
+    return (f"policy {cfg.train.max_epochs} epochs, selection among {sorted(set(cfg.select_epochs))}; {dagger}, "
+            f"selection among {cfg.dagger_candidates()}; conventional IL {cfg.il_max_epochs()} epochs")
+
+
+def plan_lines(res: DemoResult) -> list[str]:
+    """The stages' wall times beside the plan's estimates made before any work."""
+    if res.progress is None:
+        return ["| stage | wall time (s) |", "| --- | --- |",
+                *[f"| {k} | {v:.1f} |" for k, v in res.stage_times.items()]]
+    rows = res.progress.table()
+    lines = ["| stage | estimate before the run (s) | wall time (s) | actual / estimate |", "| --- | --- | --- | --- |"]
+    for name, est, act in rows:
+        ratio = f"{act / est:.2f}" if act is not None and est > 0 else "-"
+        lines.append(f"| {name} | {est:.1f} | {'-' if act is None else f'{act:.1f}'} | {ratio} |")
+    est_all = sum(e for _, e, _ in rows)
+    total = res.stage_times.get("total", float("nan"))
+    lines.append(f"| total | {est_all:.1f} | {total:.1f} | {total / est_all:.2f} |")
+    return lines
 
 
 def observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> list[str]:
