@@ -64,7 +64,7 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 
 
 @click.command("play")
-@click.argument("model", required=False, type=click.Path(exists=True))
+@click.argument("model", required=False, type=click.Path())
 @transport_options("slave", default_channel="slave")
 @click.option("--replay", "replay_file", type=click.Path(exists=True, dir_okay=False),
               help="motion-copying baseline: replay the master response of an episode of this HDF5 file")
@@ -90,7 +90,8 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
          record_file: str | None, backend: str, blend_in: float, realtime: bool, task_file: str | None,
          gains_file: str | None, calibration_file: str | None, loop_file: str | None, arm_file: str | None,
          video: Path | None = None, view: bool = False, view_save: Path | None = None) -> None:
-    """Autonomous operation: MODEL (a training folder or checkpoint) predicts the master's response every network
+    """Autonomous operation: MODEL (a training folder, a checkpoint, or the name of a shipped policy: `demo`,
+    the policy of the demo's report) predicts the master's response every network
     period and the slave's bilateral law follows it (eq. 8). With --replay instead, a recorded master response is
     played open loop through the same controller (the motion-copying baseline). The run ends with its verdict
     under the task spec, against the demonstrations the model was trained on (or those of the --replay file)."""
@@ -102,6 +103,9 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
 
     if (model is None) == (replay_file is None):
         raise click.UsageError("give a MODEL to play, or --replay DATA.h5 for the motion-copying baseline")
+    shipped_dir = None if model is None else shipped_model(model)
+    if shipped_dir is not None:
+        model = str(shipped_dir)
     ch = parse_change(change)
     check_mop_length(mop_length)
     check_duration(duration)
@@ -172,7 +176,9 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     if not is_sim(slave_interface):
         click.echo(f"verdict: none under the {task.title()}: the real arms carry no pad signals to judge by")
         return
-    if predictor is not None:
+    if predictor is not None and shipped_dir is not None:
+        refs = shipped_references(task, shipped_dir)
+    elif predictor is not None:
         from kinova_bcil.tasks.spec import training_references
 
         ck = predictor.checkpoint
@@ -183,6 +189,41 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
 
         refs = file_references(task, [Path(str(replay_file))], str(replay_file))
     print_verdict(task, report, refs)
+
+
+def shipped_model(model: str) -> Path | None:
+    """The folder of a shipped policy when MODEL names one and no file or folder of that name exists (which wins);
+    None for a path.
+
+    :raises click.BadParameter: neither a path nor a shipped policy's name"""
+    from kinova_bcil.learning import shipped
+
+    if Path(model).exists():
+        return None
+    found = shipped.folder(model)
+    if found is None:
+        have = ", ".join(shipped.names()) or "none"
+        raise click.BadParameter(f"'{model}' is no file or folder, nor a shipped policy's name (shipped: {have})",
+                                 param_hint="MODEL")
+    click.echo(shipped.describe(found))
+    return found
+
+
+def shipped_references(task: TaskSpec, path: Path) -> dict[str, Reference]:
+    """The demonstrations' figures stored with a shipped policy, when it was scored under this task spec; the spec's
+    fallback, saying why, under another."""
+    from kinova_bcil.learning import shipped
+    from kinova_bcil.tasks.spec import Reference, fallback_references
+
+    stored = shipped.provenance(path).get("task_fingerprint")
+    if stored != task.fingerprint():
+        return fallback_references(task, f"the shipped policy's demonstrations were scored under another task spec "
+                                         f"({stored}, not {task.fingerprint()})")
+    out = {}
+    for name, d in shipped.references_of(path).items():
+        d = {k: (float("nan") if v is None else tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        out[name] = Reference(**d)
+    return out
 
 
 def print_verdict(task: TaskSpec, report: PlayReport, refs: dict[str, Reference]) -> None:
