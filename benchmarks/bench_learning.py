@@ -34,6 +34,9 @@ from kinova_bcil.learning.model import BcilLSTM
 from kinova_bcil.learning.normalize import MinMaxNormalizer
 from kinova_bcil.learning.policy import Backend, Policy
 from kinova_bcil.learning.trainer import Checkpoint, bf16_unavailable, mkldnn, train
+from kinova_bcil.tasks.demo import DemoConfig
+from kinova_bcil.tasks.demo.plan import trainings
+from kinova_bcil.tasks.demo.recipes import ORDER, RECIPES
 
 H, LAYERS, IN, B, T = 200, 4, 18, 100, 200
 
@@ -225,6 +228,17 @@ def main() -> None:
     assert bare is not None and trainer is not None
     print(f"\ntrainer / bare LSTM {trainer / bare:.2f} (target >= 0.9); trainer GFLOP/s / GEMM "
           f"{trainer / B * lstm_flops() / 1e9 / gemm:.2f}")
+
+    print("\nthe demo's training work per recipe (LSTM matrix products of its trainings, forward + backward), and the "
+          "least time it can take")
+    print(f"{'recipe':10s} {'TFLOP':>8s} {'at the trainer s':>17s} {'at the GEMM s':>14s}  trainings (epochs)")
+    trainer_gf = trainer / B * lstm_flops() / 1e9
+    for name in ORDER:
+        cfg = RECIPES[name].apply(DemoConfig())
+        runs = trainings(cfg)
+        tflop = sum(e * w for _, e, w in runs) * lstm_flops(batch=1, steps=cfg.data.window) / 1e12
+        print(f"{name:10s} {tflop:8.1f} {tflop * 1e3 / trainer_gf:17.0f} {tflop * 1e3 / gemm:14.0f}  "
+              + ", ".join(f"{n} ({e})" for n, e, _ in runs))
 
     print("\npolicy single step, batch 1, one thread (targets: median < 150 us, p99 < 300 us)")
     print(f"{'variant':34s} {'median us':>10s} {'p99 us':>10s}")

@@ -169,10 +169,11 @@ def _windows(duration: float, cfg: DemoConfig) -> int:
     return shortest // d.window
 
 
-def _training(cfg: DemoConfig, rates: Rates, durations: list[float], epochs: int) -> tuple[float, int]:
-    """(wall s, batches an epoch) of a training of `epochs` on recordings of these durations (s), split as
-    learning.dataset.split_episodes splits them; a batch of series is as long as its shortest, here the shortest
-    training recording's (the usual case with 100-series batches of 20 phases of a dozen recordings)."""
+def _epoch(cfg: DemoConfig, durations: list[float]) -> tuple[list[int], int, list[int], int]:
+    """An epoch on recordings of these durations (s), split as learning.dataset.split_episodes splits them: the
+    series of each training batch, its windows, and the same for validation. A batch of series is as long as its
+    shortest, here the shortest training recording's (the usual case with 100-series batches of 20 phases of a dozen
+    recordings)."""
     from kinova_bcil.learning.dataset import split_episodes
 
     d, bs = cfg.data, cfg.train.batch_size
@@ -183,9 +184,33 @@ def _training(cfg: DemoConfig, rates: Rates, durations: list[float], epochs: int
 
     w_train = min(_windows(durations[i], cfg) for i in tr)
     w_val = min((_windows(durations[i], cfg) for i in va), default=0)
-    train_s = sum(rates.batch(g, bs) for g in groups(len(tr) * d.factor)) * w_train
-    val_s = sum(rates.forward * g / bs for g in groups(len(va) * d.factor)) * w_val
-    return epochs * (train_s + val_s), len(groups(len(tr) * d.factor)) * w_train
+    return groups(len(tr) * d.factor), w_train, groups(len(va) * d.factor), w_val
+
+
+def _training(cfg: DemoConfig, rates: Rates, durations: list[float], epochs: int) -> tuple[float, int]:
+    """(wall s, batches an epoch) of a training of `epochs` on recordings of these durations (s)."""
+    bs = cfg.train.batch_size
+    g_train, w_train, g_val, w_val = _epoch(cfg, durations)
+    train_s = sum(rates.batch(g, bs) for g in g_train) * w_train
+    val_s = sum(rates.forward * g / bs for g in g_val) * w_val
+    return epochs * (train_s + val_s), len(g_train) * w_train
+
+
+def trainings(cfg: DemoConfig) -> list[tuple[str, int, int]]:
+    """The demo's trainings: (stage, epochs, series-windows of training an epoch), for the work they add up to."""
+    durations = [op.duration for op in cfg.demonstrations()[1]]
+
+    def windows(ds: list[float]) -> int:
+        g_train, w_train, _, _ = _epoch(cfg, ds)
+        return sum(g_train) * w_train
+
+    out = [("train", cfg.train.max_epochs, windows(durations))]
+    if cfg.conventional_il:
+        out.append(("train conventional IL", cfg.il_max_epochs(), windows(durations)))
+    for r in range(1, cfg.dagger_rounds + 1):
+        durations = durations + [op.duration for op in cfg.dagger_demonstrations(r)[1]]
+        out.append((f"DAgger {r}: train", cfg.dagger_epochs(), windows(durations)))
+    return out
 
 
 def plan(cfg: DemoConfig, task: TaskSpec, rates: Rates) -> list[Stage]:
