@@ -72,6 +72,8 @@ TORQUE_CEILING = [40.0, 80.0, 40.0, 20.0, 20.0, 20.0]  # Nm: the Gen2's public t
 JOINT_MARGIN_CEILING = 0.2  # rad (11.5 deg)
 # m, grasp point to pad: the handles the simulated mop may have (SimConfig.mop_length) and every command takes
 MOP_LENGTH_RANGE = (0.3, 0.7)
+# m: the paper's mop, every run's when none is given; SimConfig.mop_length's default, the one source of it
+MOP_LENGTH = 0.48
 KP_CEILING = 2500.0  # 1/s^2: a natural frequency of 50 rad/s, far below the 1 kHz loop's
 KD_CEILING = 100.0  # 1/s
 KF_CEILING = 2.0  # 1: force feedback beyond twice the reaction force drives the master against the operator

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
+import inspect
 import math
 import os
 import sys
@@ -15,6 +17,7 @@ from typing import Any, Literal, TypeVar, get_args, get_origin
 import click
 from pydantic import BaseModel
 
+from kinova_bcil.cli.params import Interface
 from kinova_bcil.config import (
     MOP_LENGTH_RANGE,
     ArmConfig,
@@ -28,6 +31,7 @@ from kinova_bcil.config import (
     paper_calibration,
     paper_gains,
 )
+from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import BcilError
 from kinova_bcil.fileio import DISK_FULL_ERRNOS
 from kinova_bcil.interrupt import Terminated, end_stragglers, signals_as_interrupts, stop_line
@@ -217,6 +221,7 @@ def transport_options(prefix: str = "", default_channel: str = "slave") -> Calla
                          help="interface channel (can0, PCAN_USBBUS1, the simulated arm's name, or a real Gen2's "
                          "serial for kinova-usb / kinova-api)")(f)
         f = field_option(f"--{p}interface", f"{k}interface", model=TransportConfig, field="interface",
+                         type=Interface(),
                          help="kinova-sim (simulator), kinova-usb (a Gen2's actuators over the SDK's RS-485, 4 ms), "
                          "kinova-api (a Gen2's base, velocity API, 10 ms), or a python-can interface")(f)
         return f
@@ -228,26 +233,51 @@ LONGEST_RUN = 3600.0  # s: the longest teleop, record or play run one command ta
 SHORTEST_RUN = 0.01  # s: ten 1 ms cycles; below it a run (an episode) would hold no sample
 
 
-def field_option(*param_decls: str, model: type[BaseModel], field: str, as_text: Callable[[Any], str] | None = None,
-                 **attrs: Any) -> Callable[[F], F]:
-    """A click option mirroring `model`'s `field`: the field's default (shown in --help) and, unless `help` is given,
-    its description, so a command and the config it fills cannot drift apart. A Literal field is a click.Choice.
+class FieldOption(click.Option):
+    """An option field_option made: it keeps the config field its default is, and how the command's value (click's
+    conversion of the text) becomes the field's, so a test can check every such default against its field."""
+
+    def __init__(self, *param_decls: Any, source: tuple[Any, str], to_field: Callable[[Any], Any] | None = None,
+                 **attrs: Any) -> None:
+        super().__init__(*param_decls, **attrs)
+        self.source = source
+        self.to_field: Callable[[Any], Any] = to_field if to_field is not None else (lambda v: v)
+
+
+def field_default(model: Any, field: str) -> tuple[Any, str | None, Any]:
+    """The default, description and annotation of `model`'s `field`: a pydantic model's, a dataclass's, or a
+    function's keyword parameter (where the value goes when no config holds it)."""
+    if isinstance(model, type) and issubclass(model, BaseModel):
+        info = model.model_fields[field]
+        return info.get_default(call_default_factory=True), info.description, info.annotation
+    if dataclasses.is_dataclass(model):
+        f = next(f for f in dataclasses.fields(model) if f.name == field)
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[operator]
+        return default, None, f.type
+    p = inspect.signature(model).parameters[field]
+    return p.default, None, p.annotation
+
+
+def field_option(*param_decls: str, model: Any, field: str, as_text: Callable[[Any], str] | None = None,
+                 to_field: Callable[[Any], Any] | None = None, **attrs: Any) -> Callable[[F], F]:
+    """A click option mirroring `model`'s `field` (a pydantic model, a dataclass or a function's parameter): the
+    field's default (shown in --help) and, unless `help` is given, its description, so a command and the config it
+    fills cannot drift apart. A Literal field is a click.Choice.
 
     :param as_text: for an option the command parses itself (e.g. "LO:HI"): the field's default as that text
+    :param to_field: the option's value (after click's conversion) as the field's, when they differ in kind
     :param attrs: click.option's other arguments (type, metavar, multiple, ...); `default` is refused: it is the
         field's
     """
     if "default" in attrs:
-        raise TypeError(f"field_option {param_decls}: the default is {model.__name__}.{field}'s, give none")
-    info = model.model_fields[field]
-    attrs["default"] = info.get_default(call_default_factory=True)
-    if as_text is not None:
-        attrs["default"] = as_text(attrs["default"])
-    attrs.setdefault("help", info.description)
+        raise TypeError(f"field_option {param_decls}: the default is {model.__qualname__}.{field}'s, give none")
+    default, description, annotation = field_default(model, field)
+    attrs["default"] = as_text(default) if as_text is not None else default
+    attrs.setdefault("help", description)
     attrs.setdefault("show_default", attrs["default"] is not None)
-    if "type" not in attrs and get_origin(info.annotation) is Literal:
-        attrs["type"] = click.Choice([str(a) for a in get_args(info.annotation)])
-    return click.option(*param_decls, **attrs)
+    if "type" not in attrs and get_origin(annotation) is Literal:
+        attrs["type"] = click.Choice([str(a) for a in get_args(annotation)])
+    return click.option(*param_decls, cls=FieldOption, source=(model, field), to_field=to_field, **attrs)
 
 
 def check_number(value: float, option: str, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
@@ -311,16 +341,16 @@ def config_file_options(f: F) -> F:
 SEED_MAX = 2**32 - 1  # every seed (numpy's legacy one too) is a uint32; the recording stores it as int64
 
 
-def seed_option(help: str) -> Callable[[F], F]:
+def seed_option(help: str, model: Any, field: str = "seed") -> Callable[[F], F]:
     """--seed, range-checked before anything moves: a seed HDF5 cannot store would fail only at the episode's
-    write, after the arms ran."""
-    return click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True,
+    write, after the arms ran. Its default is that of the config field (`model`'s `field`) it fills."""
+    return field_option("--seed", model=model, field=field, type=click.IntRange(0, SEED_MAX),
                         help=f"{help} (0 to {SEED_MAX})")
 
 
 task_option = click.option("--task", "task_file", type=click.Path(dir_okay=False), default=None,
                            help="task spec YAML: the pass mark runs are judged by (default: data/task_mopping.yaml)")
-mop_length_option = click.option("--mop-length", type=float, default=0.48, show_default=True,
+mop_length_option = field_option("--mop-length", model=SimConfig, field="mop_length", type=float,
                                  help="simulated mop length, grasp point to pad (m)")
 _RT_META = "bcil.rt"
 

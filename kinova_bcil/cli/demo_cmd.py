@@ -16,10 +16,10 @@ from kinova_bcil.cli.common import (
     task_option,
 )
 from kinova_bcil.errors import ConfigError
+from kinova_bcil.tasks.demo.config import DemoConfig
 from kinova_bcil.tasks.demo.recipes import ORDER, RECIPES
 
 if TYPE_CHECKING:
-    from kinova_bcil.tasks.demo import DemoConfig
     from kinova_bcil.tasks.demo.plan import Rates
     from kinova_bcil.tasks.spec import TaskSpec
 
@@ -32,7 +32,7 @@ DEMO_FILES = ("calibration.yaml", "demos*.h5", "dagger*.h5", "play*.h5", "model"
 @click.option("--out", default="report", show_default=True, type=click.Path(file_okay=False),
               help="report folder: a new or empty one, or one an earlier demo wrote (whose demo files are replaced)")
 @click.option("--quick", is_flag=True, help="a small version (seconds, tiny model) for tests and a first look")
-@seed_option("seed of the simulated operators, the split, init and batch order")
+@seed_option("seed of the simulated operators, the split, init and batch order", DemoConfig)
 @click.option("--epochs", type=click.IntRange(1, 100_000), default=None,
               help="override the number of training epochs (selection candidates past it are dropped)")
 @click.option("--demos", "n_demos", type=click.IntRange(2, 1000), default=None,
@@ -55,7 +55,7 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
 
     from kinova_bcil.config import describe_validation
     from kinova_bcil.fileio import claim_folder, json_keys
-    from kinova_bcil.tasks.demo import DemoConfig, run_demo
+    from kinova_bcil.tasks.demo import run_demo
     from kinova_bcil.tasks.spec import load_task
 
     if quick and (recipe or budget):

@@ -6,19 +6,11 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors, task_option
+from kinova_bcil.cli.common import bcil_errors, field_option, task_option
+from kinova_bcil.cli.params import Sweep
+from kinova_bcil.tasks.evaluate import EvaluateConfig
 
-
-def _lengths(text: str) -> list[float]:
-    """LO:HI:STEP in metres, ends included."""
-    try:
-        lo, hi, step = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise click.BadParameter(f"{text!r}: give LO:HI:STEP in metres, e.g. 0.44:0.58:0.01") from None
-    if not (0 < lo <= hi and step > 0) or (hi - lo) / step > 1000:
-        raise click.BadParameter(f"{text!r}: need 0 < LO <= HI and 0 < STEP, at most 1000 lengths")
-    n = round((hi - lo) / step)
-    return [round(lo + i * step, 6) for i in range(n + 1)]
+_DEFAULT = EvaluateConfig()
 
 
 # the names `bcil evaluate` writes, and so replaces, in its folder
@@ -37,12 +29,14 @@ def _earlier_evaluation(folder: Path) -> bool:
 @click.option("--out", default="evaluation", show_default=True, type=click.Path(file_okay=False),
               help="folder for evaluate.md, evaluate.json, evaluate.png, the recordings and models (its reports and "
               "recordings are replaced; its models only with --resume or --force)")
-@click.option("--seeds", type=click.IntRange(1, 50), default=None, help="training seeds K  [default: 3]")
-@click.option("--lengths", "lengths_text", default=None, metavar="LO:HI:STEP",
-              help="mop lengths of the sweep (m)  [default: 0.44:0.58:0.01]")
+# None: the config's (EvaluateConfig's, or with --quick its small version's), shown in --help from the config
+@click.option("--seeds", type=click.IntRange(1, 50), default=None,
+              help=f"training seeds K  [default: {_DEFAULT.seeds}]")
+@click.option("--lengths", type=Sweep(), default=None,
+              help=f"mop lengths of the sweep (m)  [default: {Sweep.text(_DEFAULT.lengths)}]")
 @click.option("--demos", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="a `bcil demo` report folder: use its calibration.yaml and demos*.h5 instead of recording anew")
-@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True,
+@field_option("--workers", model=EvaluateConfig, field="workers", type=click.IntRange(1, 64),
               help="processes of the local pool")
 @click.option("--ray", "ray_address", default=None, metavar="ADDRESS",
               help="run the jobs on this Ray cluster (needs the ray extra; the folders must be shared)")
@@ -56,7 +50,7 @@ def _earlier_evaluation(folder: Path) -> bool:
               "at their training mean, and report the drop per condition")
 @task_option
 @bcil_errors
-def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,
+def evaluate(out: str, seeds: int | None, lengths: list[float] | None, demos: Path | None, workers: int,
              ray_address: str | None, quick: bool, resume: bool, force: bool, ablate: str | None,
              task_file: str | None) -> None:
     """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
@@ -64,15 +58,15 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
     interval and each metric's mean and range over seeds. Runs are judged by the task spec (--task; --quick:
     data/task_mopping_quick.yaml), and by its strict profile beside it."""
     from kinova_bcil.fileio import claim_folder
-    from kinova_bcil.tasks.evaluate import EvaluateConfig, run_evaluate
+    from kinova_bcil.tasks.evaluate import run_evaluate
     from kinova_bcil.tasks.spec import load_task
 
     cfg = EvaluateConfig.quick() if quick else EvaluateConfig()
     update: dict[str, object] = {"workers": workers, "ablate": ablate}
     if seeds is not None:
         update["seeds"] = seeds
-    if lengths_text is not None:
-        update["lengths"] = _lengths(lengths_text)
+    if lengths is not None:
+        update["lengths"] = lengths
     cfg = cfg.model_copy(update=update)
     task = load_task(task_file, quick=quick)
     task.check_demo(cfg.demo.operator.duration, cfg.demo.change_time)  # before the folder is touched

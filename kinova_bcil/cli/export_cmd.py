@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from kinova_bcil.cli.common import bcil_errors
+from kinova_bcil.cli.common import bcil_errors, field_option
+from kinova_bcil.export.lerobot import export_lerobot
 
 
 @click.command("export-dataset")
@@ -15,7 +16,7 @@ from kinova_bcil.cli.common import bcil_errors
               help="lerobot: a LeRobotDataset v3.0 folder (needs pyarrow); robomimic: one HDF5 file")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="the dataset folder (lerobot) or file (robomimic) to create; never replaced")
-@click.option("--fps", type=click.IntRange(1, 100_000), default=1000, show_default=True,
+@field_option("--fps", model=export_lerobot, field="fps", type=click.IntRange(1, 100_000),
               help="frames per second; must divide the episodes' rate (1000 keeps every 1 ms sample, 50 is the "
               "network's 20 ms step)")
 @bcil_errors
@@ -25,8 +26,6 @@ def export_dataset(demos: tuple[Path, ...], fmt: str, out: Path, fps: int) -> No
     from kinova_bcil.fileio import HDF5, check_output, check_output_folder
 
     if fmt == "lerobot":
-        from kinova_bcil.export.lerobot import export_lerobot
-
         check_output_folder(out, "--out")  # an existing folder must be empty (export_lerobot): no input is in it
         s = export_lerobot(list(demos), out, fps)
     else:

@@ -9,6 +9,7 @@ import click
 
 from kinova_bcil.cli.common import (
     bcil_errors,
+    field_option,
     load_calibration,
     load_loop,
     realtime_options,
@@ -16,6 +17,7 @@ from kinova_bcil.cli.common import (
     table,
 )
 from kinova_bcil.config import MOP_LENGTH_RANGE
+from kinova_bcil.drivers.sim.config import SimConfig
 
 _SDK_DIR = click.option("--sdk-dir", type=click.Path(file_okay=False), default=None,
                         help="folder of Kinova's SDK libraries (default: $KINOVA_SDK_DIR, then the loader path)")
@@ -102,7 +104,7 @@ def jog_cmd(sdk_dir: str | None, serial: str, joint: int, angle: float, speed: f
               help="calibration YAML whose identified gravity the run will use (default: the nominal model)")
 @click.option("--tool", type=click.Choice(["none", "mop"]), default="none", show_default=True,
               help="what the arm holds: the bare hand (master) or the mop (slave)")
-@click.option("--mop-length", type=click.FloatRange(*MOP_LENGTH_RANGE), default=0.48, show_default=True,
+@field_option("--mop-length", model=SimConfig, field="mop_length", type=click.FloatRange(*MOP_LENGTH_RANGE),
               help="the mop's length, grasp point to pad (m)")
 @bcil_errors
 def check_cmd(sdk_dir: str | None, serial: str, calibration_file: str | None, tool: str, mop_length: float) -> None:

@@ -10,10 +10,14 @@ from typing import Any
 import click
 from pydantic import ValidationError
 
+from kinova_bcil.calibration.excitation import ExcitationSpec
+from kinova_bcil.calibration.poses import PoseSpec
+from kinova_bcil.calibration.session import identify_run
 from kinova_bcil.cli.common import (
     Terminated,
     bcil_errors,
     check_number,
+    field_option,
     load_arm,
     load_calibration,
     load_loop,
@@ -24,6 +28,7 @@ from kinova_bcil.cli.common import (
     table,
     transport_options,
 )
+from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import BcilError, ConfigError, OutputError
 from kinova_bcil.types import N_JOINTS
 
@@ -52,21 +57,21 @@ def parse_joints(text: str) -> list[int]:
 @transport_options(default_channel="identify")
 @click.option("--joints", default="all", show_default=True,
               help="joints whose J, D, Fc to identify: 'all', 'none' (gravity only) or e.g. 0,1,2")
-@click.option("--poses", type=int, default=16, show_default=True, help="static poses gravity is read at (1)")
-@click.option("--reach", type=float, default=0.8, show_default=True,
+@field_option("--poses", model=PoseSpec, field="poses", type=int, help="static poses gravity is read at (1)")
+@field_option("--reach", model=PoseSpec, field="reach", type=float,
               help="largest turn of any joint from the start pose while visiting the poses (rad)")
 @click.option("--tool", type=click.Choice(["none", "mop"]), default="none", show_default=True,
               help="what the hand holds during identification (kept in the calibration)")
-@click.option("--mop-length", type=float, default=0.48, show_default=True,
+@field_option("--mop-length", model=SimConfig, field="mop_length", type=float,
               help="that mop's length, grasp point to pad tip (m); --tool mop only")
-@click.option("--duration", type=float, default=20.0, show_default=True, help="excitation per joint (s)")
-@click.option("--speed-fraction", type=float, default=0.8, show_default=True,
+@field_option("--duration", model=ExcitationSpec, field="duration", type=float, help="excitation per joint (s)")
+@field_option("--speed-fraction", model=ExcitationSpec, field="speed_fraction", type=float,
               help="peak excitation speed as a fraction of the speed limit (1)")
 @click.option("--out", "out_file", type=click.Path(dir_okay=False), required=True, help="calibration YAML to write")
-@seed_option("seed of the simulated sensor noise")
+@seed_option("seed of the simulated sensor noise", SimConfig)
 @click.option("--noise", type=float, default=DEFAULT_NOISE, show_default=True,
               help="simulated torque-sensor noise std (Nm); kinova-sim only")
-@click.option("--cutoff", type=float, default=50.0, show_default=True,
+@field_option("--cutoff", model=identify_run, field="cutoff", type=float,
               help="zero-phase low-pass and pseudo-derivative cut-off (rad/s)")
 @realtime_option
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False),
@@ -90,9 +95,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     checked against the speed, range and torque limits before anything moves; the file is written only when
     everything was fitted.
     """
-    from kinova_bcil.calibration.excitation import ExcitationSpec
-    from kinova_bcil.calibration.poses import PoseSpec
-    from kinova_bcil.calibration.session import identify_gravity, identify_run, run_excitation, to_calibration
+    from kinova_bcil.calibration.session import identify_gravity, run_excitation, to_calibration
     from kinova_bcil.config import CalibrationConfig, describe_validation, save_yaml, yaml_kind
     from kinova_bcil.fileio import check_output
 
@@ -125,7 +128,6 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     world = None
     if interface == "kinova-sim":
         from kinova_bcil.drivers.sim import registry
-        from kinova_bcil.drivers.sim.config import SimConfig
 
         world = registry.get(channel)
         if world is None:  # a test or a task may have built the world already; otherwise the bare arm

@@ -19,6 +19,7 @@ from kinova_bcil.cli.common import (
     close_view,
     config_file_options,
     config_inputs,
+    field_option,
     is_sim,
     live_view,
     make_transport,
@@ -34,6 +35,7 @@ from kinova_bcil.cli.common import (
 )
 from kinova_bcil.config import MOP_LENGTH_RANGE
 from kinova_bcil.fileio import HDF5, check_output
+from kinova_bcil.tasks.rig import Rig
 from kinova_bcil.tasks.spec import PROFILES
 
 if TYPE_CHECKING:
@@ -77,7 +79,7 @@ def parse_change(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--record", "record_file", type=click.Path(dir_okay=False), help="record the run (HDF5, appended)")
 @click.option("--backend", type=click.Choice(["fast", "torch", "onnx"]), default="fast", show_default=True,
               help="single-step inference path")
-@click.option("--blend-in", type=float, default=1.0, show_default=True,
+@field_option("--blend-in", model=Rig.play, field="blend_in", type=float,
               help="s over which the slave's target moves from its own response to the prediction")
 @realtime_option
 @task_option
@@ -97,7 +99,6 @@ def play(model: str | None, slave_interface: str, slave_channel: str, slave_bitr
     under the task spec, against the demonstrations the model was trained on (or those of the --replay file)."""
     from kinova_bcil.tasks.experiment import replay_arrays
     from kinova_bcil.tasks.mopping import check_change_time
-    from kinova_bcil.tasks.rig import Rig
     from kinova_bcil.tasks.spec import load_task
     from kinova_bcil.tasks.video import checked_spec
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,6 @@ from kinova_bcil.cli.common import (
     ProgressBars,
     bcil_errors,
     check_duration,
-    check_mop_length,
     check_two_arms,
     check_viz_outputs,
     close_view,
@@ -30,9 +30,21 @@ from kinova_bcil.cli.common import (
     transport_options,
     viz_options,
 )
+from kinova_bcil.cli.params import Span
+from kinova_bcil.config import MOP_LENGTH_RANGE
+from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import HDF5, check_output
 from kinova_bcil.tasks.demo.config import DemoConfig
+from kinova_bcil.tasks.record import RecordPlan
+
+lo_, hi_ = MOP_LENGTH_RANGE
+MOP_LENGTHS = Span(f"a length in metres ({lo_:g}-{hi_:g}), or LO:HI with LO <= HI", [MOP_LENGTH_RANGE])
+REACH_GAP = Span("a gap in metres (0-0.1), or LO:HI with LO <= HI", [(0.0, 0.1)])
+# the correlation time above 0 (the smallest positive float): a push that never decorrelates is no random push
+SLAVE_PUSH = Span("STD:TIME, a force 0-50 N and a correlation time 0-60 s, or 0",
+                  [(0.0, 50.0), (math.nextafter(0.0, 1.0), 60.0)], ordered=False, single=False, off=True,
+                  metavar="STD:TIME")
 
 
 def _range_text(r: tuple[float, float] | None) -> str:
@@ -45,16 +57,17 @@ def _range_text(r: tuple[float, float] | None) -> str:
 @transport_options("slave", default_channel="slave")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="HDF5 episode file to write")
 @click.option("--episodes", type=click.IntRange(1, 10000), default=1, show_default=True, help="number of episodes")
-@click.option("--mop-length", default="0.48", show_default=True,
+@field_option("--mop-length", model=SimConfig, field="mop_length", as_text=lambda v: f"{v:g}", type=MOP_LENGTHS,
+              to_field=lambda r: r[0] if r[0] == r[1] else r,
               help="mop length (m): one value, or LO:HI spread over the episodes")
 @click.option("--duration", type=float, default=None, help="episode length (s); default: the operator's script")
 @click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
 @realtime_option
-@seed_option("seed of the simulated operators")
-@field_option("--reach-gap", model=DemoConfig, field="posture_clearance", as_text=_range_text,
+@seed_option("seed of the simulated operators", RecordPlan)
+@field_option("--reach-gap", model=DemoConfig, field="posture_clearance", as_text=_range_text, type=REACH_GAP,
               help="simulator: where each operator ends its reach, the pad this far above the desk (m): one value, "
               "or LO:HI drawn per episode; it then presses down until it feels the desk, as the policy must")
-@field_option("--slave-push", model=DemoConfig, field="slave_push", as_text=_range_text,
+@field_option("--slave-push", model=DemoConfig, field="slave_push", as_text=_range_text, type=SLAVE_PUSH,
               help="simulator: a random push on the slave's grasp point during each episode, STD:TIME (N per axis, "
               "correlation time s), or 0 for none. The operator then pulls a slave pushed off its path back, "
               "which the demonstrations must show for a policy to recover in play")
@@ -65,8 +78,9 @@ def _range_text(r: tuple[float, float] | None) -> str:
 @stop_arms_on_signals
 def record(master_interface: str, master_channel: str, master_bitrate: int, master_fd: bool,
            slave_interface: str, slave_channel: str, slave_bitrate: int, slave_fd: bool, out: str, episodes: int,
-           mop_length: str, duration: float | None, resume: bool, realtime: bool, seed: int, reach_gap: str,
-           slave_push: str, gains_file: str | None, calibration_file: str | None, loop_file: str | None,
+           mop_length: tuple[float, float], duration: float | None, resume: bool, realtime: bool, seed: int,
+           reach_gap: tuple[float, float], slave_push: tuple[float, float] | None, gains_file: str | None,
+           calibration_file: str | None, loop_file: str | None,
            arm_file: str | None, quiet: bool, video: Path | None = None, view: bool = False,
            view_save: Path | None = None) -> None:
     """Record demonstrations: each episode is a teleoperation run saved in the HDF5 file OUT.
@@ -75,18 +89,11 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     pressing force by seed. With real arms the command prompts between episodes.
     """
     from kinova_bcil.recording.reader import verify_file
-    from kinova_bcil.tasks.record import RecordPlan, parse_lengths, record_simulated
+    from kinova_bcil.tasks.record import record_simulated, spread_lengths
 
     path = Path(out)
-    try:
-        lengths = parse_lengths(mop_length, episodes)
-    except ValueError as e:
-        raise click.BadParameter(str(e), param_hint="--mop-length") from None
-    for x in {min(lengths), max(lengths)}:
-        check_mop_length(x)
+    lengths = spread_lengths(*mop_length, episodes)
     check_duration(duration)
-    gap = _parse_gap(reach_gap)
-    push = _parse_push(slave_push)
     setup = setup_from(gains_file, calibration_file, loop_file, arm_file)
     from kinova_bcil.tasks.video import VideoRecorder, checked_spec, phase_text, recording_video
 
@@ -105,7 +112,8 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     if not is_sim(master_interface, slave_interface):
         _record_real(path, episodes, lengths, duration or 60.0, resume, realtime, setup, master, slave, quiet)
         return
-    plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=gap, slave_push=push)
+    plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=reach_gap,
+                      slave_push=slave_push)
 
     current = [0]
     bars = ProgressBars(enabled=False) if quiet else ProgressBars()  # an ETA over the episodes on a terminal
@@ -160,7 +168,7 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
                  setup: Any, master: Any, slave: Any, quiet: bool) -> None:
     """Real arms: a person teleoperates; between episodes Enter starts, r re-records the last, q quits.
     Ctrl-C during an episode ends it early (kept, marked incomplete)."""
-    from kinova_bcil.tasks.record import RecordPlan, record_real
+    from kinova_bcil.tasks.record import record_real
     from kinova_bcil.tasks.session import StatusLine
 
     if not realtime:
@@ -174,25 +182,3 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
     plan = RecordPlan(path, episodes, lengths, duration, resume=resume, realtime=True)
     record_real(plan, setup, master, slave, ask, person, [StatusLine(lambda s: click.echo(s, err=True))],
                 say=lambda line: click.echo(line, err=True))
-
-
-def _parse_push(text: str) -> tuple[float, float] | None:
-    from kinova_bcil.tasks.record import parse_range
-
-    r = parse_range(text)
-    if r is not None and ":" not in text and r[0] == 0.0:
-        return None
-    if r is None or ":" not in text or not (0.0 <= r[0] <= 50.0 and 0.0 < r[1] <= 60.0):
-        raise click.BadParameter(f"{text!r}: give STD:TIME, a force 0-50 N and a correlation time 0-60 s, or 0",
-                                 param_hint="--slave-push")
-    return r
-
-
-def _parse_gap(text: str) -> tuple[float, float]:
-    from kinova_bcil.tasks.record import parse_range
-
-    r = parse_range(text)
-    if r is None or not (0.0 <= r[0] <= r[1] <= 0.1):
-        raise click.BadParameter(f"{text!r}: give a gap in metres (0-0.1), or LO:HI with LO <= HI",
-                                 param_hint="--reach-gap")
-    return r

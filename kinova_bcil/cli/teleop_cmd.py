@@ -35,7 +35,7 @@ from kinova_bcil.tasks.operator import OperatorConfig
 @transport_options("master", default_channel="master")
 @transport_options("slave", default_channel="slave")
 @common_run_options
-@seed_option("seed of the simulated operator")
+@seed_option("seed of the simulated operator", OperatorConfig)
 @viz_options
 @bcil_errors
 @stop_arms_on_signals

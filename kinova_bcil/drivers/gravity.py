@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from kinova_bcil.config import CalibrationConfig
+from kinova_bcil.config import MOP_LENGTH, CalibrationConfig
 from kinova_bcil.drivers.model import (
     DH_SIGN,
     GRAVITY,
@@ -113,7 +113,7 @@ class ArmGravity:
     :raises ConfigError: a link's mass is not positive, or `mass_params` is not (6, 4) and finite
     """
 
-    def __init__(self, tool: Literal["none", "mop"] = "none", mop_length: float = 0.48,
+    def __init__(self, tool: Literal["none", "mop"] = "none", mop_length: float = MOP_LENGTH,
                  mass_params: npt.ArrayLike | None = None) -> None:
         self.tool = tool
         self.mop_length = mop_length
@@ -131,7 +131,7 @@ class ArmGravity:
 
     @classmethod
     def from_calibration(cls, calibration: CalibrationConfig | None, tool: Literal["none", "mop"] = "none",
-                         mop_length: float = 0.48) -> ArmGravity:
+                         mop_length: float = MOP_LENGTH) -> ArmGravity:
         """The model of `calibration`'s identified gravity (the nominal one for a file without) with a tool."""
         return cls(tool, mop_length, calibration_mass_params(calibration)[0])
 

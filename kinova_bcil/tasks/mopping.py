@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from kinova_bcil.config import MOP_LENGTH
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
@@ -125,7 +126,7 @@ def check_change_time(t: float, duration: float) -> None:
 
 
 def build_world(
-    mop_length: float = 0.48,
+    mop_length: float = MOP_LENGTH,
     operator: OperatorConfig | None = None,
     with_master: bool = True,
     sim: dict[str, Any] | None = None,

@@ -9,7 +9,6 @@ cycles the runner held.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,29 +26,8 @@ from kinova_bcil.tasks.rig import episode_attrs as episode_attrs  # re-exported:
 from kinova_bcil.tasks.session import ControlSetup
 
 
-def parse_range(spec: str) -> tuple[float, float] | None:
-    """'A' -> (A, A); 'LO:HI' -> (LO, HI); None when spec is neither."""
-    try:
-        parts = [float(x) for x in spec.split(":")]
-    except ValueError:
-        return None
-    if len(parts) == 1:
-        return parts[0], parts[0]
-    return (parts[0], parts[1]) if len(parts) == 2 else None
-
-
-def parse_lengths(spec: str, n: int) -> list[float]:
-    """'0.48' -> n times 0.48; '0.46:0.55' -> n values spread evenly over the range (m)."""
-    r = parse_range(spec)
-    if r is None:
-        raise ValueError(f"mop length '{spec}' is neither a number nor a range LO:HI (m)")
-    lo, hi = r
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f"mop length '{spec}': give finite lengths (m)")
-    if lo > hi:
-        raise ValueError(f"mop length '{spec}': LO must not exceed HI")
-    if ":" not in spec:
-        return [lo] * n
+def spread_lengths(lo: float, hi: float, n: int) -> list[float]:
+    """n lengths spread evenly over lo..hi, both ends included (m); one alone is the middle; lo == hi: n times lo."""
     if n == 1:
         return [0.5 * (lo + hi)]
     return [lo + (hi - lo) * i / (n - 1) for i in range(n)]

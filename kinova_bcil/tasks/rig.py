@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from kinova_bcil.config import CalibrationConfig, TransportConfig
+from kinova_bcil.config import MOP_LENGTH, CalibrationConfig, TransportConfig
 from kinova_bcil.errors import ConfigError
 from kinova_bcil.recording.writer import RecordingFile
 from kinova_bcil.runtime.loop import Listener, Runner, RunResult
@@ -153,7 +153,7 @@ class Rig:
     change stays scheduled), so a run that must start fresh at the home pose gets a Rig of its own."""
 
     def __init__(self, setup: ControlSetup, slave: TransportConfig, master: TransportConfig | None = None,
-                 mop_length: float = 0.48, world: MoppingWorld | None = None,
+                 mop_length: float = MOP_LENGTH, world: MoppingWorld | None = None,
                  listeners: Sequence[Listener] = ()) -> None:
         """Prefer `Rig.simulated` and `Rig.real`. `world`, when given, is the Rig's to release.
 
@@ -175,7 +175,7 @@ class Rig:
 
     # ------------------------------------------------------------------------------------------------ building
     @classmethod
-    def simulated(cls, setup: ControlSetup | None = None, mop_length: float = 0.48,
+    def simulated(cls, setup: ControlSetup | None = None, mop_length: float = MOP_LENGTH,
                   operator: OperatorConfig | None = None, *, with_master: bool = True,
                   slave: TransportConfig | None = None, master: TransportConfig | None = None,
                   sim: dict[str, Any] | None = None, listeners: Sequence[Listener] = (),
@@ -212,7 +212,7 @@ class Rig:
 
     @classmethod
     def real(cls, slave: TransportConfig, master: TransportConfig | None = None, setup: ControlSetup | None = None,
-             mop_length: float = 0.48, listeners: Sequence[Listener] = (),
+             mop_length: float = MOP_LENGTH, listeners: Sequence[Listener] = (),
              calibration: CalibrationConfig | None = None) -> Rig:
         """Real arms (or any transport: python-can interfaces, kinova-usb, kinova-api): no world, no task signals;
         the slave holds a mop of `mop_length` (m), which its gravity model includes.

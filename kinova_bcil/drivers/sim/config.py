@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from kinova_bcil.config import MOP_LENGTH_RANGE, ArmConfig, Model, Six
+from kinova_bcil.config import MOP_LENGTH, MOP_LENGTH_RANGE, ArmConfig, Model, Six
 from kinova_bcil.drivers.model import ACTUATOR_PERIOD, MOP_MASS, PAD_MASS, PAD_THICKNESS
 
 # Table I of the paper (kg m^2); kept here literally so the simulator does not depend on a calibration file.
@@ -79,7 +79,7 @@ class SimConfig(Model):
     initial_pose: Six = Field(default_factory=_default_home, description="joint angles at start (rad)")
     tool: Literal["none", "mop"] = Field(default="mop", description="tool in the hand: none (master) or mop (slave)")
     mop_length: float = Field(
-        default=0.48, ge=MOP_LENGTH_RANGE[0], le=MOP_LENGTH_RANGE[1],
+        default=MOP_LENGTH, ge=MOP_LENGTH_RANGE[0], le=MOP_LENGTH_RANGE[1],
         description="grasp point to pad tip along the approach axis (m)",
     )
     mop_mass: float = Field(default=MOP_MASS, gt=0, le=2.0, description="mass of the mop handle (kg)")
