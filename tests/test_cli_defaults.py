@@ -9,12 +9,12 @@ import pytest
 from click.testing import CliRunner
 from pydantic import BaseModel
 
-from kinova_bcil.cli.common import field_option
+from kinova_bcil.cli.common import FieldOption, field_option
 from kinova_bcil.cli.main import cli
 from kinova_bcil.cli.play_cmd import play
 from kinova_bcil.cli.record_cmd import record
 from kinova_bcil.cli.train_cmd import train
-from kinova_bcil.config import DataConfig, ModelConfig, TrainConfig, TransportConfig
+from kinova_bcil.config import MOP_LENGTH, DataConfig, ModelConfig, TrainConfig, TransportConfig
 from kinova_bcil.tasks.demo.config import DemoConfig
 
 # option (click's parameter name) -> the config fields it fills, written out here, not read from the command
@@ -106,10 +106,148 @@ def test_transport_defaults_are_the_configs(command: click.Command, args: list[s
 
 
 def test_record_demonstration_defaults_are_the_demos() -> None:
-    """--reach-gap and --slave-push are text the command parses: parsed, they are the demo's fields' defaults."""
-    from kinova_bcil.cli.record_cmd import _parse_gap, _parse_push
-
+    """--reach-gap and --slave-push are text a range type parses: parsed, they are the demo's fields' defaults."""
     got = _parsed_defaults(record, ["--out", "x.h5"])
     demo = DemoConfig()
-    assert _parse_gap(got["reach_gap"]) == demo.posture_clearance == (0.005, 0.04)
-    assert _parse_push(got["slave_push"]) == demo.slave_push == (12.0, 1.0)
+    assert got["reach_gap"] == demo.posture_clearance == (0.005, 0.04)
+    assert got["slave_push"] == demo.slave_push == (12.0, 1.0)
+
+
+# --- every command: each option that fills a config has the config's default ------------------------------------
+# (command, option) -> why its default is the command's own: no config field, nor any function's parameter, holds
+# the value. Every other option with a default must be a field_option. A new option must be placed here or there.
+OWN_DEFAULTS: dict[tuple[str, str], str] = {
+    **{(c, f"{r}channel"): "the role's arm in the simulated world (master, slave, identify's own)"
+       for c, r in [("info", ""), ("identify", ""), ("teleop", "master_"), ("teleop", "slave_"), ("record", "master_"),
+                    ("record", "slave_"), ("play", "slave_")]},
+    ("identify", "joints"): "all joints: what identification is for",
+    ("identify", "tool"): "identification starts from the bare arm; the simulator's arm holds a mop by default",
+    ("identify", "noise"): "a simulated torque sensor that is noisy unless asked otherwise (SimConfig's is exact)",
+    ("record", "episodes"): "one episode a call; RecordPlan has no default",
+    ("plot", "what"): "the plot's own choice of signals",
+    ("play", "backend"): "Policy.load's, whose module imports torch (3 s on every command's start); tested below",
+    ("demo", "out"): "the report folder's name",
+    ("evaluate", "out"): "the evaluation folder's name",
+    ("export-dataset", "fmt"): "LeRobot's format first",
+    ("hw jog", "angle"): "the first jog's size; tasks.hw.jog takes it without a default",
+    ("hw jog", "speed"): "the first jog's speed; tasks.hw.jog takes it without a default",
+    ("hw jog", "realtime"): "a real arm is paced by the wall clock",
+    ("hw check", "tool"): "the master's bare hand",
+}
+
+
+def _commands(group: click.Group = cli, path: str = "") -> list[tuple[str, click.Command]]:
+    out: list[tuple[str, click.Command]] = []
+    for name, c in sorted(group.commands.items()):
+        full = f"{path} {name}".strip()
+        out += _commands(c, full) if isinstance(c, click.Group) else [(full, c)]
+    return out
+
+
+def _field_default(source: Any, field: str) -> Any:
+    """The default where the value goes, looked up here: a pydantic field's, a dataclass field's, a parameter's."""
+    import dataclasses
+    import inspect
+
+    if isinstance(source, type) and issubclass(source, BaseModel):
+        return source.model_fields[field].get_default(call_default_factory=True)
+    if dataclasses.is_dataclass(source):
+        return {f.name: f.default for f in dataclasses.fields(source)}[field]
+    return inspect.signature(source).parameters[field].default
+
+
+def _given(default: Any) -> bool:
+    """A default that is a value (not none, off, empty, or click's "not given")."""
+    return default is not getattr(click.core, "UNSET", None) and default not in (None, False, (), [])
+
+
+def _options_with_defaults(commands: list[tuple[str, click.Command]]) -> list[tuple[str, click.Command, Any]]:
+    found = []
+    for name, command in commands:
+        ctx = click.Context(command)
+        found += [(name, command, p) for p in command.params
+                  if isinstance(p, FieldOption) or _given(p.get_default(ctx))]
+    return found
+
+
+CASES = _options_with_defaults(_commands())
+
+
+def _loose(cases: list[tuple[str, click.Command, Any]]) -> list[str]:
+    """The options among `cases` whose default is written by hand and not known to be the command's own."""
+    return sorted(f"bcil {n} --{p.name}" for n, _, p in cases
+                  if not isinstance(p, FieldOption) and (n, p.name) not in OWN_DEFAULTS)
+
+
+def _drift(name: str, command: click.Command, option: FieldOption) -> str | None:
+    """How the value the command gets without the option (click's own conversion of the default, e.g. the text
+    "0.005:0.04" parsed) differs from its field's default; None when it is the field's."""
+    ctx = click.Context(command)
+    got = option.to_field(option.type_cast_value(ctx, option.get_default(ctx)))
+    source, field = option.source
+    want = _field_default(source, field)
+    if _plain(got) == _plain(want):
+        return None
+    return f"bcil {name} --{option.name}: {got!r}, {source.__qualname__}.{field}: {want!r}"
+
+
+def test_every_default_is_a_config_fields_or_the_commands_own() -> None:
+    """An option whose default copies a value by hand would drift from it: each is a field_option or listed above."""
+    loose = _loose(CASES)
+    assert not loose, f"defaults written by hand: make them field_option()s, or list them in OWN_DEFAULTS: {loose}"
+    stale = set(OWN_DEFAULTS) - {(n, p.name) for n, _, p in CASES if not isinstance(p, FieldOption)}
+    assert not stale, f"OWN_DEFAULTS names options that have no own default: {sorted(stale)}"
+
+
+@pytest.mark.parametrize(("name", "command", "option"), [c for c in CASES if isinstance(c[2], FieldOption)],
+                         ids=lambda x: x if isinstance(x, str) else "")
+def test_every_field_option_default_is_its_fields(name: str, command: click.Command, option: FieldOption) -> None:
+    assert _drift(name, command, option) is None
+
+
+def test_a_copy_that_drifts_is_caught() -> None:
+    """The two checks above on a command with the drift `train --precision` had (float32, the config auto), once
+    as a field option whose default was edited and once as a plain option."""
+    edited = FieldOption(["--precision"], source=(TrainConfig, "precision"), default="float32")
+    by_hand = click.Command("drifted", params=[click.Option(["--precision"], default="float32")])
+    cmd = click.Command("drifted", params=[edited])
+    assert _drift("drifted", cmd, edited) == "bcil drifted --precision: 'float32', TrainConfig.precision: 'auto'"
+    assert _loose(_options_with_defaults([("drifted", by_hand)])) == ["bcil drifted --precision"]
+
+
+def test_the_mop_length_has_one_source() -> None:
+    """Every command's --mop-length and every function's default is config.MOP_LENGTH, through SimConfig's field."""
+    import inspect
+
+    from kinova_bcil.drivers.gravity import ArmGravity
+    from kinova_bcil.drivers.sim.config import SimConfig
+    from kinova_bcil.tasks.mopping import build_world
+    from kinova_bcil.tasks.rig import Rig
+
+    assert SimConfig().mop_length == MOP_LENGTH == 0.48
+    mops = [(n, p) for n, _, p in CASES if p.name == "mop_length"]
+    assert {n for n, _ in mops} == {"teleop", "record", "play", "identify", "hw check"}
+    assert all(isinstance(p, FieldOption) and p.source == (SimConfig, "mop_length") for _, p in mops)
+    for f in (ArmGravity, ArmGravity.from_calibration, build_world, Rig, Rig.simulated, Rig.real):
+        assert inspect.signature(f).parameters["mop_length"].default == MOP_LENGTH, f
+
+
+def test_play_backend_is_the_policys() -> None:
+    from kinova_bcil.learning.policy import Policy
+
+    assert _parsed_defaults(play, [])["backend"] == _field_default(Policy.load, "backend")
+
+
+def test_help_defaults_of_options_the_config_decides() -> None:
+    """Options whose None means "the config's" (it depends on --quick or the task spec): --help says the default
+    the config gives, not a copy."""
+    from kinova_bcil.cli.params import Sweep
+    from kinova_bcil.tasks.evaluate import EvaluateConfig
+    from kinova_bcil.tasks.spec import load_task
+
+    ev = CliRunner().invoke(cli, ["evaluate", "--help"], terminal_width=1000).output
+    cfg = EvaluateConfig()
+    assert f"[default: {cfg.seeds}]" in ev and f"[default: {Sweep.text(cfg.lengths)}]" in ev
+    assert Sweep().convert(Sweep.text(cfg.lengths), None, None) == cfg.lengths  # the text gives the same sweep
+    pl = CliRunner().invoke(cli, ["play", "--help"], terminal_width=1000).output
+    assert f"play_duration, {load_task().play_duration:g} s]" in pl

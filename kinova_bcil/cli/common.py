@@ -392,8 +392,8 @@ def realtime_options(default: bool = False, help: str = _REALTIME_HELP) -> Calla
                          "(default: one line, then the run at normal priority)")(g)
         g = click.option("--cpu", type=click.IntRange(0), default=None, expose_value=False, callback=_keep_rt_option,
                          help="with --realtime: pin the control thread to this core")(g)
-        g = click.option("--rt-priority", type=click.IntRange(0, rt.MAX_PRIORITY), default=rt.DEFAULT_PRIORITY,
-                         show_default=True, expose_value=False, callback=_keep_rt_option,
+        g = field_option("--rt-priority", model=rt.RtSettings.full, field="priority",
+                         type=click.IntRange(0, rt.MAX_PRIORITY), expose_value=False, callback=_keep_rt_option,
                          help="with --realtime: SCHED_FIFO priority of the control thread alone (0: normal "
                          "scheduling); memory is locked and the GC kept out of the loop either way")(g)
         g = click.option("--realtime/--lockstep", default=default, show_default=True, help=help)(g)
