@@ -261,11 +261,6 @@ class SimArm:
         return np.array(self.actuators.integral)
 
     @property
-    def _pos_integral(self) -> list[float]:
-        """The position loops' integral (Nm), which scripts/lockstep_fingerprint.py hashes."""
-        return self.actuators.position.integral
-
-    @property
     def saturations(self) -> npt.NDArray[np.int64]:
         """Loop ticks each joint's drive torque hit its limit."""
         return self.actuators.saturations

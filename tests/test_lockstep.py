@@ -1,6 +1,9 @@
 """Fingerprints of lock-step teleoperation runs, to show a speed change leaves a run the same to the bit.
 
-    python scripts/lockstep_fingerprint.py [SECONDS]     # default 15 s; prints three lines of hashes
+The tests: a run is the same to the bit when run again (faults and all), with its buses captured, and on the pure-Python
+simulator. Before and after a change, print the fingerprints and compare them:
+
+    python tests/test_lockstep.py [SECONDS]     # default 15 s; prints three lines of hashes
 
 Three runs of the mopping world through a simulated Rig's teleop: plain (the fast path), with `capture` on both
 buses and the world's full extras, and 5 s with faults on the slave's bus (drops, delays, corruption, spikes). Each
@@ -19,6 +22,7 @@ from typing import Any
 
 import can
 import numpy as np
+import pytest
 
 from kinova_bcil.config import TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
 from kinova_bcil.errors import SafetyError
@@ -35,8 +39,9 @@ def _arr(h: Any, a: Any) -> None:
     h.update(np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes())
 
 
-def run(seconds: float, capture: bool, faults: dict[str, Any] | None = None, full_extras: bool = False) -> str:
-    """One run's fingerprint line."""
+def run(seconds: float, capture: bool, faults: dict[str, Any] | None = None, full_extras: bool = False
+        ) -> dict[str, Any]:
+    """One run's fingerprint: the hashes of its samples, the final simulator state and the frames, with counts."""
     setup = ControlSetup(paper_gains(), paper_calibration(), default_loop(), default_arm())
     caps: dict[str, list[can.Message]] = {"master": [], "slave": []}
     hs = hashlib.sha256()
@@ -77,7 +82,7 @@ def run(seconds: float, capture: bool, faults: dict[str, Any] | None = None, ful
         assert arm is not None
         d = arm.data
         for x in (d.qpos, d.qvel, d.act, d.ctrl, d.qfrc_applied, d.qacc_warmstart, [d.time], arm.position_targets,
-                  arm._pos_integral, arm._tau_raw):
+                  arm.actuators.position.integral, arm.actuators.tau_raw):
             _arr(hst, x)
     hf = hashlib.sha256()
     frames = 0
@@ -89,15 +94,49 @@ def run(seconds: float, capture: bool, faults: dict[str, Any] | None = None, ful
             hf.update(bytes(f.data))
             hf.update(str(f.channel).encode())
     rig.close()
-    return (f"samples {n} {hs.hexdigest()[:16]}  state {hst.hexdigest()[:16]}  frames {frames} "
-            f"{hf.hexdigest()[:16]}  stop {stop}  faults {counts}")
+    return {"samples": (n, hs.hexdigest()[:16]), "state": hst.hexdigest()[:16], "frames": (frames, hf.hexdigest()[:16]),
+            "stop": stop, "faults": counts}
+
+
+def line(f: dict[str, Any]) -> str:
+    return (f"samples {f['samples'][0]} {f['samples'][1]}  state {f['state']}  frames {f['frames'][0]} "
+            f"{f['frames'][1]}  stop {f['stop']}  faults {f['faults']}")
+
+
+SECONDS = 0.5  # s of the tests' runs: the start of the reach toward the desk, 500 cycles of both arms
+
+
+def test_a_run_with_faults_is_the_same_to_the_bit_run_again() -> None:
+    """No state leaks from one run into the next (registry, random streams, caches): faults, frames and all."""
+    first = run(SECONDS, capture=True, faults=FAULTS, full_extras=True)
+    assert first["samples"][0] == 500 and first["frames"][0] > 4 * 500 and first["faults"]
+    assert run(SECONDS, capture=True, faults=FAULTS, full_extras=True) == first
+
+
+def test_capturing_the_buses_changes_nothing_of_the_run() -> None:
+    """The capture only listens: the same samples and final state as the plain, fast path's."""
+    plain, captured = run(SECONDS, capture=False), run(SECONDS, capture=True)
+    assert plain["frames"][0] == 0 < captured["frames"][0]
+    assert (captured["samples"], captured["state"], captured["stop"]) == (plain["samples"], plain["state"], None)
+
+
+def test_the_python_simulator_runs_the_compiled_ones_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """KINOVA_BCIL_NATIVE=0 (no compiler, or switched off) gives the run of the compiled path to the bit."""
+    from kinova_bcil.drivers.sim import native
+
+    if native.find_compiler() is None:
+        pytest.skip("no C compiler to build the native part")
+    monkeypatch.setenv("KINOVA_BCIL_NATIVE", "1")
+    compiled = run(SECONDS, capture=True, faults=FAULTS)
+    monkeypatch.setenv("KINOVA_BCIL_NATIVE", "0")
+    assert run(SECONDS, capture=True, faults=FAULTS) == compiled
 
 
 def main() -> None:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 15.0
-    print("plain   ", run(seconds, capture=False))
-    print("capture ", run(seconds, capture=True, full_extras=True))
-    print("faults  ", run(min(seconds, 5.0), capture=True, faults=FAULTS))
+    print("plain   ", line(run(seconds, capture=False)))
+    print("capture ", line(run(seconds, capture=True, full_extras=True)))
+    print("faults  ", line(run(min(seconds, 5.0), capture=True, faults=FAULTS)))
 
 
 if __name__ == "__main__":
