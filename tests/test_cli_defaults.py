@@ -251,3 +251,12 @@ def test_help_defaults_of_options_the_config_decides() -> None:
     assert Sweep().convert(Sweep.text(cfg.lengths), None, None) == cfg.lengths  # the text gives the same sweep
     pl = CliRunner().invoke(cli, ["play", "--help"], terminal_width=1000).output
     assert f"play_duration, {load_task().play_duration:g} s]" in pl
+
+
+def test_a_real_arm_runs_length_has_one_source() -> None:
+    """Without --duration a run on real arms lasts REAL_ARM_DURATION (no operator's script ends it); --help says so."""
+    from kinova_bcil.tasks.rig import REAL_ARM_DURATION
+
+    for command in ("teleop", "record"):
+        out = CliRunner().invoke(cli, [command, "--help"], terminal_width=1000).output
+        assert f"on real arms {REAL_ARM_DURATION:g} s" in out, command

@@ -38,6 +38,7 @@ from kinova_bcil.interrupt import Terminated, end_stragglers, signals_as_interru
 from kinova_bcil.runtime import rt
 from kinova_bcil.runtime.loop import RunResult
 from kinova_bcil.tasks.metrics import TrackingMonitor
+from kinova_bcil.tasks.rig import REAL_ARM_DURATION
 from kinova_bcil.tasks.session import ControlSetup, format_faults
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -410,7 +411,8 @@ def common_run_options(f: F) -> F:
     f = click.option("--quiet", is_flag=True, help="no live status line")(f)
     f = config_file_options(f)
     f = realtime_option(f)
-    f = click.option("--duration", type=float, default=None, help="run length (s); default: the operator's script")(f)
+    f = click.option("--duration", type=float, default=None,
+                     help=f"run length (s); default: the operator's script, on real arms {REAL_ARM_DURATION:g} s")(f)
     return mop_length_option(f)
 
 

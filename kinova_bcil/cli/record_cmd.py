@@ -37,6 +37,7 @@ from kinova_bcil.errors import RecordingError
 from kinova_bcil.fileio import HDF5, check_output
 from kinova_bcil.tasks.demo.config import DemoConfig
 from kinova_bcil.tasks.record import RecordPlan
+from kinova_bcil.tasks.rig import REAL_ARM_DURATION
 
 lo_, hi_ = MOP_LENGTH_RANGE
 MOP_LENGTHS = Span(f"a length in metres ({lo_:g}-{hi_:g}), or LO:HI with LO <= HI", [MOP_LENGTH_RANGE])
@@ -60,7 +61,8 @@ def _range_text(r: tuple[float, float] | None) -> str:
 @field_option("--mop-length", model=SimConfig, field="mop_length", as_text=lambda v: f"{v:g}", type=MOP_LENGTHS,
               to_field=lambda r: r[0] if r[0] == r[1] else r,
               help="mop length (m): one value, or LO:HI spread over the episodes")
-@click.option("--duration", type=float, default=None, help="episode length (s); default: the operator's script")
+@click.option("--duration", type=float, default=None,
+              help=f"episode length (s); default: the operator's script, on real arms {REAL_ARM_DURATION:g} s")
 @click.option("--resume", is_flag=True, help="append to an existing file instead of refusing it")
 @realtime_option
 @seed_option("seed of the simulated operators", RecordPlan)
@@ -110,7 +112,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
     slave = make_transport(slave_interface, slave_channel, slave_bitrate, slave_fd)
     check_two_arms(master, slave)
     if not is_sim(master_interface, slave_interface):
-        _record_real(path, episodes, lengths, duration or 60.0, resume, realtime, setup, master, slave, quiet)
+        _record_real(path, episodes, lengths, duration, resume, realtime, setup, master, slave, quiet)
         return
     plan = RecordPlan(path, episodes, lengths, duration, seed, resume, realtime, clearance=reach_gap,
                       slave_push=slave_push)
@@ -164,7 +166,7 @@ def record(master_interface: str, master_channel: str, master_bitrate: int, mast
         click.echo(f"wrote the video to {video}")
 
 
-def _record_real(path: Path, episodes: int, lengths: list[float], duration: float, resume: bool, realtime: bool,
+def _record_real(path: Path, episodes: int, lengths: list[float], duration: float | None, resume: bool, realtime: bool,
                  setup: Any, master: Any, slave: Any, quiet: bool) -> None:
     """Real arms: a person teleoperates; between episodes Enter starts, r re-records the last, q quits.
     Ctrl-C during an episode ends it early (kept, marked incomplete)."""

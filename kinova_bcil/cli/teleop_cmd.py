@@ -29,6 +29,7 @@ from kinova_bcil.cli.common import (
 )
 from kinova_bcil.tasks.metrics import TrackingMonitor
 from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.rig import REAL_ARM_DURATION
 
 
 @click.command("teleop")
@@ -67,7 +68,7 @@ def teleop(master_interface: str, master_channel: str, master_bitrate: int, mast
            else Rig.real(slave, master, setup, mop_length))
     with rig:
         if duration is None:
-            duration = op.duration if sim else 60.0
+            duration = op.duration if sim else REAL_ARM_DURATION
         monitor = TrackingMonitor()
         listeners: list[Any] = [monitor]
         if not quiet:

@@ -20,8 +20,8 @@ from kinova_bcil.runtime.loop import Listener
 from kinova_bcil.tasks.cycles import Predictor, ShareSchedule
 from kinova_bcil.tasks.mopping import MoppingWorld, demo_operators
 from kinova_bcil.tasks.operator import OperatorConfig
+from kinova_bcil.tasks.rig import REAL_ARM_DURATION, Rig
 from kinova_bcil.tasks.rig import EpisodeReport as EpisodeReport  # re-exported: what a recorded episode reports
-from kinova_bcil.tasks.rig import Rig
 from kinova_bcil.tasks.rig import episode_attrs as episode_attrs  # re-exported: an episode's attributes
 from kinova_bcil.tasks.session import ControlSetup
 
@@ -118,7 +118,7 @@ def record_real(plan: RecordPlan, setup: ControlSetup, master: TransportConfig, 
     :param say: where the lines between episodes go."""
     if len(plan.mop_lengths) != plan.episodes:
         raise ValueError("RecordPlan needs one mop length per episode")
-    duration = plan.duration if plan.duration is not None else 60.0
+    duration = plan.duration if plan.duration is not None else REAL_ARM_DURATION
     reports: list[EpisodeReport] = []
     with RecordingFile(plan.out, resume=plan.resume) as rec:
         i = 0

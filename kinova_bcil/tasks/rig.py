@@ -47,6 +47,8 @@ if TYPE_CHECKING:
 
 Arr = npt.NDArray[np.float64]
 SIM_INTERFACE = "kinova-sim"
+# s: a teleoperation or episode on real arms when no length is given (no operator's script ends it)
+REAL_ARM_DURATION = 60.0
 # the world's signals a recorded play run keeps (the slave's world has no operator, so no hand force)
 PLAY_EXTRAS = ("mop_length", "pad_force", "pad_force_tangential", "pad_x", "pad_y", "pad_z")
 
