@@ -14,6 +14,7 @@ import math
 import sys
 
 import kinova_bcil as kb
+from kinova_bcil.config import MOP_LENGTH
 from kinova_bcil.errors import BcilError
 
 
@@ -25,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hidden", type=int, default=200, help="LSTM units per layer")
     p.add_argument("--layers", type=int, default=4, help="LSTM layers")
     p.add_argument("--window", type=int, default=200, help="training window (network steps of 20 ms)")
-    p.add_argument("--mop-length", type=float, default=0.48, help="the mop the policy plays with (m)")
+    p.add_argument("--mop-length", type=float, default=MOP_LENGTH, help="the mop the policy plays with (m)")
     p.add_argument("--duration", type=float, default=None, help="play run (s; default the task spec's, 74 s)")
     a = p.parse_args(argv)
     if min(a.epochs, a.hidden, a.layers, a.window) < 1 or (a.duration is not None and not a.duration > 0):

@@ -232,6 +232,21 @@ def test_the_mop_length_has_one_source() -> None:
         assert inspect.signature(f).parameters["mop_length"].default == MOP_LENGTH, f
 
 
+def test_no_module_writes_the_mop_length_again() -> None:
+    """The number 0.48 appears in the package only where config.MOP_LENGTH is set, and in the paper's conditions
+    (its two lengths, 0.48 and 0.53 m, which are conditions of the experiment, not a default)."""
+    import ast
+    from pathlib import Path
+
+    import kinova_bcil
+
+    root = Path(kinova_bcil.__file__).parent
+    paper = {"tasks/demo/config.py", "tasks/evaluate.py"}  # the demo's play lengths, evaluate's length changes
+    found = {p.relative_to(root).as_posix() for p in root.rglob("*.py") for n in ast.walk(ast.parse(p.read_text()))
+             if isinstance(n, ast.Constant) and isinstance(n.value, float) and n.value == MOP_LENGTH}
+    assert found - paper == {"config.py"}
+
+
 def test_play_backend_is_the_policys() -> None:
     from kinova_bcil.learning.policy import Policy
 
