@@ -220,7 +220,7 @@ def test_bcil_identify_through_the_fake_kinova_sdk_recovers_the_payload(tmp_path
         r = CliRunner().invoke(cli, ["identify", "--interface", "kinova-api", "--channel", "FAKE-S", "--sdk-dir",
                                      sdk_dir_of(fk), "--loop", str(default_path("loop_api_10ms.yaml")),
                                      "--joints", "none", "--poses", "12", "--tool", "mop", "--mop-length", "0.62",
-                                     "--out", str(out), "--quiet"])
+                                     "--out", str(out), "--quiet", "--yes"])
         assert r.exit_code == 0, r.output
         assert not fk.errors, fk.errors
     finally:

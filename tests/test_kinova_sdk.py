@@ -578,7 +578,7 @@ def test_identify_through_the_api_face_finds_the_simulated_inertia(fk: FakeKinov
     out = f"{tmp_path}/cal.yaml"
     r = CliRunner().invoke(cli, ["identify", "--interface", "kinova-api", "--channel", "FAKE-S", "--sdk-dir",
                                  sdk_dir_of(fk), "--joints", "5", "--loop", str(default_path("loop_api_10ms.yaml")),
-                                 "--out", out, "--duration", "10", "--quiet"])
+                                 "--out", out, "--duration", "10", "--quiet", "--yes"])
     assert r.exit_code == 0, r.output
     with open(out) as f:
         cal = yaml.safe_load(f)

@@ -4,6 +4,7 @@ J, D, Fc, write a calibration YAML."""
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,25 @@ def parse_joints(text: str) -> list[int]:
     return joints
 
 
+def confirm_motion(channel: str, interface: str, poses: Any, joints: list[int], spec: Any, arm: Any) -> None:
+    """Ask before a real arm moves: what it will do, within which bounds; one line and no motion without a
+    terminal to ask on (scripts pass --yes) or when the answer is no."""
+    if not getattr(sys.stdin, "isatty", lambda: False)():
+        raise click.ClickException("bcil identify moves a real arm and asks first: run it from a terminal, or pass "
+                                   "--yes (scripts)")
+    # the plan's peak speed is this fraction of the limit by construction, each plan checked against the limits
+    frac = max(poses.speed_fraction, spec.speed_fraction if joints else 0.0)
+    vmax = frac * max(arm.velocity_limit)
+    excite = (f", then joint(s) {', '.join(map(str, joints))} one at a time for {spec.duration:g} s each"
+              if joints else "")
+    question = (f"Arm {channel} ({interface}) will move: {poses.poses} static poses within {poses.reach:g} rad of "
+                f"where it stands{excite}, at most {100 * frac:.0f}% of each joint's speed limit "
+                f"(up to {math.degrees(vmax):.0f} deg/s). Clear the space around it, keep the power switch in reach. "
+                "Move it?")
+    if not click.confirm(question, default=False):
+        raise click.ClickException("not confirmed: nothing moved, nothing written")
+
+
 @click.command("identify")
 @transport_options(default_channel="identify")
 @click.option("--joints", default="all", show_default=True,
@@ -75,12 +95,13 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @click.option("--force", is_flag=True, help="replace an existing file at --out that is not a calibration YAML")
+@click.option("--yes", is_flag=True, help="a real arm: do not ask before it moves (for scripts)")
 @bcil_errors
 @stop_arms_on_signals
 def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, poses: int, reach: float,
              tool: str, mop_length: float, duration: float, speed_fraction: float, out_file: str, seed: int,
              noise: float, cutoff: float, realtime: bool, calibration_file: str | None, loop_file: str | None,
-             arm_file: str | None, quiet: bool, force: bool = False) -> None:
+             arm_file: str | None, quiet: bool, force: bool = False, yes: bool = False) -> None:
     """Identify the arm's gravity model and each joint's inertia J, viscous and Coulomb friction.
 
     The arm first visits --poses static poses within --reach of where it stands (joint 0 still, the hand and the
@@ -88,7 +109,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     the torques are read; the gravity base parameters fitted to them give a model valid in every pose. Then each
     selected joint in turn follows a smooth multi-sine velocity trajectory while the others hold. Every plan is
     checked against the speed, range and torque limits before anything moves; the file is written only when
-    everything was fitted.
+    everything was fitted. On a real arm it asks first (--yes: not); run it there with --realtime.
     """
     from kinova_bcil.calibration.excitation import ExcitationSpec
     from kinova_bcil.calibration.poses import PoseSpec
@@ -120,6 +141,8 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     check_number(cutoff, "--cutoff", 0.0, math.pi / loop.control_period, "rad/s", lo_open=True)
     check_number(noise, "--noise", 0.0, MAX_NOISE, "Nm")
     transport = make_transport(interface, channel, bitrate, fd)
+    if interface != "kinova-sim" and not yes:  # a simulated arm moves nothing in the room: no question
+        confirm_motion(channel, interface, pose_spec, ids, spec, arm)
     extras: dict[str, Any] = {"interface": interface, "channel": channel, "realtime": realtime, "cutoff_rad_s": cutoff}
     held = (tool, mop_length if tool == "mop" else None)
     world = None

@@ -161,7 +161,7 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
     """Real arms: a person teleoperates; between episodes Enter starts, r re-records the last, q quits.
     Ctrl-C during an episode ends it early (kept, marked incomplete)."""
     from kinova_bcil.tasks.record import RecordPlan, record_real
-    from kinova_bcil.tasks.session import StatusLine
+    from kinova_bcil.tasks.session import StatusLine, format_faults
 
     if not realtime:
         raise click.UsageError("real arms need --realtime: lock-step timing exists only on the simulator")
@@ -172,8 +172,13 @@ def _record_real(path: Path, episodes: int, lengths: list[float], duration: floa
                                 "q quit", default="", show_default=False))
 
     plan = RecordPlan(path, episodes, lengths, duration, resume=resume, realtime=True)
-    record_real(plan, setup, master, slave, ask, person, [StatusLine(lambda s: click.echo(s, err=True))],
-                say=lambda line: click.echo(line, err=True))
+    reports = record_real(plan, setup, master, slave, ask, person, [StatusLine(lambda s: click.echo(s, err=True))],
+                          say=lambda line: click.echo(line, err=True))
+    for r in reports:  # whether the loop held its period: on real arms the one sign of a slow link or host
+        s = r.stats
+        click.echo(f"{r.name}: {r.samples} samples, {r.reason}; {int(s.get('overruns', 0))} overruns, period error "
+                   f"p99 {s.get('period_error_p99_us', float('nan')):.0f} us; {format_faults(r.faults)}")
+    click.echo(f"wrote {len(reports)} episode(s) to {path}")
 
 
 def _parse_push(text: str) -> tuple[float, float] | None:
