@@ -28,11 +28,11 @@ def make_arm(transport: TransportConfig, arm: ArmConfig | None = None, loop: Loo
     """A not yet connected arm for `transport`, in this process.
 
     :param transport: interface "kinova-api" (channel: the arm's serial) or any python-can interface
-    :param gravity: the host's gravity model for KinovaGen2 (theta rad -> Nm; None: the bare arm's); the API face
-        reads the base's gravity-free torque and needs none
+    :param gravity: the host's gravity model (theta rad -> Nm); None: KinovaGen2 takes the bare arm's, the API face
+        the base's gravity-free torque
     :returns: KinovaApiArm or KinovaGen2, both with connect, enable, read, command, stop, close
     """
     transport = without_process_keys(transport)
     if transport.interface == API_INTERFACE:
-        return KinovaApiArm(transport, arm, loop)
+        return KinovaApiArm(transport, arm, loop, gravity=gravity)
     return KinovaGen2(transport, arm, loop, gravity=gravity)

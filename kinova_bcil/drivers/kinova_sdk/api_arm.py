@@ -4,8 +4,11 @@ A second implementation of the arm face the runner drives (connect, enable, read
 KinovaGen2 over RS-485. The base runs its own 10 ms loop: velocity commands are ANGULAR_VELOCITY trajectory points
 (deg/s) sent with SendAdvanceTrajectory once a control period (10 ms: faster fills the base's 2000-point buffer,
 slower and the arm does not reach the speed; the base stops the arm when they stop, its own watchdog). Readings
-come from the getters: GetAngularPosition (deg), GetAngularVelocity (deg/s), GetAngularForceGravityFree (the base
-removes gravity with its model) and GetAngularForce (Nm), one USB transaction each.
+come from the getters: GetAngularPosition (deg), GetAngularVelocity (deg/s), GetAngularForce (Nm) and, without a
+host gravity model, GetAngularForceGravityFree, one USB transaction each. With the host's model (`gravity`: the
+arm's identified links and its tool, what every run passes), tau is GetAngularForce less that model, as KinovaGen2
+makes it: the base's own gravity estimate is the nominal arm with no tool and no per-arm calibration (kinova-ros
+#366, #411), so a mop's weight would stay in tau; and one getter fewer is read.
 
 The velocity factor is checked, not assumed: common firmware reports half the true joint speed (public drivers
 multiply by 2), so the reading is scaled by `velocity_factor` (default 2) and, while the arm moves, compared with
@@ -17,10 +20,11 @@ where both show motion: the
 reading is noisy (kinova-ros #381) and the base moves its joints on its own 10 ms tick, so one cycle's pair is
 not a fair sample, and a noisy reading selected on its own size would bias the ratio.
 
-`calls_per_cycle` bounds the getters a cycle may afford: the position every cycle, the other three in turn (a
-value not read this cycle is the last one read). Each call blocks on USB, about USB_CALL_TIME (kinova-ros's 9 calls
-a cycle reach 40 Hz, #281), so by default a cycle makes as many as `USB_BUDGET` of its period holds with the
-trajectory point: 2 getters at 10 ms (3 calls, 8.3 ms; `python benchmarks/bench_sdk.py --timing` measures it).
+`calls_per_cycle` bounds the getters a cycle may afford: the position every cycle, the others in turn (a value not
+read this cycle is the last one read; more calls than getters make none extra). Each call blocks on USB, about
+USB_CALL_TIME (kinova-ros's 9 calls a cycle reach 40 Hz, #281), so by default a cycle makes as many as
+`USB_BUDGET` of its period holds with the trajectory point: 2 getters at 10 ms (3 calls, 8.3 ms; `python
+benchmarks/bench_sdk.py --timing` measures it).
 Torque mode goes through SwitchTrajectoryTorque and
 SendAngularTorqueCommand (the base reverts to position after 250 ms without one). Safety as in KinovaGen2: a
 non-finite command is refused, commands are clamped to the speed and torque limits, a joint at its margin may not be
@@ -39,7 +43,7 @@ from types import TracebackType
 import numpy as np
 
 from kinova_bcil.config import ArmConfig, LoopConfig, TransportConfig
-from kinova_bcil.drivers.kinova_gen2 import ReadingRefused
+from kinova_bcil.drivers.kinova_gen2 import GravityModel, ReadingRefused
 from kinova_bcil.drivers.kinova_sdk import binding as B
 from kinova_bcil.drivers.kinova_sdk.usb_bus import Session, select, session
 from kinova_bcil.errors import ReplyTimeout, SafetyError
@@ -49,6 +53,7 @@ INTERFACE = "kinova-api"
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _GETTERS = ("GetAngularVelocity", "GetAngularForceGravityFree", "GetAngularForce")
+_HOST_GETTERS = ("GetAngularVelocity", "GetAngularForce")  # with the host's gravity model: no gravity-free torque
 _MOVING = 0.02  # rad/s: a window counts towards the velocity check where both speeds exceed this
 _WINDOW = 10  # cycles a velocity-check window spans (100 ms at 10 ms)
 USB_CALL_TIME = 1.0 / 40.0 / 9  # s a high-level API call blocks over USB: 25 ms / 9 calls (kinova-ros #281, #372)
@@ -75,7 +80,7 @@ class ApiStats:
 class KinovaApiArm:
     def __init__(self, transport: TransportConfig, arm: ArmConfig | None = None, loop: LoopConfig | None = None,
                  velocity_factor: float = 2.0, calls_per_cycle: int | None = None,
-                 velocity_check_samples: int = 100) -> None:
+                 velocity_check_samples: int = 100, gravity: GravityModel | None = None) -> None:
         """One arm through the high-level API.
 
         :param transport: interface "kinova-api", channel the arm's serial; kwargs may hold sdk_dir,
@@ -83,6 +88,8 @@ class KinovaApiArm:
         :param velocity_factor: true speed / GetAngularVelocity's reading expected (2 on common firmware), checked
         :param calls_per_cycle: getter calls a cycle may make, 2..4 (the position and at least one other); None:
             what the loop's period affords (`default_calls_per_cycle`)
+        :param gravity: the host's gravity model (theta rad -> Nm): tau = GetAngularForce less it; None: tau is the
+            base's GetAngularForceGravityFree
         """
         kw = dict(transport.kwargs)
         self.transport_cfg = transport
@@ -100,6 +107,8 @@ class KinovaApiArm:
         if not 0.1 <= self.velocity_factor <= 10:
             raise SafetyError(f"{INTERFACE}: velocity_factor {self.velocity_factor} is not plausible")
         self.serial = transport.channel
+        self.gravity = gravity
+        self._getters = _HOST_GETTERS if gravity is not None else _GETTERS
         self.stats = ApiStats()
         self._check_n = velocity_check_samples
         self._sfv = self._svv = 0.0
@@ -199,13 +208,18 @@ class KinovaApiArm:
         self._use()
         theta_deg = self._get("GetAngularPosition")
         extra = self.calls_per_cycle - 1
-        names = [_GETTERS[(self._turn + i) % 3] for i in range(min(extra, 3))]
-        self._turn = (self._turn + len(names)) % 3
+        g = self._getters
+        names = [g[(self._turn + i) % len(g)] for i in range(min(extra, len(g)))]
+        self._turn = (self._turn + len(names)) % len(g)
         for n in names:
             self._last[n] = self._get(n)
         theta = theta_deg * _RAD
         dtheta = self._last["GetAngularVelocity"] * (_RAD * self.velocity_factor)
-        tau, tau_raw = self._last["GetAngularForceGravityFree"], self._last["GetAngularForce"]
+        tau_raw = self._last["GetAngularForce"]
+        if self.gravity is not None:  # the torque and the angles of the same cycle when both were read in it
+            tau = tau_raw - np.asarray(self.gravity(theta), dtype=np.float64)
+        else:
+            tau = self._last["GetAngularForceGravityFree"]
         self._check_reading(theta, dtheta, tau, tau_raw)
         self._check_velocity(theta, dtheta if "GetAngularVelocity" in names else None)
         self._last_theta = theta
@@ -285,7 +299,7 @@ class KinovaApiArm:
             raise ReplyTimeout(f"{self.name}: {e}") from None
 
     def _read_all(self) -> None:
-        for n in _GETTERS:
+        for n in self._getters:
             self._last[n] = self._get(n)
 
     def _send_velocity(self, v: Vec6) -> None:
