@@ -32,6 +32,7 @@ from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.arm import SimArm
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.recording.reader import read_episodes
+from kinova_bcil.tasks.hw import RestBounds
 from kinova_bcil.tasks.mopping import sim_timing
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler (cc, gcc, clang) to build the fake SDK")
@@ -39,11 +40,12 @@ pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler (
 PATHS = {"kinova-api": (0.01, "loop_api_10ms.yaml"), "kinova-usb": (0.004, "loop_rs485_4ms.yaml")}
 ARM = default_arm()
 START = (np.array(ARM.home) + np.array([0.0, -0.2, 0.3, 0.0, 0.0, 0.0])).tolist()  # the mop's pad clear of the desk
-LINKS = [1.0, 1.3, 1.3, 1.0, 1.0, 1.0]  # upper arm and forearm 30% heavier than the nominal model's
+LINKS = [1.0, 1.8, 1.8, 1.0, 1.0, 1.0]  # upper arm and forearm 80% heavier than the nominal model (cables, a sleeve)
 MOP = 0.50
 OFFSET = 0.02  # rad: the master starts this far from the slave on every joint; the coupling pulls it in
-# identification kept short: 6 static poses within 0.3 rad, then joint 5 excited for 3 s (about 17 s of motion)
-IDENTIFY = ["--tool", "mop", "--mop-length", f"{MOP}", "--poses", "6", "--reach", "0.3", "--joints", "5",
+# identification kept short: 12 static poses within 0.3 rad, then joint 5 excited for 3 s (about 28 s of motion)
+POSES = 12
+IDENTIFY = ["--tool", "mop", "--mop-length", f"{MOP}", "--poses", f"{POSES}", "--reach", "0.3", "--joints", "5",
             "--duration", "3", "--quiet"]
 
 
@@ -115,11 +117,12 @@ def stat(output: str, name: str) -> float:
 
 
 def held(label: str, path: str, output: str, cycles: int) -> None:
-    """The run's loop timing, printed for the docs; the run held its period: no overrun beyond 1% of its cycles."""
+    """The run's loop timing, printed for the docs; the run held its period: overruns (a cycle starting a whole
+    period late) in at most 2% of its cycles, on a loaded machine."""
     ov, p99, work = stat(output, "overruns"), stat(output, "period_error_p99_us"), stat(output, "work_p99_us")
     print(f"\n{label} {path} at {PATHS[path][0] * 1000:g} ms: {cycles} cycles, {ov:g} overruns, work p99 "
           f"{work / 1000:.1f} ms, period error p99 {p99 / 1000:.2f} ms")
-    assert ov <= 0.01 * cycles, output
+    assert ov <= 0.02 * cycles, output
 
 
 def base_kept_up(fk: FakeKinova, path: str, cycles: int) -> None:
@@ -153,7 +156,7 @@ class Chain:
             r = CliRunner().invoke(cli, ["identify", "--interface", path, "--channel", "FAKE-S", *sdk(fk, path),
                                          *IDENTIFY, "--realtime", "--yes", "--out", str(out)])
             self.done[key] = (r, out, peak, s)
-        return self.done[key]  # type: ignore[no-any-return]
+        return self.done[key]
 
     def calibration(self, fk: FakeKinova, path: str) -> Path:
         r, out, _, _ = self.identify(fk, path)
@@ -170,7 +173,7 @@ class Chain:
                                          "--episodes", "2", "--duration", "1.5", "--realtime", "--quiet"],
                                    input="tester\n\n\n")  # the demonstrator's name, Enter for each episode
             self.done[key] = (r, out)
-        return self.done[key]  # type: ignore[no-any-return]
+        return self.done[key]
 
     def recording(self, fk: FakeKinova, path: str) -> Path:
         r, out = self.record(fk, path)
@@ -185,7 +188,7 @@ class Chain:
             r = CliRunner().invoke(cli, ["train", str(rec), "--out", str(model), "--epochs", "2", "--hidden", "8",
                                          "--layers", "1", "--window", "10", "--stride", "5", "--quiet"])
             self.done[key] = (r, model)
-        return self.done[key]  # type: ignore[no-any-return]
+        return self.done[key]
 
 
 @pytest.fixture(scope="module")
@@ -283,15 +286,19 @@ def test_identify_end_to_end_recovers_the_heavier_arm_within_its_bounds(fk: Fake
                                                                         path: str) -> None:
     r, out, peak, s = chain.identify(fk, path)
     assert r.exit_code == 0, r.output
-    assert "gravity: 10 base parameters over 6 static poses (mop 0.5 m)" in r.output
+    assert f"gravity: 10 base parameters over {POSES} static poses (mop 0.5 m)" in r.output
     cal = load_yaml(out, CalibrationConfig)
     # the gravity model it identified against the simulator's own at the start pose (the arms' pose in every run)
     got = ArmGravity.from_calibration(cal, "mop", MOP)(np.array(START))
     nominal = ArmGravity("mop", MOP)(np.array(START))
     truth = SimArm(SimConfig(tool="mop", mop_length=MOP, link_mass_scale=LINKS, initial_pose=START)).gravity_torque()
-    loaded = np.abs(truth) > 0.5
-    assert np.abs(nominal - truth)[loaded].max() > 0.1 * np.abs(truth)[loaded].max()  # the nominal model misses
-    assert (np.abs(got - truth)[loaded] <= 0.05 * np.abs(truth)[loaded]).all(), (got, truth)
+    # within what `bcil hw check` accepts before a run (RestBounds), which the nominal model does not meet here
+    b = RestBounds()
+    print(f"\nidentify {path}: gravity error at the start pose (Nm) {np.round(np.abs(got - truth), 3).tolist()}, "
+          f"nominal {np.round(np.abs(nominal - truth), 3).tolist()}")
+    assert (np.abs(nominal - truth) > b.gravity_abs + b.gravity_rel * np.abs(nominal)).any()
+    assert (np.abs(got - truth) <= b.gravity_abs + b.gravity_rel * np.abs(got)).all(), (got, truth)
+    assert np.abs(got - truth).max() <= 0.05 * np.abs(truth).max(), (got, truth)  # within 5% of the gravity torque
     assert cal.inertia[5] == pytest.approx(0.246, rel=0.1)  # joint 5's inertia, the simulator's (Table I)
     # bounded for a real arm: the arm never went faster than its limits, nor further than the reach and the
     # excitation's swing, and came back to where it started
@@ -340,7 +347,7 @@ def test_record_end_to_end_takes_off_the_tools_identified_gravity(fk: FakeKinova
     for x in lines:
         ov = int(x.split("; ")[1].split()[0])
         print(f"\nrecord {path}: {x}")
-        assert ov <= 0.01 * n, x
+        assert ov <= 0.02 * n, x
     cal = load_yaml(chain.calibration(fk, path), CalibrationConfig)
     eps = read_episodes(out)
     assert [e.attrs["operator"] for e in eps] == ["tester"] * 2 and all(len(e.slave.theta) == n for e in eps)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 from pydantic import ValidationError
@@ -27,6 +27,11 @@ from kinova_bcil.cli.common import (
 )
 from kinova_bcil.errors import BcilError, ConfigError, OutputError
 from kinova_bcil.types import N_JOINTS
+
+if TYPE_CHECKING:
+    from kinova_bcil.calibration.excitation import ExcitationSpec
+    from kinova_bcil.calibration.poses import PoseSpec
+    from kinova_bcil.config import ArmConfig
 
 DEFAULT_NOISE = 0.05  # Nm: simulated torque-sensor noise, on unless asked otherwise
 MAX_NOISE = 10.0  # Nm: beyond this the simulated sensor says nothing about the joint
@@ -49,7 +54,8 @@ def parse_joints(text: str) -> list[int]:
     return joints
 
 
-def confirm_motion(channel: str, interface: str, poses: Any, joints: list[int], spec: Any, arm: Any) -> None:
+def confirm_motion(channel: str, interface: str, poses: PoseSpec, joints: list[int], spec: ExcitationSpec,
+                   arm: ArmConfig) -> None:
     """Ask before a real arm moves: what it will do, within which bounds; one line and no motion without a
     terminal to ask on (scripts pass --yes) or when the answer is no."""
     if not getattr(sys.stdin, "isatty", lambda: False)():
