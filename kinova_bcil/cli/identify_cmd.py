@@ -4,8 +4,9 @@ J, D, Fc, write a calibration YAML."""
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 from pydantic import ValidationError
@@ -32,6 +33,11 @@ from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import BcilError, ConfigError, OutputError
 from kinova_bcil.types import N_JOINTS
 
+if TYPE_CHECKING:
+    from kinova_bcil.calibration.excitation import ExcitationSpec
+    from kinova_bcil.calibration.poses import PoseSpec
+    from kinova_bcil.config import ArmConfig
+
 DEFAULT_NOISE = 0.05  # Nm: simulated torque-sensor noise, on unless asked otherwise
 MAX_NOISE = 10.0  # Nm: beyond this the simulated sensor says nothing about the joint
 SIM_MOP_CLEAR = (0.0, -0.2, 0.3, 0.0, 0.0, 0.0)  # rad from home: the shoulder and elbow lift a mop off the desk
@@ -51,6 +57,26 @@ def parse_joints(text: str) -> list[int]:
     if not joints or bad:
         raise ConfigError(f"--joints: joints are 0..{N_JOINTS - 1}, got '{text}'")
     return joints
+
+
+def confirm_motion(channel: str, interface: str, poses: PoseSpec, joints: list[int], spec: ExcitationSpec,
+                   arm: ArmConfig) -> None:
+    """Ask before a real arm moves: what it will do, within which bounds; one line and no motion without a
+    terminal to ask on (scripts pass --yes) or when the answer is no."""
+    if not getattr(sys.stdin, "isatty", lambda: False)():
+        raise click.ClickException("bcil identify moves a real arm and asks first: run it from a terminal, or pass "
+                                   "--yes (scripts)")
+    # the plan's peak speed is this fraction of the limit by construction, each plan checked against the limits
+    frac = max(poses.speed_fraction, spec.speed_fraction if joints else 0.0)
+    vmax = frac * max(arm.velocity_limit)
+    excite = (f", then joint(s) {', '.join(map(str, joints))} one at a time for {spec.duration:g} s each"
+              if joints else "")
+    question = (f"Arm {channel} ({interface}) will move: {poses.poses} static poses within {poses.reach:g} rad of "
+                f"where it stands{excite}, at most {100 * frac:.0f}% of each joint's speed limit "
+                f"(up to {math.degrees(vmax):.0f} deg/s). Clear the space around it, keep the power switch in reach. "
+                "Move it?")
+    if not click.confirm(question, default=False):
+        raise click.ClickException("not confirmed: nothing moved, nothing written")
 
 
 @click.command("identify")
@@ -80,12 +106,13 @@ def parse_joints(text: str) -> list[int]:
 @click.option("--arm", "arm_file", type=click.Path(dir_okay=False), help="arm limits YAML")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @click.option("--force", is_flag=True, help="replace an existing file at --out that is not a calibration YAML")
+@click.option("--yes", is_flag=True, help="a real arm: do not ask before it moves (for scripts)")
 @bcil_errors
 @stop_arms_on_signals
 def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, poses: int, reach: float,
              tool: str, mop_length: float, duration: float, speed_fraction: float, out_file: str, seed: int,
              noise: float, cutoff: float, realtime: bool, calibration_file: str | None, loop_file: str | None,
-             arm_file: str | None, quiet: bool, force: bool = False) -> None:
+             arm_file: str | None, quiet: bool, force: bool = False, yes: bool = False) -> None:
     """Identify the arm's gravity model and each joint's inertia J, viscous and Coulomb friction.
 
     The arm first visits --poses static poses within --reach of where it stands (joint 0 still, the hand and the
@@ -93,7 +120,7 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     the torques are read; the gravity base parameters fitted to them give a model valid in every pose. Then each
     selected joint in turn follows a smooth multi-sine velocity trajectory while the others hold. Every plan is
     checked against the speed, range and torque limits before anything moves; the file is written only when
-    everything was fitted.
+    everything was fitted. On a real arm it asks first (--yes: not); run it there with --realtime.
     """
     from kinova_bcil.calibration.session import identify_gravity, run_excitation, to_calibration
     from kinova_bcil.config import CalibrationConfig, describe_validation, save_yaml, yaml_kind
@@ -123,6 +150,8 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     check_number(cutoff, "--cutoff", 0.0, math.pi / loop.control_period, "rad/s", lo_open=True)
     check_number(noise, "--noise", 0.0, MAX_NOISE, "Nm")
     transport = make_transport(interface, channel, bitrate, fd)
+    if interface != "kinova-sim" and not yes:  # a simulated arm moves nothing in the room: no question
+        confirm_motion(channel, interface, pose_spec, ids, spec, arm)
     extras: dict[str, Any] = {"interface": interface, "channel": channel, "realtime": realtime, "cutoff_rad_s": cutoff}
     held = (tool, mop_length if tool == "mop" else None)
     world = None
