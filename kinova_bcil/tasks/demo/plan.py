@@ -169,6 +169,13 @@ def _windows(duration: float, cfg: DemoConfig) -> int:
     return shortest // d.window
 
 
+def _as_filed(durations: list[float], cfg: DemoConfig) -> list[float]:
+    """The recordings in the order training reads them: the stage deals them round-robin over its worker processes,
+    each into its own file, and the files are read one after the other (tasks.demo.workers.deal)."""
+    n = min(cfg.workers, len(durations))
+    return [durations[i] for w in range(n) for i in range(w, len(durations), n)]
+
+
 def _epoch(cfg: DemoConfig, durations: list[float]) -> tuple[list[int], int, list[int], int]:
     """An epoch on recordings of these durations (s), split as learning.dataset.split_episodes splits them: the
     series of each training batch, its windows, and the same for validation. A batch of series is as long as its
@@ -198,7 +205,7 @@ def _training(cfg: DemoConfig, rates: Rates, durations: list[float], epochs: int
 
 def trainings(cfg: DemoConfig) -> list[tuple[str, int, int]]:
     """The demo's trainings: (stage, epochs, series-windows of training an epoch), for the work they add up to."""
-    durations = [op.duration for op in cfg.demonstrations()[1]]
+    durations = _as_filed([op.duration for op in cfg.demonstrations()[1]], cfg)
 
     def windows(ds: list[float]) -> int:
         g_train, w_train, _, _ = _epoch(cfg, ds)
@@ -208,7 +215,7 @@ def trainings(cfg: DemoConfig) -> list[tuple[str, int, int]]:
     if cfg.conventional_il:
         out.append(("train conventional IL", cfg.il_max_epochs(), windows(durations)))
     for r in range(1, cfg.dagger_rounds + 1):
-        durations = durations + [op.duration for op in cfg.dagger_demonstrations(r)[1]]
+        durations = durations + _as_filed([op.duration for op in cfg.dagger_demonstrations(r)[1]], cfg)
         out.append((f"DAgger {r}: train", cfg.dagger_epochs(), windows(durations)))
     return out
 
@@ -227,23 +234,24 @@ def plan(cfg: DemoConfig, task: TaskSpec, rates: Rates) -> list[Stage]:
                  sim([len(cfg.identify_joints) * cfg.identify_duration], rates.record))]
     out.append(Stage("record", "sim", f"{cfg.n_demos} demonstrations of {min(durations):.0f}-{max(durations):.0f} s",
                      sim(durations, rates.record)))
+    filed = _as_filed(durations, cfg)
     e = cfg.train.max_epochs
-    t, b = _training(cfg, rates, durations, e)
+    t, b = _training(cfg, rates, filed, e)
     out.append(Stage("train", "train", f"policy: {e} epochs of {b} batches", t))
     if cfg.conventional_il:
         e = cfg.il_max_epochs()
-        t, b = _training(cfg, rates, durations, e)
+        t, b = _training(cfg, rates, filed, e)
         out.append(Stage("train conventional IL", "train", f"{e} epochs of {b} batches", t))
     n_sel = len(cfg.selection_runs())
     per_run = rates.replay + policy_s
     cands = len([x for x in sorted(set(cfg.select_epochs)) if x <= cfg.train.max_epochs])
     selects = [cands * n_sel if cands >= 2 else 0]
-    recorded = list(durations)
+    recorded = list(filed)
     for r in range(1, cfg.dagger_rounds + 1):
         more = [op.duration for op in cfg.dagger_demonstrations(r)[1]]
         out.append(Stage(f"DAgger {r}: record", "sim", f"{len(more)} demonstrations led "
                          f"{100 * cfg.dagger_share:.0f}% by the policy", sim(more, rates.record + policy_s)))
-        recorded += more
+        recorded += _as_filed(more, cfg)
         e = cfg.dagger_epochs()
         t, b = _training(cfg, rates, recorded, e)
         warm = "warm-started, " if cfg.dagger_warm_epochs is not None else ""
