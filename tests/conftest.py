@@ -21,3 +21,80 @@ def _fresh_sim_worlds() -> Iterator[None]:
     registry.clear()
     yield
     registry.clear()
+
+
+# ---- scheduling on the cores: long poles first, a module's expensive fixture built once --------------------------
+# Rough seconds each on an idle 2-core AVX2 machine (from `pytest -n 2 --durations` on 2026-12-22, scaled to idle);
+# only their order matters: under `-n 2` the longest work starts first, so that no pole starts last and runs alone.
+# A nodeid prefix (a parametrized test's every case) -> seconds. Tests not named here count as 1 s.
+POLES = {
+    "test_pipeline.py::test_demo_quick_writes_a_complete_report": 200,
+    "test_evaluate.py::test_evaluate_quick_trains_seeds_plays_every_method_and_summarises": 60,
+    "test_faults.py::test_one_percent_drops_on_both_arms_for_60_s": 40,
+    "test_teleop.py::test_stroke_position_error_follows_the_linear_model_and_force_is_felt": 30,
+    "test_teleop.py::test_every_mop_length_is_stable_and_mops": 25,
+    "test_teleop.py::test_steady_pressing_balances_forces_and_positions": 25,
+    "test_reliability.py::test_excess_force_is_warned_counted_and_recorded": 20,
+    "test_train_safety.py::test_the_demo_names_its_stage_in_an_unexpected_error": 20,
+    "test_train_safety.py::test_without_bf16_auto_falls_back_and_explicit_bf16_is_refused": 18,
+    "test_train_safety.py::test_torchrun_two_processes_train_as_one": 15,
+    "test_teleop.py::test_free_motion_position_error_settles": 12,
+    "test_reliability.py::test_force_above_the_stop_force_stops_the_run": 12,
+    "test_reliability.py::test_disk_full": 12,
+    "test_outputs.py::test_a_file_size_limit_is_one_line_for_every_writer": 13,
+    "test_outputs.py::test_a_full_disk_is_one_line_for_every_writer": 13,
+    "test_gravity.py::test_bcil_identify_fits_the_gravity_of_a_heavier_arm": 13,
+    "test_periods.py::test_a_mopping_run_is_stable_and_mops": 10,
+    "test_periods.py::test_steady_pressing_balances_forces": 9,
+    "test_signals.py::test_demo_stops_its_recording_workers_at_once": 9,
+    "test_signals.py::test_a_hangup_stops_the_demo_and_its_starting_workers": 8,
+    "test_signals.py::test_ctrl_c_at_a_terminal_stops_the_demo_and_its_workers": 8,
+    "test_fuzz.py::test_validate_raises_only_config_error": 8,
+    "test_train_safety.py::test_train_on_a_read_only_or_full_disk_is_one_line": 7,
+    "test_train_safety.py::test_ctrl_c_in_train_does_not_speak_of_arms": 7,
+    "test_learning.py::test_stateful_training_runs_whole_series_from_t0": 7,
+    "test_signals.py::test_train_stops_between_batches_and_keeps_its_checkpoint": 6,
+    "test_signals.py::test_a_pool_left_on_an_error_ends_its_busy_worker_at_once": 6,
+    "test_signals.py::test_workers_end_when_their_parent_is_killed": 6,
+    "test_signals.py::test_evaluate_ends_its_recording_worker": 5,
+    "test_bad_inputs.py::test_a_bad_input": 0.2,  # 309 cases in process, most refused at once
+}
+# a module fixture's own build, counted once for its group
+FIXTURES = {"test_identify.py": 45, "test_bad_inputs.py": 10}
+
+
+def _estimate(item: pytest.Item) -> float:
+    rel = item.nodeid.split("tests/", 1)[-1]
+    return max((s for p, s in POLES.items() if rel.startswith(p)), default=1.0)
+
+
+def _module_fixture(item: pytest.Item) -> bool:
+    """Whether the test uses a module- (or wider-) scoped fixture of its own module: a worker that runs any of the
+    module's such tests builds that fixture, so they all belong on one worker."""
+    module = item.nodeid.split("::", 1)[0]
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    return any(fd.scope in ("module", "package", "session") and fd.baseid == module
+               for defs in info.name2fixturedefs.values() for fd in defs)
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Group the tests of a module fixture (run with `--dist loadgroup`: pyproject's addopts), then order the work
+    longest first. A group's tests stay together and in their order, so a module fixture is set up once per worker
+    (pytest tears a module fixture down when the next test is in another module) and the order within a file holds.
+    The order is the same on every worker (xdist requires it): it depends on the nodeids alone."""
+    units: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        key = item.nodeid
+        if _module_fixture(item):
+            key = "fixture:" + item.nodeid.split("::", 1)[0]
+            item.add_marker(pytest.mark.xdist_group(key))
+        units.setdefault(key, []).append(item)
+
+    def cost(key: str) -> float:
+        own = FIXTURES.get(key.removeprefix("fixture:tests/"), 0.0) if key.startswith("fixture:") else 0.0
+        return own + sum(_estimate(i) for i in units[key])
+
+    order = sorted(units, key=lambda k: -cost(k))  # stable: equal costs keep the collection's order
+    items[:] = [i for k in order for i in units[k]]
