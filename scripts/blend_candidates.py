@@ -27,8 +27,8 @@ def main() -> int:
 
     from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.learning.policy import Policy
-    from kinova_bcil.recording.reader import read_episodes
     from kinova_bcil.tasks.demo.analysis import meets
+    from kinova_bcil.tasks.demo.chain import in_order, paper_conditions
     from kinova_bcil.tasks.demo.config import DemoConfig
     from kinova_bcil.tasks.experiment import play_run
     from kinova_bcil.tasks.session import ControlSetup
@@ -57,12 +57,9 @@ def main() -> int:
     setup = ControlSetup.demo(cal)
     cfg = DemoConfig(workers=1)
     task = load_task()
-    eps = [e for f in sorted(args.report.glob("demos*.h5")) for e in read_episodes(f)]
+    eps = in_order(sorted(args.report.glob("demos*.h5")))  # as the demo takes them, so the references are its
     refs = references(task, eps, f"the demonstrations of {args.report}")
-    short, long_ = cfg.play_lengths
-    plan = [(f"select {n}", L, ch) for n, L, ch in cfg.selection_runs()] + [
-        ("480 mm", short, None), ("530 mm", long_, None),
-        ("480 -> 530 mm", short, (cfg.change_time, long_, cfg.change_ramp))]
+    plan = [(f"select {n}", L, ch) for n, L, ch in cfg.selection_runs()] + paper_conditions(cfg)
     for name, length, change in plan:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

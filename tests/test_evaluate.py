@@ -42,11 +42,15 @@ def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path:
     import h5py
 
     for seed in (0, 1):
-        with h5py.File(out / f"dagger1_seed{seed}.h5", "r") as f:
-            leader = {f["episodes"][e].attrs["policy"] for e in f["episodes"]}
-        assert leader == {str(out / f"model_seed{seed}" / "best.pt")}
-    assert {x["checkpoint"] for x in runs if x["method"] == "policy"} == {"model_dagger1_seed0/best.pt",
-                                                                          "model_dagger1_seed1/best.pt"}
+        leader = set()
+        for path in sorted(out.glob(f"dagger1_seed{seed}_*.h5")):  # one file per simulator process, as the demo
+            with h5py.File(path, "r") as f:
+                leader |= {f["episodes"][e].attrs["policy"] for e in f["episodes"]}
+        assert leader == {str(out / f"model_seed{seed}" / "selected.pt")}  # chosen by the demo's selection
+    assert {x["checkpoint"] for x in runs if x["method"] == "policy"} == {"model_dagger1_seed0/selected.pt",
+                                                                          "model_dagger1_seed1/selected.pt"}
+    # the selection's candidates, as the demo's: every snapshot of the DAgger round's training
+    assert [[c["epoch"] for c in doc["selection"][s]] for s in ("0", "1")] == [[1, 2], [1, 2]]
     assert (out / "evaluate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = (out / "evaluate.md").read_text()
     assert sum(ln.startswith(("| 500 mm |", "| 480 -> 530 mm |", "| 530 -> 480 mm |")) for ln in text.splitlines()) == 9
@@ -64,7 +68,8 @@ def _resume_keeps_what_matches(out: Path) -> None:
 
     from kinova_bcil.learning.dataset import fingerprint
     from kinova_bcil.learning.trainer import load_checkpoint
-    from kinova_bcil.tasks.evaluate import EvaluateConfig, reuse
+    from kinova_bcil.tasks.demo.chain import reuse
+    from kinova_bcil.tasks.evaluate import EvaluateConfig
 
     before = {p: p.read_bytes() for p in sorted(out.glob("model_*/*.pt"))}
     report = (out / "evaluate.json").read_bytes()
@@ -92,23 +97,25 @@ def _resume_keeps_what_matches(out: Path) -> None:
     from kinova_bcil.tasks.evaluate import led_by
 
     dl, dops = d.dagger_demonstrations(1)
-    rec, leader = out / "dagger1_seed0.h5", out / "model_seed0" / "best.pt"
+    dl, dops = dl[:1], dops[:1]  # the first of two processes' files holds the first episode (dealt round-robin)
+    rec, leader = out / "dagger1_seed0_0.h5", out / "model_seed0" / "selected.pt"
     assert led_by(rec, leader, dl, dops, d.dagger_schedule())
-    assert not led_by(rec, out / "model_seed1" / "best.pt", dl, dops, d.dagger_schedule())  # other weights
+    assert not led_by(rec, out / "model_seed1" / "selected.pt", dl, dops, d.dagger_schedule())  # other weights
     assert not led_by(rec, leader, dl, dops, ShareSchedule(0.5))  # another share
     assert not led_by(rec, leader, dl[:-1], dops[:-1], d.dagger_schedule())  # not the planned episodes
-    assert not led_by(rec, leader, dl, d.dagger_demonstrations(2)[1], d.dagger_schedule())  # other operators
-    assert not led_by(out / "dagger9_seed0.h5", leader, dl, dops, d.dagger_schedule())
+    assert not led_by(rec, leader, dl, d.dagger_demonstrations(2)[1][:1], d.dagger_schedule())  # other operators
+    assert not led_by(out / "dagger9_seed0_0.h5", leader, dl, dops, d.dagger_schedule())
 
     # one seed again: its trainings, its DAgger recording and so its DAgger training are kept to the byte
-    dagger = (out / "dagger1_seed0.h5").read_bytes()
+    dagger = {p: p.read_bytes() for p in sorted(out.glob("dagger1_seed0_*.h5"))}
+    assert len(dagger) == 2
     r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--seeds", "1"])
     assert r.exit_code == 0, r.output
     assert "kept the 2 recorded in" in r.output  # its own demonstrations, so the same data
     for name in ("model_seed0", "model_il_seed0", "model_dagger1_seed0"):
         assert f"seed 0: {name}: kept the finished training" in r.output, r.output
-    assert "seed 0: dagger1_seed0.h5: kept the recording already there" in r.output
-    assert (out / "dagger1_seed0.h5").read_bytes() == dagger
+    assert "seed 0: dagger1_seed0_0.h5, dagger1_seed0_1.h5: kept the recording already there" in r.output
+    assert all(p.read_bytes() == data for p, data in dagger.items())
     for p, data in before.items():
         assert p.read_bytes() == data, p  # seed 1's models are not touched either
     assert json.loads((out / "evaluate.json").read_text())["seeds"] == 1
@@ -122,3 +129,42 @@ def test_evaluate_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
     for args, words in cases:
         r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(tmp_path / "x"), *args])
         assert r.exit_code != 0 and "Traceback" not in r.output and words in r.output, (args, r.output)
+
+
+@pytest.mark.slow
+def test_evaluate_with_one_seed_trains_the_demos_model_to_the_bit(tmp_path: Path) -> None:
+    """`bcil evaluate --seeds 1` runs the demo's chain: seed 0's selected checkpoints are the demo's, tensor for
+    tensor, and so are conventional IL's weights and the recordings they were trained on."""
+    import torch
+
+    from kinova_bcil.learning.dataset import load_episodes
+    from kinova_bcil.learning.trainer import load_checkpoint
+
+    demo, ev = tmp_path / "demo", tmp_path / "ev"
+    r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(demo)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--seeds", "1", "--out", str(ev)])
+    assert r.exit_code == 0, r.output
+    for stem in ("demos", "dagger1"):  # the same episodes in the same files: the demo's deal over two processes
+        mine, theirs = sorted(demo.glob(f"{stem}_*.h5")), sorted(ev.glob(f"{stem}*_*.h5"))
+        assert len(mine) == len(theirs) == 2
+        for a, b in zip(load_episodes([str(f) for f in mine]), load_episodes([str(f) for f in theirs]), strict=True):
+            assert np.array_equal(a.slave.theta, b.slave.theta) and np.array_equal(a.master.tau, b.master.tau)
+    doc = json.loads((ev / "evaluate.json").read_text())
+    played = json.loads((demo / "metrics.json").read_text())["selected"]
+    best = max(doc["selection"]["0"], key=lambda c: c["rank"])
+    assert played == f"epoch {best['epoch']}"  # the same choice, by the same runs
+    pairs = [("model/selected.pt", "model_seed0/selected.pt"),
+             ("model_dagger1/selected.pt", "model_dagger1_seed0/selected.pt"),
+             ("model_il/best.pt", "model_il_seed0/best.pt")]
+    for a, b in pairs:
+        ca, cb = load_checkpoint(demo / a), load_checkpoint(ev / b)
+        sa, sb = ca.model.state_dict(), cb.model.state_dict()
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa), (a, b)
+        for na, nb in ((ca.x_norm, cb.x_norm), (ca.y_norm, cb.y_norm)):
+            assert np.array_equal(na.lo, nb.lo) and np.array_equal(na.hi, nb.hi)
+        assert (ca.epoch, ca.best_val) == (cb.epoch, cb.best_val)
+    # the played weights are the DAgger round's, not the first training's: the comparison covers the whole chain
+    first, last = (load_checkpoint(demo / p).model.state_dict() for p in ("model/selected.pt",
+                                                                           "model_dagger1/selected.pt"))
+    assert not all(torch.equal(first[k], last[k]) for k in first)

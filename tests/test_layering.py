@@ -218,7 +218,7 @@ def test_the_graph_is_read_from_the_source() -> None:
     dsts = {e.dst for e in GRAPH[f"{PACKAGE}.tasks.session"]}
     assert {f"{PACKAGE}.drivers.arms", f"{PACKAGE}.config"} <= dsts
     # `from kinova_bcil.drivers.sim import registry` inside a function names the module registry, not sim/__init__
-    assert SIM_REGISTRY in {e.dst for e in GRAPH[f"{PACKAGE}.tasks.demo.pipeline"]}
+    assert SIM_REGISTRY in {e.dst for e in GRAPH[f"{PACKAGE}.tasks.demo.chain"]}  # identify, in the function
     assert sum(len(v) for v in GRAPH.values()) > 200
 
 

@@ -16,7 +16,7 @@ from kinova_bcil.cli.common import (
     task_option,
 )
 from kinova_bcil.errors import ConfigError
-from kinova_bcil.tasks.demo.recipes import ORDER, RECIPES
+from kinova_bcil.tasks.demo.recipes import DEFAULT, ORDER, RECIPES
 
 if TYPE_CHECKING:
     from kinova_bcil.tasks.demo import DemoConfig
@@ -62,7 +62,7 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
         raise ConfigError("demo: --quick is its own small size; drop --recipe and --budget, or --quick")
     if recipe and budget:
         raise ConfigError("demo: give --recipe or --budget, not both (--budget chooses the recipe)")
-    cfg = DemoConfig.quick() if quick else RECIPES[recipe or "standard"].apply(DemoConfig())
+    cfg = DemoConfig.quick() if quick else RECIPES[recipe or DEFAULT].apply(DemoConfig())
     data = cfg.model_dump()
     data["seed"] = seed
     if epochs is not None:

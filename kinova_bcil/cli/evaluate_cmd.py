@@ -7,6 +7,8 @@ from pathlib import Path
 import click
 
 from kinova_bcil.cli.common import bcil_errors, task_option
+from kinova_bcil.errors import ConfigError
+from kinova_bcil.tasks.demo.recipes import DEFAULT, ORDER, RECIPES
 
 
 def _lengths(text: str) -> list[float]:
@@ -54,11 +56,14 @@ def _earlier_evaluation(folder: Path) -> bool:
 @click.option("--ablate", type=click.Choice(["force"]), default=None,
               help="force: play each trained network (the policy, conventional IL) again with its torque inputs held "
               "at their training mean, and report the drop per condition")
+@click.option("--recipe", type=click.Choice(ORDER), default=None,
+              help=f"how the trainings spend epochs, as `bcil demo --recipe` (default {DEFAULT}): one seed trains "
+              "the model `bcil demo` trains with the same recipe")
 @task_option
 @bcil_errors
 def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path | None, workers: int,
              ray_address: str | None, quick: bool, resume: bool, force: bool, ablate: str | None,
-             task_file: str | None) -> None:
+             recipe: str | None, task_file: str | None) -> None:
     """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
     sweep of mop lengths and at length changes both ways; per condition, the success rate with its 95% Wilson
     interval and each metric's mean and range over seeds. Runs are judged by the task spec (--task; --quick:
@@ -67,8 +72,12 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
     from kinova_bcil.tasks.evaluate import EvaluateConfig, run_evaluate
     from kinova_bcil.tasks.spec import load_task
 
+    if quick and recipe:
+        raise ConfigError("evaluate: --quick is its own small size; drop --recipe or --quick")
     cfg = EvaluateConfig.quick() if quick else EvaluateConfig()
     update: dict[str, object] = {"workers": workers, "ablate": ablate}
+    if recipe is not None:
+        update["demo"] = RECIPES[recipe].apply(cfg.demo)
     if seeds is not None:
         update["seeds"] = seeds
     if lengths_text is not None:
@@ -77,7 +86,7 @@ def evaluate(out: str, seeds: int | None, lengths_text: str | None, demos: Path 
     task = load_task(task_file, quick=quick)
     task.check_demo(cfg.demo.operator.duration, cfg.demo.change_time)  # before the folder is touched
     # its own demonstrations and calibration only when it records them (without --demos)
-    names = EVALUATE_FILES + (() if demos is not None else ("demos_*.h5", "calibration.yaml"))
+    names = EVALUATE_FILES + (() if demos is not None else ("demos*.h5", "calibration.yaml"))
     claim_folder(Path(out), "evaluate", names, made_by=_earlier_evaluation)
     doc = run_evaluate(Path(out), cfg, demos, ray_address, emit=lambda s: click.echo(s, err=True), resume=resume,
                        force=force, task=task)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Generator, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -28,13 +28,22 @@ from pydantic import BaseModel, ConfigDict, Field
 from kinova_bcil.errors import BcilError
 from kinova_bcil.fileio import atomic_write_text
 from kinova_bcil.tasks.demo import DemoConfig
-from kinova_bcil.tasks.demo.workers import PlayRun, RecordJob, record_job
+from kinova_bcil.tasks.demo.chain import (
+    PLAY_COST,
+    Condition,
+    DemoFolder,
+    demonstrations,
+    identify,
+    il_chain,
+    in_order,
+    policy_chain,
+)
+from kinova_bcil.tasks.demo.recipes import default_demo
+from kinova_bcil.tasks.demo.workers import PlayRun, record_job
 from kinova_bcil.tasks.schedule import Chain, Pool, Step
 from kinova_bcil.tasks.stats import drop, rate
 
 if TYPE_CHECKING:  # torch is imported in the jobs, not at start-up
-    from kinova_bcil.config import TrainConfig
-    from kinova_bcil.learning.trainer import Checkpoint
     from kinova_bcil.tasks.cycles import ShareSchedule
     from kinova_bcil.tasks.operator import OperatorConfig
     from kinova_bcil.tasks.spec import Reference, TaskSpec
@@ -60,7 +69,8 @@ class EvaluateConfig(BaseModel):
         description="length changes during a run, from -> to (m), at demo.change_time: extended and shortened",
     )
     methods: list[str] = Field(default=list(METHODS), description="what to play, of " + ", ".join(METHODS))
-    demo: DemoConfig = Field(default_factory=DemoConfig, description="identify, record, train and select sizes")
+    demo: DemoConfig = Field(default_factory=default_demo, description="identify, record, train and select sizes: "
+                             "`bcil demo`'s (its default recipe), so that one seed trains the demo's model")
     workers: int = Field(default=2, ge=1, le=64, description="processes of the local pool (1)")
     ablate: Literal["force"] | None = Field(
         default=None, description="force: play each trained network again with its torque inputs held at their "
@@ -68,61 +78,19 @@ class EvaluateConfig(BaseModel):
 
     @staticmethod
     def quick() -> EvaluateConfig:
-        """Seconds, not hours: two seeds of a tiny network, one length and one change each way."""
-        d = DemoConfig.quick().model_copy(update={"select_epochs": [], "select_lengths": [], "select_change": None})
-        return EvaluateConfig(seeds=2, lengths=[0.5], changes=[(0.48, 0.53), (0.53, 0.48)], demo=d)
+        """Seconds, not hours: two seeds of `bcil demo --quick`'s chain, one length and one change each way."""
+        return EvaluateConfig(seeds=2, lengths=[0.5], changes=[(0.48, 0.53), (0.53, 0.48)], demo=DemoConfig.quick())
 
 
-def _conditions(cfg: EvaluateConfig) -> list[tuple[str, float, tuple[float, ...] | None]]:
+def conditions(cfg: EvaluateConfig) -> list[Condition]:
+    """The sweep: each of cfg.lengths, then each of cfg.changes at the demo's change time."""
     d = cfg.demo
-    out: list[tuple[str, float, tuple[float, ...] | None]] = [(f"{1000 * L:.0f} mm", L, None) for L in cfg.lengths]
+    out: list[Condition] = [(f"{1000 * L:.0f} mm", L, None) for L in cfg.lengths]
     out += [(f"{1000 * a:.0f} -> {1000 * b:.0f} mm", a, (d.change_time, b, d.change_ramp)) for a, b in cfg.changes]
     return out
 
 
 # ---- jobs: top-level functions of picklable arguments, the same on a local pool and on Ray ----------------------
-
-def reuse(ck: Checkpoint, data_fingerprint: str, demo: DemoConfig, tcfg: TrainConfig) -> str:
-    """What `--resume` does with the checkpoint ck (last.pt) found in a training's folder: "keep" a finished
-    training of the same data and settings, "continue" an interrupted one, "retrain" one of other data or settings.
-
-    The settings are the model, the data preparation and the training's (all but device and CPU threads, which
-    change the speed, not the model); code changes between the two runs are not seen.
-    """
-    def same_train(a: TrainConfig) -> bool:
-        return bool(a.model_dump(exclude={"device", "threads"}) == tcfg.model_dump(exclude={"device", "threads"}))
-
-    if (ck.fingerprint != data_fingerprint or ck.model_cfg != demo.model or ck.data_cfg != demo.data
-            or not same_train(ck.train_cfg)):
-        return "retrain"
-    return "keep" if ck.epoch >= tcfg.max_epochs or ck.bad_epochs >= tcfg.patience else "continue"
-
-
-def _train_job(method: str, seed: int, files: list[str], out_dir: str, demo: DemoConfig, resume: bool
-               ) -> tuple[str, str]:
-    """Train one model into out_dir; with resume, keep or continue the training already there (`reuse`).
-
-    :returns: out_dir and what became of an earlier training there ("" without one)"""
-    import torch
-
-    from kinova_bcil.learning.dataset import fingerprint, load_episodes
-    from kinova_bcil.learning.trainer import load_checkpoint, train
-    from kinova_bcil.tasks.baselines import slave_only
-
-    torch.set_num_threads(1)  # the pool runs one job per core
-    snaps = [] if method == "conventional IL" else sorted(set(demo.select_epochs))
-    tcfg = demo.train.model_copy(update={"seed": seed, "snapshot_epochs": snaps})
-    fp, last = fingerprint(files), Path(out_dir) / "last.pt"
-    what = reuse(load_checkpoint(last), fp, demo, tcfg) if resume and last.is_file() else ""
-    if what == "keep":
-        return out_dir, what
-    eps = load_episodes(files)
-    if method == "conventional IL":
-        eps = slave_only(eps)
-    train(eps, out_dir, demo.model, demo.data, tcfg, files=files, data_fingerprint=fp,
-          resume=what == "continue", force=what != "continue")
-    return out_dir, what
-
 
 def _play_job(run: PlayRun, setup: Any, seed: int, task: TaskSpec, refs: dict[str, Reference],
               extra: dict[str, Any]) -> dict[str, Any]:
@@ -140,50 +108,12 @@ def _play_job(run: PlayRun, setup: Any, seed: int, task: TaskSpec, refs: dict[st
     return run_entry(pr, "evaluate", seed, task, refs, **extra)
 
 
-# estimated seconds of one job on one core (a 4 x 200 training on the demo's 15 demonstrations, a 74 s run, one
-# recorded episode): only the order in which ready jobs start depends on them
-TRAIN_COST, PLAY_COST, RECORD_COST = 500.0, 10.0, 15.0
-
-
-class _Selection:
-    """The demo's checkpoint selection for one seed: each candidate epoch plays the selection runs."""
-
-    def __init__(self, setup: Any, task: TaskSpec, refs: dict[str, Reference], demo: DemoConfig, emit: Emit) -> None:
-        self.setup, self.task, self.refs = setup, task, refs
-        self.demo, self.emit = demo, emit
-        self.candidates: dict[int, list[Any]] = {}  # each seed's candidates (tasks.demo.Candidate), last selection
-
-    def select(self, s: int, m: Path, rest: float) -> Generator[Step, list[Any], Path]:
-        """The checkpoint seed s plays from model folder m (its best.pt without a choice to make).
-
-        :param rest: estimated seconds of the seed's work after the selection"""
-        from kinova_bcil.tasks.demo import Candidate
-
-        d = self.demo
-        plan, epochs = d.selection_runs(), sorted(set(d.select_epochs))
-        if not plan or len(epochs) < 2:
-            return m / "best.pt"
-        jobs, keys = [], []
-        for e in epochs:
-            for name, L, change in plan:
-                srun = PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=m / f"epoch_{e:03d}.pt")
-                jobs.append((srun, self.setup, s, self.task, self.refs, {"epoch": e}))
-                keys.append(e)
-        got = yield Step(_play_job, jobs, f"seed {s}: select {m.name}", "select", PLAY_COST, rest)
-        cands = [Candidate.of(e, [g for g, k in zip(got, keys, strict=True) if k == e]) for e in epochs]
-        self.candidates[s] = cands
-        best = max(cands, key=Candidate.rank)
-        self.emit(f"      seed {s}: {m.name}/epoch {best.epoch} ({best.met} of {best.runs} selection runs meet the "
-                  "condition)")
-        return m / f"epoch_{best.epoch:03d}.pt"
-
-
 # ---- the pipeline -----------------------------------------------------------------------------------------------
 
-def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit, resume: bool
-                    ) -> tuple[Any, list[Path]]:
-    """The calibration and the demonstration files: a demo report folder's, or identified and recorded here (with
-    resume, those an earlier evaluation recorded here in full)."""
+def _demonstrations(folder: DemoFolder, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit,
+                    resume: bool) -> tuple[Any, list[Path]]:
+    """The calibration and the demonstration files: a demo report folder's, or identified and recorded here as the
+    demo does (`chain.demonstrations`; with resume, those an earlier evaluation recorded here in full)."""
     from kinova_bcil.config import CalibrationConfig, load_yaml
     from kinova_bcil.tasks.session import ControlSetup
 
@@ -196,25 +126,22 @@ def _demonstrations(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Po
         emit(f"[1/3] demonstrations: {len(files)} file(s) and the calibration of {demos}")
         return setup, files
     from kinova_bcil.recording.reader import read_episodes
-    from kinova_bcil.tasks.demo.pipeline import identify
 
     d = cfg.demo
-    lengths, ops = d.demonstrations()
-    w = min(cfg.workers, d.n_demos)
-    files = [out / f"demos_{k}.h5" for k in range(w)]
-    if resume and (out / "calibration.yaml").is_file() and all(f.is_file() for f in files):
+    lengths, _ = d.demonstrations()
+    w = min(d.workers, d.n_demos)
+    files = folder.demos(w)
+    if resume and folder.calibration.is_file() and all(f.is_file() for f in files):
         # each file's episodes as this run would record them: every one completed, at the lengths planned
         got = [[float(ep.mop_length) for ep in read_episodes(f)] for f in files]
         if all(len(g) == len(lengths[k::w]) and np.allclose(g, lengths[k::w]) for k, g in enumerate(got)):
-            emit(f"[1/3] demonstrations: kept the {d.n_demos} recorded in {out} and its calibration")
-            return ControlSetup.demo(load_yaml(out / "calibration.yaml", CalibrationConfig)), files
+            emit(f"[1/3] demonstrations: kept the {d.n_demos} recorded in {folder.root} and its calibration")
+            return ControlSetup.demo(load_yaml(folder.calibration, CalibrationConfig)), files
     emit(f"[1/3] identify and record {d.n_demos} demonstrations")
-    setup = ControlSetup.demo(identify(out, d, emit))
-    for f in files:
-        f.unlink(missing_ok=True)  # this command's own output from an earlier run
-    jobs = [(RecordJob(files[k], lengths[k::w], ops[k::w], setup, d.seed, d.slave_push),) for k in range(w)]
-    pool.map(_record_job, jobs, emit, "record")
-    return setup, files
+    setup = ControlSetup.demo(identify(folder, d, emit))
+    rec = demonstrations(folder, d, setup)
+    pool.map(record_job, [(j,) for j in rec.jobs], emit, "record")
+    return setup, rec.files
 
 
 def led_by(path: Path, leader: Path, lengths: Sequence[float], operators: Sequence[OperatorConfig],
@@ -245,10 +172,6 @@ def led_by(path: Path, leader: Path, lengths: Sequence[float], operators: Sequen
         ep.completed and bool(np.isclose(ep.mop_length, L)) and operator(ep) == op.model_dump(mode="json")
         and {k: ep.attrs.get(k) for k in keys} == want
         for ep, L, op in zip(eps, lengths, operators, strict=True))
-
-
-def _record_job(job: RecordJob) -> int:
-    return len(record_job(job, lambda _text: None))
 
 
 def _summaries(entries: Iterable[dict[str, Any]]) -> dict[str, float]:
@@ -323,10 +246,6 @@ def _earlier_task(path: Path, task: TaskSpec, emit: Emit) -> None:
              "kept as they match, every selection and run is judged anew")
 
 
-_REUSED = {"keep": "kept the finished training already there", "continue": "continued the interrupted training",
-           "retrain": "retrained: the model there was trained on other data or settings"}
-
-
 def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, emit: Emit, resume: bool,
               task: TaskSpec) -> dict[str, Any]:
     from kinova_bcil.recording.reader import read_episodes
@@ -335,12 +254,14 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
 
     t_all = time.perf_counter()
     times: dict[str, float] = {}
-    setup, files = _demonstrations(out, cfg, demos, pool, emit, resume)
+    folder = DemoFolder(out)
+    setup, files = _demonstrations(folder, cfg, demos, pool, emit, resume)
     times["demonstrations"] = time.perf_counter() - t_all
     d = cfg.demo
     eps = [ep for f in files for ep in read_episodes(f)]
-    refs = references(task, eps, f"the {len(eps)} demonstrations of {', '.join(str(f) for f in files)}")
-    conds = _conditions(cfg)
+    # the pass mark's reference from the demonstrations in the order the demo takes them, so its selection is ours
+    refs = references(task, in_order(files), f"the {len(eps)} demonstrations of {', '.join(str(f) for f in files)}")
+    conds = conditions(cfg)
     demo_lengths = [float(ep.mop_length) for ep in eps]
     names = [str(f) for f in files]
 
@@ -366,57 +287,29 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
             run = PlayRun(f"{m}, torque held, {name}" if held else f"{m} {name}",
                           "policy" if m == "policy" else "il", L, change, checkpoint=checkpoint, hold_torque=held)
             extra["checkpoint"] = f"{checkpoint.parent.name}/{checkpoint.name}"
-        return (run, setup, s, task, refs, extra)
+        return (run, setup, d.seed + s, task, refs, extra)
 
-    sel = _Selection(setup, task, refs, d, emit)
+    candidates: dict[int, list[Any]] = {}  # each seed's candidates (tasks.demo.Candidate), its last selection
 
-    def trained(s: int, got: list[tuple[str, str]]) -> None:
-        (m, what), = got
-        if what:
-            emit(f"      seed {s}: {Path(m).name}: {_REUSED[what]}")
+    def said(s: int) -> Emit:
+        return lambda text: emit(f"      seed {s}: {text.strip()}")
 
     def policy(s: int) -> Chain:
-        # the demo's selection (never on the sweep's conditions), then its DAgger rounds: this seed's policy leads
-        # its own recordings, the network trains anew on everything and is selected again
-        rounds = range(1, d.dagger_rounds + 1)
-        n = len(d.dagger_demonstrations(1)[0]) if d.dagger_rounds else 0  # recordings a round
-        costs = [TRAIN_COST, PLAY_COST]
-        for r in rounds:
-            costs += [RECORD_COST * n, TRAIN_COST * (1 + r * n / max(d.n_demos, 1)), PLAY_COST]
-        costs.append(PLAY_COST)
-        # each step's own cost and the chain's after it, taken in the order the steps come below
-        plan = iter([(c, sum(costs[i + 1:])) for i, c in enumerate(costs)])
-        m = out / f"model_seed{s}"
-        trained(s, (yield Step(_train_job, [("policy", s, names, str(m), d, resume)], f"seed {s}: train policy",
-                               "train", *next(plan))))
-        picked = yield from sel.select(s, m, next(plan)[1])
-        mine = list(names)
-        for r in rounds:
-            dl, dops = d.dagger_demonstrations(r)
-            path = out / f"dagger{r}_seed{s}.h5"
-            step = next(plan)
-            if resume and led_by(path, picked, dl, dops, d.dagger_schedule()):
-                emit(f"      seed {s}: {path.name}: kept the recording already there (the same leader, "
-                     "operators and share)")
-            else:
-                path.unlink(missing_ok=True)  # this command's own output from an earlier run
-                yield Step(_record_job, [(RecordJob(path, dl, dops, setup, d.seed, None,
-                                                    (picked, d.dagger_schedule())),)],
-                           f"seed {s}: DAgger {r} record", "DAgger record", *step)
-            mine.append(str(path))
-            m = out / f"model_dagger{r}_seed{s}"
-            trained(s, (yield Step(_train_job, [("policy", s, list(mine), str(m), d, resume)],
-                                   f"seed {s}: DAgger {r} train", "DAgger train", *next(plan))))
-            picked = yield from sel.select(s, m, next(plan)[1])
+        # the demo's chain for this seed: its training, selection and DAgger rounds (each led by this seed's own
+        # policy), one job each on the pool; then the sweep
+        rounds = yield from policy_chain(folder.for_seed(s), d, d.seed + s, files, setup, task, refs, said(s),
+                                         resume=resume, threads=1, after=PLAY_COST, kept=led_by if resume else None)
+        candidates[s] = rounds[-1].selection.candidates
+        picked = rounds[-1].selection.path
         return picked, (yield Step(_play_job, sweep("policy", s, picked), f"seed {s}: play policy", "play",
-                                   *next(plan)))
+                                   PLAY_COST))
 
     def il(s: int) -> Chain:
-        m = out / f"model_il_seed{s}"
-        trained(s, (yield Step(_train_job, [("conventional IL", s, names, str(m), d, resume)],
-                               f"seed {s}: train conventional IL", "train", TRAIN_COST, PLAY_COST)))
-        return m / "best.pt", (yield Step(_play_job, sweep("conventional IL", s, m / "best.pt"),
-                                          f"seed {s}: play conventional IL", "play", PLAY_COST))
+        trained = yield from il_chain(folder.for_seed(s), d, d.seed + s, files, said(s), resume=resume, threads=1,
+                                      after=PLAY_COST)
+        best = trained.out_dir / "best.pt"
+        return best, (yield Step(_play_job, sweep("conventional IL", s, best), f"seed {s}: play conventional IL",
+                                 "play", PLAY_COST))
 
     def copying(s: int) -> Chain:
         return None, (yield Step(_play_job, sweep("motion copying", s, None), f"seed {s}: play motion copying",
@@ -440,7 +333,7 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
            "seeds": cfg.seeds, "methods": cfg.methods, "conditions": [n for n, _, _ in conds],
            "demonstrations": names, "stage_times": times, "job_seconds": dict(pool.work),
            "selection": {str(s): [c.__dict__ | {"rank": list(c.rank())} for c in cs]
-                         for s, cs in sorted(sel.candidates.items())},
+                         for s, cs in sorted(candidates.items())},
            "summary": summary, "runs": runs}
     if cfg.ablate == "force":
         doc["ablation"] = _ablation(cfg, summary, [r for r in played if r.get("ablation") == "force"])

@@ -34,6 +34,7 @@ class Step:
     :param kind: the step's kind, under which its jobs' run times are summed ("train", "play")
     :param cost: estimated seconds of one job on one core (only the order of jobs depends on it)
     :param rest: estimated seconds of the chain's work after this step, on its critical path
+    :param stage: the plan's name for the step ("DAgger 1: train"), under which `bcil demo` times it
     """
 
     fn: Callable[..., Any]
@@ -42,6 +43,7 @@ class Step:
     kind: str
     cost: float = 1.0
     rest: float = 0.0
+    stage: str = ""
 
 
 Chain = Generator[Step, list[Any], Any]

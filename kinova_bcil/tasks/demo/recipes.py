@@ -46,6 +46,12 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
            "24 epochs for each network, DAgger trained anew on all recordings"),
 )}
 ORDER = ("lean", "standard", "paper")  # smallest first: --budget takes the last that fits
+DEFAULT = "standard"  # what `bcil demo` and `bcil evaluate` run without --recipe
+
+
+def default_demo() -> DemoConfig:
+    """The demo's sizes without --recipe: the paper's experiment at the default recipe's epochs."""
+    return RECIPES[DEFAULT].apply(DemoConfig())
 
 
 def recipe(name: str) -> Recipe:

@@ -109,7 +109,11 @@ def _no_range_warnings() -> Iterator[None]:
         yield
 
 
-def record_job(job: RecordJob, emit: Emit) -> list[Any]:
+def quiet(_text: str) -> None:
+    """Progress lines nobody reads (a pool's workers)."""
+
+
+def record_job(job: RecordJob, emit: Emit = quiet) -> list[Any]:
     """Record a share of the demonstrations; one line per finished episode."""
     from kinova_bcil.learning.dataset import fingerprint
     from kinova_bcil.tasks.record import RecordPlan, record_simulated
@@ -131,7 +135,7 @@ def record_job(job: RecordJob, emit: Emit) -> list[Any]:
         )
 
 
-def play_job(job: PlayJob, emit: Emit) -> list[PlayReport]:
+def play_job(job: PlayJob, emit: Emit = quiet) -> list[PlayReport]:
     """Play a share of the runs, each the next episode of job.path; one line per finished run."""
     from kinova_bcil.recording.writer import RecordingFile
 
