@@ -163,3 +163,79 @@ def test_the_recipe_option_picks_the_recipe(fake_demo: list[DemoConfig], tmp_pat
     assert fake_demo[-1].recipe == "paper" and fake_demo[-1].dagger_warm_epochs is None
     res = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path / "s")])
     assert fake_demo[-1].recipe == "standard" and fake_demo[-1].dagger_warm_epochs == 4
+
+
+@pytest.fixture
+def fake_evaluate(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """`bcil evaluate` up to the run: run_evaluate records the config it was given and stops."""
+    import kinova_bcil.tasks.evaluate as ev
+
+    seen: list[Any] = []
+
+    def run(out: Path, cfg: Any, *_a: Any, **_kw: Any) -> Any:
+        seen.append(cfg)
+        raise _Stop
+
+    monkeypatch.setattr(ev, "run_evaluate", run)
+    return seen
+
+
+@pytest.mark.parametrize("recipe", [None, *ORDER])
+def test_evaluate_runs_the_demos_sizes(fake_demo: list[DemoConfig], fake_evaluate: list[Any], tmp_path: Path,
+                                       recipe: str | None) -> None:
+    """Without options and with each --recipe, one evaluation seed is set up as `bcil demo` is: the same chain."""
+    extra = [] if recipe is None else ["--recipe", recipe]
+    CliRunner().invoke(cli, ["demo", "--out", str(tmp_path / "d"), *extra])
+    CliRunner().invoke(cli, ["evaluate", "--out", str(tmp_path / "e"), *extra])
+    assert fake_demo and fake_evaluate
+    assert fake_evaluate[-1].demo == fake_demo[-1]
+    assert fake_demo[-1].recipe == (recipe or "standard")
+    CliRunner().invoke(cli, ["demo", "--quick", "--out", str(tmp_path / "dq")])
+    CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(tmp_path / "eq")])
+    assert fake_evaluate[-1].demo == fake_demo[-1] == DemoConfig.quick()
+
+
+def test_evaluate_refuses_quick_with_a_recipe_in_one_line(fake_evaluate: list[Any], tmp_path: Path) -> None:
+    res = CliRunner().invoke(cli, ["evaluate", "--quick", "--recipe", "lean", "--out", str(tmp_path / "e")])
+    assert res.exit_code != 0 and not fake_evaluate and "--quick is its own small size" in res.output
+    assert "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("name", ORDER)
+def test_the_chains_trainings_are_the_recipes(name: str) -> None:
+    """Each training of the chain (the first, DAgger's, conventional IL's) runs the epochs the recipe names, with its
+    snapshots where selection chooses, and a warm-started DAgger round at its share of the learning rate."""
+    from kinova_bcil.tasks.demo.chain import IL, POLICY, train_settings
+
+    r, cfg = RECIPES[name], RECIPES[name].apply(DemoConfig())
+    first, dagger, il = (train_settings(cfg, POLICY, 7, 0), train_settings(cfg, POLICY, 7, 1),
+                         train_settings(cfg, IL, 7))
+    assert (first.max_epochs, first.snapshot_epochs, first.seed) == (r.epochs, list(r.select_epochs), 7)
+    assert (il.max_epochs, il.snapshot_epochs, il.seed) == (r.il_epochs, [], 7)
+    assert dagger.max_epochs == (r.dagger_warm_epochs or r.epochs)
+    assert dagger.snapshot_epochs == list(r.dagger_select_epochs or r.select_epochs)
+    assert dagger.lr == pytest.approx(cfg.train.lr * (cfg.dagger_warm_lr if r.dagger_warm_epochs else 1.0))
+
+
+def test_run_here_takes_a_step_of_each_chain_in_turn() -> None:
+    """The demo's order: the policy's training, conventional IL's, then the policy's selection and the rest; each
+    chain resumed with its own step's results."""
+    from kinova_bcil.tasks.demo.chain import run_here
+    from kinova_bcil.tasks.schedule import Chain, Step
+
+    ran: list[str] = []
+
+    def chain(name: str, n: int) -> Chain:
+        total = 0
+        for k in range(n):
+            (got,) = yield Step(len, [(f"{name}{k}",)], f"{name} {k}", name)
+            total += got
+        return name, total
+
+    def execute(step: Step) -> list[Any]:
+        ran.append(step.what)
+        return [step.fn(*job) for job in step.jobs]
+
+    done = run_here({"policy": chain("policy", 3), "il": chain("il", 1)}, execute)
+    assert ran == ["policy 0", "il 0", "policy 1", "policy 2"]
+    assert done == {"policy": ("policy", 21), "il": ("il", 3)}

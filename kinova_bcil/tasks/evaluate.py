@@ -1,16 +1,16 @@
 """`bcil evaluate`: statistics over training seeds, not one draw.
 
-On one set of demonstrations it trains K seeds of the policy and of the conventional-IL baseline, chooses each
-policy's checkpoint by the demo's closed-loop selection runs, then plays every method and seed at a sweep of mop
-lengths and at length changes both ways; motion copying replays, per "seed", another demonstration made at a
-different length. Every training and every run is a job, run on a standard process pool (concurrent.futures) or,
-with `ray_address`, on a Ray cluster; the jobs that depend on each other (a seed's training, its selection, its
-DAgger rounds, its runs) form a chain, and the chains run side by side (`tasks.schedule`). The result:
-evaluate.json (every run's figures, as the demo's metrics.json), evaluate.md (per condition and method, the success
-rate with its 95% Wilson interval and each metric's mean and range over seeds) and a figure of success against mop
-length. With `ablate="force"` each trained network (the policy and conventional IL, both of which take the slave's
-torques as inputs) plays every condition again with those inputs held at their training mean, and the report sets
-the drop beside the full runs.
+On one set of demonstrations it runs the demo's chain (`tasks.demo.chain`: training, selection and DAgger rounds, as
+the recipe sets them) for K seeds of the policy and of the conventional-IL baseline, so that seed 0 is the model
+`bcil demo` trains, then plays every method and seed at a sweep of mop lengths and at length changes both ways;
+motion copying replays, per "seed", another demonstration made at a different length. Every training and every run
+is a job, run on a standard process pool (concurrent.futures) or, with `ray_address`, on a Ray cluster; the jobs
+that depend on each other (a seed's training, its selection, its DAgger rounds, its runs) form a chain, and the
+chains run side by side (`tasks.schedule`). The result: evaluate.json (every run's figures, as the demo's
+metrics.json), evaluate.md (per condition and method, the success rate with its 95% Wilson interval and each
+metric's mean and range over seeds) and a figure of success against mop length. With `ablate="force"` each trained
+network (the policy and conventional IL, both of which take the slave's torques as inputs) plays every condition
+again with those inputs held at their training mean, and the report sets the drop beside the full runs.
 """
 
 from __future__ import annotations
