@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
 from collections.abc import Callable, Generator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -280,7 +279,6 @@ class Selection:
     selected: str = "best.pt"  # "epoch 12", or best.pt without a choice to make
     candidates: list[Candidate] = field(default_factory=list)
     runs: list[tuple[int, PlayReport]] = field(default_factory=list)  # (epoch, run)
-    seconds: float = 0.0
 
 
 def choose(model_dir: Path, candidates: Sequence[Candidate]) -> tuple[Path, Candidate]:
@@ -309,7 +307,6 @@ def select(model_dir: Path, epochs: Sequence[int], cfg: DemoConfig, setup: Contr
     if len(cands) < 2 or not plan:
         return Selection(model_dir / "best.pt")
     emit(f"      select: epochs {[e for e, _ in cands]} by closed-loop runs at {', '.join(n for n, _, _ in plan)}")
-    t0 = time.perf_counter()
     runs = [PlayRun(f"select epoch {e} at {name}", "policy", L, change, checkpoint=p, condition=name, epoch=e)
             for e, p in cands for name, L, change in plan]
     got: list[PlayReport] = yield Step(play_one, [(r, setup, seed, task) for r in runs],
@@ -321,7 +318,7 @@ def select(model_dir: Path, epochs: Sequence[int], cfg: DemoConfig, setup: Contr
         sel.runs += [(e, p) for p in mine]
         sel.candidates.append(Candidate.of(e, [run_entry(p, "selection", seed, task, refs) for p in mine]))
     sel.path, best = choose(model_dir, sel.candidates)
-    sel.selected, sel.seconds = f"epoch {best.epoch}", time.perf_counter() - t0
+    sel.selected = f"epoch {best.epoch}"
     emit(f"      selected epoch {best.epoch}: {best.met} of {len(plan)} runs meet the play condition, "
          f"{best.strokes_mean:.1f} strokes and the pad on the desk {100 * best.contact_mean:.1f}% of stroke time on "
          f"average, {best.excess} excess-force events")
