@@ -298,14 +298,14 @@ def _evaluate(out: Path, cfg: EvaluateConfig, demos: Path | None, pool: Pool, em
         # the demo's chain for this seed: its training, selection and DAgger rounds (each led by this seed's own
         # policy), one job each on the pool; then the sweep
         rounds = yield from policy_chain(folder.for_seed(s), d, d.seed + s, files, setup, task, refs, said(s),
-                                         resume=resume, threads=1, after=PLAY_COST, kept=led_by if resume else None)
+                                         resume=resume, after=PLAY_COST, kept=led_by if resume else None)
         candidates[s] = rounds[-1].selection.candidates
         picked = rounds[-1].selection.path
         return picked, (yield Step(_play_job, sweep("policy", s, picked), f"seed {s}: play policy", "play",
                                    PLAY_COST))
 
     def il(s: int) -> Chain:
-        trained = yield from il_chain(folder.for_seed(s), d, d.seed + s, files, said(s), resume=resume, threads=1,
+        trained = yield from il_chain(folder.for_seed(s), d, d.seed + s, files, said(s), resume=resume,
                                       after=PLAY_COST)
         best = trained.out_dir / "best.pt"
         return best, (yield Step(_play_job, sweep("conventional IL", s, best), f"seed {s}: play conventional IL",

@@ -203,7 +203,6 @@ class Training:
     round: int = 0  # 0: the first training; r: DAgger round r's
     init: Path | None = None  # a warm start: the checkpoint whose weights and normalisers to start from
     resume: bool = False  # keep or continue a training already in out_dir (`reuse`)
-    threads: int | None = None  # CPU threads (None: torch's default)
 
 
 @dataclass(frozen=True)
@@ -227,7 +226,8 @@ def reuse(ck: Any, data_fingerprint: str, demo: DemoConfig, tcfg: TrainConfig) -
     training of the same data and settings, "continue" an interrupted one, "retrain" one of other data or settings.
 
     The settings are the model, the data preparation and the training's (all but device and CPU threads, which
-    change the speed, not the model); code changes between the two runs are not seen.
+    change the speed and the last bits of the float sums, not what is learnt); code changes between the two runs are
+    not seen.
     """
     def same_train(a: TrainConfig) -> bool:
         return bool(a.model_dump(exclude={"device", "threads"}) == tcfg.model_dump(exclude={"device", "threads"}))
@@ -239,15 +239,14 @@ def reuse(ck: Any, data_fingerprint: str, demo: DemoConfig, tcfg: TrainConfig) -
 
 
 def train_job(t: Training, cfg: DemoConfig, emit: Emit = quiet) -> Trained:
-    """Train one network as the chain does (`train_settings`); the trainer's lines go to emit."""
-    import torch
+    """Train one network as the chain does (`train_settings`); the trainer's lines go to emit.
 
+    Its CPU threads are cfg.train.threads (None: torch's default, as `bcil demo` trains) wherever it runs: the
+    thread count changes the float sums, so a pool's training is the demo's to the bit only at the same count."""
     from kinova_bcil.learning.dataset import fingerprint, load_episodes
     from kinova_bcil.learning.trainer import load_checkpoint, train
     from kinova_bcil.tasks.baselines import slave_only
 
-    if t.threads is not None:
-        torch.set_num_threads(t.threads)
     tcfg = train_settings(cfg, t.method, t.seed, t.round)
     fp, last = fingerprint(t.files), t.out_dir / "last.pt"
     what = reuse(load_checkpoint(last), fp, cfg, tcfg) if t.resume and last.is_file() else ""
@@ -350,7 +349,7 @@ def policy_costs(cfg: DemoConfig) -> list[float]:
 
 def policy_chain(folder: DemoFolder, cfg: DemoConfig, seed: int, demos: Sequence[Path], setup: ControlSetup,
                  task: TaskSpec, refs: Mapping[str, Reference], emit: Emit, *, resume: bool = False,
-                 threads: int | None = None, after: float = 0.0, kept: Callable[..., bool] | None = None,
+                 after: float = 0.0, kept: Callable[..., bool] | None = None,
                  ) -> Generator[Step, list[Any], list[Round]]:
     """Train the policy, select its checkpoint, then cfg.dagger_rounds rounds of DAgger: the selected policy leads
     its share of the slave in new recordings, the network trains on every recording so far (anew, or warm-started
@@ -371,7 +370,7 @@ def policy_chain(folder: DemoFolder, cfg: DemoConfig, seed: int, demos: Sequence
     names = [str(f) for f in demos]
     m = folder.model(0)
     c, rest = cost()
-    (trained,) = yield Step(train_job, [(Training(POLICY, seed, names, m, resume=resume, threads=threads), cfg)],
+    (trained,) = yield Step(train_job, [(Training(POLICY, seed, names, m, resume=resume), cfg)],
                             f"{m.name}: train policy", "train", c, rest, stage="train")
     _reused(trained, emit)
     sel = yield from select(m, cfg.select_epochs, cfg, setup, seed, task, refs, emit, cost()[1])
@@ -405,8 +404,7 @@ def policy_chain(folder: DemoFolder, cfg: DemoConfig, seed: int, demos: Sequence
             emit(f"      DAgger {r}: warm start from {leader.path.parent.name}/{leader.path.name}, "
                  f"{cfg.dagger_warm_epochs} epochs at {cfg.dagger_warm_lr:g} x the learning rate")
         c, rest = cost()
-        (trained,) = yield Step(train_job, [(Training(POLICY, seed, [str(f) for f in files], m, r, init, resume,
-                                                      threads), cfg)],
+        (trained,) = yield Step(train_job, [(Training(POLICY, seed, [str(f) for f in files], m, r, init, resume), cfg)],
                                 f"{m.name}: DAgger {r} train", "DAgger train", c, rest, stage=f"DAgger {r}: train")
         _reused(trained, emit)
         dagger = {"round": r, "episodes": len(dl), "share": cfg.dagger_share,
@@ -423,13 +421,12 @@ def policy_chain(folder: DemoFolder, cfg: DemoConfig, seed: int, demos: Sequence
 
 
 def il_chain(folder: DemoFolder, cfg: DemoConfig, seed: int, demos: Sequence[Path], emit: Emit, *,
-             resume: bool = False, threads: int | None = None, after: float = 0.0
+             resume: bool = False, after: float = 0.0
              ) -> Generator[Step, list[Any], Trained]:
     """Conventional imitation learning: the same network on the slave's responses alone; best.pt plays."""
     emit("      conventional imitation learning: the same network on the slave's responses alone")
     m = folder.il_model
-    (trained,) = yield Step(train_job, [(Training(IL, seed, [str(f) for f in demos], m, resume=resume,
-                                                  threads=threads), cfg)],
+    (trained,) = yield Step(train_job, [(Training(IL, seed, [str(f) for f in demos], m, resume=resume), cfg)],
                             f"{m.name}: train conventional IL", "train", TRAIN_COST, after,
                             stage="train conventional IL")
     _reused(trained, emit)
