@@ -16,10 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("scripts", "examples")
 # (file, line's name) -> why it is there today; an entry no longer matching a use fails too (the list cannot go stale)
-KNOWN: dict[tuple[str, str], str] = {
-    ("scripts/longer_runs.py", "_conditions"):
-        "the evaluation's conditions; the demo/evaluate chain's rewrite decides this study's fate (issue 32)",
-}
+KNOWN: dict[tuple[str, str], str] = {}
 
 
 def _private(name: str) -> bool:
