@@ -111,7 +111,7 @@ def test_record_then_replay_on_rigs(tmp_path: Path) -> None:
 
 def test_only_the_rig_builds_the_world_and_only_the_world_touches_the_registry() -> None:
     """Read from the source (nothing imported): in the package, `build_world` is called from tasks/rig.py alone,
-    and the simulator's registry is imported above drivers/ by the world itself, the demo's identify stage and
+    and the simulator's registry is imported above drivers/ by the world itself, the demo chain's identify stage and
     the one command test_layering lists (`bcil identify`), never by the CLI's run commands or the other tasks."""
     import ast
 
@@ -128,4 +128,4 @@ def test_only_the_rig_builds_the_world_and_only_the_world_touches_the_registry()
                 registry_users.add(rel)
     assert builds == {"tasks/rig.py"}
     above = {r for r in registry_users if not r.startswith("drivers/")}
-    assert above == {"tasks/mopping.py", "tasks/demo/pipeline.py", "cli/identify_cmd.py"}
+    assert above == {"tasks/mopping.py", "tasks/demo/chain.py", "cli/identify_cmd.py"}
