@@ -76,6 +76,8 @@ def test_the_default_spec_holds_the_owners_decisions() -> None:
     quick = load_task(quick=True)
     assert quick.version == "2-quick" and quick.demonstration_duration == 13.0
     assert s.source.endswith("task_mopping.yaml") and quick.source.endswith("task_mopping_quick.yaml")
+    # reports name the package's own spec by its place in the project, not by this machine's path
+    assert s.header()["file"] == "data/task_mopping.yaml" and s.title().endswith(", data/task_mopping.yaml)")
 
 
 def _write(tmp: Path, name: str, edit: dict[str, object] | None = None, drop: str | None = None) -> Path:

@@ -222,7 +222,9 @@ def shipped_references(task: TaskSpec, path: Path) -> dict[str, Reference]:
                                          f"({stored}, not {task.fingerprint()})")
     out = {}
     for name, d in shipped.references_of(path).items():
-        d = {k: (float("nan") if v is None else tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        # JSON null is a NaN figure, but a null fallback_contact means the demonstrations were read: it stays None
+        d = {k: (v if k == "fallback_contact" else float("nan") if v is None else tuple(v) if isinstance(v, list)
+                 else v) for k, v in d.items()}
         out[name] = Reference(**d)
     return out
 

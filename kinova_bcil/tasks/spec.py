@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field, PrivateAttr, model_validator
 
-from kinova_bcil.config import Model, default_path, load_yaml
+from kinova_bcil.config import DATA_DIR, Model, default_path, load_yaml
 from kinova_bcil.tasks.metrics import (
     PlayCondition,
     StrokeMetrics,
@@ -144,6 +144,16 @@ class TaskSpec(Profile):
         """The file the spec was read from ("" when built in code)."""
         return self._source
 
+    @property
+    def shown(self) -> str:
+        """The file as reports name it: the package's own specs as data/NAME, so no report holds a machine's path;
+        a user's file as they gave it."""
+        p = Path(self._source)
+        try:
+            return p.resolve().relative_to(DATA_DIR.parent.resolve()).as_posix() if self._source else ""
+        except ValueError:
+            return self._source
+
     def profile(self, name: str) -> Profile:
         """"pass" (the spec itself) or "strict"."""
         if name not in PROFILES:
@@ -157,12 +167,12 @@ class TaskSpec(Profile):
 
     def header(self) -> dict[str, Any]:
         """The spec as reports embed it: version, fingerprint, file and every value."""
-        return {"version": self.version, "fingerprint": self.fingerprint(), "file": self.source,
+        return {"version": self.version, "fingerprint": self.fingerprint(), "file": self.shown,
                 "spec": self.model_dump(mode="json")}
 
     def title(self) -> str:
         """One line naming the spec: task, version, short fingerprint and file."""
-        where = f", {self.source}" if self.source else ""
+        where = f", {self.shown}" if self.source else ""
         return f"task spec {self.task} version {self.version} ({self.fingerprint()[:12]}{where})"
 
     def strokes_of(self, name: str, time: Arr, pad_force: Arr, pad_xy: Arr) -> tuple[StrokeMetrics, int]:

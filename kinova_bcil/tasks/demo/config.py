@@ -74,7 +74,8 @@ class DemoConfig(BaseModel):
         default=1, ge=0, le=5,
         description="rounds of DAgger after the first training: each records dagger_episodes demonstrations in "
         "which the selected policy leads dagger_share of the slave's reference while the operator keeps the master "
-        "(tasks.cycles.SharedCycle), then trains anew on every recording so far and selects again. The "
+        "(tasks.cycles.SharedCycle), then trains on every recording so far (anew, or warm-started: "
+        "dagger_warm_epochs) and selects again. The "
         "demonstrations alone never show a slave that lags at the turns; these show the operator's answer to it "
         "(figures: docs/demo.md, DAgger) (1)",
     )

@@ -114,8 +114,10 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
                   f"After the first training, {len(res.dagger)} round(s) of DAgger (Ross et al. 2011): the operator "
                   "demonstrates again while the selected policy leads a share of the slave's reference (the slave's "
                   "law follows (1 - share) master + share prediction), so the recordings hold the states the policy "
-                  "reaches and the operator's answer to them; then the network trains anew on every recording so "
-                  "far, and its checkpoint is selected again. The figures above and below are the last round's.",
+                  "reaches and the operator's answer to them; then the network trains on every recording so far, "
+                  + (f"warm-started from the policy that led for {cfg.dagger_warm_epochs} epochs at "
+                     f"{cfg.dagger_warm_lr:g} x the learning rate" if cfg.dagger_warm_epochs else "anew")
+                  + ", and its checkpoint is selected again. The figures above and below are the last round's.",
                   "", "| round | demonstrations | policy's share | led by | pad on desk (% of run) | "
                   "max RMS theta_m - theta_s (mrad) |", "| --- | --- | --- | --- | --- | --- |"]
         lines += [f"| {d['round']} | {d['episodes']} | {d['share']:.2f} | {Path(d['guide']).parent.name} "
