@@ -44,7 +44,7 @@ def main() -> int:
         return 2
     ck = load_checkpoint(source)
     demos = sorted(Path(p) for p in glob.glob(str(a.report / "demos*.h5")))
-    refs = file_references(task, demos, "the demonstrations of the demo run it was trained in")
+    refs = file_references(task, demos, "the demo run it was trained in")
     plays = [r for r in metrics["runs"] if r["role"] == "play" and r["method"] == "policy"]
     report_md = (a.report / "report.md").read_text()
     recipe = report_md.split("Recipe: **", 1)[1].split("**", 1)[0] if "Recipe: **" in report_md else "?"

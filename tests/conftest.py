@@ -30,6 +30,7 @@ def _fresh_sim_worlds() -> Iterator[None]:
 POLES = {
     "test_pipeline.py::test_demo_quick_writes_a_complete_report": 200,
     "test_evaluate.py::test_evaluate_quick_trains_seeds_plays_every_method_and_summarises": 60,
+    "test_evaluate.py::test_evaluate_with_one_seed_trains_the_demos_model_to_the_bit": 120,
     "test_faults.py::test_one_percent_drops_on_both_arms_for_60_s": 40,
     "test_teleop.py::test_stroke_position_error_follows_the_linear_model_and_force_is_felt": 30,
     "test_teleop.py::test_every_mop_length_is_stable_and_mops": 25,
@@ -57,6 +58,7 @@ POLES = {
     "test_signals.py::test_a_pool_left_on_an_error_ends_its_busy_worker_at_once": 6,
     "test_signals.py::test_workers_end_when_their_parent_is_killed": 6,
     "test_signals.py::test_evaluate_ends_its_recording_worker": 5,
+    "test_shipped.py::test_the_shipped_demo_policy_plays_as_its_report_says": 20,
     "test_bad_inputs.py::test_a_bad_input": 0.2,  # 309 cases in process, most refused at once
 }
 # a module fixture's own build, counted once for its group

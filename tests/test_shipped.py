@@ -71,6 +71,8 @@ def test_a_shipped_name_plays_and_is_judged_by_its_stored_figures(shelf: Path, t
     assert "shipped policy 'tiny': `bcil demo --out report` (recipe standard, seed 7" in out
     assert "480 mm meets, 530 mm misses" in out
     assert "within 25% of 0.123" in out and "hand-made figures of the test" in out  # the stored length
+    # the contact bound is the stored contacts' percentile (0.9, 0.95: 90.5%), not the spec's fallback
+    assert "at least 90.5 (10th percentile of 2 demonstrations)" in out and "fallback" not in out
 
 
 def test_a_shipped_policy_under_another_spec_falls_back_and_says_why(shelf: Path, tmp_path: Path) -> None:
@@ -89,3 +91,29 @@ def test_a_path_of_the_same_name_wins(shelf: Path, tmp_path: Path) -> None:
     Path("tiny").mkdir()  # an empty folder called like the shipped policy: the user's path is what plays
     r = CliRunner().invoke(cli, ["play", "tiny", "--duration", "0.5", "--task", str(QUICK.source)])
     assert r.exit_code != 0 and "shipped policy" not in r.output and "best.pt" in r.output
+
+
+DEMO = shipped.SHIPPED_DIR / "demo"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("label, args", [("480 mm", []), ("530 mm", ["--mop-length", "0.53"])])
+def test_the_shipped_demo_policy_plays_as_its_report_says(tmp_path: Path, label: str, args: list[str]) -> None:
+    """`bcil play demo`, as a new user runs it (a subprocess, the full 74 s run of the task spec): the policy
+    shipped with the package gives its report's verdict, its strokes and their length (the report's runs were
+    played in worker processes, so figures may differ in the last digits)."""
+    import re
+    import subprocess
+    import sys
+
+    prov = shipped.provenance(DEMO)
+    want = next(p for p in prov["plays"] if p["label"] == f"policy {label}")
+    r = subprocess.run([sys.executable, "-m", "kinova_bcil.cli.main", "play", "demo", *args], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    verdict = next(ln for ln in r.stdout.splitlines() if ln.startswith("verdict under the task spec"))
+    assert verdict.split("): ", 1)[1].startswith("meets" if prov["meets"][label] else "misses"), verdict
+    strokes = re.search(r"strokes in [\d.]+-[\d.]+ s\s+(\d+)", r.stdout)
+    length = re.search(r"stroke length mean m\s+([\d.]+)", r.stdout)
+    assert strokes and int(strokes.group(1)) == want["strokes"], r.stdout
+    assert length and float(length.group(1)) == pytest.approx(want["stroke_length_mean"], rel=0.02), r.stdout
