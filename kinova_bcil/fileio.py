@@ -10,6 +10,7 @@ import fnmatch
 import json
 import os
 import re
+import secrets
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -25,24 +26,28 @@ PSEUDO_FILESYSTEMS = frozenset({"proc", "sysfs", "cgroup", "cgroup2", "debugfs",
                                 "selinuxfs", "nsfs", "autofs"})
 
 
-def _umask() -> int:
-    """The process's umask (reading it means setting it: set it straight back)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
 @contextlib.contextmanager
 def atomic_path(target: Path) -> Iterator[Path]:
-    """Yield a temporary path beside `target`; on success it is renamed onto `target`, on failure removed."""
+    """Yield a temporary path beside `target`; on success it is renamed onto `target`, on failure removed.
+
+    The name is chosen before the file is made, so a Ctrl-C or SIGTERM (raised anywhere in the main thread) at any
+    point, even inside the call that creates it, leaves no temporary file behind."""
     target = Path(target)
     directory = target.parent if str(target.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
-    # mkstemp makes the file 0600; the target gets what open() would give it: 0666 less the umask
-    os.fchmod(fd, 0o666 & ~_umask())
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path: Path | None = None
     try:
+        for _ in range(100):
+            tmp_path = directory / f".{target.name}.{secrets.token_hex(4)}.tmp"
+            try:  # O_EXCL: never someone else's file; the mode is 0666 less the umask, as open() gives
+                fd = os.open(tmp_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            except FileExistsError:
+                tmp_path = None
+                continue
+            os.close(fd)
+            break
+        else:
+            raise FileExistsError(errno.EEXIST, "no free temporary name", str(directory))
+        assert tmp_path is not None
         yield tmp_path
         # the data on disk before the name points at it: a crash after the rename never leaves an empty file
         with open(tmp_path, "rb+") as f:
@@ -55,8 +60,9 @@ def atomic_path(target: Path) -> Iterator[Path]:
             finally:
                 os.close(dfd)
     except BaseException:
-        with contextlib.suppress(OSError):
-            tmp_path.unlink()
+        if tmp_path is not None:
+            with contextlib.suppress(OSError):
+                tmp_path.unlink()
         raise
 
 

@@ -459,3 +459,23 @@ def test_atomic_files_honour_the_umask_and_are_fsynced(tmp_path: Path, monkeypat
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "g.yaml").stat().st_mode) == 0o666 & ~mask
     assert calls[:2] == ["fsync", "replace"]
+
+
+@pytest.mark.parametrize("where", ["open", "close"])
+def test_an_interrupt_while_the_temporary_file_is_made_leaves_none(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                    where: str) -> None:
+    """SIGTERM raises in the main thread wherever it lands (seen: `bcil train` stopped in a checkpoint's save left
+    `.best.pt.XXXX.tmp`): an interrupt just after the temporary file exists, inside the call that made it or the
+    next one, leaves neither it nor the target."""
+    import kinova_bcil.fileio as fileio
+    real = getattr(os, where)
+
+    def interrupted(*a: object, **k: object) -> object:
+        real(*a, **k)  # the file is made (or its descriptor closed), then the signal lands
+        monkeypatch.setattr(fileio.os, where, real)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fileio.os, where, interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        fileio.atomic_write_text(tmp_path / "t.yaml", "a: 1\n")
+    assert list(tmp_path.iterdir()) == []
