@@ -141,6 +141,34 @@ def test_cli_end_to_end_writes_a_loadable_calibration(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["cal.yaml"]
 
 
+def test_friction_a_free_fit_puts_below_zero_is_held_at_zero() -> None:
+    """A free least-squares fit can put D or Fc below zero where the run pins it down poorly (seen: D = -0.003 +-
+    0.033 on joint 5 of a 3 s excitation at 10 ms, which the calibration then refused as unexpected); the fit holds
+    such a parameter at 0, refits the rest, and says what the free fit gave. A synthetic joint whose friction
+    pushes the wrong way is the case with a known answer: the free values are the negative truth."""
+    from kinova_bcil.calibration.identify import identify_joint
+
+    T, n = 0.001, 20001
+    t = np.arange(n) * T
+    w = 2 * np.pi * 0.2 * np.array([1, 2, 3, 5, 8, 13])
+    v = (np.cos(np.outer(t, w) + np.arange(6)) * 0.3).sum(axis=1) * np.sin(np.pi * t / t[-1]) ** 2
+    th = 0.3 + np.concatenate([[0.0], np.cumsum((v[1:] + v[:-1]) / 2 * T)])
+    vm = np.r_[v[0], (v[1:] + v[:-1]) / 2]
+    acc = np.r_[0.0, np.diff(v) / T]
+    for D, Fc in ((-0.05, 0.05), (0.05, -0.05), (-0.05, -0.05)):
+        f = identify_joint(th, v, 0.3 * acc + D * vm + Fc * np.sign(vm) + 0.2, T, gravity=np.zeros(n))
+        assert f.D >= 0 and f.Fc >= 0, (D, Fc, f)
+        assert all(getattr(f, k) == 0.0 for k in f.held_at_zero)
+        if D < 0 and Fc < 0:  # both below zero in the free fit, each with its truth
+            assert f.held_at_zero == pytest.approx({"D": D, "Fc": Fc}, rel=0.05)
+        else:  # the negative one first, with its truth; the other may follow (sign(v) and v are correlated)
+            k, x = ("D", D) if D < 0 else ("Fc", Fc)
+            assert f.held_at_zero[k] == pytest.approx(x, rel=0.05)
+        assert abs(f.J / 0.3 - 1) < 0.05, f.J
+    good = identify_joint(th, v, 0.3 * acc + 0.05 * vm + 0.05 * np.sign(vm) + 0.2, T, gravity=np.zeros(n))
+    assert good.held_at_zero == {} and abs(good.D / 0.05 - 1) < 0.01
+
+
 def test_sensor_delay_matches_zero_order_hold_torque() -> None:
     # Synthetic joint whose torque row k balances the motion over [t_{k-1}, t_k] (ZOH), gravity with a steep
     # slope: the default timing recovers D, a torque taken as simultaneous with the state does not.

@@ -83,6 +83,9 @@ class JointFit:
     # Nearly collinear columns: together they absorb the held joints' coupling, one alone is not M_ij.
     coupling: dict[int, float] = field(default_factory=dict)
     coupling_stderr: dict[int, float] = field(default_factory=dict)
+    # Friction parameters the free fit put below zero (no physical friction is negative), held at 0 with the rest
+    # refitted: parameter -> the free fit's value. Their standard errors stay the free fit's.
+    held_at_zero: dict[str, float] = field(default_factory=dict)
 
     def values(self) -> dict[str, float]:
         return {p: float(getattr(self, p)) for p in PARAMS}
@@ -237,13 +240,16 @@ def identify_joint(
         )
     y = filt[keep, 3]
 
-    def solve(cols: list[Array]) -> tuple[Array, Array, Array, Array]:
+    def solve(cols: list[Array], fixed: Sequence[int] = ()) -> tuple[Array, Array, Array, Array]:
+        """Least squares over the columns; those in `fixed` are held at 0."""
         A = np.column_stack([acc, filt[:, :3], *cols])[keep]
         scale = np.sqrt((A**2).mean(axis=0))
         if np.any(scale == 0):
             raise IdentificationError(f"joint {joint}: a regressor is identically zero; the run was not exciting")
         As = A / scale
-        xs, *_ = np.linalg.lstsq(As, y, rcond=None)
+        free = [k for k in range(A.shape[1]) if k not in fixed]
+        xs = np.zeros(A.shape[1])
+        xs[free], *_ = np.linalg.lstsq(As[:, free], y, rcond=None)
         return A, As, scale, xs / scale
 
     if held_inertia is not None and moved:
@@ -262,6 +268,13 @@ def identify_joint(
         moved = [moved[q] for q in sel]
         acc_held = [acc_held[q] for q in sel]
     A, As, scale, x = solve(acc_held)
+    # D and Fc (columns 1, 2) are not negative for any joint; a free fit puts one there when the run pins it down
+    # poorly (a short excitation at a 10 ms period: D = 0.04 +- 0.04 on joint 5), and the physical fit is then the
+    # constrained one: the parameter at 0, the others refitted without it.
+    negative: dict[str, float] = {}
+    while new := {PARAMS[k]: float(x[k]) for k in (1, 2) if x[k] < 0 and PARAMS[k] not in negative}:
+        negative.update(new)  # at most twice: holding one can push the other below zero (sign(v) ~ v)
+        A, As, scale, x = solve(acc_held, fixed=[PARAMS.index(p) for p in negative])
     res = y - A @ x
     m, p = A.shape
     rss = float(res @ res)
@@ -287,4 +300,5 @@ def identify_joint(
         residual=res,
         coupling={held[c]: float(x[len(PARAMS) + q]) for q, c in enumerate(moved)},
         coupling_stderr={held[c]: float(se[len(PARAMS) + q]) for q, c in enumerate(moved)},
+        held_at_zero=negative,
     )

@@ -208,6 +208,12 @@ def identify(interface: str, channel: str, bitrate: int, fd: bool, joints: str, 
     if rows:
         click.echo(table(["joint", "J kg m^2", "J nominal", "D Nm s/rad", "Fc Nm", "R^2", "rms Nm", "samples"],
                          rows))
+    names = {"D": ("viscous friction", "Nm s/rad"), "Fc": ("Coulomb friction", "Nm")}
+    for f in fits:
+        for p, free in f.held_at_zero.items():
+            what, unit = names[p]
+            click.echo(f"warning: joint {f.joint}: {what} fitted below zero ({free:.3g} ± {f.stderr[p]:.2g} {unit}), "
+                       f"held at 0 and the rest refitted; a longer --duration pins it down", err=True)
     held_text = "bare hand" if tool == "none" else f"mop {mop_length:g} m"
     click.echo(f"gravity: {len(gravity.values)} base parameters over {gravity.n_poses} static poses ({held_text}), "
                f"residual {gravity.residual_rms:.4f} Nm rms, condition number {gravity.cond:.3g}")
