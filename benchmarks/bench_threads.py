@@ -57,19 +57,30 @@ def run(policy: str | None, threads: int, steps: int, timeout: float) -> tuple[l
     env.pop("OMP_WAIT_POLICY", None)
     if policy is not None:
         env["OMP_WAIT_POLICY"] = policy
-    proc = subprocess.Popen([sys.executable, "-c", STEP, str(threads), str(steps)], env=env, stdout=subprocess.PIPE,
-                            text=True)
-    times: list[float] = []
+    proc = subprocess.Popen([sys.executable, "-c", STEP, str(threads), str(steps)], env=env, stdout=subprocess.PIPE)
     t_end = time.monotonic() + timeout
+    chunks: list[bytes] = []
+
+    def drain(fd: int) -> None:
+        # the raw descriptor: a non-blocking text stream fails inside its decoder when no data are there
+        while True:
+            try:
+                b = os.read(fd, 65536)
+            except BlockingIOError:
+                return
+            if not b:
+                return
+            chunks.append(b)
+
     try:
         assert proc.stdout is not None
-        os.set_blocking(proc.stdout.fileno(), False)
-        buf = ""
+        fd = proc.stdout.fileno()
+        os.set_blocking(fd, False)
         while proc.poll() is None and time.monotonic() < t_end:
             time.sleep(0.05)
-            buf += proc.stdout.read() or ""
-        buf += proc.stdout.read() or ""
-        times = [float(s) for s in buf.split()]
+            drain(fd)
+        drain(fd)
+        times = [float(s) for s in b"".join(chunks).decode().split()]
         return times, len(times) >= steps
     finally:
         if proc.poll() is None:
