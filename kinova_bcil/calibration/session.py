@@ -214,18 +214,10 @@ def run_excitation(
         recordings: list[Recording] = []
         for plan in plans:
             cycle = ExcitationCycle(plan, arm, progress)
-            # stop() leaves the idle-mode replies it did not wait for in the queue; enable() would take them
-            # for its own confirmation and fail, so they are drained first.
-            if isinstance(driver, KinovaGen2):
-                driver.transport.drain()
-            driver.enable("velocity")
-            t0 = time.perf_counter()
-            result = Runner(arms, cycle, loop, realtime=realtime).run(max_cycles=plan.n)
-            if not result.completed:
-                raise SafetyError(f"joint {plan.joint}: excitation ended early ({result.reason})")
+            result, wall = _run_cycle(driver, arms, cycle, plan.n, loop, realtime, f"joint {plan.joint}: excitation")
             rec = cycle.recording(loop.control_period)
             rec.missed = result.missed
-            rec.wall = time.perf_counter() - t0
+            rec.wall = wall
             recordings.append(rec)
             if progress is not None:
                 progress(plan.joint, plan.n, plan.n)
@@ -236,23 +228,32 @@ def run_excitation(
     return SessionResult(theta0, plans, recordings, time.perf_counter() - wall0, static=static)
 
 
-def _visit_poses(driver: Any, arms: list[Any], plan: PosePlan, arm: ArmConfig, loop: LoopConfig, realtime: bool,
-                 progress: Progress | None) -> StaticReadings:
-    """One Runner run through the pose plan; SafetyError if it ends early."""
+def _run_cycle(driver: Any, arms: list[Any], cycle: Any, n: int, loop: LoopConfig, realtime: bool,
+               what: str) -> tuple[Any, float]:
+    """One Runner run of `n` cycles in velocity mode: its result and wall time (s); SafetyError if it ends early."""
     import time
 
-    cycle = PoseCycle(plan, arm, progress)
+    # stop() leaves the idle-mode replies it did not wait for in the queue; enable() would take them for its own
+    # confirmation and fail, so they are drained first.
     if isinstance(driver, KinovaGen2):
         driver.transport.drain()
     driver.enable("velocity")
     t0 = time.perf_counter()
-    result = Runner(arms, cycle, loop, realtime=realtime).run(max_cycles=plan.n)
+    result = Runner(arms, cycle, loop, realtime=realtime).run(max_cycles=n)
     if not result.completed:
-        raise SafetyError(f"gravity poses: the run ended early ({result.reason})")
+        raise SafetyError(f"{what} ended early ({result.reason})")
+    return result, time.perf_counter() - t0
+
+
+def _visit_poses(driver: Any, arms: list[Any], plan: PosePlan, arm: ArmConfig, loop: LoopConfig, realtime: bool,
+                 progress: Progress | None) -> StaticReadings:
+    """One Runner run through the pose plan; SafetyError if it ends early."""
+    cycle = PoseCycle(plan, arm, progress)
+    _, wall = _run_cycle(driver, arms, cycle, plan.n, loop, realtime, "gravity poses: the run")
     if progress is not None:
         progress(-1, plan.n, plan.n)
     out = cycle.readings()
-    out.wall = time.perf_counter() - t0
+    out.wall = wall
     return out
 
 
