@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from typing import Any
 
 # Under pytest-xdist every worker is one process per core: torch's own intra-op threads (one per core by default)
 # would oversubscribe the cores, and its spinning threads then slow training tests down 30-fold on a loaded
@@ -21,6 +22,25 @@ def _fresh_sim_worlds() -> Iterator[None]:
     registry.clear()
     yield
     registry.clear()
+
+
+# ---- the fake Kinova SDK (built from its C source, cheaply): one build for each module that uses it --------------
+@pytest.fixture(scope="module")
+def fake_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
+    from kinova_bcil.drivers.kinova_sdk.fake import build
+
+    return str(build(tmp_path_factory.mktemp("fake-kinova")))
+
+
+@pytest.fixture
+def fk(fake_dir: str) -> Iterator[Any]:
+    """The fake SDK, reset after each test; a test fails if its backend raised into C."""
+    from kinova_bcil.drivers.kinova_sdk.fake import fake_sdk
+
+    f = fake_sdk(fake_dir)
+    yield f
+    assert not f.errors, f.errors  # the backend never raised into C
+    f.reset()
 
 
 # ---- scheduling on the cores: long poles first, a module's expensive fixture built once --------------------------

@@ -27,7 +27,7 @@ SCALE = [1.0, 1.0, 1.1, 1.0, 1.0, 1.1]
 CH = "gravity-test"
 
 
-def _rne_gravity(cfg: SimConfig, theta: np.ndarray) -> np.ndarray:
+def rne_gravity(cfg: SimConfig, theta: np.ndarray) -> np.ndarray:
     """MuJoCo's gravity torque of the simulator's own model (the truth) at each pose (n, 6)."""
     m, _ = build_model(cfg)
     d = mujoco.MjData(m)
@@ -46,7 +46,7 @@ def _rne_gravity(cfg: SimConfig, theta: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("tool", ["none", "mop"])
 def test_regressor_times_nominal_params_is_mujocos_gravity(tool: str) -> None:
     theta = np.random.default_rng(3).uniform(-np.pi, np.pi, (40, 6))
-    truth = _rne_gravity(SimConfig(tool=tool, mop_length=0.52), theta)
+    truth = rne_gravity(SimConfig(tool=tool, mop_length=0.52), theta)
     pi = nominal_mass_params()
     if tool == "mop":
         pi = with_tool(pi, *mop_load(0.52))
@@ -85,7 +85,7 @@ def test_old_calibration_files_load_and_use_the_nominal_model(tmp_path: Path) ->
         "excitation: {gravity: {'0': {a_cos_Nm: 0.1, b_sin_Nm: 0.2, c_const_Nm: 0.0}}}\n"
     )
     theta = np.random.default_rng(5).uniform(-np.pi, np.pi, (10, 6))
-    truth = _rne_gravity(SimConfig(tool="none"), theta)
+    truth = rne_gravity(SimConfig(tool="none"), theta)
     for path in (old, DATA_DIR / "calibration_paper.yaml"):
         cal = load_yaml(path, CalibrationConfig)
         assert cal.gravity is None
@@ -109,7 +109,7 @@ def test_bcil_identify_fits_the_gravity_of_a_heavier_arm(tmp_path: Path) -> None
     assert cal.excitation is not None
     read = np.array(cal.excitation["gravity_poses"]["theta_rad"])
     theta = np.random.default_rng(6).uniform(read.min(axis=0), read.max(axis=0), (300, 6))
-    truth = _rne_gravity(SimConfig(tool="none", link_mass_scale=SCALE), theta)
+    truth = rne_gravity(SimConfig(tool="none", link_mass_scale=SCALE), theta)
     rms = {}
     for name, g in (("nominal", ArmGravity()), ("identified", ArmGravity.from_calibration(cal))):
         err = np.array([g(q) for q in theta]) - truth

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pytest
 from click.testing import CliRunner, Result
+from test_gravity import rne_gravity  # the simulator's own gravity torque: the truth
 
 from kinova_bcil.calibration.gravity_base import GravityFitError, fit_static
 from kinova_bcil.calibration.poses import PoseSpec, hand_points, plan_poses
@@ -20,7 +20,6 @@ from kinova_bcil.drivers.kinova_sdk.fake import build, fake_sdk, find_compiler, 
 from kinova_bcil.drivers.model import gravity_basis, gravity_regressor, nominal_mass_params
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.config import SimConfig
-from kinova_bcil.drivers.sim.model import build_model
 
 CH = "gravity-identify"
 ARM = ArmConfig()
@@ -28,22 +27,6 @@ ARM = ArmConfig()
 START = (np.array(ARM.home) + np.array([0.0, -0.2, 0.3, 0.0, 0.0, 0.0])).tolist()
 # a mop the nominal model was not built for: longer, and twice as heavy in handle and pad
 PAYLOAD = {"tool": "mop", "mop_length": 0.62, "mop_mass": 0.25, "pad_mass": 0.10}
-
-
-def _truth(cfg: SimConfig, theta: np.ndarray) -> np.ndarray:
-    """The simulator's own gravity torque (MuJoCo RNE on its model, tool included) at each pose (n, 6)."""
-    m, _ = build_model(cfg)
-    d = mujoco.MjData(m)
-    bias = np.zeros(m.nv)
-    out = []
-    for q in theta:
-        d.qpos[:] = 0.0
-        d.qpos[:6] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_rne(m, d, 0, bias)
-        out.append(bias[:6].copy())
-    return np.asarray(out)
 
 
 def _held_out(theta0: list[float], reach: float, tool_length: float, n: int = 200) -> np.ndarray:
@@ -129,7 +112,7 @@ def test_bcil_identify_recovers_a_payload_the_nominal_model_lacks(tmp_path: Path
     cal = load_yaml(out, CalibrationConfig)
     assert cal.gravity is not None and cal.gravity.kind == "base-parameters" and cal.gravity.tool == "mop"
     theta = _held_out(START, 0.8, 0.62)
-    truth = _truth(cfg, theta)
+    truth = rne_gravity(cfg, theta)
     got, err = _worst_error(ArmGravity.from_calibration(cal, "mop", 0.62), truth, theta)
     nominal, _ = _worst_error(ArmGravity("mop", 0.62), truth, theta)
     # measured: identified 0.6 % worst joint (0.03 Nm), the nominal mop of that length 12 %
@@ -227,7 +210,7 @@ def test_bcil_identify_through_the_fake_kinova_sdk_recovers_the_payload(tmp_path
         fk.reset()
     cal = load_yaml(out, CalibrationConfig)
     theta = _held_out(START, 0.8, 0.62)
-    truth = _truth(cfg, theta)
+    truth = rne_gravity(cfg, theta)
     got, err = _worst_error(ArmGravity.from_calibration(cal, "mop", 0.62), truth, theta)
     nominal, _ = _worst_error(ArmGravity("mop", 0.62), truth, theta)
     assert nominal > 0.10, nominal

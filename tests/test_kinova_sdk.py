@@ -6,14 +6,13 @@ from __future__ import annotations
 import ctypes
 import gc
 import struct
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from kinova_bcil.config import TransportConfig, default_arm, default_loop, paper_calibration, paper_gains
 from kinova_bcil.drivers.kinova_sdk import binding as B
-from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, Fault, build, fake_sdk, find_compiler, sdk_dir_of
+from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, Fault, build, find_compiler, sdk_dir_of
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.config import SimConfig
 from kinova_bcil.errors import SafetyError, TransportError
@@ -25,17 +24,6 @@ from kinova_bcil.types import CycleSample
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler (cc, gcc, clang) to build the fake SDK")
 
 
-@pytest.fixture(scope="module")
-def fake_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
-    return str(build(tmp_path_factory.mktemp("fake-kinova")))
-
-
-@pytest.fixture
-def fk(fake_dir: str) -> Iterator[FakeKinova]:
-    f = fake_sdk(fake_dir)
-    yield f
-    assert not f.errors, f.errors  # the backend never raised into C
-    f.reset()
 
 
 def usb(serial: str, fk: FakeKinova, **kw: object) -> TransportConfig:

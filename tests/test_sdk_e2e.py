@@ -15,7 +15,6 @@ import select
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,7 @@ from click.testing import CliRunner, Result
 from kinova_bcil.cli.main import cli
 from kinova_bcil.config import CalibrationConfig, default_arm, default_path, load_yaml
 from kinova_bcil.drivers.gravity import ArmGravity
-from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, TimedBase, build, fake_sdk, find_compiler, sdk_dir_of
+from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, TimedBase, find_compiler, sdk_dir_of
 from kinova_bcil.drivers.kinova_sdk.fake.timing import gen2
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.arm import SimArm
@@ -49,23 +48,12 @@ IDENTIFY = ["--tool", "mop", "--mop-length", f"{MOP}", "--poses", f"{POSES}", "-
             "--duration", "3", "--quiet"]
 
 
-@pytest.fixture(scope="module")
-def fake_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
-    return str(build(tmp_path_factory.mktemp("fake-kinova-e2e")))
-
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Files one command writes and the next reads (calibration, recordings, model), kept across this module."""
     return tmp_path_factory.mktemp("e2e")
 
-
-@pytest.fixture
-def fk(fake_dir: str) -> Iterator[FakeKinova]:
-    f = fake_sdk(fake_dir)
-    yield f
-    assert not f.errors, f.errors  # the backend never raised into C
-    f.reset()
 
 
 class Peak:

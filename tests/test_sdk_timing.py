@@ -7,14 +7,13 @@ from __future__ import annotations
 import ctypes
 import math
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from kinova_bcil.config import TransportConfig, default_arm, default_loop
 from kinova_bcil.drivers.kinova_sdk import binding as B
-from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, TimedBase, build, fake_sdk, find_compiler, sdk_dir_of
+from kinova_bcil.drivers.kinova_sdk.fake import FakeKinova, TimedBase, find_compiler, sdk_dir_of
 from kinova_bcil.drivers.kinova_sdk.fake.timing import KINOVA_ROS_CALLS_PER_CYCLE, Gen2Timing, Latency, gen2
 from kinova_bcil.drivers.sim import registry
 from kinova_bcil.drivers.sim.config import SimConfig
@@ -24,17 +23,6 @@ pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler (
 FAST = Latency(kind="fixed", minimum=0.0, mean=1e-4, maximum=1e-3)  # calls that barely block: the base's clock alone
 
 
-@pytest.fixture(scope="module")
-def fake_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
-    return str(build(tmp_path_factory.mktemp("fake-kinova-timing")))
-
-
-@pytest.fixture
-def fk(fake_dir: str) -> Iterator[FakeKinova]:
-    f = fake_sdk(fake_dir)
-    yield f
-    assert not f.errors, f.errors
-    f.reset()
 
 
 def _sdk(fk: FakeKinova, timing: Gen2Timing, sim: SimConfig | None = None) -> tuple[B.Sdk, object]:
