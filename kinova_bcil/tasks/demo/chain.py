@@ -1,10 +1,11 @@
 """The experiment as one chain of stages: identify, record, train, select, the DAgger rounds, and what plays.
 
 `bcil demo` runs the chain once (one seed, then its own play stage and report: `pipeline`); `bcil evaluate` runs the
-same chain for every seed on a process pool (`tasks.schedule`). A chain is a generator of `schedule.Step`s: it says
-which jobs to run and is resumed with their results, so whoever runs it (`run_here` in this process and spawned
-workers, or `schedule.Pool`) trains and selects the same model from the same recordings. The jobs are top-level
-functions of picklable arguments, each taking `emit` last for its progress lines.
+same chain for every seed. Both run it on one `schedule.Pool`: the demo a step at a time (`run_here`, its trainings
+in this process to show their progress), the evaluation every seed's chain side by side. A chain is a generator of
+`schedule.Step`s: it says which jobs to run and is resumed with their results, so whoever runs it trains and
+selects the same model from the same recordings. The jobs are top-level functions of picklable arguments, each
+taking `emit` last for its progress lines.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from kinova_bcil.config import CalibrationConfig, TransportConfig, paper_calibration, save_yaml
+from kinova_bcil.errors import BcilError
 from kinova_bcil.fileio import atomic_write_bytes
 from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.demo.analysis import Candidate, run_entry
@@ -31,13 +33,12 @@ from kinova_bcil.tasks.demo.workers import (
     Share,
     deal,
     gather,
-    map_in_processes,
     play_job,
     quiet,
     record_job,
 )
 from kinova_bcil.tasks.operator import OperatorConfig
-from kinova_bcil.tasks.schedule import Chain, Step
+from kinova_bcil.tasks.schedule import Chain, Pool, Step
 from kinova_bcil.tasks.session import ControlSetup
 
 if TYPE_CHECKING:
@@ -435,30 +436,35 @@ def il_chain(folder: DemoFolder, cfg: DemoConfig, seed: int, demos: Sequence[Pat
 
 # ---- running a chain here ---------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class _Batch:
-    """One process's share of a step's jobs."""
-
-    fn: Callable[..., Any]
-    jobs: list[tuple[Any, ...]]
-
-    def items(self) -> int:
-        return len(self.jobs)
+def _items(job: tuple[Any, ...]) -> int:
+    """How many progress lines a job says: one a recorded episode or played run."""
+    first: Any = job[0] if job else None
+    return int(first.items()) if hasattr(first, "items") else 1
 
 
-def _run_batch(batch: _Batch, emit: Emit) -> list[Any]:
-    return [batch.fn(*job, emit=emit) for job in batch.jobs]
-
-
-def run_step(step: Step, workers: int, emit: Emit) -> list[Any]:
+def run_step(step: Step, pool: Pool, emit: Emit) -> list[Any]:
     """A step's jobs with their progress lines: a training in this process (its epochs and progress bar shown), the
-    simulator's jobs dealt round-robin to up to `workers` spawned processes (one line and tick each episode or run)."""
+    simulator's jobs on the pool's processes (a line and a tick each episode or run).
+
+    :raises BcilError: a simulator job raised (the step and the error, in one line) or a worker process died"""
     if step.fn is train_job:
         return [step.fn(*job, emit=emit) for job in step.jobs]
-    shares = deal(len(step.jobs), [None] * min(workers, len(step.jobs)))
-    batches = [_Batch(step.fn, [step.jobs[i] for i in s.indices]) for s in shares]
+    tick, total, done = TICK.get(), sum(_items(j) for j in step.jobs), 0
     what = "episodes" if step.fn is record_job else "runs"
-    return gather(shares, map_in_processes(_run_batch, batches, emit, what))
+
+    def say(line: str) -> None:
+        nonlocal done
+        emit(line)
+        done += 1
+        if tick is not None:
+            tick(what, min(done, total), total)
+
+    try:
+        return pool.map(step.fn, step.jobs, quiet, step.what, step.kind, lines=say)
+    except BcilError as e:  # already one line for a user: the step it stopped goes before it
+        raise BcilError(f"{step.what}: {e}") from None
+    except Exception as e:  # a job's error, in one line with the step it stopped
+        raise BcilError(f"{step.what}: {type(e).__name__}: {e}") from None
 
 
 def run_here(chains: Mapping[Any, Chain], execute: Callable[[Step], list[Any]]) -> dict[Any, Any]:

@@ -23,9 +23,20 @@ from kinova_bcil.tasks.demo.chain import (
 from kinova_bcil.tasks.demo.config import DemoConfig
 from kinova_bcil.tasks.demo.plan import Progress, Rates, describe, measure, plan
 from kinova_bcil.tasks.demo.report import figures, write_report
-from kinova_bcil.tasks.demo.workers import TICK, Emit, PlayRun, Tick, deal, play_shares, record_job, where
+from kinova_bcil.tasks.demo.workers import (
+    TICK,
+    Emit,
+    PlayJob,
+    PlayRun,
+    Tick,
+    deal,
+    gather,
+    play_job,
+    record_job,
+    where,
+)
 from kinova_bcil.tasks.experiment import PlayReport
-from kinova_bcil.tasks.schedule import Chain, Step
+from kinova_bcil.tasks.schedule import Chain, Pool, Step
 from kinova_bcil.tasks.session import ControlSetup
 from kinova_bcil.tasks.spec import TaskSpec, load_task, references
 
@@ -41,12 +52,15 @@ def run_demo(out: Path, cfg: DemoConfig, emit: Emit = print, tick: Tick | None =
     spec.check_demo(cfg.operator.duration, cfg.change_time)
     token = TICK.set(tick)
     try:
-        return _run_demo(out, cfg, emit, spec, rates)
+        # one pool of simulator processes for the whole run: each pays its imports once, not once a stage
+        with Pool(cfg.workers, here=True) as pool:
+            return _run_demo(out, cfg, emit, spec, rates, pool)
     finally:
         TICK.reset(token)
 
 
-def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec, rates: Rates | None) -> DemoResult:
+def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec, rates: Rates | None, pool: Pool
+              ) -> DemoResult:
     out.mkdir(parents=True, exist_ok=True)
     folder = DemoFolder(out)
     res = DemoResult(out, task=task)
@@ -68,7 +82,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec, rates: Rat
 
     def execute(step: Step) -> list[Any]:  # one step of the chain, timed as the plan's stage it is
         t0 = time.perf_counter()
-        got = run_step(step, cfg.workers, emit)
+        got = run_step(step, pool, emit)
         finished(step.stage, t0)
         if res.progress is not None:
             emit(res.progress.eta_line())
@@ -134,7 +148,9 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec, rates: Rat
         if f.exists():
             f.unlink()
     play_deal = deal(len(runs), play_files)
-    played = dict(zip(runs, play_shares(play_deal, runs, setup, cfg.seed, task, emit), strict=True))
+    jobs = [(PlayJob(s.path, [runs[i] for i in s.indices], setup, cfg.seed, task),) for s in play_deal]
+    got = run_step(Step(play_job, jobs, "play", "play", stage="play"), pool, emit)
+    played = dict(zip(runs, gather(play_deal, got), strict=True))
 
     def of(method: str) -> list[PlayReport]:  # one run of `method` per condition, in the order of the conditions
         return [p for r, p in played.items() if r.method == method]

@@ -1,28 +1,22 @@
-"""The demo's simulator work in processes: typed job records, the two job functions, and one order-keeping map.
+"""The demo's simulator work: typed job records, the two job functions, and the deal of items over files.
 
-Lock-step episodes are independent, so a stage's episodes or runs are dealt round-robin to `workers` processes
-(spawned: a fresh simulator registry and no inherited locks; none outlives the demo, `interrupt.WorkerPool`), each
-recording its share into its own file. The map gives the results back in the order of the items, whichever process
-ran them.
+Lock-step episodes are independent, so a stage's episodes or runs are dealt round-robin to `workers` files, each
+recorded by one job on the pool's processes (`schedule.Pool`: spawned, a fresh simulator registry and no inherited
+locks; none outlives the demo). `gather` gives the results back in the order of the items, whichever process ran
+them.
 """
 
 from __future__ import annotations
 
 import contextlib
 import contextvars
-import multiprocessing as mp
-import queue
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol, TypeVar
 
 from kinova_bcil.config import TransportConfig
-from kinova_bcil.errors import BcilError
-from kinova_bcil.interrupt import WorkerPool, start_resource_tracker
 from kinova_bcil.tasks.cycles import ShareSchedule
 from kinova_bcil.tasks.experiment import PlayReport, play_run
 from kinova_bcil.tasks.operator import OperatorConfig
@@ -43,7 +37,6 @@ class Job(Protocol):
         ...
 
 
-J = TypeVar("J", bound=Job)
 R = TypeVar("R")
 
 
@@ -209,64 +202,3 @@ def where(shares: Sequence[Share], item: int) -> tuple[Path, int]:
         if item in share.indices and share.path is not None:
             return share.path, share.indices.index(item)
     raise ValueError(f"item {item} was not recorded")
-
-
-def play_shares(shares: Sequence[Share], runs: Sequence[PlayRun], setup: ControlSetup, seed: int, task: TaskSpec,
-                emit: Emit) -> list[PlayReport]:
-    """Play `runs` under the task spec, dealt over `shares`; the reports in the order of the runs."""
-    jobs = [PlayJob(s.path, [runs[i] for i in s.indices], setup, seed, task) for s in shares]
-    return gather(shares, map_in_processes(play_job, jobs, emit, "runs"))
-
-
-_LOG: Any = None  # a worker process's queue of progress lines to the parent
-
-
-def _init_worker(log: Any) -> None:
-    global _LOG
-    _LOG = log
-
-
-def _in_worker(fn: Callable[[Any, Emit], list[Any]], job: Any) -> list[Any]:
-    return fn(job, _LOG.put)
-
-
-def map_in_processes(fn: Callable[[J, Emit], list[R]], jobs: Sequence[J], emit: Emit, what: str) -> list[list[R]]:
-    """fn(job, emit) for each job, each in its own spawned process (in this one when there is one job); the
-    results in the order of the jobs. Every progress line a worker sends is one finished episode or run (a tick).
-
-    :raises BcilError: a job raised (its first line, naming the worker) or a worker process died.
-    """
-    tick, total, done = TICK.get(), sum(j.items() for j in jobs), 0
-
-    def say(line: str) -> None:
-        nonlocal done
-        emit(line)
-        done += 1
-        if tick is not None:
-            tick(what, done, total)
-
-    if len(jobs) == 1:
-        return [fn(jobs[0], say)]
-    start_resource_tracker()  # before the queue's locks, which need it
-    log = mp.get_context("spawn").Queue()
-    try:
-        # on a failed job, Ctrl-C or SIGTERM the pool ends the other workers at once, their files closed
-        with WorkerPool(len(jobs), _init_worker, (log,)) as ex:
-            futs: list[Future[list[R]]] = [ex.submit(_in_worker, fn, job) for job in jobs]
-            while not all(f.done() for f in futs):
-                with contextlib.suppress(queue.Empty):
-                    say(log.get(timeout=0.2))
-                failed = [w for w, f in enumerate(futs) if f.done() and f.exception() is not None]
-                if failed:
-                    for f in futs:
-                        f.cancel()
-                    e = futs[failed[0]].exception()
-                    if isinstance(e, BrokenProcessPool):
-                        raise BcilError(f"demo worker {failed[0]} died (killed, or out of memory)")
-                    raise BcilError(f"demo worker {failed[0]}: {type(e).__name__}: {e}")
-            with contextlib.suppress(queue.Empty):  # the lines still on their way
-                while done < total:
-                    say(log.get(timeout=5.0))
-            return [f.result() for f in futs]
-    finally:
-        log.close()
