@@ -1,7 +1,11 @@
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 # Under pytest-xdist every worker is one process per core: torch's own intra-op threads (one per core by default)
@@ -43,14 +47,74 @@ def fk(fake_dir: str) -> Iterator[Any]:
     f.reset()
 
 
+# ---- the cores: runs that time their loop never overlap runs that keep both cores busy ---------------------------
+@pytest.fixture(scope="session")
+def cores(tmp_path_factory: pytest.TempPathFactory) -> Callable[[], contextlib.AbstractContextManager[None]]:
+    """`with cores(): ...` holds the machine's cores for a run that needs them: a demo or an evaluation (two busy
+    simulator processes of its own) or a run whose loop timing a test bounds. Under `-n 2` a timed run then shares
+    the machine with one other test's process at most (a loaded machine, not an oversubscribed one). One lock
+    file for all xdist workers."""
+    base = tmp_path_factory.getbasetemp()
+    path = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "cores.lock"
+
+    @contextlib.contextmanager
+    def held() -> Iterator[None]:
+        with open(path, "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    return held
+
+
+# ---- the quick demo and the quick evaluation, each run once for every test that reads them ----------------------
+@dataclass(frozen=True)
+class QuickRun:
+    """A command's output folder and what it printed. Tests read it and never write into it: one that needs to
+    change it works on a copy."""
+
+    out: Path
+    output: str
+
+
+def _quick(tmp_path_factory: pytest.TempPathFactory, cores: Callable[[], Any], name: str,
+           args: list[str]) -> QuickRun:
+    from click.testing import CliRunner
+
+    from kinova_bcil.cli.main import cli
+
+    out = tmp_path_factory.mktemp(name) / name
+    with cores():
+        r = CliRunner().invoke(cli, [*args, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    return QuickRun(out, r.output)
+
+
+@pytest.fixture(scope="session")
+def quick_demo(tmp_path_factory: pytest.TempPathFactory, cores: Callable[[], Any]) -> QuickRun:
+    """`bcil demo --quick`, as a user runs it."""
+    return _quick(tmp_path_factory, cores, "demo", ["demo", "--quick"])
+
+
+@pytest.fixture(scope="session")
+def quick_evaluate(tmp_path_factory: pytest.TempPathFactory, cores: Callable[[], Any]) -> QuickRun:
+    """`bcil evaluate --quick --ablate force`: two seeds, every method and condition, each network again with its
+    torque inputs held."""
+    return _quick(tmp_path_factory, cores, "ev", ["evaluate", "--quick", "--ablate", "force"])
+
+
+SHARED = {"quick_demo", "quick_evaluate"}  # session fixtures: their tests go to one worker, which builds them once
+
+
 # ---- scheduling on the cores: long poles first, a module's expensive fixture built once --------------------------
 # Rough seconds each on an idle 2-core AVX2 machine (from `pytest -n 2 --durations` on 2026-12-22, scaled to idle);
 # only their order matters: under `-n 2` the longest work starts first, so that no pole starts last and runs alone.
 # A nodeid prefix (a parametrized test's every case) -> seconds. Tests not named here count as 1 s.
 POLES = {
-    "test_pipeline.py::test_demo_quick_writes_a_complete_report": 200,
-    "test_evaluate.py::test_evaluate_quick_trains_seeds_plays_every_method_and_summarises": 60,
-    "test_evaluate.py::test_evaluate_with_one_seed_trains_the_demos_model_to_the_bit": 120,
+    "test_pipeline.py::test_demo_quick_writes_a_complete_report": 60,  # beside the quick runs (FIXTURES)
+    "test_evaluate.py::test_evaluate_quick_trains_seeds_plays_every_method_and_summarises": 20,
     "test_faults.py::test_one_percent_drops_on_both_arms_for_60_s": 40,
     "test_teleop.py::test_stroke_position_error_follows_the_linear_model_and_force_is_felt": 30,
     "test_teleop.py::test_every_mop_length_is_stable_and_mops": 25,
@@ -82,7 +146,7 @@ POLES = {
     "test_bad_inputs.py::test_a_bad_input": 0.2,  # 309 cases in process, most refused at once
 }
 # a module fixture's own build, counted once for its group
-FIXTURES = {"test_identify.py": 45, "test_bad_inputs.py": 10}
+FIXTURES = {"test_identify.py": 45, "test_bad_inputs.py": 10, "quick": 150}
 
 
 def _estimate(item: pytest.Item) -> float:
@@ -109,13 +173,17 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
     units: dict[str, list[pytest.Item]] = {}
     for item in items:
         key = item.nodeid
-        if _module_fixture(item):
+        if SHARED & set(getattr(item, "fixturenames", ())):
+            key = "fixture:quick"
+            item.add_marker(pytest.mark.xdist_group(key))
+        elif _module_fixture(item):
             key = "fixture:" + item.nodeid.split("::", 1)[0]
             item.add_marker(pytest.mark.xdist_group(key))
         units.setdefault(key, []).append(item)
 
     def cost(key: str) -> float:
-        own = FIXTURES.get(key.removeprefix("fixture:tests/"), 0.0) if key.startswith("fixture:") else 0.0
+        own = FIXTURES.get(key.removeprefix("fixture:").removeprefix("tests/"), 0.0) if key.startswith("fixture:") \
+            else 0.0
         return own + sum(_estimate(i) for i in units[key])
 
     order = sorted(units, key=lambda k: -cost(k))  # stable: equal costs keep the collection's order

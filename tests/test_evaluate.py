@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -12,12 +14,14 @@ from click.testing import CliRunner
 
 from kinova_bcil.cli.main import cli
 
+if TYPE_CHECKING:
+    from conftest import QuickRun
+
 
 @pytest.mark.slow
-def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path: Path) -> None:
-    out = tmp_path / "ev"
-    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out)])
-    assert r.exit_code == 0, r.output
+def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(quick_evaluate: QuickRun,
+                                                                       tmp_path: Path) -> None:
+    out, output = quick_evaluate.out, quick_evaluate.output
     doc = json.loads((out / "evaluate.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     assert doc["conditions"] == ["500 mm", "480 -> 530 mm", "530 -> 480 mm"] and doc["seeds"] == 2
     runs = doc["runs"]
@@ -53,13 +57,16 @@ def test_evaluate_quick_trains_seeds_plays_every_method_and_summarises(tmp_path:
     assert [[c["epoch"] for c in doc["selection"][s]] for s in ("0", "1")] == [[1, 2], [1, 2]]
     assert (out / "evaluate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = (out / "evaluate.md").read_text()
-    assert sum(ln.startswith(("| 500 mm |", "| 480 -> 530 mm |", "| 530 -> 480 mm |")) for ln in text.splitlines()) == 9
-    assert "meets the condition in" in r.output
+    rows = sum(ln.startswith(("| 500 mm |", "| 480 -> 530 mm |", "| 530 -> 480 mm |")) for ln in text.splitlines())
+    assert rows == 3 * 3 + 3  # a row per method and condition, and the force ablation's row per condition
+    assert "meets the condition in" in output
     # judged by the quick runs' task spec, which the summary and the report embed with its version
     assert doc["task"]["version"] == "2-quick" and doc["condition"]["strict"]["contact"] == 0.9
     assert f"judged by the task spec mopping version 2-quick ({doc['task']['fingerprint'][:12]}" in text
     assert "## Task spec" in text and doc["task"]["fingerprint"] in text
-    _resume_keeps_what_matches(out)
+    again = tmp_path / "again"  # the evaluation is shared: the second one goes into a copy of its folder
+    shutil.copytree(out, again)
+    _resume_keeps_what_matches(again)
 
 
 def _resume_keeps_what_matches(out: Path) -> None:
@@ -73,7 +80,7 @@ def _resume_keeps_what_matches(out: Path) -> None:
 
     before = {p: p.read_bytes() for p in sorted(out.glob("model_*/*.pt"))}
     report = (out / "evaluate.json").read_bytes()
-    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out)])
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--ablate", "force", "--out", str(out)])
     assert r.exit_code != 0 and "Traceback" not in r.output and "--resume keeps" in r.output, r.output
     assert (out / "evaluate.json").read_bytes() == report  # refused before anything was touched
     r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--force"])
@@ -109,7 +116,8 @@ def _resume_keeps_what_matches(out: Path) -> None:
     # one seed again: its trainings, its DAgger recording and so its DAgger training are kept to the byte
     dagger = {p: p.read_bytes() for p in sorted(out.glob("dagger1_seed0_*.h5"))}
     assert len(dagger) == 2
-    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--seeds", "1"])
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--ablate", "force", "--out", str(out), "--resume",
+                                 "--seeds", "1"])
     assert r.exit_code == 0, r.output
     assert "kept the 2 recorded in" in r.output  # its own demonstrations, so the same data
     for name in ("model_seed0", "model_il_seed0", "model_dagger1_seed0"):
@@ -132,21 +140,20 @@ def test_evaluate_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_evaluate_with_one_seed_trains_the_demos_model_to_the_bit(tmp_path: Path) -> None:
-    """`bcil evaluate --seeds 1` runs the demo's chain: seed 0's selected checkpoints are the demo's, tensor for
-    tensor, and so are conventional IL's weights and the recordings they were trained on."""
+def test_evaluate_trains_the_demos_model_to_the_bit(quick_demo: QuickRun, quick_evaluate: QuickRun) -> None:
+    """`bcil evaluate` runs the demo's chain: its seed 0's selected checkpoints are the demo's, tensor for tensor,
+    and so are conventional IL's weights and the recordings they were trained on. Seed 0 is trained as it would
+    be with `--seeds 1`: each seed's chain is its own (its seed, its files, the same CPU threads), whatever runs
+    beside it."""
     import torch
 
     from kinova_bcil.learning.dataset import load_episodes
     from kinova_bcil.learning.trainer import load_checkpoint
 
-    demo, ev = tmp_path / "demo", tmp_path / "ev"
-    r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(demo)])
-    assert r.exit_code == 0, r.output
-    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--seeds", "1", "--out", str(ev)])
-    assert r.exit_code == 0, r.output
+    demo, ev = quick_demo.out, quick_evaluate.out
     for stem in ("demos", "dagger1"):  # the same episodes in the same files: the demo's deal over two processes
-        mine, theirs = sorted(demo.glob(f"{stem}_*.h5")), sorted(ev.glob(f"{stem}*_*.h5"))
+        mine, theirs = sorted(demo.glob(f"{stem}_*.h5")), sorted(ev.glob(f"{stem}*_*.h5" if stem == "demos"
+                                                                          else f"{stem}_seed0_*.h5"))
         assert len(mine) == len(theirs) == 2
         for a, b in zip(load_episodes([str(f) for f in mine]), load_episodes([str(f) for f in theirs]), strict=True):
             assert np.array_equal(a.slave.theta, b.slave.theta) and np.array_equal(a.master.tau, b.master.tau)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
@@ -21,6 +21,9 @@ from kinova_bcil.learning.normalize import MinMaxNormalizer
 from kinova_bcil.learning.policy import Policy, held_torque
 from kinova_bcil.tasks.schedule import Chain, Pool, Step
 from kinova_bcil.tasks.stats import Z95, drop, rate, wilson_interval
+
+if TYPE_CHECKING:
+    from conftest import QuickRun
 
 # ---- the Wilson score interval ----------------------------------------------------------------------------------
 
@@ -195,25 +198,24 @@ def test_the_job_order_alternates_methods_and_seeds() -> None:
 # ---- --ablate force as a user runs it ---------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_evaluate_ablate_force_reports_the_drop_beside_every_method(tmp_path: Path) -> None:
+def test_evaluate_ablate_force_reports_the_drop_beside_every_method(quick_evaluate: QuickRun) -> None:
     from kinova_bcil.learning.dataset import load_episodes, split_episodes
     from kinova_bcil.tasks.evaluate import EvaluateConfig
 
-    out = tmp_path / "ev"
-    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--seeds", "1", "--ablate", "force", "--out", str(out)])
-    assert r.exit_code == 0, r.output
+    out, output = quick_evaluate.out, quick_evaluate.output
     doc = json.loads((out / "evaluate.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     runs, ab = doc["runs"], doc["ablation"]
-    assert len(runs) == 3 * 3 and all("ablation" not in x for x in runs)  # the full runs as without --ablate
+    assert len(runs) == 3 * 2 * 3 and all("ablation" not in x for x in runs)  # the full runs as without --ablate
     assert ab["inputs"] == "force" and ab["methods"] == ["policy", "conventional IL"]
     assert ab["held_at"] == ["training mean"]
     held = ab["runs"]
-    assert sorted((x["method"], x["condition"]) for x in held) == sorted(
-        (m, c) for m in ab["methods"] for c in doc["conditions"])
+    assert sorted((x["method"], x["condition"], x["seed"]) for x in held) == sorted(
+        (m, c, seed) for m in ab["methods"] for c in doc["conditions"] for seed in (0, 1))
     for x in held:
         assert x["ablation"] == "force" and "torque held" in x["label"]
         ck = load_checkpoint(out / x["checkpoint"])  # the same network as the full run's, its inputs held
-        assert x["checkpoint"] == next(y["checkpoint"] for y in runs if y["method"] == x["method"])
+        assert x["checkpoint"] == next(y["checkpoint"] for y in runs if (y["method"], y["seed"]) == (x["method"],
+                                                                                                    x["seed"]))
         assert ck.x_norm.mean is not None and x["held_torque"] == ck.x_norm.mean[12:18].tolist()
     # conventional IL's held torques are the mean of the slave's torques over its training episodes, from the data
     d = EvaluateConfig.quick().demo
@@ -227,12 +229,12 @@ def test_evaluate_ablate_force_reports_the_drop_beside_every_method(tmp_path: Pa
             mine = [x for x in held if x["method"] == m and x["condition"] == name]
             s, full = ab["summary"][m][name], doc["summary"][m][name]
             k = sum(x["meets_condition"] for x in mine)
-            assert (s["met"], s["seeds"]) == (k, 1)
-            assert (s["met_rate_lo"], s["met_rate_hi"]) == pytest.approx(wilson_interval(k, 1))
+            assert (s["met"], s["seeds"]) == (k, 2) and len(mine) == 2
+            assert (s["met_rate_lo"], s["met_rate_hi"]) == pytest.approx(wilson_interval(k, 2))
             assert ab["drop"][m][name]["met_rate"] == pytest.approx(full["met_rate"] - s["met_rate"])
         # holding the torques changed what the network did (the hold reached the play, not only the report)
         pairs = [(x, y) for x in held for y in runs if x["method"] == y["method"] == m
-                 and x["condition"] == y["condition"]]
+                 and (x["condition"], x["seed"]) == (y["condition"], y["seed"])]
         what = ("stroke_length", "stroke_frequency", "force_mean")  # the pad's motion, defined without a stroke too
         assert any([x[k] for k in what] != [y[k] for k in what] for x, y in pairs)
     for m in doc["methods"]:
@@ -243,7 +245,7 @@ def test_evaluate_ablate_force_reports_the_drop_beside_every_method(tmp_path: Pa
     assert table[0].startswith("| condition | policy | policy, torque held | drop (points) |")
     assert [ln.split(" | ")[0] for ln in table[2:]] == [f"| {c}" for c in doc["conditions"]]
     assert "training mean" in text and "95% Wilson" in text
-    assert "policy, torque held" in r.output and "meets the condition in" in r.output
+    assert "policy, torque held" in output and "meets the condition in" in output
 
 
 def test_evaluate_refuses_an_unknown_ablation_in_one_line(tmp_path: Path) -> None:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -25,6 +28,9 @@ from kinova_bcil.tasks.operator import OperatorConfig
 from kinova_bcil.tasks.record import RecordPlan, record_simulated
 from kinova_bcil.tasks.session import ControlSetup
 from kinova_bcil.types import CycleSample
+
+if TYPE_CHECKING:
+    from conftest import QuickRun
 
 
 class Copy:
@@ -128,10 +134,9 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
-    out = tmp_path / "report"
-    r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(out)])
-    assert r.exit_code == 0, r.output
+def test_demo_quick_writes_a_complete_report(quick_demo: QuickRun, cores: Callable[[], Any], tmp_path: Path
+                                             ) -> None:
+    out, output = quick_demo.out, quick_demo.output
     text = (out / "report.md").read_text()
     for section in ("## Stage wall times", "## Identification", "## Demonstrations", "## Training",
                     "## Autonomous mopping", "## The paper's two observations", "## Loop timing", "## Figures"):
@@ -188,7 +193,7 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
         assert e["strict"]["meets_condition"] == (not e["strict"]["misses"]) and "first_stroke_start" in e
     assert all(e["contact_bound"] == doc["condition"]["contact"] for e in plays)
     # the played checkpoint is one of the two snapshots, byte for byte, and the report says which and why
-    assert "## Checkpoint selection" in text and "[4/5] play (selected.pt)" in r.output
+    assert "## Checkpoint selection" in text and "[4/5] play (selected.pt)" in output
     snaps = {e: (out / "model_dagger1" / f"epoch_{e:03d}.pt").read_bytes() for e in (1, 2)}
     chosen = (out / "model_dagger1" / "selected.pt").read_bytes()
     picked = [e for e, b in snaps.items() if b == chosen]
@@ -205,11 +210,17 @@ def test_demo_quick_writes_a_complete_report(tmp_path: Path) -> None:
     err = text.split("theta_m - theta_s, RMS over the stroke phase (mrad):", 1)[1].split("\n\n", 2)[1]
     rows = [ln for ln in err.splitlines() if ln.startswith(("| demonstrations", "| play "))]
     assert len(rows) == 4 and all(len(ln.strip("|").split("|")) == 7 for ln in rows)
-    # a second demo into the same folder replaces its own files, the baseline's model too
-    il_before = (out / "model_il" / "best.pt").stat().st_mtime_ns
-    r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(out)])
+    # a second demo into the same folder (a copy of it: the first is shared) replaces its own files, the
+    # baseline's model too, and makes the same report
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    il_before = (again / "model_il" / "best.pt").stat().st_mtime_ns
+    with cores():
+        r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(again)])
     assert r.exit_code == 0, r.output
-    assert (out / "model_il" / "best.pt").stat().st_mtime_ns != il_before and (out / "report.md").is_file()
+    assert (again / "model_il" / "best.pt").stat().st_mtime_ns != il_before and (again / "report.md").is_file()
+    first, second = (json.loads((d / "metrics.json").read_text())["runs"] for d in (out, again))
+    assert [e["strokes"] for e in first] == [e["strokes"] for e in second]
 
 
 def test_demo_operators_spread_the_reach_gap_and_keep_the_other_draws() -> None:

@@ -15,6 +15,7 @@ import select
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -131,8 +132,9 @@ class Chain:
     """Each command's run once per path, in the order a user runs them; a test asks for the step it checks and
     the steps before it run first (so `-k` picks any one)."""
 
-    def __init__(self, work: Path) -> None:
+    def __init__(self, work: Path, cores: Callable[[], Any]) -> None:
         self.work = work
+        self.cores = cores
         self.done: dict[tuple[str, str], Any] = {}
 
     def identify(self, fk: FakeKinova, path: str) -> tuple[Result, Path, Peak, SimArm]:
@@ -157,9 +159,10 @@ class Chain:
             cal = self.calibration(fk, path)
             arms(fk, path)
             out = self.work / f"rec-{path}.h5"
-            r = CliRunner().invoke(cli, ["record", *slave(fk, path), "--calibration", str(cal), "--out", str(out),
-                                         "--episodes", "2", "--duration", "1.5", "--realtime", "--quiet"],
-                                   input="tester\n\n\n")  # the demonstrator's name, Enter for each episode
+            with self.cores():  # its loop timing is bounded
+                r = CliRunner().invoke(cli, ["record", *slave(fk, path), "--calibration", str(cal), "--out",
+                                             str(out), "--episodes", "2", "--duration", "1.5", "--realtime", "--quiet"],
+                                       input="tester\n\n\n")  # the demonstrator's name, Enter for each episode
             self.done[key] = (r, out)
         return self.done[key]
 
@@ -180,8 +183,8 @@ class Chain:
 
 
 @pytest.fixture(scope="module")
-def chain(work: Path) -> Chain:
-    return Chain(work)
+def chain(work: Path, cores: Callable[[], Any]) -> Chain:
+    return Chain(work, cores)
 
 
 # ------------------------------------------------------------------------------------------ identify
@@ -306,8 +309,9 @@ def test_teleop_end_to_end_couples_the_arms_and_holds_the_period(fk: FakeKinova,
     m, s = arms(fk, path)
     assert m is not None
     duration, T = 3.0, PATHS[path][0]
-    r = CliRunner().invoke(cli, ["teleop", *slave(fk, path), "--calibration", str(cal), "--duration", f"{duration}",
-                                 "--realtime", "--quiet"])
+    with chain.cores():  # its loop timing is bounded
+        r = CliRunner().invoke(cli, ["teleop", *slave(fk, path), "--calibration", str(cal), "--duration",
+                                     f"{duration}", "--realtime", "--quiet"])
     assert r.exit_code == 0, r.output
     cycles = round(duration / T)
     assert f"run completed: duration reached; {cycles} cycles" in r.output and "faults: none" in r.output
@@ -376,8 +380,9 @@ def test_play_end_to_end_of_the_trained_model(fk: FakeKinova, chain: Chain, path
     _, s = arms(fk, path, master=False)
     played = chain.work / f"play-{path}.h5"
     duration, T = 1.5, PATHS[path][0]
-    r = CliRunner().invoke(cli, ["play", str(model), *slave(fk, path), "--calibration", str(cal), "--duration",
-                                 f"{duration}", "--realtime", "--record", str(played)])
+    with chain.cores():  # its loop timing is bounded
+        r = CliRunner().invoke(cli, ["play", str(model), *slave(fk, path), "--calibration", str(cal), "--duration",
+                                     f"{duration}", "--realtime", "--record", str(played)])
     assert r.exit_code == 0, r.output
     cycles = round(duration / T)
     assert f"run completed: duration reached; {cycles} cycles" in r.output and "faults: none" in r.output
