@@ -33,6 +33,7 @@ TRAIN_MIRRORS: dict[str, list[tuple[type[BaseModel], str]]] = {
     "val_fraction": [(DataConfig, "val_fraction")],
     "device": [(TrainConfig, "device")],
     "precision": [(TrainConfig, "precision")],
+    "threads": [(TrainConfig, "threads")],
     "clip_grad": [(TrainConfig, "clip_grad")],
     "lr_schedule": [(TrainConfig, "lr_schedule")],
     "input_noise": [(TrainConfig, "input_noise")],

@@ -10,11 +10,13 @@ import click
 from kinova_bcil.cli.common import (
     ProgressBars,
     bcil_errors,
+    field_option,
     seed_option,
     set_stage,
     stop_arms_on_signals,
     task_option,
 )
+from kinova_bcil.config import TrainConfig
 from kinova_bcil.errors import ConfigError
 from kinova_bcil.tasks.demo.config import DemoConfig
 from kinova_bcil.tasks.demo.recipes import DEFAULT, ORDER, RECIPES
@@ -43,11 +45,14 @@ DEMO_FILES = ("calibration.yaml", "demos*.h5", "dagger*.h5", "play*.h5", "model"
               "in each")
 @click.option("--budget", type=click.FloatRange(min=1, max=100_000), default=None, metavar="MINUTES",
               help="measure this machine and take the largest recipe whose ETA fits in MINUTES")
+@field_option("--threads", model=TrainConfig, field="threads", type=click.IntRange(1, 256),
+              help="CPU threads of each training (default: torch's, one per core); a model is trained to the bit "
+              "again only at the same count")
 @task_option
 @bcil_errors
 @stop_arms_on_signals
 def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | None, recipe: str | None,
-         budget: float | None, task_file: str | None) -> None:
+         budget: float | None, threads: int | None, task_file: str | None) -> None:
     """The paper's experiment end to end on the simulated pair of arms, with a Markdown report and figures; every
     run is judged by the task spec (--task; --quick: data/task_mopping_quick.yaml). The plan and its ETA are
     printed before any work."""
@@ -71,6 +76,8 @@ def demo(out: str, quick: bool, seed: int, epochs: int | None, n_demos: int | No
         data["select_epochs"] = [e for e in data["select_epochs"] if e <= epochs]
     if n_demos is not None:
         data["n_demos"] = n_demos
+    if threads is not None:
+        data["train"]["threads"] = threads
     try:  # validated again: model_copy(update=...) would take any value unchecked
         cfg = DemoConfig.model_validate(data)
     except ValidationError as e:

@@ -8,6 +8,7 @@ import click
 
 from kinova_bcil.cli.common import bcil_errors, field_option, task_option
 from kinova_bcil.cli.params import Sweep
+from kinova_bcil.config import TrainConfig
 from kinova_bcil.errors import ConfigError
 from kinova_bcil.tasks.demo.recipes import DEFAULT, ORDER, RECIPES
 from kinova_bcil.tasks.evaluate import EvaluateConfig
@@ -53,11 +54,14 @@ def _earlier_evaluation(folder: Path) -> bool:
 @click.option("--recipe", type=click.Choice(ORDER), default=None,
               help=f"how the trainings spend epochs, as `bcil demo --recipe` (default {DEFAULT}): one seed trains "
               "the model `bcil demo` trains with the same recipe")
+@field_option("--threads", model=TrainConfig, field="threads", type=click.IntRange(1, 256),
+              help="CPU threads of each training (default: torch's, one per core); a model is trained to the bit "
+              "again only at the same count")
 @task_option
 @bcil_errors
 def evaluate(out: str, seeds: int | None, lengths: list[float] | None, demos: Path | None, workers: int,
              ray_address: str | None, quick: bool, resume: bool, force: bool, ablate: str | None,
-             recipe: str | None, task_file: str | None) -> None:
+             recipe: str | None, threads: int | None, task_file: str | None) -> None:
     """Train K seeds on the same demonstrations and play the policy, motion copying and conventional IL at a
     sweep of mop lengths and at length changes both ways; per condition, the success rate with its 95% Wilson
     interval and each metric's mean and range over seeds. Runs are judged by the task spec (--task; --quick:
@@ -70,8 +74,10 @@ def evaluate(out: str, seeds: int | None, lengths: list[float] | None, demos: Pa
         raise ConfigError("evaluate: --quick is its own small size; drop --recipe or --quick")
     cfg = EvaluateConfig.quick() if quick else EvaluateConfig()
     update: dict[str, object] = {"workers": workers, "ablate": ablate}
-    if recipe is not None:
-        update["demo"] = RECIPES[recipe].apply(cfg.demo)
+    demo = RECIPES[recipe].apply(cfg.demo) if recipe is not None else cfg.demo
+    if threads is not None:
+        demo = demo.model_copy(update={"train": demo.train.model_copy(update={"threads": threads})})
+    update["demo"] = demo
     if seeds is not None:
         update["seeds"] = seeds
     if lengths is not None:

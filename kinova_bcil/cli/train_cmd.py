@@ -30,6 +30,7 @@ from kinova_bcil.errors import BcilError
 @field_option("--val-fraction", model=DataConfig, field="val_fraction", type=float)
 @field_option("--device", model=TrainConfig, field="device")
 @field_option("--precision", model=TrainConfig, field="precision")
+@field_option("--threads", model=TrainConfig, field="threads", type=click.IntRange(1, 256))
 @field_option("--clip-grad", model=TrainConfig, field="clip_grad", type=float,
               help="clip the gradient's global norm to this (1); off when not given")
 @field_option("--lr-schedule", model=TrainConfig, field="lr_schedule")
@@ -59,6 +60,7 @@ def train(
     val_fraction: float,
     device: str,
     precision: str,
+    threads: int | None,
     clip_grad: float | None,
     lr_schedule: str,
     input_noise: float,
@@ -114,6 +116,7 @@ def train(
                 "seed": seed,
                 "device": device,
                 "precision": precision,
+                "threads": threads,
                 "clip_grad": clip_grad,
                 "lr_schedule": lr_schedule,
                 "input_noise": input_noise,

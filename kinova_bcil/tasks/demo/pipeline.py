@@ -129,7 +129,7 @@ def _run_demo(out: Path, cfg: DemoConfig, emit: Emit, task: TaskSpec, rates: Rat
 
     # 4. play --------------------------------------------------------------------------------------------------
     emit(f"[4/5] play ({policy_path.name}): policy, motion-copying baseline"
-         f"{' and conventional IL' if il_path else ''} at 480 mm, 530 mm, and 480 -> 530 mm")
+         f"{' and conventional IL' if il_path else ''} at {', '.join(n for n, _, _ in paper_conditions(cfg))}")
     t0 = time.perf_counter()
     l480, l530 = cfg.play_lengths
     runs: list[PlayRun] = []

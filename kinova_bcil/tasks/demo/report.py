@@ -257,13 +257,15 @@ def plan_lines(res: DemoResult) -> list[str]:
 
 
 def observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> list[str]:
-    """The report's items on the paper's observations, each with its explanation under it."""
+    """The report's items on the paper's observations, each with its explanation under it (the two lengths named
+    as cfg.play_lengths has them; the observations' keys keep the paper's 480 and 530)."""
+    short, long_ = (f"{1000 * x:.0f} mm" for x in cfg.play_lengths)
     lines = []
     how = ("each run's strokes resampled onto a common phase axis and averaged, then the two mean strokes compared"
            if o.get("angle_aligned") == "phase" else
            "sample by sample over the stroke window, since a run has no complete stroke to align by phase")
     lines.append(
-        f"1. Angle responses at 480 and 530 mm are close: largest RMS difference / stroke amplitude over the "
+        f"1. Angle responses at {short} and {long_} are close: largest RMS difference / stroke amplitude over the "
         f"moving joints = {o['angle_ratio']:.3f} (criterion < 0.25; {how}): "
         f"**{'holds' if o['angle_holds'] else 'does not hold'}**. "
         f"RMS differences (rad): {np.round(o['angle_rms_diff'], 4).tolist()}; stroke amplitudes (rad): "
@@ -275,18 +277,18 @@ def observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> li
             return fmt(float(v)) if v is not None else "n/a"
 
         lines.append(
-            f"   Strokes compared: {o['strokes_480']} at 480 mm, {o['strokes_530']} at 530 mm. The shape alone (each "
+            f"   Strokes compared: {o['strokes_480']} at {short}, {o['strokes_530']} at {long_}. The shape alone (each "
             f"mean stroke less its own mean): {num('angle_shape_ratio')}. In the two demonstrations nearest the "
             f"lengths, the same measure gives {num('demo_angle_ratio')} (shape alone {num('demo_angle_shape_ratio')})."
         )
     elif not o["angle_holds"]:
         f480 = res.plays[0][0].metrics.stroke_frequency
         f530 = res.plays[1][0].metrics.stroke_frequency
-        lines.append(prose("angle_not_aligned", f480=f"{f480:.3f}", f530=f"{f530:.3f}"))
+        lines.append(prose("angle_not_aligned", f480=f"{f480:.3f}", f530=f"{f530:.3f}", short=short, long=long_))
     a480, a530 = o.get("tau1_amp_strokes_480") or [], o.get("tau1_amp_strokes_530") or []
     if o.get("torque_per_stroke"):
         lines.append(
-            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm, stroke by stroke: "
+            f"2. Joint 1 torque amplitude larger at {short} than at {long_}, stroke by stroke: "
             f"{np.round(a480, 2).tolist()} Nm against {np.round(a530, 2).tolist()} Nm (means {np.mean(a480):.2f} vs "
             f"{np.mean(a530):.2f} Nm): **{'holds' if o['torque_holds'] else 'does not hold'}**."
         )
@@ -297,29 +299,31 @@ def observation_lines(o: dict[str, Any], res: DemoResult, cfg: DemoConfig) -> li
                          f"{np.mean(d530):.2f} Nm a stroke ({larger} at the shorter mop).")
     else:
         lines.append(
-            f"2. Joint 1 torque amplitude larger at 480 mm than at 530 mm: {o['tau1_amp_480']:.3f} Nm vs "
+            f"2. Joint 1 torque amplitude larger at {short} than at {long_}: {o['tau1_amp_480']:.3f} Nm vs "
             f"{o['tau1_amp_530']:.3f} Nm over the window (means {o['tau1_mean_480']:.3f} vs "
             f"{o['tau1_mean_530']:.3f} Nm; a run has no complete stroke to measure stroke by stroke): "
             f"**{'holds' if o['torque_holds'] else 'does not hold'}**."
         )
     if not o["torque_holds"]:
-        lines.append("   Why: " + torque_why(o))
+        lines.append("   Why: " + torque_why(o, short, long_))
     reach = cfg.operator.approach_time
     c480, c530 = o.get("first_contact_480", float("nan")), o.get("first_contact_530", float("nan"))
     touched = math.isfinite(c530) and c530 < reach
     lines.append(
-        f"3. At 530 mm the mop touches the desk while the arm is still reaching the posture (the paper's did): the "
-        f"pad first touched at {fmt(c530, '.1f')} s at 530 mm and {fmt(c480, '.1f')} s at 480 mm, the reach "
+        f"3. At {long_} the mop touches the desk while the arm is still reaching the posture (the paper's did): "
+        f"the pad first touched at {fmt(c530, '.1f')} s at {long_} and {fmt(c480, '.1f')} s at {short}, the reach "
         f"ending at {reach:.0f} s and the strokes starting at {cfg.operator.strokes_start:.0f} s: "
         f"**{'it does' if touched else 'it does not'}**."
     )
     return lines
 
 
-def torque_why(o: dict[str, Any]) -> str:
-    """Why joint 1's torque amplitude is not larger at 480 mm in play, from the run's own numbers."""
+def torque_why(o: dict[str, Any], short: str, long_: str) -> str:
+    """Why joint 1's torque amplitude is not larger at the shorter mop (`short`) in play, from the run's own
+    numbers."""
     text = prose("torque_why", force480=f"{o['force_mean_480']:.1f}", force530=f"{o['force_mean_530']:.1f}",
-                 freq480=f"{o['stroke_frequency_480']:.3f}", freq530=f"{o['stroke_frequency_530']:.3f}")
+                 freq480=f"{o['stroke_frequency_480']:.3f}", freq530=f"{o['stroke_frequency_530']:.3f}",
+                 short=short, long=long_)
     d480, d530 = o.get("demo_tau1_amp_480"), o.get("demo_tau1_amp_530")
     if d480 is None or d530 is None or not (math.isfinite(d480) and math.isfinite(d530)):
         return text + " " + prose("torque_see_figures")
