@@ -210,11 +210,12 @@ def assert_stopped(c: Command, rc: int, line: str, sent: float) -> None:
 
 
 def samples(path: Path) -> list[int]:
-    """The samples each episode of a file being written holds so far ([] while the file is being created)."""
+    """The samples each episode of a file being written holds so far ([] while the file is being created, or when
+    the read meets a write half done: h5py then raises RuntimeError, "addr overflow")."""
     try:
         with h5py.File(path, "r", locking=False) as f:
             return [int(g.attrs["n_samples"]) for g in f["episodes"].values()]
-    except (OSError, KeyError):
+    except (OSError, KeyError, RuntimeError):
         return []
 
 
