@@ -80,7 +80,7 @@ def _resume_keeps_what_matches(out: Path) -> None:
 
     before = {p: p.read_bytes() for p in sorted(out.glob("model_*/*.pt"))}
     report = (out / "evaluate.json").read_bytes()
-    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--ablate", "force", "--out", str(out)])
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out)])
     assert r.exit_code != 0 and "Traceback" not in r.output and "--resume keeps" in r.output, r.output
     assert (out / "evaluate.json").read_bytes() == report  # refused before anything was touched
     r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--force"])
@@ -116,8 +116,7 @@ def _resume_keeps_what_matches(out: Path) -> None:
     # one seed again: its trainings, its DAgger recording and so its DAgger training are kept to the byte
     dagger = {p: p.read_bytes() for p in sorted(out.glob("dagger1_seed0_*.h5"))}
     assert len(dagger) == 2
-    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--ablate", "force", "--out", str(out), "--resume",
-                                 "--seeds", "1"])
+    r = CliRunner().invoke(cli, ["evaluate", "--quick", "--out", str(out), "--resume", "--seeds", "1"])
     assert r.exit_code == 0, r.output
     assert "kept the 2 recorded in" in r.output  # its own demonstrations, so the same data
     for name in ("model_seed0", "model_il_seed0", "model_dagger1_seed0"):
