@@ -70,9 +70,11 @@ def test_the_plan_names_the_stages_the_pipeline_times() -> None:
     for name in ORDER:
         cfg = RECIPES[name].apply(DemoConfig())
         stages = P.plan(cfg, load_task(), RATES)
-        assert [s.name for s in stages] == ["identify", "record", "train", "train conventional IL",
-                                           "DAgger 1: record", "DAgger 1: train", "select", "play", "report"]
+        rounds = [f"DAgger {r}: {what}" for r in range(1, cfg.dagger_rounds + 1) for what in ("record", "train")]
+        assert [s.name for s in stages] == ["identify", "record", "train", "train conventional IL", *rounds,
+                                           "select", "play", "report"]
         assert all(s.estimate > 0 for s in stages)
+    assert [RECIPES[n].apply(DemoConfig()).dagger_rounds for n in ORDER] == [1, 2, 1]
     eta = {n: P.total(P.plan(RECIPES[n].apply(DemoConfig()), load_task(), RATES)) for n in ORDER}
     assert eta["lean"] < eta["standard"] < eta["paper"]
 

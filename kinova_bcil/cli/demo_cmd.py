@@ -41,8 +41,8 @@ DEMO_FILES = ("calibration.yaml", "demos*.h5", "dagger*.h5", "play*.h5", "model"
               help="override the number of demonstrations (at least 2: one is held out for validation)")
 @click.option("--recipe", type=click.Choice(ORDER), default=None,
               help="how the trainings spend epochs: paper (24 each, DAgger trained anew), standard (the default: "
-              "12, DAgger warm-started for 4) or lean (8, DAgger warm-started for 3); the network is the paper's "
-              "in each")
+              "12, two DAgger rounds each warm-started for 4) or lean (8, one DAgger round warm-started for 3); the "
+              "network is the paper's in each")
 @click.option("--budget", type=click.FloatRange(min=1, max=100_000), default=None, metavar="MINUTES",
               help="measure this machine and take the largest recipe whose ETA fits in MINUTES")
 @field_option("--threads", model=TrainConfig, field="threads", type=click.IntRange(1, 256),

@@ -233,9 +233,10 @@ def write_report(out: Path, cfg: DemoConfig, res: DemoResult, cal: CalibrationCo
 
 def recipe_line(cfg: DemoConfig) -> str:
     """How the recipe spent the epochs, in words."""
-    dagger = (f"DAgger warm-started from the leading policy for {cfg.dagger_warm_epochs} epochs at "
+    rounds = f"{cfg.dagger_rounds} DAgger round{'s' if cfg.dagger_rounds != 1 else ''}"
+    dagger = (f"{rounds}, each warm-started from the leading policy for {cfg.dagger_warm_epochs} epochs at "
               f"{cfg.dagger_warm_lr:g} x the learning rate" if cfg.dagger_warm_epochs is not None
-              else "DAgger trained anew")
+              else f"{rounds}, each trained anew")
     return (f"policy {cfg.train.max_epochs} epochs, selection among {sorted(set(cfg.select_epochs))}; {dagger}, "
             f"selection among {cfg.dagger_candidates()}; conventional IL {cfg.il_max_epochs()} epochs")
 
