@@ -65,18 +65,22 @@ def _init_worker(log: Any) -> None:
     _LOG = log
 
 
-def _timed(fn: Callable[..., Any], job: tuple[Any, ...], token: int | None = None) -> tuple[float, Any]:
-    # in the worker: the job's own run time, which the queue's wait would blur
+def _call(fn: Callable[..., Any], job: tuple[Any, ...], emit: Emit | None) -> tuple[float, Any]:
+    """fn(*job) (with emit=..., when given) and its own run time (s), which the queue's wait would blur."""
     t0 = time.perf_counter()
-    if token is None or _LOG is None:
-        out = fn(*job)
-    else:
-        log = _LOG
-        try:
-            out = fn(*job, emit=lambda line: log.put((token, line)))
-        finally:
-            log.put((token, None))  # after the job's lines on the one queue: they all reach the parent first
+    out = fn(*job) if emit is None else fn(*job, emit=emit)
     return time.perf_counter() - t0, out
+
+
+def _timed(fn: Callable[..., Any], job: tuple[Any, ...], token: int | None = None) -> tuple[float, Any]:
+    # in the worker: with a token, the job's lines go to the parent's queue, then a last None to say they are all
+    if token is None or _LOG is None:
+        return _call(fn, job, None)
+    log = _LOG
+    try:
+        return _call(fn, job, lambda line: log.put((token, line)))
+    finally:
+        log.put((token, None))  # after the job's lines on the one queue: they all reach the parent first
 
 
 @dataclass
@@ -272,9 +276,7 @@ class _Done:
     """A job run in this process at once (`Pool(1, here=True)`), shaped as the finished future of a local worker."""
 
     def __init__(self, fn: Callable[..., Any], job: tuple[Any, ...], lines: Emit | None) -> None:
-        t0 = time.perf_counter()
-        out = fn(*job) if lines is None else fn(*job, emit=lines)
-        self.value = (time.perf_counter() - t0, out)
+        self.value = _call(fn, job, lines)
 
     def result(self) -> tuple[float, Any]:
         return self.value
