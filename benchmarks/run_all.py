@@ -16,6 +16,8 @@ QUICK = {
     "bench_sdk.py": ["--cycles", "1000", "--repeat", "1"],
     "bench_view.py": ["--seconds", "3", "--realtime-seconds", "3", "--repeat", "1"],
     "bench_realtime.py": ["--seconds", "3"],
+    "bench_threads.py": ["--steps", "1"],
+    "bench_overlap.py": ["--steps", "3", "--episodes", "2"],
 }
 
 
