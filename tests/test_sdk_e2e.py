@@ -143,8 +143,9 @@ class Chain:
             _, s = arms(fk, path, master=False)
             peak = Peak(s)
             out = self.work / f"cal-{path}.yaml"
-            r = CliRunner().invoke(cli, ["identify", "--interface", path, "--channel", "FAKE-S", *sdk(fk, path),
-                                         *IDENTIFY, "--realtime", "--yes", "--out", str(out)])
+            with self.cores():  # real time: a cycle over four periods late stops the run
+                r = CliRunner().invoke(cli, ["identify", "--interface", path, "--channel", "FAKE-S",
+                                             *sdk(fk, path), *IDENTIFY, "--realtime", "--yes", "--out", str(out)])
             self.done[key] = (r, out, peak, s)
         return self.done[key]
 
