@@ -18,6 +18,7 @@ QUICK = {
     "bench_realtime.py": ["--seconds", "3"],
     "bench_threads.py": ["--steps", "1"],
     "bench_overlap.py": ["--steps", "3", "--episodes", "2"],
+    "bench_suite.py": ["--", "-m", "not slow"],
 }
 
 
