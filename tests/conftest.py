@@ -3,6 +3,8 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import shutil
+import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,26 +49,88 @@ def fk(fake_dir: str) -> Iterator[Any]:
     f.reset()
 
 
-# ---- the cores: runs that time their loop never overlap runs that keep both cores busy ---------------------------
-@pytest.fixture(scope="session")
-def cores(tmp_path_factory: pytest.TempPathFactory) -> Callable[[], contextlib.AbstractContextManager[None]]:
-    """`with cores(): ...` holds the machine's cores for a run that needs them: a demo or an evaluation (two busy
-    simulator processes of its own) or a run whose loop timing a test bounds. Under `-n 2` a timed run then shares
-    the machine with one other test's process at most (a loaded machine, not an oversubscribed one). One lock
-    file for all xdist workers."""
-    base = tmp_path_factory.getbasetemp()
-    path = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "cores.lock"
+# ---- the cores: a run whose loop timing a test bounds has the machine to itself ----------------------------------
+class Machine:
+    """Every test holds a shared lock on the machine from its setup to its teardown (`pytest_runtest_protocol`
+    below); `with cores(): ...` trades it for the exclusive one, so a timed run starts only once the other workers'
+    tests have ended, and no test starts until it is done. A real-time loop stops on a cycle four periods late, and
+    beside a demo, a training or a second simulator (two or more busy threads on two cores) 16 ms stalls happened.
+
+    A gate file gives the waiting timed run precedence: a test takes the gate's shared lock only while it takes its
+    own, so once a timed run holds the gate no new test starts. One pair of files for all xdist workers."""
+
+    def __init__(self, folder: str) -> None:
+        self.gate, self.lock = Path(folder) / "gate", Path(folder) / "lock"
+        self._held: Any = None
+
+    def share(self) -> None:
+        with open(self.gate, "a") as g:
+            fcntl.flock(g, fcntl.LOCK_SH)  # waits while a timed run holds or waits for the machine
+            f = open(self.lock, "a")  # noqa: SIM115 - held across the test, released in unshare
+            fcntl.flock(f, fcntl.LOCK_SH)
+        self._held = f
+
+    def unshare(self) -> None:
+        if self._held is not None:
+            fcntl.flock(self._held, fcntl.LOCK_UN)  # explicit: a child process that inherited it holds it no longer
+            self._held.close()
+            self._held = None
 
     @contextlib.contextmanager
-    def held() -> Iterator[None]:
-        with open(path, "a") as f:
+    def alone(self) -> Iterator[None]:
+        was_shared = self._held is not None
+        self.unshare()  # this process's own shared lock would block its exclusive one
+        with open(self.gate, "a") as g, open(self.lock, "a") as f:
+            fcntl.flock(g, fcntl.LOCK_EX)
             fcntl.flock(f, fcntl.LOCK_EX)
             try:
                 yield
             finally:
                 fcntl.flock(f, fcntl.LOCK_UN)
+                fcntl.flock(g, fcntl.LOCK_UN)
+        if was_shared:
+            self.share()
 
-    return held
+
+class _LockFolder:
+    """xdist: the controller makes the lock folder and hands it to each worker."""
+
+    @staticmethod
+    def pytest_configure_node(node: Any) -> None:
+        node.workerinput["bcil_cores_dir"] = node.config.bcil_cores_dir
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    worker = getattr(config, "workerinput", None)
+    if worker is None:  # the controller, or a run without xdist
+        config.bcil_cores_dir = tempfile.mkdtemp(prefix="bcil-cores-")  # type: ignore[attr-defined]
+        if config.pluginmanager.hasplugin("xdist"):
+            config.pluginmanager.register(_LockFolder())
+        folder = config.bcil_cores_dir  # type: ignore[attr-defined]
+    else:
+        folder = worker["bcil_cores_dir"]
+    config.bcil_machine = Machine(folder)  # type: ignore[attr-defined]
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if getattr(config, "workerinput", None) is None and hasattr(config, "bcil_cores_dir"):
+        shutil.rmtree(config.bcil_cores_dir, ignore_errors=True)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    machine: Machine = item.config.bcil_machine  # type: ignore[attr-defined]
+    machine.share()  # over setup too: a shared fixture's demo or evaluation is built inside it
+    try:
+        yield
+    finally:
+        machine.unshare()
+
+
+@pytest.fixture(scope="session")
+def cores(pytestconfig: pytest.Config) -> Callable[[], contextlib.AbstractContextManager[None]]:
+    """`with cores(): ...` runs a loop whose timing a test bounds with no other test running (`Machine`)."""
+    return pytestconfig.bcil_machine.alone  # type: ignore[attr-defined, no-any-return]
 
 
 # ---- the quick demo and the quick evaluation, each run once for every test that reads them ----------------------
@@ -79,30 +143,28 @@ class QuickRun:
     output: str
 
 
-def _quick(tmp_path_factory: pytest.TempPathFactory, cores: Callable[[], Any], name: str,
-           args: list[str]) -> QuickRun:
+def _quick(tmp_path_factory: pytest.TempPathFactory, name: str, args: list[str]) -> QuickRun:
     from click.testing import CliRunner
 
     from kinova_bcil.cli.main import cli
 
     out = tmp_path_factory.mktemp(name) / name
-    with cores():
-        r = CliRunner().invoke(cli, [*args, "--out", str(out)])
+    r = CliRunner().invoke(cli, [*args, "--out", str(out)])
     assert r.exit_code == 0, r.output
     return QuickRun(out, r.output)
 
 
 @pytest.fixture(scope="session")
-def quick_demo(tmp_path_factory: pytest.TempPathFactory, cores: Callable[[], Any]) -> QuickRun:
+def quick_demo(tmp_path_factory: pytest.TempPathFactory) -> QuickRun:
     """`bcil demo --quick`, as a user runs it."""
-    return _quick(tmp_path_factory, cores, "demo", ["demo", "--quick"])
+    return _quick(tmp_path_factory, "demo", ["demo", "--quick"])
 
 
 @pytest.fixture(scope="session")
-def quick_evaluate(tmp_path_factory: pytest.TempPathFactory, cores: Callable[[], Any]) -> QuickRun:
+def quick_evaluate(tmp_path_factory: pytest.TempPathFactory) -> QuickRun:
     """`bcil evaluate --quick --ablate force`: two seeds, every method and condition, each network again with its
     torque inputs held."""
-    return _quick(tmp_path_factory, cores, "ev", ["evaluate", "--quick", "--ablate", "force"])
+    return _quick(tmp_path_factory, "ev", ["evaluate", "--quick", "--ablate", "force"])
 
 
 SHARED = {"quick_demo", "quick_evaluate"}  # session fixtures: their tests go to one worker, which builds them once

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import h5py
 import numpy as np
@@ -134,8 +133,7 @@ def test_train_then_play_policy_and_replay(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_demo_quick_writes_a_complete_report(quick_demo: QuickRun, cores: Callable[[], Any], tmp_path: Path
-                                             ) -> None:
+def test_demo_quick_writes_a_complete_report(quick_demo: QuickRun, tmp_path: Path) -> None:
     out, output = quick_demo.out, quick_demo.output
     text = (out / "report.md").read_text()
     for section in ("## Stage wall times", "## Identification", "## Demonstrations", "## Training",
@@ -215,8 +213,7 @@ def test_demo_quick_writes_a_complete_report(quick_demo: QuickRun, cores: Callab
     again = tmp_path / "again"
     shutil.copytree(out, again)
     il_before = (again / "model_il" / "best.pt").stat().st_mtime_ns
-    with cores():
-        r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(again)])
+    r = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(again)])
     assert r.exit_code == 0, r.output
     assert (again / "model_il" / "best.pt").stat().st_mtime_ns != il_before and (again / "report.md").is_file()
     first, second = (json.loads((d / "metrics.json").read_text())["runs"] for d in (out, again))
