@@ -25,30 +25,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-TRAIN = r"""
-import sys, time, torch
-from kinova_bcil.config import ModelConfig
-from kinova_bcil.learning.model import BcilLSTM
-from kinova_bcil.learning.precision import mkldnn
-steps = int(sys.argv[1])
-torch.manual_seed(0)
-m = BcilLSTM(ModelConfig())
-opt = torch.optim.Adam(m.parameters())
-x, y = torch.rand(100, 200, 18), torch.rand(100, 200, 18)
-with mkldnn(True):
-    for i in range(steps):
-        opt.zero_grad(set_to_none=True)
-        p, _ = m(x, None)
-        torch.nn.functional.mse_loss(p, y).backward()
-        opt.step()
-"""
+from bench_threads import STEP  # noqa: E402 - the demo's training step, as bench_threads times it
 
 
 def train(steps: int) -> float:
     """Wall time (s) of one training process: its start, imports and `steps` steps."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", TRAIN, str(steps)], env=env, check=True)
+    # STEP's arguments: torch's own thread count (0), then the steps after its warm-up one: `steps` in all
+    subprocess.run([sys.executable, "-c", STEP, "0", str(steps - 1)], env=env, check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
 
 
